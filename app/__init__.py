@@ -1,0 +1,1 @@
+"""The hitchfit service and command line; uses :mod:`optim` and :mod:`model`."""

@@ -1,0 +1,1 @@
+"""Fitting hitch models to runs: PSO, oracle, polish, metrics, reports. Uses :mod:`model` only."""
