@@ -81,3 +81,12 @@ class VehicleParams:
 
 TABLE1 = VehicleParams()
 """The thesis's Table 1 as given."""
+
+DEFAULT_TRAILER_TARE_KG = 8730.0
+"""Semitrailer tare (empty) mass. Chosen so that the thesis's 20 t load case gives exactly Table 1's
+m2 = 28 730 kg; a semitrailer of this class (three-axle box or curtain-sider) weighs 7-9 t empty."""
+
+
+def semitrailer_mass_kg(payload_kg: float, tare_kg: float = DEFAULT_TRAILER_TARE_KG) -> float:
+    """Semitrailer mass of a load case: tare plus cargo."""
+    return float(tare_kg) + float(payload_kg)
