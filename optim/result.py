@@ -1,0 +1,602 @@
+"""The result of a fit: plain dataclasses with fields, serialised to ``report.json``.
+
+Like scipy's ``OptimizeResult``, a :class:`FitReport` has named fields rather than a dict of
+surprises. :meth:`FitReport.to_dict` gives a JSON-safe dict (floats, ints, strings, lists, dicts,
+``None``; non-finite floats become ``None``) with the keys of issue 4, and
+:meth:`FitReport.from_dict` reads it back.
+
+Layout of ``report.json``::
+
+    {
+      "model": "velocity", "model_options": {...}, "settings": {...FitOptions...},
+      "version": "0.1.0", "software": {"hitchfit": ..., "numpy": ..., "scipy": ..., "pyswarms": ...},
+      "inputs": [{"name", "sha256", "format", "source", "payload_kg", "speed_kmh", "n_samples"}],
+      "input_sha256": {run name: sha256},
+      "load_cases": [LoadCaseFit...],
+      "comparison": [ModelComparison...],
+      "elapsed_s": ...
+    }
+
+Per load case (:class:`LoadCaseFit`): ``payload_kg``, ``runs``, ``model``, ``parameters``,
+``std_errors``, ``correlation``, ``cost_rms_N``, ``oracle_cost_rms_N``, ``pso`` (``particles``,
+``iterations_run``, ``restarts``, ``seed``, ``best_costs``, ``history``), ``warnings``,
+``cross_validation`` (``[{held_out, nrmse_pct, ...}]``), ``per_run``
+(``[{name, speed_kmh, rms_model_N, rms_reference_N, rms_error_pct, rmse_N, nrmse_pct, r2,
+max_abs_error_N}]``), and more (units, bounds, fixed parameters, condition number, oracle gap,
+polish, elapsed time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "CrossValidationFold",
+    "FitCancelled",
+    "FitInputError",
+    "FitProgress",
+    "FitReport",
+    "LoadCaseFit",
+    "ModelComparison",
+    "PSOInfo",
+    "PerRunMetrics",
+    "PolishInfo",
+]
+
+
+class FitInputError(ValueError):
+    """A bad fit request: a run without a payload, an unknown parameter in bounds or fixed, an
+    unknown model, an empty load case... The message says what to change."""
+
+
+class FitCancelled(Exception):
+    """The progress callback asked to stop; raised within one PSO iteration of the request."""
+
+
+def _json_safe(value: Any) -> Any:
+    """Recursively turn numpy scalars/arrays, tuples and non-finite floats into JSON-safe values."""
+    if value is None or isinstance(value, bool | str):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return value.to_dict() if hasattr(value, "to_dict") else _json_safe(dataclasses.asdict(value))
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if hasattr(value, "tolist"):  # numpy arrays and scalars, without importing numpy here
+        return _json_safe(value.tolist())
+    if isinstance(value, list | tuple | set | frozenset):
+        return [_json_safe(v) for v in value]
+    return str(value)
+
+
+def _float_or_none(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+@dataclass
+class PerRunMetrics:
+    """How well the fitted model reproduces one run (over the fitted window).
+
+    Attributes
+    ----------
+    name, speed_kmh
+        The run and its initial speed.
+    rms_model_N, rms_reference_N
+        RMS of the predicted and of the measured F_xh.
+    rms_error_pct
+        The thesis's Table 3 metric ``|RMS_model - RMS_ref| / RMS_model x 100``: compares
+        magnitudes only (two signals of equal RMS but different shape score 0 %).
+    rmse_N
+        RMS of the residual ``model - reference``.
+    nrmse_pct
+        ``rmse_N / rms_reference_N x 100``.
+    r2
+        Coefficient of determination of the waveform.
+    max_abs_error_N
+        Largest absolute residual.
+    n_samples
+        Samples scored.
+    weight
+        The run's weight in the objective.
+    """
+
+    name: str
+    speed_kmh: float | None
+    rms_model_N: float
+    rms_reference_N: float
+    rms_error_pct: float
+    rmse_N: float
+    nrmse_pct: float
+    r2: float
+    max_abs_error_N: float
+    n_samples: int = 0
+    weight: float = 1.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return _json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PerRunMetrics:
+        return cls(
+            name=str(d["name"]),
+            speed_kmh=_float_or_none(d.get("speed_kmh")),
+            rms_model_N=_nan_if_none(d["rms_model_N"]),
+            rms_reference_N=_nan_if_none(d["rms_reference_N"]),
+            rms_error_pct=_nan_if_none(d["rms_error_pct"]),
+            rmse_N=_nan_if_none(d["rmse_N"]),
+            nrmse_pct=_nan_if_none(d["nrmse_pct"]),
+            r2=_nan_if_none(d["r2"]),
+            max_abs_error_N=_nan_if_none(d["max_abs_error_N"]),
+            n_samples=int(d.get("n_samples", 0)),
+            weight=float(d.get("weight", 1.0)),
+        )
+
+
+def _nan_if_none(value: Any) -> float:
+    return float("nan") if value is None else float(value)
+
+
+@dataclass
+class PSOInfo:
+    """What the particle swarm did in one load case.
+
+    Attributes
+    ----------
+    particles
+        Swarm size.
+    iterations_run
+        Iterations over all restarts.
+    restarts
+        Number of independent swarms (each with its own seed).
+    seed
+        The fit's seed; restart ``r`` used ``restart_seeds[r]``, derived from it.
+    best_costs
+        Best cost (weighted RMS residual, N) of each restart.
+    history
+        ``history[r][i]``: best cost after iteration ``i`` of restart ``r`` (N).
+    iterations_per_restart
+        Iterations each restart ran before its stop.
+    stop_reasons
+        Per restart: ``"stall"`` (no relative improvement above ``ftol`` over
+        ``stall_iterations``), ``"iterations"`` (budget) or ``"time"`` (time budget).
+    restart_seeds
+        Seed of each restart.
+    best_restart
+        Index of the restart whose best was kept.
+    spread_cost_rms_N
+        ``max(best_costs) - min(best_costs)``: 0 when every restart found the same optimum.
+    n_dims
+        Dimensions searched (free parameters, fixed ones removed; in the separable mode only the
+        nonlinear ones).
+    mode
+        ``"sufficient-statistics"`` (linear model: exact cost from X'WX, X'Wy, y'Wy),
+        ``"simulator"`` (full residual through the load-case simulator) or ``"separable"``
+        (PSO over the nonlinear parameters, least squares for the linear ones per particle).
+    options
+        The swarm's constants: ``w``, ``c1``, ``c2``, ``bh_strategy``, ``ftol``,
+        ``stall_iterations``, ``max_iterations``, ``time_budget_s``.
+    elapsed_s
+        Wall time of the swarm(s).
+    objective_s
+        Of which spent evaluating the objective (the rest is pyswarms' bookkeeping).
+    """
+
+    particles: int
+    iterations_run: int
+    restarts: int
+    seed: int
+    best_costs: list[float] = field(default_factory=list)
+    history: list[list[float]] = field(default_factory=list)
+    iterations_per_restart: list[int] = field(default_factory=list)
+    stop_reasons: list[str] = field(default_factory=list)
+    restart_seeds: list[int] = field(default_factory=list)
+    best_restart: int = 0
+    spread_cost_rms_N: float = 0.0
+    n_dims: int = 0
+    mode: str = ""
+    options: dict[str, Any] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+    objective_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return _json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PSOInfo:
+        return cls(
+            particles=int(d["particles"]),
+            iterations_run=int(d["iterations_run"]),
+            restarts=int(d["restarts"]),
+            seed=int(d["seed"]),
+            best_costs=[_nan_if_none(c) for c in d.get("best_costs", [])],
+            history=[[_nan_if_none(c) for c in h] for h in d.get("history", [])],
+            iterations_per_restart=[int(i) for i in d.get("iterations_per_restart", [])],
+            stop_reasons=[str(s) for s in d.get("stop_reasons", [])],
+            restart_seeds=[int(s) for s in d.get("restart_seeds", [])],
+            best_restart=int(d.get("best_restart", 0)),
+            spread_cost_rms_N=_nan_if_none(d.get("spread_cost_rms_N", 0.0)),
+            n_dims=int(d.get("n_dims", 0)),
+            mode=str(d.get("mode", "")),
+            options=dict(d.get("options", {})),
+            elapsed_s=float(d.get("elapsed_s", 0.0)),
+            objective_s=float(d.get("objective_s", 0.0)),
+        )
+
+
+@dataclass
+class PolishInfo:
+    """The local least-squares refinement from the PSO best.
+
+    Attributes
+    ----------
+    success, message, nfev
+        From :func:`scipy.optimize.least_squares`.
+    cost_before_rms_N, cost_after_rms_N
+        Objective at the PSO best and after polishing; the better of the two is reported.
+    accepted
+        Whether the polished point was kept (it is unless it made the cost worse).
+    condition_number
+        Of the scaled Jacobian at the reported parameters (huge: parameters not separately
+        identifiable).
+    """
+
+    success: bool
+    message: str
+    nfev: int
+    cost_before_rms_N: float
+    cost_after_rms_N: float
+    accepted: bool
+    condition_number: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return _json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PolishInfo:
+        return cls(
+            success=bool(d["success"]),
+            message=str(d.get("message", "")),
+            nfev=int(d.get("nfev", 0)),
+            cost_before_rms_N=_nan_if_none(d.get("cost_before_rms_N")),
+            cost_after_rms_N=_nan_if_none(d.get("cost_after_rms_N")),
+            accepted=bool(d.get("accepted", False)),
+            condition_number=_float_or_none(d.get("condition_number")),
+        )
+
+
+@dataclass
+class CrossValidationFold:
+    """Leave-one-speed-out: fit the load case without ``held_out``, score it on ``held_out``.
+
+    Attributes
+    ----------
+    held_out
+        Name of the held-out run (all runs of that speed when several share it).
+    speed_kmh
+        Its initial speed.
+    nrmse_pct, rmse_N, rms_error_pct, r2
+        Scores on the held-out run with the coefficients fitted on the others.
+    parameters
+        The coefficients fitted without it.
+    """
+
+    held_out: str
+    nrmse_pct: float
+    speed_kmh: float | None = None
+    rmse_N: float | None = None
+    rms_error_pct: float | None = None
+    r2: float | None = None
+    parameters: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> CrossValidationFold:
+        return cls(
+            held_out=str(d["held_out"]),
+            nrmse_pct=_nan_if_none(d["nrmse_pct"]),
+            speed_kmh=_float_or_none(d.get("speed_kmh")),
+            rmse_N=_float_or_none(d.get("rmse_N")),
+            rms_error_pct=_float_or_none(d.get("rms_error_pct")),
+            r2=_float_or_none(d.get("r2")),
+            parameters={k: _nan_if_none(v) for k, v in d.get("parameters", {}).items()},
+        )
+
+
+@dataclass
+class LoadCaseFit:
+    """The fit of one model to the runs of one load case (all speeds together).
+
+    Attributes
+    ----------
+    payload_kg
+        The load case (``None`` for a single group of runs without payloads).
+    runs
+        Names of the runs fitted together.
+    model, model_options
+        Hitch model name and the options it was built with.
+    parameters
+        Name -> value for every parameter of the model, fixed ones included, in model order.
+    units
+        Name -> SI unit.
+    std_errors
+        Name -> standard error (``None`` for fixed parameters or where the Jacobian is singular).
+    correlation
+        ``correlation[a][b]`` between free parameters ``a`` and ``b``.
+    cost_rms_N
+        The objective at ``parameters``: (weighted) RMS of the F_xh residual over all samples,
+        recomputed from the full residual.
+    oracle_cost_rms_N, oracle_parameters, oracle_gap_pct
+        The least-squares optimum for models linear in their coefficients, and
+        ``(cost_rms_N - oracle_cost_rms_N) / oracle_cost_rms_N x 100``; ``None`` for nonlinear
+        models.
+    pso_cost_rms_N
+        The swarm's best before polishing.
+    pso
+        :class:`PSOInfo`.
+    polish
+        :class:`PolishInfo`, ``None`` when polishing was skipped.
+    condition_number
+        Of the scaled Jacobian at ``parameters``.
+    warnings
+        Plain-language warnings (identifiability, bounds hit, PSO far from the oracle...).
+    cross_validation
+        Leave-one-speed-out folds.
+    per_run
+        :class:`PerRunMetrics` for each run.
+    bounds
+        Name -> ``[low, high]`` searched (fixed parameters absent).
+    fixed
+        Name -> value of the parameters held fixed.
+    n_samples
+        Samples in the objective.
+    elapsed_s
+        Wall time of this load case (PSO, polish, oracle, cross-validation).
+    """
+
+    payload_kg: float | None
+    runs: list[str]
+    model: str
+    parameters: dict[str, float]
+    std_errors: dict[str, float | None]
+    correlation: dict[str, dict[str, float]]
+    cost_rms_N: float
+    oracle_cost_rms_N: float | None
+    pso: PSOInfo
+    warnings: list[str] = field(default_factory=list)
+    cross_validation: list[CrossValidationFold] = field(default_factory=list)
+    per_run: list[PerRunMetrics] = field(default_factory=list)
+    model_options: dict[str, Any] = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=dict)
+    oracle_parameters: dict[str, float] | None = None
+    oracle_gap_pct: float | None = None
+    pso_cost_rms_N: float | None = None
+    polish: PolishInfo | None = None
+    condition_number: float | None = None
+    bounds: dict[str, list[float]] = field(default_factory=dict)
+    fixed: dict[str, float] = field(default_factory=dict)
+    n_samples: int = 0
+    elapsed_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return _json_safe(d)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> LoadCaseFit:
+        return cls(
+            payload_kg=_float_or_none(d.get("payload_kg")),
+            runs=[str(r) for r in d["runs"]],
+            model=str(d["model"]),
+            parameters={k: _nan_if_none(v) for k, v in d["parameters"].items()},
+            std_errors={k: _float_or_none(v) for k, v in d.get("std_errors", {}).items()},
+            correlation={
+                a: {b: _nan_if_none(v) for b, v in row.items()}
+                for a, row in d.get("correlation", {}).items()
+            },
+            cost_rms_N=_nan_if_none(d["cost_rms_N"]),
+            oracle_cost_rms_N=_float_or_none(d.get("oracle_cost_rms_N")),
+            pso=PSOInfo.from_dict(d["pso"]),
+            warnings=[str(w) for w in d.get("warnings", [])],
+            cross_validation=[CrossValidationFold.from_dict(f) for f in d.get("cross_validation", [])],
+            per_run=[PerRunMetrics.from_dict(p) for p in d.get("per_run", [])],
+            model_options=dict(d.get("model_options", {})),
+            units={k: str(v) for k, v in d.get("units", {}).items()},
+            oracle_parameters=(
+                None if d.get("oracle_parameters") is None
+                else {k: _nan_if_none(v) for k, v in d["oracle_parameters"].items()}
+            ),
+            oracle_gap_pct=_float_or_none(d.get("oracle_gap_pct")),
+            pso_cost_rms_N=_float_or_none(d.get("pso_cost_rms_N")),
+            polish=None if d.get("polish") is None else PolishInfo.from_dict(d["polish"]),
+            condition_number=_float_or_none(d.get("condition_number")),
+            bounds={k: [float(v[0]), float(v[1])] for k, v in d.get("bounds", {}).items()},
+            fixed={k: float(v) for k, v in d.get("fixed", {}).items()},
+            n_samples=int(d.get("n_samples", 0)),
+            elapsed_s=float(d.get("elapsed_s", 0.0)),
+        )
+
+    def per_run_by_name(self) -> dict[str, PerRunMetrics]:
+        return {p.name: p for p in self.per_run}
+
+
+@dataclass
+class ModelComparison:
+    """Cost of each model on the same runs of one load case.
+
+    Attributes
+    ----------
+    payload_kg
+        The load case.
+    model
+        The primary model (the one in ``load_cases``).
+    cost_rms_N
+        Model name -> its fitted cost (primary included).
+    improvement_pct
+        Compared model name -> how much lower the primary's cost is:
+        ``(cost[other] - cost[model]) / cost[other] x 100`` (positive: the primary is better; for
+        ``legacy`` against ``velocity`` this is what the velocity term buys).
+    parameters
+        Compared model name -> its fitted coefficients.
+    nrmse_pct
+        Model name -> run name -> NRMSE (%).
+    rms_error_pct
+        Model name -> run name -> the thesis's metric (%).
+    """
+
+    payload_kg: float | None
+    model: str
+    cost_rms_N: dict[str, float]
+    improvement_pct: dict[str, float]
+    parameters: dict[str, dict[str, float]] = field(default_factory=dict)
+    nrmse_pct: dict[str, dict[str, float]] = field(default_factory=dict)
+    rms_error_pct: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ModelComparison:
+        def nested(x: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+            return {a: {b: _nan_if_none(v) for b, v in row.items()} for a, row in x.items()}
+
+        return cls(
+            payload_kg=_float_or_none(d.get("payload_kg")),
+            model=str(d["model"]),
+            cost_rms_N={k: _nan_if_none(v) for k, v in d["cost_rms_N"].items()},
+            improvement_pct={k: _nan_if_none(v) for k, v in d.get("improvement_pct", {}).items()},
+            parameters=nested(d.get("parameters", {})),
+            nrmse_pct=nested(d.get("nrmse_pct", {})),
+            rms_error_pct=nested(d.get("rms_error_pct", {})),
+        )
+
+
+@dataclass
+class FitReport:
+    """Everything a fit produced, one :class:`LoadCaseFit` per load case.
+
+    Attributes
+    ----------
+    model, model_options
+        The primary model.
+    settings
+        The :class:`optim.fit.FitOptions` used, as a dict (and the resolved defaults).
+    load_cases
+        One fit per payload, ascending.
+    comparison
+        Per load case, the cost of the primary and of each ``compare`` model.
+    version
+        hitchfit's version.
+    software
+        Package -> version of what computed it (hitchfit, numpy, scipy, pyswarms).
+    inputs
+        Per run: ``name``, ``sha256``, ``format``, ``source``, ``payload_kg``, ``speed_kmh``,
+        ``n_samples``.
+    input_sha256
+        Run name -> sha256 of its file(s).
+    elapsed_s
+        Wall time of the whole fit.
+    warnings
+        Warnings about the whole job (e.g. a run's own warnings carried through).
+    """
+
+    model: str
+    settings: dict[str, Any]
+    load_cases: list[LoadCaseFit]
+    comparison: list[ModelComparison] = field(default_factory=list)
+    version: str = ""
+    software: dict[str, str] = field(default_factory=dict)
+    inputs: list[dict[str, Any]] = field(default_factory=list)
+    input_sha256: dict[str, str] = field(default_factory=dict)
+    model_options: dict[str, Any] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return _json_safe(d)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> FitReport:
+        return cls(
+            model=str(d["model"]),
+            settings=dict(d.get("settings", {})),
+            load_cases=[LoadCaseFit.from_dict(lc) for lc in d["load_cases"]],
+            comparison=[ModelComparison.from_dict(c) for c in d.get("comparison", [])],
+            version=str(d.get("version", "")),
+            software={k: str(v) for k, v in d.get("software", {}).items()},
+            inputs=[dict(i) for i in d.get("inputs", [])],
+            input_sha256={k: str(v) for k, v in d.get("input_sha256", {}).items()},
+            model_options=dict(d.get("model_options", {})),
+            elapsed_s=float(d.get("elapsed_s", 0.0)),
+            warnings=[str(w) for w in d.get("warnings", [])],
+        )
+
+    def load_case(self, payload_kg: float | None) -> LoadCaseFit:
+        """The fit of the load case ``payload_kg``.
+
+        Raises
+        ------
+        KeyError
+            With the payloads present.
+        """
+        for lc in self.load_cases:
+            if lc.payload_kg == payload_kg or (
+                lc.payload_kg is not None and payload_kg is not None
+                and abs(lc.payload_kg - payload_kg) < 1e-6
+            ):
+                return lc
+        have = ", ".join(str(lc.payload_kg) for lc in self.load_cases)
+        raise KeyError(f"no load case with payload {payload_kg} kg; have {have}")
+
+
+@dataclass(frozen=True)
+class FitProgress:
+    """What a progress callback receives after every PSO iteration.
+
+    Attributes
+    ----------
+    fraction
+        Share of the whole job done, 0..1 (all load cases, restarts, compared models and
+        cross-validation folds, counted in PSO iterations of their budgets).
+    load_case, n_load_cases
+        Index of the current load case (0-based) and how many there are.
+    payload_kg
+        The current load case's payload.
+    model
+        The model being fitted (the primary or a compared one).
+    restart, n_restarts
+        Current restart (0-based) and how many per swarm.
+    iteration, max_iterations
+        Iterations done in this restart (1-based after the first) and its budget.
+    best_cost_rms_N
+        Best cost of this swarm so far (N).
+    elapsed_s
+        Since the fit began.
+    stage
+        ``"fit"``, ``"compare"`` or ``"cross-validation"``.
+    """
+
+    fraction: float
+    load_case: int
+    n_load_cases: int
+    payload_kg: float | None
+    model: str
+    restart: int
+    iteration: int
+    best_cost_rms_N: float
+    elapsed_s: float
+    n_restarts: int = 1
+    max_iterations: int = 0
+    stage: str = "fit"
+
+    def to_dict(self) -> dict[str, Any]:
+        return _json_safe(dataclasses.asdict(self))
