@@ -1,0 +1,631 @@
+"""Load-transfer analysis of braking runs (the thesis's first objective), with or without a fit.
+
+Per run: the semitrailer's longitudinal load transfer (thesis Eq. 1), the vertical hitch force
+F_zh and the trailer axle load over time, each measured where the file has the channel and from
+the load-transfer equations always (both are kept when both exist, so the equations can be
+judged against the data), their extremes, and the peak |F_xh|.
+
+Across runs: peak |F_xh| and peak |load transfer| against initial speed, one linear trend per
+payload (the thesis's Figures 3.5-3.7), so the claim "hitch force grows in proportion to
+velocity" is tested on the user's runs rather than asserted.
+
+Equations (SI, x forward, z up, phi the grade, uphill positive; see DOMAIN.md section 2)::
+
+    dW_T2 = m2 (H2 - H1) K2 / (B2 + C2) * a_x2
+    F_zh  = m2 g / (B2 + C2) * [B2 cos(phi) - (H2 - H1) sin(phi)] - dW_T2
+    F_A3  = m2 g / (B2 + C2) * [C2 cos(phi) + (H2 - H1) sin(phi)] + dW_T2      (trailer axle, 2 F_z3)
+
+with m2 = tare + payload. In braking a_x2 < 0, so dW_T2 < 0: load moves from the trailer axle to
+the fifth wheel. Peaks of the load transfer are reported as magnitudes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.errors import RunFormatError
+from model.run import Run
+from model.units import G0, to_si
+from model.vehicle import DEFAULT_TRAILER_TARE_KG, VehicleParams, semitrailer_mass_kg
+
+__all__ = [
+    "AXLE_LOAD_CHANNELS",
+    "LoadTransferAnalysis",
+    "RunLoadTransfer",
+    "SpeedTrend",
+    "analyze_runs",
+    "render_analysis_markdown",
+    "write_analysis",
+]
+
+AXLE_LOAD_CHANNELS: tuple[tuple[str, ...], ...] = (("Fz_A3",), ("Fz_L3", "Fz_R3"))
+"""Where the trailer axle load is measured: TruckSim's axle channel, else the sum of its two
+wheels. Axle 3 is the semitrailer's axle of a two-axle tractor with a single-axle trailer."""
+
+LINEAR_R2 = 0.95
+"""R^2 from which a trend across speeds is called linear in the verdicts."""
+
+TREND_QUANTITIES: dict[str, str] = {
+    "peak_abs_hitch_fx_N": "peak |F_xh|",
+    "peak_abs_load_transfer_N": "peak |load transfer|",
+}
+"""Quantities trended against initial speed, and how the reports name them."""
+
+
+# -- thesis Eq. 1-3 -----------------------------------------------------------------------------
+# model/load_transfer.py (Eq. 1-4) was not in the tree when this was written; these three lines
+# are the equations of DOMAIN.md section 2 (with the vertical-equilibrium sign in F_A3).
+
+def _load_transfer_N(vehicle: VehicleParams, m2_kg: float, ax2_mps2: np.ndarray) -> np.ndarray:
+    return m2_kg * (vehicle.H2_m - vehicle.H1_m) * vehicle.K2 / vehicle.trailer_wheelbase_m * ax2_mps2
+
+
+def _static_loads_N(vehicle: VehicleParams, m2_kg: float, grade_rad: float) -> tuple[float, float]:
+    """Static (F_zh, trailer axle load) on a grade."""
+    w = m2_kg * G0 / vehicle.trailer_wheelbase_m
+    dh = vehicle.H2_m - vehicle.H1_m
+    c, s = math.cos(grade_rad), math.sin(grade_rad)
+    return w * (vehicle.B2_m * c - dh * s), w * (vehicle.C2_m * c + dh * s)
+
+
+# -- results ------------------------------------------------------------------------------------
+
+def _extremes(x: np.ndarray | None, t: np.ndarray) -> dict[str, float] | None:
+    if x is None:
+        return None
+    i_max, i_min = int(np.argmax(x)), int(np.argmin(x))
+    return {"max": float(x[i_max]), "t_max_s": float(t[i_max]),
+            "min": float(x[i_min]), "t_min_s": float(t[i_min])}
+
+
+def _peak_abs(x: np.ndarray | None, t: np.ndarray) -> tuple[float | None, float | None]:
+    if x is None:
+        return None, None
+    i = int(np.argmax(np.abs(x)))
+    return float(abs(x[i])), float(t[i])
+
+
+@dataclass(frozen=True, eq=False)
+class RunLoadTransfer:
+    """Load transfer of one run.
+
+    Attributes
+    ----------
+    name, payload_kg, speed_kmh
+        The run and its load case (``payload_kg`` ``None`` when unknown).
+    semitrailer_mass_kg
+        m2 used in the equations: tare + payload, or the vehicle's ``m2_kg`` without a payload.
+    accel_source
+        ``"Ax_2"``-style channel name of the semitrailer's acceleration, or ``"tractor (Ax)"``
+        when the file has none and the tractor's acceleration stands in.
+    time_s
+        Sample times (s).
+    trailer_accel_mps2
+        a_x2 used in Eq. 1 (m/s^2).
+    load_transfer_N
+        dW_T2 (N), negative in braking.
+    hitch_fz_model_N, hitch_fz_measured_N
+        F_zh from Eq. 2 and from the file (``None`` without the channel).
+    axle_load_model_N, axle_load_measured_N
+        Trailer axle load (both wheels) from Eq. 3 and from the file (``None`` without it).
+    axle_load_channel
+        The channel(s) the measured axle load came from, e.g. ``"Fz_A3"`` or ``"Fz_L3+Fz_R3"``.
+    hitch_fx_N
+        Measured F_xh (``None`` without the channel).
+    warnings
+        What the reader should know (missing channels, assumed mass).
+    """
+
+    name: str
+    payload_kg: float | None
+    speed_kmh: float | None
+    semitrailer_mass_kg: float
+    accel_source: str
+    time_s: np.ndarray
+    trailer_accel_mps2: np.ndarray
+    load_transfer_N: np.ndarray
+    hitch_fz_model_N: np.ndarray
+    hitch_fz_measured_N: np.ndarray | None
+    axle_load_model_N: np.ndarray
+    axle_load_measured_N: np.ndarray | None
+    axle_load_channel: str | None
+    hitch_fx_N: np.ndarray | None
+    static_hitch_fz_N: float
+    static_axle_load_N: float
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def peak_abs_load_transfer_N(self) -> float:
+        return _peak_abs(self.load_transfer_N, self.time_s)[0]
+
+    @property
+    def peak_abs_hitch_fx_N(self) -> float | None:
+        return _peak_abs(self.hitch_fx_N, self.time_s)[0]
+
+    def _measured_vs_model(self, measured: np.ndarray | None, model: np.ndarray) -> dict | None:
+        if measured is None:
+            return None
+        diff = model - measured
+        return {"mean_diff_N": float(np.mean(diff)), "rms_diff_N": float(np.sqrt(np.mean(diff**2))),
+                "max_abs_diff_N": float(np.max(np.abs(diff)))}
+
+    def implied_k2(self, vehicle: VehicleParams) -> float | None:
+        """K2 that best explains the measured F_zh: least squares of F_zh on [1, a_x2].
+
+        ``None`` without a measured F_zh or when a_x2 does not vary (no braking in the run).
+        """
+        if self.hitch_fz_measured_N is None:
+            return None
+        a = self.trailer_accel_mps2
+        if float(np.std(a)) < 1e-6:
+            return None
+        X = np.column_stack([np.ones_like(a), a])
+        (_, slope), *_ = np.linalg.lstsq(X, self.hitch_fz_measured_N, rcond=None)
+        per_k2 = self.semitrailer_mass_kg * (vehicle.H2_m - vehicle.H1_m) / vehicle.trailer_wheelbase_m
+        return float(-slope / per_k2)
+
+    def summary(self, vehicle: VehicleParams | None = None) -> dict[str, Any]:
+        """JSON-safe peaks, extremes and measured-vs-model comparisons (no time series)."""
+        t = self.time_s
+        peak_dw, t_dw = _peak_abs(self.load_transfer_N, t)
+        peak_fx, t_fx = _peak_abs(self.hitch_fx_N, t)
+        return {
+            "name": self.name,
+            "payload_kg": self.payload_kg,
+            "speed_kmh": self.speed_kmh,
+            "semitrailer_mass_kg": self.semitrailer_mass_kg,
+            "accel_source": self.accel_source,
+            "n_samples": int(t.shape[0]),
+            "peak_abs_load_transfer_N": peak_dw,
+            "t_peak_load_transfer_s": t_dw,
+            "peak_abs_hitch_fx_N": peak_fx,
+            "t_peak_hitch_fx_s": t_fx,
+            "static_hitch_fz_N": self.static_hitch_fz_N,
+            "static_axle_load_N": self.static_axle_load_N,
+            "hitch_fz_model_N": _extremes(self.hitch_fz_model_N, t),
+            "hitch_fz_measured_N": _extremes(self.hitch_fz_measured_N, t),
+            "axle_load_model_N": _extremes(self.axle_load_model_N, t),
+            "axle_load_measured_N": _extremes(self.axle_load_measured_N, t),
+            "axle_load_channel": self.axle_load_channel,
+            "hitch_fz_model_vs_measured": self._measured_vs_model(self.hitch_fz_measured_N,
+                                                                  self.hitch_fz_model_N),
+            "axle_load_model_vs_measured": self._measured_vs_model(self.axle_load_measured_N,
+                                                                   self.axle_load_model_N),
+            "implied_K2": None if vehicle is None else self.implied_k2(vehicle),
+            "warnings": list(self.warnings),
+        }
+
+    def series(self) -> dict[str, list[float] | None]:
+        """The time series as JSON-safe lists (for charts)."""
+        def lst(x):
+            return None if x is None else [float(v) for v in x]
+        return {
+            "time_s": lst(self.time_s),
+            "trailer_accel_mps2": lst(self.trailer_accel_mps2),
+            "load_transfer_N": lst(self.load_transfer_N),
+            "hitch_fz_model_N": lst(self.hitch_fz_model_N),
+            "hitch_fz_measured_N": lst(self.hitch_fz_measured_N),
+            "axle_load_model_N": lst(self.axle_load_model_N),
+            "axle_load_measured_N": lst(self.axle_load_measured_N),
+            "hitch_fx_N": lst(self.hitch_fx_N),
+        }
+
+
+@dataclass(frozen=True)
+class SpeedTrend:
+    """A least-squares line ``value = slope * speed + intercept`` across the runs of one payload.
+
+    Attributes
+    ----------
+    payload_kg
+        The load case (``None``: runs without a payload, trended together).
+    quantity
+        Key of :data:`TREND_QUANTITIES`.
+    runs, speeds_kmh, values
+        The points, sorted by speed.
+    slope_per_kmh, intercept, r2
+        The line (value units per km/h, value units, 1); ``None`` with fewer than two distinct
+        speeds, ``r2`` ``None`` also when the values do not vary.
+    proportional_r2
+        R^2 of the best line through the origin (``value = k * speed``) measured against the mean,
+        so that "in proportion to velocity" can be told from "linear with an offset"; ``None`` as
+        ``r2``.
+    """
+
+    payload_kg: float | None
+    quantity: str
+    runs: tuple[str, ...]
+    speeds_kmh: tuple[float, ...]
+    values: tuple[float, ...]
+    slope_per_kmh: float | None
+    intercept: float | None
+    r2: float | None
+    proportional_r2: float | None
+
+    @property
+    def n(self) -> int:
+        return len(self.runs)
+
+    @property
+    def verdict(self) -> str:
+        """One plain-language sentence on whether the quantity grows in proportion to speed."""
+        label = TREND_QUANTITIES.get(self.quantity, self.quantity)
+        if self.slope_per_kmh is None:
+            return f"{label}: fewer than two distinct speeds, no trend can be fitted."
+        change = f"{self.slope_per_kmh / 1e3:+.3g} kN per km/h"
+        if self.r2 is None:
+            return f"{label} is the same at every speed."
+        if len(set(self.speeds_kmh)) == 2:
+            return (f"{label} changes by {change} between the two speeds; two speeds always fit a "
+                    "line exactly (R^2 = 1), so linearity is not tested.")
+        if self.r2 < LINEAR_R2:
+            return f"{label} is not linear in speed: R^2 = {self.r2:.3f} ({change})."
+        if self.slope_per_kmh <= 0:
+            return f"{label} falls with speed ({change}, R^2 = {self.r2:.3f})."
+        if self.proportional_r2 is not None and self.proportional_r2 >= LINEAR_R2:
+            return (f"{label} grows in proportion to speed ({change}, R^2 = {self.r2:.3f}; "
+                    f"through the origin R^2 = {self.proportional_r2:.3f}).")
+        return (f"{label} grows linearly with speed ({change}, R^2 = {self.r2:.3f}) but not in "
+                f"proportion: the line crosses zero speed at {self.intercept / 1e3:.3g} kN "
+                f"(through the origin R^2 = {self.proportional_r2:.3f}).")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "payload_kg": self.payload_kg,
+            "quantity": self.quantity,
+            "runs": list(self.runs),
+            "speeds_kmh": list(self.speeds_kmh),
+            "values": list(self.values),
+            "n": self.n,
+            "slope_per_kmh": self.slope_per_kmh,
+            "intercept": self.intercept,
+            "r2": self.r2,
+            "proportional_r2": self.proportional_r2,
+            "verdict": self.verdict,
+        }
+
+
+def _fit_trend(payload_kg, quantity, points: list[tuple[float, float, str]]) -> SpeedTrend:
+    points = sorted(points)
+    x = np.array([p[0] for p in points], dtype=float)
+    y = np.array([p[1] for p in points], dtype=float)
+    slope = intercept = r2 = r2_origin = None
+    if np.unique(x).size >= 2:
+        slope_f, intercept_f = np.polyfit(x, y, 1)
+        slope, intercept = float(slope_f), float(intercept_f)
+        if abs(slope) * float(np.ptp(x)) <= 1e-9 * float(np.max(np.abs(y))):
+            slope, intercept = 0.0, float(y.mean())  # rounding noise of a flat line
+        ss_tot = float(np.sum((y - y.mean()) ** 2))
+        if ss_tot > 1e-12 * max(1.0, float(np.sum(y**2))):
+            r2 = 1.0 - float(np.sum((y - (slope * x + intercept)) ** 2)) / ss_tot
+            k = float(np.dot(x, y) / np.dot(x, x))
+            r2_origin = 1.0 - float(np.sum((y - k * x) ** 2)) / ss_tot
+    return SpeedTrend(
+        payload_kg=payload_kg, quantity=quantity,
+        runs=tuple(p[2] for p in points), speeds_kmh=tuple(float(v) for v in x),
+        values=tuple(float(v) for v in y),
+        slope_per_kmh=slope, intercept=intercept, r2=r2, proportional_r2=r2_origin,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class LoadTransferAnalysis:
+    """Load transfer of a set of runs and its trends against speed.
+
+    Attributes
+    ----------
+    runs
+        One :class:`RunLoadTransfer` per run, in input order.
+    trends
+        One :class:`SpeedTrend` per payload and quantity of :data:`TREND_QUANTITIES`, payloads
+        ascending.
+    vehicle
+        The vehicle parameters used (geometry, K2; m2 comes from each run's payload).
+    tare_kg, grade_deg
+        Semitrailer tare and road grade assumed.
+    warnings
+        Across-run remarks (runs left out of trends and why).
+    """
+
+    runs: list[RunLoadTransfer]
+    trends: list[SpeedTrend]
+    vehicle: VehicleParams
+    tare_kg: float
+    grade_deg: float
+    warnings: list[str] = field(default_factory=list)
+
+    def run(self, name: str) -> RunLoadTransfer:
+        for r in self.runs:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+    def trend(self, payload_kg: float | None, quantity: str) -> SpeedTrend:
+        for t in self.trends:
+            if t.payload_kg == payload_kg and t.quantity == quantity:
+                return t
+        raise KeyError((payload_kg, quantity))
+
+    @property
+    def payloads_kg(self) -> list[float | None]:
+        seen: list[float | None] = []
+        for t in self.trends:
+            if t.payload_kg not in seen:
+                seen.append(t.payload_kg)
+        return seen
+
+    def to_dict(self, *, series: bool = False) -> dict[str, Any]:
+        """JSON-safe summary; ``series=True`` adds every run's time series (large at 1 kHz)."""
+        out_runs = []
+        for r in self.runs:
+            d = r.summary(self.vehicle)
+            if series:
+                d["series"] = r.series()
+            out_runs.append(d)
+        v = self.vehicle
+        return {
+            "equations": {
+                "load_transfer": "dW_T2 = m2 (H2 - H1) K2 / (B2 + C2) * a_x2",
+                "hitch_fz": "F_zh = m2 g / (B2 + C2) * [B2 cos(phi) - (H2 - H1) sin(phi)] - dW_T2",
+                "axle_load": "F_A3 = m2 g / (B2 + C2) * [C2 cos(phi) + (H2 - H1) sin(phi)] + dW_T2",
+            },
+            "vehicle": {"H1_m": v.H1_m, "H2_m": v.H2_m, "B2_m": v.B2_m, "C2_m": v.C2_m, "K2": v.K2},
+            "tare_kg": self.tare_kg,
+            "grade_deg": self.grade_deg,
+            "runs": out_runs,
+            "trends": [t.to_dict() for t in self.trends],
+            "warnings": list(self.warnings),
+        }
+
+
+# -- analysis -----------------------------------------------------------------------------------
+
+def _measured_axle_load(run: Run) -> tuple[np.ndarray | None, str | None]:
+    raw = run.raw
+    for group in AXLE_LOAD_CHANNELS:
+        cols = [raw.column(name) for name in group]
+        if any(c is None for c in cols):
+            continue
+        total = np.zeros(run.n_samples)
+        for c in cols:
+            total = total + to_si(raw.data[:, c], raw.units[c] or "N", "force",
+                                  source=raw.source, channel=raw.names[c])
+        if not np.all(np.isfinite(total)):
+            bad = int(np.flatnonzero(~np.isfinite(total))[0])
+            raise RunFormatError(f"NaN or inf at t = {run.time_s[bad]:g} s in the trailer axle load",
+                                 source=raw.source, location=f"channel {'+'.join(group)}, sample {bad}")
+        return total, "+".join(raw.names[c] for c in cols)
+    return None, None
+
+
+def analyze_run(
+    run: Run,
+    vehicle: VehicleParams | None = None,
+    *,
+    tare_kg: float = DEFAULT_TRAILER_TARE_KG,
+    grade_deg: float = 0.0,
+) -> RunLoadTransfer:
+    """Load transfer of one run (see the module docstring for the equations).
+
+    Raises
+    ------
+    RunFormatError
+        When the run has neither a semitrailer acceleration (``Ax_2``) nor a tractor
+        acceleration or speed to stand in for it.
+    """
+    vehicle = vehicle or VehicleParams()
+    warnings: list[str] = []
+    if run.trailer_accel_mps2 is not None:
+        ax2 = run.trailer_accel_mps2
+        accel_source = run.channels.get("trailer_accel", "Ax_2")
+    else:
+        ax2 = run.signal("accel")
+        accel_source = f"tractor ({run.channels.get('accel', 'differentiated speed')})"
+        warnings.append("no semitrailer acceleration (Ax_2) in the file: the tractor's "
+                        "acceleration stands in for a_x2")
+    if run.payload_kg is not None:
+        m2 = semitrailer_mass_kg(run.payload_kg, tare_kg)
+    else:
+        m2 = vehicle.m2_kg
+        warnings.append(f"no payload known: semitrailer mass m2 = {m2:g} kg (the vehicle's m2) "
+                        "assumed")
+    static_fz, static_axle = _static_loads_N(vehicle, m2, math.radians(grade_deg))
+    dw = _load_transfer_N(vehicle, m2, ax2)
+    axle_measured, axle_channel = _measured_axle_load(run)
+    if run.hitch_fz_N is None:
+        warnings.append("no vertical hitch force (Fz_H) in the file: F_zh from the equations only")
+    if axle_measured is None:
+        warnings.append("no trailer axle load (Fz_A3) in the file: axle load from the equations only")
+    return RunLoadTransfer(
+        name=run.name,
+        payload_kg=run.payload_kg,
+        speed_kmh=run.speed_kmh,
+        semitrailer_mass_kg=m2,
+        accel_source=accel_source,
+        time_s=run.time_s,
+        trailer_accel_mps2=ax2,
+        load_transfer_N=dw,
+        hitch_fz_model_N=static_fz - dw,
+        hitch_fz_measured_N=run.hitch_fz_N,
+        axle_load_model_N=static_axle + dw,
+        axle_load_measured_N=axle_measured,
+        axle_load_channel=axle_channel,
+        hitch_fx_N=run.hitch_fx_N,
+        static_hitch_fz_N=static_fz,
+        static_axle_load_N=static_axle,
+        warnings=tuple(warnings),
+    )
+
+
+def _payload_key(p: float | None) -> tuple[int, float]:
+    return (1, 0.0) if p is None else (0, float(p))
+
+
+def analyze_runs(
+    runs: Sequence[Run],
+    vehicle: VehicleParams | None = None,
+    *,
+    tare_kg: float = DEFAULT_TRAILER_TARE_KG,
+    grade_deg: float = 0.0,
+) -> LoadTransferAnalysis:
+    """Load transfer of every run and the trends of peak |F_xh| and peak |dW_T2| against speed.
+
+    Parameters
+    ----------
+    runs
+        Any runs; payload and speed are optional (without a payload the vehicle's ``m2_kg`` is
+        assumed; without a speed a run is left out of the trends).
+    vehicle
+        Geometry and K2; default the thesis's Table 1.
+    tare_kg
+        Semitrailer tare: m2 = tare + payload.
+    grade_deg
+        Road grade (uphill positive) for the static loads.
+
+    Returns
+    -------
+    LoadTransferAnalysis
+    """
+    if not runs:
+        raise ValueError("no runs to analyse")
+    vehicle = vehicle or VehicleParams()
+    per_run = [analyze_run(r, vehicle, tare_kg=tare_kg, grade_deg=grade_deg) for r in runs]
+    warnings: list[str] = []
+    groups: dict[float | None, list[RunLoadTransfer]] = {}
+    for r in per_run:
+        if r.speed_kmh is None:
+            warnings.append(f"{r.name}: no initial speed known, left out of the trends against speed")
+            continue
+        groups.setdefault(r.payload_kg, []).append(r)
+    trends: list[SpeedTrend] = []
+    for payload in sorted(groups, key=_payload_key):
+        members = groups[payload]
+        for quantity in TREND_QUANTITIES:
+            points = [(r.speed_kmh, getattr(r, quantity), r.name) for r in members
+                      if getattr(r, quantity) is not None]
+            if quantity == "peak_abs_hitch_fx_N" and len(points) < len(members):
+                missing = [r.name for r in members if r.hitch_fx_N is None]
+                warnings.append(f"no F_xh (Fx_H) in {', '.join(missing)}: left out of the peak "
+                                "|F_xh| trend")
+            if points:
+                trends.append(_fit_trend(payload, quantity, points))
+    return LoadTransferAnalysis(runs=per_run, trends=trends, vehicle=vehicle, tare_kg=float(tare_kg),
+                                grade_deg=float(grade_deg), warnings=warnings)
+
+
+# -- output -------------------------------------------------------------------------------------
+
+def _kN(x: float | None, digits: int = 1) -> str:
+    return "n/a" if x is None else f"{x / 1e3:.{digits}f}"
+
+
+def _payload_label(p: float | None) -> str:
+    return "no payload" if p is None else f"{p / 1e3:g} t"
+
+
+def render_analysis_markdown(analysis: LoadTransferAnalysis, *, heading_level: int = 1,
+                             plots: dict[str, str] | None = None) -> str:
+    """Markdown summary of the analysis.
+
+    Parameters
+    ----------
+    heading_level
+        Level of the top heading (the fit report nests this section at level 2).
+    plots
+        Plot name -> relative path of its PNG, to embed (names of :mod:`optim.plots`).
+    """
+    h = "#" * heading_level
+    plots = plots or {}
+    v = analysis.vehicle
+    lines = [
+        f"{h} Load-transfer analysis",
+        "",
+        "Semitrailer longitudinal load transfer (thesis Eq. 1) "
+        "dW_T2 = m2 (H2 - H1) K2 / (B2 + C2) a_x2 with "
+        f"H2 - H1 = {v.H2_m - v.H1_m:.3f} m, B2 + C2 = {v.trailer_wheelbase_m:.3f} m, K2 = {v.K2:g}, "
+        f"m2 = {analysis.tare_kg:g} kg tare + payload, grade {analysis.grade_deg:g} deg. "
+        "Model values come from these equations; measured ones from the file's Fz_H and Fz_A3.",
+        "",
+        f"{h}# Per run",
+        "",
+        "| run | payload (t) | speed (km/h) | a_x2 from | peak \\|F_xh\\| (kN) | peak \\|dW_T2\\| (kN) "
+        "| F_zh max model / measured (kN) | axle load min model / measured (kN) | implied K2 |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in analysis.runs:
+        s = r.summary(v)
+        fz_meas = s["hitch_fz_measured_N"]
+        ax_meas = s["axle_load_measured_N"]
+        k2 = s["implied_K2"]
+        lines.append(
+            f"| {_md(r.name)} | {'n/a' if r.payload_kg is None else f'{r.payload_kg / 1e3:g}'} "
+            f"| {'n/a' if r.speed_kmh is None else f'{r.speed_kmh:g}'} | {_md(r.accel_source)} "
+            f"| {_kN(s['peak_abs_hitch_fx_N'])} | {_kN(s['peak_abs_load_transfer_N'])} "
+            f"| {_kN(s['hitch_fz_model_N']['max'])} / {_kN(fz_meas['max'] if fz_meas else None)} "
+            f"| {_kN(s['axle_load_model_N']['min'])} / {_kN(ax_meas['min'] if ax_meas else None)} "
+            f"| {'n/a' if k2 is None else f'{k2:.3f}'} |"
+        )
+    lines += ["", f"{h}# Against initial speed", "",
+              "| payload | quantity | runs | slope (kN per km/h) | intercept (kN) | R^2 | R^2 through origin |",
+              "|---|---|---:|---:|---:|---:|---:|"]
+    for t in analysis.trends:
+        lines.append(
+            f"| {_payload_label(t.payload_kg)} | {_md(TREND_QUANTITIES[t.quantity])} | {t.n} "
+            f"| {'n/a' if t.slope_per_kmh is None else f'{t.slope_per_kmh / 1e3:.4g}'} "
+            f"| {_kN(t.intercept, 2)} | {'n/a' if t.r2 is None else f'{t.r2:.4f}'} "
+            f"| {'n/a' if t.proportional_r2 is None else f'{t.proportional_r2:.4f}'} |"
+        )
+    lines += ["", *[f"- {_payload_label(t.payload_kg)}: {_md(t.verdict)}" for t in analysis.trends]]
+    notes = list(analysis.warnings)
+    for r in analysis.runs:
+        notes += [f"{r.name}: {w}" for w in r.warnings]
+    if notes:
+        lines += ["", f"{h}# Notes", "", *[f"- {_md(n)}" for n in notes]]
+    shown = [(n, p) for n, p in plots.items() if n == "peaks_vs_speed" or n.startswith("load_transfer_")]
+    if shown:
+        lines += ["", f"{h}# Plots", ""]
+        lines += [f"![{n}]({p})" for n, p in shown]
+    return "\n".join(lines) + "\n"
+
+
+def _md(text: str) -> str:
+    """Text safe inside a Markdown table cell."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def write_analysis(analysis: LoadTransferAnalysis, runs: Sequence[Run], out_dir: str | Path,
+                   *, plots: bool = True) -> dict[str, Path]:
+    """Write ``analysis.json``, ``analysis.md`` and (``plots=True``) ``plots/*.png|svg``.
+
+    Returns
+    -------
+    dict
+        ``"analysis.json"``, ``"analysis.md"`` and ``"plots/<name>.png"``/``.svg`` -> path.
+    """
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    plot_paths: dict[str, str] = {}
+    if plots:
+        from optim import plots as plotting
+
+        files = plotting.write_analysis_plots(analysis, out / "plots")
+        for name, paths in files.items():
+            for p in paths:
+                written[f"plots/{p.name}"] = p
+            plot_paths[name] = f"plots/{name}.png"
+    path = out / "analysis.json"
+    path.write_text(json.dumps(analysis.to_dict(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    written["analysis.json"] = path
+    path = out / "analysis.md"
+    path.write_text(render_analysis_markdown(analysis, plots=plot_paths), encoding="utf-8")
+    written["analysis.md"] = path
+    return written

@@ -1,0 +1,420 @@
+"""Plots of fits and load-transfer analyses, as PNG and SVG.
+
+Every figure is a :class:`matplotlib.figure.Figure` with its own Agg canvas: pyplot is never
+imported, so no global figure state leaks between calls (or threads) and no display is needed.
+SVG files carry no date and use a fixed hash salt for their element ids, so the same data give
+byte-identical files.
+
+File names (without extension; each plot is written as ``<name>.png`` and ``<name>.svg``) are
+deterministic, so a service can serve ``plots/{name}.png``:
+
+============================  =================================================================
+``fit_<run>``                 measured vs fitted F_xh of one run, residual beneath
+``convergence_<payload>kg``   PSO best cost per iteration of every restart (log scale);
+                              ``convergence_all`` for a single group without payload
+``coefficients``              fitted coefficients against payload, one panel per parameter
+``peaks_vs_speed``            peak |F_xh| and peak |load transfer| against initial speed per
+                              payload, with their linear trends (thesis Figs. 3.5-3.7)
+``load_transfer_<run>``       F_zh, trailer axle load (measured and from the equations) and
+                              the load transfer of one run over time
+============================  =================================================================
+
+``<run>`` is the run name with every character outside ``A-Z a-z 0-9 . _ -`` replaced by ``_``
+(see :func:`safe_name`); ``<payload>`` the payload in kg as an integer when it is one
+(``20000``), else with ``.`` replaced by ``p``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from model.hitch import get_model
+from model.run import Run
+
+__all__ = [
+    "COEFFICIENTS",
+    "PEAKS_VS_SPEED",
+    "coefficients_figure",
+    "convergence_figure",
+    "convergence_plot_name",
+    "fit_figure",
+    "fit_plot_name",
+    "load_transfer_figure",
+    "load_transfer_plot_name",
+    "peaks_vs_speed_figure",
+    "safe_name",
+    "save_figure",
+    "write_analysis_plots",
+    "write_fit_plots",
+]
+
+COEFFICIENTS = "coefficients"
+PEAKS_VS_SPEED = "peaks_vs_speed"
+
+DPI = 110
+SVG_HASH_SALT = "hitchfit"
+"""Fixed salt for matplotlib's SVG element ids (random otherwise, which breaks reproducibility)."""
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
+
+
+def safe_name(text: str) -> str:
+    """``text`` as a file-name fragment: characters outside ``[A-Za-z0-9._-]`` become ``_``."""
+    out = _UNSAFE.sub("_", str(text)).strip(".")
+    return out or "run"
+
+
+def payload_slug(payload_kg: float | None) -> str:
+    """``20000kg`` for 20 000 kg, ``12500p5kg`` for 12 500.5 kg, ``all`` for no payload."""
+    if payload_kg is None:
+        return "all"
+    if float(payload_kg).is_integer():
+        return f"{int(payload_kg)}kg"
+    return f"{payload_kg:g}".replace(".", "p").replace("-", "m") + "kg"
+
+
+def fit_plot_name(run_name: str) -> str:
+    return f"fit_{safe_name(run_name)}"
+
+
+def convergence_plot_name(payload_kg: float | None) -> str:
+    return f"convergence_{payload_slug(payload_kg)}"
+
+
+def load_transfer_plot_name(run_name: str) -> str:
+    return f"load_transfer_{safe_name(run_name)}"
+
+
+def _new_figure(width_in: float, height_in: float) -> Figure:
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Figure, out_dir: str | Path, name: str) -> tuple[Path, Path]:
+    """Write ``fig`` as ``<out_dir>/<name>.png`` and ``.svg``; returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    png, svg = out / f"{name}.png", out / f"{name}.svg"
+    fig.savefig(png, format="png", dpi=DPI)
+    # The layout is dpi-independent and now done: freeze it rather than solve it again.
+    fig.set_layout_engine("none")
+    with matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
+        fig.savefig(svg, format="svg", metadata={"Date": None})
+    return png, svg
+
+
+def _payload_label(payload_kg: float | None) -> str:
+    return "all runs" if payload_kg is None else f"{payload_kg / 1e3:g} t"
+
+
+# -- fit plots ----------------------------------------------------------------------------------
+
+def fit_figure(
+    time_s: np.ndarray,
+    measured_N: np.ndarray,
+    fitted_N: np.ndarray,
+    *,
+    title: str = "",
+    model: str = "model",
+    others: Mapping[str, np.ndarray] | None = None,
+    window: np.ndarray | None = None,
+    onset_s: float | None = None,
+) -> Figure:
+    """Measured and fitted F_xh over time, the residual (fitted - measured) beneath.
+
+    Parameters
+    ----------
+    others
+        Compared models' predictions (name -> F_xh), drawn dashed.
+    window
+        Boolean mask of the samples fitted; the rest is shaded grey.
+    onset_s
+        Brake onset, marked with a vertical line.
+    """
+    fig = _new_figure(8.0, 5.5)
+    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1.4])
+    top.plot(time_s, measured_N / 1e3, color="black", lw=1.6, label="measured")
+    top.plot(time_s, fitted_N / 1e3, color="tab:red", lw=1.2, label=f"{model} (fitted)")
+    for i, (name, pred) in enumerate((others or {}).items()):
+        top.plot(time_s, pred / 1e3, lw=1.0, ls="--", color=f"C{i % 10}", label=f"{name} (fitted)")
+        bottom.plot(time_s, (pred - measured_N) / 1e3, lw=0.8, ls="--", color=f"C{i % 10}")
+    bottom.plot(time_s, (fitted_N - measured_N) / 1e3, color="tab:red", lw=1.0)
+    bottom.axhline(0.0, color="black", lw=0.6)
+    for ax in (top, bottom):
+        if window is not None and not np.all(window):
+            _shade_outside(ax, time_s, window)
+        if onset_s is not None:
+            ax.axvline(onset_s, color="grey", lw=0.8, ls=":")
+        ax.grid(True, lw=0.3)
+    top.set_ylabel("F_xh (kN)")
+    top.legend(loc="best", fontsize="small")
+    top.set_title(title)
+    bottom.set_ylabel("residual (kN)")
+    bottom.set_xlabel("time (s)")
+    return fig
+
+
+def _shade_outside(ax, t: np.ndarray, window: np.ndarray) -> None:
+    inside = np.flatnonzero(window)
+    if inside.size == 0:
+        return
+    t0, t1 = t[inside[0]], t[inside[-1]]
+    if t0 > t[0]:
+        ax.axvspan(t[0], t0, color="0.9", lw=0)
+    if t1 < t[-1]:
+        ax.axvspan(t1, t[-1], color="0.9", lw=0)
+
+
+def convergence_figure(history: Sequence[Sequence[float]], *, title: str = "",
+                       best_restart: int | None = None, oracle_cost_N: float | None = None) -> Figure:
+    """Best cost per iteration of each restart, log scale; the oracle's cost as a line."""
+    fig = _new_figure(7.0, 4.2)
+    ax = fig.subplots()
+    for r, h in enumerate(history):
+        h = np.asarray(h, dtype=float)
+        if h.size == 0:
+            continue
+        lw = 1.8 if r == best_restart else 1.0
+        label = f"restart {r}" + (" (kept)" if r == best_restart else "")
+        ax.plot(np.arange(1, h.size + 1), np.where(h > 0, h, np.nan), lw=lw, label=label)
+    if oracle_cost_N is not None and math.isfinite(oracle_cost_N) and oracle_cost_N > 0:
+        ax.axhline(oracle_cost_N, color="black", ls="--", lw=0.9, label="least-squares optimum")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("best cost: RMS residual (N)")
+    ax.set_title(title)
+    ax.grid(True, which="both", lw=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize="small")
+    return fig
+
+
+def coefficients_figure(load_cases: Sequence, *, title: str = "") -> Figure:
+    """Fitted coefficients against payload, one panel per parameter, standard errors as bars.
+
+    ``load_cases`` are :class:`optim.result.LoadCaseFit` (anything with ``payload_kg``,
+    ``parameters``, ``std_errors``, ``units``, ``oracle_parameters``, ``fixed``).
+    """
+    names: list[str] = []
+    for lc in load_cases:
+        names += [n for n in lc.parameters if n not in names]
+    n = max(len(names), 1)
+    cols = min(3, n)
+    rows = math.ceil(n / cols)
+    fig = _new_figure(3.3 * cols, 2.6 * rows + 0.5)
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    x = np.array([np.nan if lc.payload_kg is None else lc.payload_kg / 1e3 for lc in load_cases])
+    if np.all(np.isnan(x)):
+        x = np.arange(len(load_cases), dtype=float)
+    for ax, name in zip(axes, names, strict=False):
+        y = np.array([lc.parameters.get(name, np.nan) for lc in load_cases], dtype=float)
+        err = np.array([_num(lc.std_errors.get(name)) for lc in load_cases], dtype=float)
+        fixed = np.array([name in (lc.fixed or {}) for lc in load_cases])
+        free = ~fixed
+        ax.errorbar(x[free], y[free], yerr=np.where(np.isfinite(err[free]), err[free], 0.0),
+                    fmt="o-", color="tab:blue", capsize=3, ms=5, label="fitted ± 1 s.e.")
+        if fixed.any():
+            ax.plot(x[fixed], y[fixed], "s", color="grey", ms=5, label="fixed")
+        oracle = np.array([_num((lc.oracle_parameters or {}).get(name)) for lc in load_cases])
+        if np.isfinite(oracle).any():
+            ax.plot(x, oracle, "x", color="black", ms=7, label="least squares")
+        unit = next((lc.units.get(name) for lc in load_cases if lc.units.get(name)), "")
+        ax.set_title(name)
+        ax.set_ylabel(unit)
+        ax.set_xlabel("payload (t)")
+        ax.grid(True, lw=0.3)
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
+    for ax in axes[len(names):]:
+        ax.set_visible(False)
+    if names:
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncols=len(labels), fontsize="small")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def _predict(model_name: str, model_options: Mapping, parameters: Mapping[str, float],
+             run: Run) -> np.ndarray:
+    model = get_model(model_name, **dict(model_options or {}))
+    theta = np.array([[parameters[n] for n in model.param_names]], dtype=float)
+    return model.predict(theta, run)[0]
+
+
+def fit_predictions(report, runs: Sequence[Run]) -> dict[str, dict[str, np.ndarray]]:
+    """Run name -> model name -> predicted F_xh with the fitted coefficients of its load case.
+
+    The primary model comes first; compared models follow where the report has their
+    coefficients. Runs of the report absent from ``runs`` are left out.
+    """
+    by_name = {r.name: r for r in runs}
+    comparison = {c.payload_kg: c for c in report.comparison}
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for lc in report.load_cases:
+        comp = comparison.get(lc.payload_kg)
+        for name in lc.runs:
+            run = by_name.get(name)
+            if run is None:
+                continue
+            preds = {lc.model: _predict(lc.model, lc.model_options, lc.parameters, run)}
+            if comp is not None:
+                for other, params in comp.parameters.items():
+                    if other != lc.model and params:
+                        preds[other] = _predict(other, {}, params, run)
+            out[name] = preds
+    return out
+
+
+def _window_mask(run: Run, settings: Mapping) -> np.ndarray | None:
+    w = settings.get("window_s") if settings else None
+    if not w:
+        return None
+    return run.window(w[0], w[1])
+
+
+def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path,
+                    predictions: Mapping[str, Mapping[str, np.ndarray]] | None = None
+                    ) -> dict[str, tuple[Path, Path]]:
+    """Write every fit plot of ``report`` (fit per run, convergence per load case, coefficients).
+
+    Returns
+    -------
+    dict
+        Plot name -> (png path, svg path).
+    """
+    written: dict[str, tuple[Path, Path]] = {}
+    by_name = {r.name: r for r in runs}
+    predictions = predictions if predictions is not None else fit_predictions(report, runs)
+    used: set[str] = set()
+    for lc in report.load_cases:
+        for name in lc.runs:
+            run, preds = by_name.get(name), predictions.get(name)
+            if run is None or not preds or run.hitch_fx_N is None:
+                continue
+            model_pred = preds[lc.model]
+            others = {k: v for k, v in preds.items() if k != lc.model}
+            metrics = lc.per_run_by_name().get(name)
+            subtitle = ""
+            if metrics is not None:
+                subtitle = (f": NRMSE {metrics.nrmse_pct:.2f} %, R² {metrics.r2:.4f}, "
+                            f"thesis metric {metrics.rms_error_pct:.3g} %")
+            fig = fit_figure(run.time_s, run.hitch_fx_N, model_pred,
+                             title=f"{name} ({_payload_label(lc.payload_kg)}){subtitle}",
+                             model=lc.model, others=others,
+                             window=_window_mask(run, report.settings), onset_s=run.brake_onset_s)
+            plot = _unique(fit_plot_name(name), used)
+            written[plot] = save_figure(fig, out_dir, plot)
+        if lc.pso.history:
+            fig = convergence_figure(
+                lc.pso.history, best_restart=lc.pso.best_restart,
+                oracle_cost_N=lc.oracle_cost_rms_N,
+                title=f"PSO convergence, {lc.model}, {_payload_label(lc.payload_kg)}")
+            plot = _unique(convergence_plot_name(lc.payload_kg), used)
+            written[plot] = save_figure(fig, out_dir, plot)
+    if report.load_cases:
+        fig = coefficients_figure(report.load_cases, title=f"{report.model}: fitted coefficients")
+        written[COEFFICIENTS] = save_figure(fig, out_dir, COEFFICIENTS)
+    return written
+
+
+def _unique(name: str, used: set[str]) -> str:
+    """``name``, or ``name-2``, ``name-3``... if another plot already took it."""
+    candidate, k = name, 2
+    while candidate in used:
+        candidate, k = f"{name}-{k}", k + 1
+    used.add(candidate)
+    return candidate
+
+
+# -- analysis plots -----------------------------------------------------------------------------
+
+def peaks_vs_speed_figure(analysis, *, title: str = "") -> Figure:
+    """Peak |F_xh| and peak |dW_T2| against initial speed, per payload, with trend lines."""
+    fig = _new_figure(10.0, 4.2)
+    axes = fig.subplots(1, 2)
+    quantities = (("peak_abs_hitch_fx_N", "peak |F_xh| (kN)"),
+                  ("peak_abs_load_transfer_N", "peak |load transfer| (kN)"))
+    payloads = analysis.payloads_kg
+    for ax, (quantity, ylabel) in zip(axes, quantities, strict=True):
+        for i, payload in enumerate(payloads):
+            try:
+                trend = analysis.trend(payload, quantity)
+            except KeyError:
+                continue
+            color = f"C{i % 10}"
+            x = np.array(trend.speeds_kmh)
+            ax.plot(x, np.array(trend.values) / 1e3, "o", color=color)
+            label = _payload_label(payload)
+            if trend.slope_per_kmh is not None:
+                xs = np.array([x.min(), x.max()])
+                ax.plot(xs, (trend.slope_per_kmh * xs + trend.intercept) / 1e3, "-", color=color)
+                r2 = "n/a" if trend.r2 is None else f"{trend.r2:.3f}"
+                label += f": {trend.slope_per_kmh / 1e3:.3g} kN/(km/h), R² {r2}"
+            ax.plot([], [], "o-", color=color, label=label)
+        ax.set_xlabel("initial speed (km/h)")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, lw=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize="small")
+    fig.suptitle(title or "Peaks against initial speed")
+    return fig
+
+
+def load_transfer_figure(run_lt, *, title: str = "") -> Figure:
+    """F_zh and trailer axle load (equations and measured) and dW_T2 of one run over time.
+
+    ``run_lt`` is an :class:`optim.analysis.RunLoadTransfer`.
+    """
+    fig = _new_figure(8.0, 7.0)
+    a, b, c = fig.subplots(3, 1, sharex=True)
+    t = run_lt.time_s
+    if run_lt.hitch_fz_measured_N is not None:
+        a.plot(t, run_lt.hitch_fz_measured_N / 1e3, color="black", lw=1.4, label="measured (Fz_H)")
+    a.plot(t, run_lt.hitch_fz_model_N / 1e3, color="tab:red", lw=1.1, label="Eq. 2")
+    a.set_ylabel("F_zh (kN)")
+    if run_lt.axle_load_measured_N is not None:
+        b.plot(t, run_lt.axle_load_measured_N / 1e3, color="black", lw=1.4,
+               label=f"measured ({run_lt.axle_load_channel})")
+    b.plot(t, run_lt.axle_load_model_N / 1e3, color="tab:red", lw=1.1, label="Eq. 3")
+    b.set_ylabel("trailer axle load (kN)")
+    c.plot(t, run_lt.load_transfer_N / 1e3, color="tab:blue", lw=1.1,
+           label=f"dW_T2 (a_x2 from {run_lt.accel_source})")
+    c.set_ylabel("load transfer (kN)")
+    c.set_xlabel("time (s)")
+    for ax in (a, b, c):
+        ax.grid(True, lw=0.3)
+        ax.legend(loc="best", fontsize="small")
+    payload = "" if run_lt.payload_kg is None else f", {run_lt.payload_kg / 1e3:g} t"
+    speed = "" if run_lt.speed_kmh is None else f", {run_lt.speed_kmh:g} km/h"
+    a.set_title(title or f"Load transfer, {run_lt.name}{payload}{speed}")
+    return fig
+
+
+def write_analysis_plots(analysis, out_dir: str | Path,
+                         run_names: Iterable[str] | None = None) -> dict[str, tuple[Path, Path]]:
+    """Write ``peaks_vs_speed`` and one ``load_transfer_<run>`` per run (or per ``run_names``)."""
+    written: dict[str, tuple[Path, Path]] = {}
+    used: set[str] = set()
+    if analysis.trends:
+        used.add(PEAKS_VS_SPEED)
+        written[PEAKS_VS_SPEED] = save_figure(peaks_vs_speed_figure(analysis), out_dir, PEAKS_VS_SPEED)
+    wanted = None if run_names is None else set(run_names)
+    for r in analysis.runs:
+        if wanted is not None and r.name not in wanted:
+            continue
+        plot = _unique(load_transfer_plot_name(r.name), used)
+        written[plot] = save_figure(load_transfer_figure(r), out_dir, plot)
+    return written
