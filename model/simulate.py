@@ -1,0 +1,275 @@
+"""Vectorised evaluation of a hitch model for a whole swarm over the runs of one load case.
+
+:class:`LoadCaseSimulator` reads and checks the runs once (design matrices, F_zh, window masks,
+the stacked target and per-sample weights), then evaluates any number of swarms: one vectorised
+call per swarm, a loop only over the handful of runs, never over particles or samples.
+
+The cost the fitting minimises is the weighted RMS of the residual over the windowed samples::
+
+    cost = sqrt( sum_r w_r sum_i e_ri^2 / sum_r w_r n_r )
+
+with ``w_r`` the run's weight and ``n_r`` its number of windowed samples; with equal weights this
+is the plain RMS over all windowed samples of the load case.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from model.hitch import HitchModel, RunInputs
+from model.run import Run
+
+__all__ = ["LoadCaseSimulator", "NormalEquations"]
+
+_DT_RTOL = 1e-12
+"""Runs whose sample intervals agree to this share one lag kernel."""
+
+
+class NormalEquations(NamedTuple):
+    """Weighted sufficient statistics of the linear least-squares problem over the window.
+
+    For linear coefficients ``b``: ``cost(b)^2 = (b G b - 2 b m + yy) / weight_sum``.
+
+    Attributes
+    ----------
+    gram
+        ``G = X^T W X``: ``(k, k)``, or ``(P, k, k)`` for a nonlinear model.
+    moment
+        ``m = X^T W y``: ``(k,)`` or ``(P, k)``.
+    yy
+        ``y^T W y`` (N^2).
+    weight_sum
+        ``sum_r w_r n_r``.
+    """
+
+    gram: np.ndarray
+    moment: np.ndarray
+    yy: float
+    weight_sum: float
+
+
+class LoadCaseSimulator:
+    """A hitch model bound to the runs of one load case, ready to evaluate swarms.
+
+    Parameters
+    ----------
+    model
+        A catalogue model (:func:`model.hitch.get_model`).
+    runs
+        The runs of the load case, each with the channels the model needs and ``hitch_fx``.
+    window_s
+        ``(start, stop)`` in seconds relative to each run's brake onset (``None`` for an open
+        end), e.g. ``(0.0, 9.0)`` for the thesis's 9 s after braking; ``None`` for whole runs.
+        Predictions always start at the first sample (a lag starts there); the window only
+        selects the samples the cost sees.
+    weights
+        Per-run weights: a mapping run name -> weight (unlisted runs weigh 1) or a sequence in the
+        order of ``runs``; ``None`` for equal weights.
+
+    Attributes
+    ----------
+    model, runs, inputs
+        The model, the runs, and what the model read from each (:class:`model.hitch.RunInputs`).
+    masks
+        Per run, the boolean window mask over its samples.
+    y
+        The stacked windowed target F_xh (N), ``(N,)``.
+    sample_weights
+        ``(N,)``: each windowed sample carries its run's weight.
+    run_weights
+        ``(n_runs,)``.
+    slices
+        Per run, its slice of the stacked arrays.
+
+    Raises
+    ------
+    RunFormatError
+        A run lacks a channel the model needs (named), or a load-transfer model a payload.
+    ValueError
+        No runs, a window that holds no samples of a run, a weight for an unknown run, a negative
+        or non-finite weight, or all weights zero.
+    """
+
+    def __init__(
+        self,
+        model: HitchModel,
+        runs: Sequence[Run],
+        *,
+        window_s: tuple[float | None, float | None] | None = None,
+        weights: Mapping[str, float] | Sequence[float] | None = None,
+    ) -> None:
+        self.model = model
+        self.runs: tuple[Run, ...] = tuple(runs)
+        if not self.runs:
+            raise ValueError("a load case needs at least one run")
+        inputs: list[RunInputs] = []
+        for run in self.runs:
+            run.require("hitch_fx")
+            inputs.append(model.prepare(run))
+        self.inputs: tuple[RunInputs, ...] = tuple(inputs)
+        self.window_s = None if window_s is None else (window_s[0], window_s[1])
+        self.masks: tuple[np.ndarray, ...] = tuple(self._mask(r) for r in self.runs)
+        self.run_weights = self._run_weights(weights)
+
+        counts = [int(m.sum()) for m in self.masks]
+        edges = np.concatenate([[0], np.cumsum(counts)])
+        self.slices: tuple[slice, ...] = tuple(slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True))
+        self._targets = [r.hitch_fx_N[m] for r, m in zip(self.runs, self.masks, strict=True)]
+        self.y = np.concatenate(self._targets)
+        self.sample_weights = np.repeat(self.run_weights, counts)
+        self._weight_sum = float(np.dot(self.run_weights, counts))
+        if not self._weight_sum > 0:
+            raise ValueError("all run weights are zero: nothing to fit")
+
+        # Runs of one sample rate share one lag kernel, computed once per swarm for the longest.
+        groups: list[tuple[float, int, list[int]]] = []
+        for i, inp in enumerate(self.inputs):
+            for g, (dt, n_max, members) in enumerate(groups):
+                if math.isclose(inp.dt_s, dt, rel_tol=_DT_RTOL):
+                    members.append(i)
+                    groups[g] = (dt, max(n_max, inp.n_samples), members)
+                    break
+            else:
+                groups.append((inp.dt_s, inp.n_samples, [i]))
+        self._dt_groups = groups
+
+    # -- construction helpers --------------------------------------------------------------
+    def _mask(self, run: Run) -> np.ndarray:
+        if self.window_s is None:
+            return np.ones(run.n_samples, dtype=bool)
+        start, stop = self.window_s
+        mask = run.window(start, stop)
+        if not mask.any():
+            onset = run.brake_onset_s
+            where = f"brake onset at {onset:g} s" if onset is not None else "no brake onset (t = 0 used)"
+            raise ValueError(
+                f"run {run.name!r}: the window {start}..{stop} s relative to brake onset holds no "
+                f"samples ({where}; the run spans {run.time_s[0]:g}..{run.time_s[-1]:g} s)"
+            )
+        return mask
+
+    def _run_weights(self, weights) -> np.ndarray:
+        names = [r.name for r in self.runs]
+        if weights is None:
+            w = np.ones(len(names))
+        elif isinstance(weights, Mapping):
+            unknown = sorted(set(weights) - set(names))
+            if unknown:
+                raise ValueError(f"weights name unknown run(s) {', '.join(map(repr, unknown))}; "
+                                 f"runs of this load case: {', '.join(names)}")
+            w = np.array([float(weights.get(n, 1.0)) for n in names])
+        else:
+            w = np.asarray(weights, dtype=np.float64).ravel()
+            if w.shape[0] != len(names):
+                raise ValueError(f"{w.shape[0]} weights for {len(names)} runs")
+        bad = [n for n, x in zip(names, w, strict=True) if not (math.isfinite(x) and x >= 0)]
+        if bad:
+            raise ValueError(f"run weights must be finite and >= 0; bad for {', '.join(bad)}")
+        return w
+
+    # -- properties ------------------------------------------------------------------------
+    @property
+    def run_names(self) -> tuple[str, ...]:
+        return tuple(r.name for r in self.runs)
+
+    @property
+    def n_windowed(self) -> int:
+        """Windowed samples over all runs, N."""
+        return int(self.y.shape[0])
+
+    @property
+    def weight_sum(self) -> float:
+        """``sum_r w_r n_r``, the normaliser of the cost."""
+        return self._weight_sum
+
+    # -- evaluation ------------------------------------------------------------------------
+    def _check_theta(self, theta) -> np.ndarray:
+        theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
+        if theta.ndim != 2 or theta.shape[1] != self.model.n_params:
+            raise ValueError(f"theta must be (n_particles, {self.model.n_params}) for "
+                             f"{list(self.model.param_names)}, got {theta.shape}")
+        return theta
+
+    def _kernels(self, theta_nl: np.ndarray | None) -> list[np.ndarray | None]:
+        """Per run, the shared lag kernel of its sample-rate group (``None`` without dynamics)."""
+        kernels: list[np.ndarray | None] = [None] * len(self.runs)
+        n_dyn = self.model.n_dynamic
+        if n_dyn == 0 or theta_nl is None:
+            return kernels
+        theta_dyn = np.atleast_2d(theta_nl)[:, :n_dyn]
+        for dt, n_max, members in self._dt_groups:
+            kern = self.model.response_kernel(theta_dyn, dt, n_max)
+            for i in members:
+                kernels[i] = kern
+        return kernels
+
+    def predict(self, theta) -> list[np.ndarray]:
+        """Predicted F_xh (N) over whole runs: per run ``(P, n_i)`` for ``theta`` ``(P, n_params)``."""
+        theta = self._check_theta(theta)
+        kernels = self._kernels(theta[:, self.model.nonlinear_index] if not self.model.is_linear
+                                else None)
+        return [self.model.predict_inputs(theta, inp, kernel=k)
+                for inp, k in zip(self.inputs, kernels, strict=True)]
+
+    def predict_windowed(self, theta) -> np.ndarray:
+        """Predictions over the windowed samples, stacked like :attr:`y`: ``(P, N)``."""
+        preds = self.predict(theta)
+        return np.concatenate([p[:, m] for p, m in zip(preds, self.masks, strict=True)], axis=1)
+
+    def residuals(self, theta) -> np.ndarray:
+        """Prediction minus target over the windowed samples, ``(P, N)`` (N)."""
+        return self.predict_windowed(theta) - self.y[None, :]
+
+    def residual_rms(self, theta) -> np.ndarray:
+        """Weighted RMS of the windowed residual per particle, ``(P,)`` (N)."""
+        preds = self.predict(theta)
+        acc = np.zeros(preds[0].shape[0])
+        for pred, mask, target, w in zip(preds, self.masks, self._targets, self.run_weights,
+                                         strict=True):
+            if w == 0:
+                continue
+            e = pred[:, mask] - target[None, :]
+            acc += w * np.einsum("ps,ps->p", e, e)
+        return np.sqrt(acc / self._weight_sum)
+
+    # -- linear structure ------------------------------------------------------------------
+    def _designs(self, theta_nl) -> list[np.ndarray]:
+        if self.model.is_linear:
+            return [inp.design0[m] for inp, m in zip(self.inputs, self.masks, strict=True)]
+        if theta_nl is None:
+            raise ValueError(f"model {self.model.name!r} is nonlinear: give theta_nl for "
+                             f"{[self.model.param_names[i] for i in self.model.nonlinear_index]}")
+        theta_nl = np.atleast_2d(np.asarray(theta_nl, dtype=np.float64))
+        kernels = self._kernels(theta_nl)
+        return [self.model.design_inputs(inp, theta_nl, kernel=k)[:, m, :]
+                for inp, k, m in zip(self.inputs, kernels, self.masks, strict=True)]
+
+    def design_stack(self, theta_nl=None) -> np.ndarray:
+        """Windowed design matrices of all runs stacked like :attr:`y`.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(N, k)`` for a linear model; ``(P, N, k)`` for ``theta_nl`` ``(P, n_nonlinear)``.
+            ``design_stack(theta_nl) @ theta_lin`` equals :meth:`predict_windowed`.
+        """
+        return np.concatenate(self._designs(theta_nl), axis=-2)
+
+    def normal_equations(self, theta_nl=None) -> NormalEquations:
+        """Weighted normal equations of the linear coefficients over the window.
+
+        Accumulated run by run, so the stacked ``(P, N, k)`` design is never held at once.
+        """
+        gram = moment = None
+        for X, target, w in zip(self._designs(theta_nl), self._targets, self.run_weights,
+                                strict=True):
+            g = w * np.einsum("...sk,...sl->...kl", X, X)
+            m = w * np.einsum("...sk,s->...k", X, target)
+            gram = g if gram is None else gram + g
+            moment = m if moment is None else moment + m
+        yy = float(np.dot(self.sample_weights, self.y**2))
+        return NormalEquations(gram, moment, yy, self._weight_sum)
