@@ -91,6 +91,9 @@ class RawRun:
         Hex digest of the source bytes (all files of a pair, primary first).
     long_names
         Long names where the format has them, else ``None``.
+    aliases
+        Per channel, other names the file gives it (ERD ``SHORTNAM`` where ``NAME`` differs, VS
+        ``Name Aliases`` after the first), else ``None``. :meth:`column` finds a channel by them too.
     """
 
     source: str
@@ -102,14 +105,20 @@ class RawRun:
     title: str = ""
     sha256: str = ""
     long_names: tuple[str, ...] | None = None
+    aliases: tuple[tuple[str, ...], ...] | None = None
 
     def column(self, name: str) -> int | None:
-        """Column index of channel ``name`` (exact match first, then case-insensitive)."""
+        """Column index of channel ``name``: exact name, then exact alias, then case-insensitive name."""
         try:
             return self.names.index(name)
         except ValueError:
-            lowered = [n.lower() for n in self.names]
-            return lowered.index(name.lower()) if name.lower() in lowered else None
+            pass
+        if self.aliases is not None:
+            for j, alias in enumerate(self.aliases):
+                if name in alias:
+                    return j
+        lowered = [n.lower() for n in self.names]
+        return lowered.index(name.lower()) if name.lower() in lowered else None
 
     def closest_names(self, name: str, n: int = 5) -> list[str]:
         """Channel names of this file that look most like ``name``, for error messages."""
