@@ -15,7 +15,7 @@ Equations (SI, x forward, z up, phi the grade, uphill positive; see DOMAIN.md se
     F_zh  = m2 g / (B2 + C2) * [B2 cos(phi) - (H2 - H1) sin(phi)] - dW_T2
     F_A3  = m2 g / (B2 + C2) * [C2 cos(phi) + (H2 - H1) sin(phi)] + dW_T2      (trailer axle, 2 F_z3)
 
-with m2 = tare + payload. In braking a_x2 < 0, so dW_T2 < 0: load moves from the trailer axle to
+with m2 = tare + payload (computed by :mod:`model.load_transfer`). In braking a_x2 < 0, so dW_T2 < 0: load moves from the trailer axle to
 the fifth wheel. Peaks of the load transfer are reported as magnitudes.
 """
 
@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
+from model import load_transfer as eq
 from model.errors import RunFormatError
 from model.run import Run
-from model.units import G0, to_si
+from model.units import to_si
 from model.vehicle import DEFAULT_TRAILER_TARE_KG, VehicleParams, semitrailer_mass_kg
 
 __all__ = [
@@ -56,22 +57,6 @@ TREND_QUANTITIES: dict[str, str] = {
     "peak_abs_load_transfer_N": "peak |load transfer|",
 }
 """Quantities trended against initial speed, and how the reports name them."""
-
-
-# -- thesis Eq. 1-3 -----------------------------------------------------------------------------
-# model/load_transfer.py (Eq. 1-4) was not in the tree when this was written; these three lines
-# are the equations of DOMAIN.md section 2 (with the vertical-equilibrium sign in F_A3).
-
-def _load_transfer_N(vehicle: VehicleParams, m2_kg: float, ax2_mps2: np.ndarray) -> np.ndarray:
-    return m2_kg * (vehicle.H2_m - vehicle.H1_m) * vehicle.K2 / vehicle.trailer_wheelbase_m * ax2_mps2
-
-
-def _static_loads_N(vehicle: VehicleParams, m2_kg: float, grade_rad: float) -> tuple[float, float]:
-    """Static (F_zh, trailer axle load) on a grade."""
-    w = m2_kg * G0 / vehicle.trailer_wheelbase_m
-    dh = vehicle.H2_m - vehicle.H1_m
-    c, s = math.cos(grade_rad), math.sin(grade_rad)
-    return w * (vehicle.B2_m * c - dh * s), w * (vehicle.C2_m * c + dh * s)
 
 
 # -- results ------------------------------------------------------------------------------------
@@ -435,8 +420,13 @@ def analyze_run(
         m2 = vehicle.m2_kg
         warnings.append(f"no payload known: semitrailer mass m2 = {m2:g} kg (the vehicle's m2) "
                         "assumed")
-    static_fz, static_axle = _static_loads_N(vehicle, m2, math.radians(grade_deg))
-    dw = _load_transfer_N(vehicle, m2, ax2)
+    case = vehicle.with_semitrailer_mass(m2)
+    grade_rad = math.radians(grade_deg)
+    dw = eq.load_transfer_N(case, ax2)
+    hitch_fz = eq.hitch_fz_N(case, ax2, grade_rad)
+    axle = eq.trailer_axle_fz_N(case, ax2, grade_rad)
+    static_fz = float(eq.static_hitch_fz_N(case, grade_rad))
+    static_axle = float(eq.trailer_axle_fz_N(case, 0.0, grade_rad))
     axle_measured, axle_channel = _measured_axle_load(run)
     if run.hitch_fz_N is None:
         warnings.append("no vertical hitch force (Fz_H) in the file: F_zh from the equations only")
@@ -451,9 +441,9 @@ def analyze_run(
         time_s=run.time_s,
         trailer_accel_mps2=ax2,
         load_transfer_N=dw,
-        hitch_fz_model_N=static_fz - dw,
+        hitch_fz_model_N=hitch_fz,
         hitch_fz_measured_N=run.hitch_fz_N,
-        axle_load_model_N=static_axle + dw,
+        axle_load_model_N=axle,
         axle_load_measured_N=axle_measured,
         axle_load_channel=axle_channel,
         hitch_fx_N=run.hitch_fx_N,
@@ -521,82 +511,22 @@ def analyze_runs(
 
 # -- output -------------------------------------------------------------------------------------
 
-def _kN(x: float | None, digits: int = 1) -> str:
-    return "n/a" if x is None else f"{x / 1e3:.{digits}f}"
-
-
-def _payload_label(p: float | None) -> str:
-    return "no payload" if p is None else f"{p / 1e3:g} t"
-
-
 def render_analysis_markdown(analysis: LoadTransferAnalysis, *, heading_level: int = 1,
                              plots: dict[str, str] | None = None) -> str:
-    """Markdown summary of the analysis.
+    """Markdown summary of the analysis (the same section the fit report carries).
 
     Parameters
     ----------
     heading_level
-        Level of the top heading (the fit report nests this section at level 2).
+        Level of the top heading.
     plots
         Plot name -> relative path of its PNG, to embed (names of :mod:`optim.plots`).
     """
-    h = "#" * heading_level
-    plots = plots or {}
-    v = analysis.vehicle
-    lines = [
-        f"{h} Load-transfer analysis",
-        "",
-        "Semitrailer longitudinal load transfer (thesis Eq. 1) "
-        "dW_T2 = m2 (H2 - H1) K2 / (B2 + C2) a_x2 with "
-        f"H2 - H1 = {v.H2_m - v.H1_m:.3f} m, B2 + C2 = {v.trailer_wheelbase_m:.3f} m, K2 = {v.K2:g}, "
-        f"m2 = {analysis.tare_kg:g} kg tare + payload, grade {analysis.grade_deg:g} deg. "
-        "Model values come from these equations; measured ones from the file's Fz_H and Fz_A3.",
-        "",
-        f"{h}# Per run",
-        "",
-        "| run | payload (t) | speed (km/h) | a_x2 from | peak \\|F_xh\\| (kN) | peak \\|dW_T2\\| (kN) "
-        "| F_zh max model / measured (kN) | axle load min model / measured (kN) | implied K2 |",
-        "|---|---:|---:|---|---:|---:|---:|---:|---:|",
-    ]
-    for r in analysis.runs:
-        s = r.summary(v)
-        fz_meas = s["hitch_fz_measured_N"]
-        ax_meas = s["axle_load_measured_N"]
-        k2 = s["implied_K2"]
-        lines.append(
-            f"| {_md(r.name)} | {'n/a' if r.payload_kg is None else f'{r.payload_kg / 1e3:g}'} "
-            f"| {'n/a' if r.speed_kmh is None else f'{r.speed_kmh:g}'} | {_md(r.accel_source)} "
-            f"| {_kN(s['peak_abs_hitch_fx_N'])} | {_kN(s['peak_abs_load_transfer_N'])} "
-            f"| {_kN(s['hitch_fz_model_N']['max'])} / {_kN(fz_meas['max'] if fz_meas else None)} "
-            f"| {_kN(s['axle_load_model_N']['min'])} / {_kN(ax_meas['min'] if ax_meas else None)} "
-            f"| {'n/a' if k2 is None else f'{k2:.3f}'} |"
-        )
-    lines += ["", f"{h}# Against initial speed", "",
-              "| payload | quantity | runs | slope (kN per km/h) | intercept (kN) | R^2 | R^2 through origin |",
-              "|---|---|---:|---:|---:|---:|---:|"]
-    for t in analysis.trends:
-        lines.append(
-            f"| {_payload_label(t.payload_kg)} | {_md(TREND_QUANTITIES[t.quantity])} | {t.n} "
-            f"| {'n/a' if t.slope_per_kmh is None else f'{t.slope_per_kmh / 1e3:.4g}'} "
-            f"| {_kN(t.intercept, 2)} | {'n/a' if t.r2 is None else f'{t.r2:.4f}'} "
-            f"| {'n/a' if t.proportional_r2 is None else f'{t.proportional_r2:.4f}'} |"
-        )
-    lines += ["", *[f"- {_payload_label(t.payload_kg)}: {_md(t.verdict)}" for t in analysis.trends]]
-    notes = list(analysis.warnings)
-    for r in analysis.runs:
-        notes += [f"{r.name}: {w}" for w in r.warnings]
-    if notes:
-        lines += ["", f"{h}# Notes", "", *[f"- {_md(n)}" for n in notes]]
-    shown = [(n, p) for n, p in plots.items() if n == "peaks_vs_speed" or n.startswith("load_transfer_")]
-    if shown:
-        lines += ["", f"{h}# Plots", ""]
-        lines += [f"![{n}]({p})" for n, p in shown]
-    return "\n".join(lines) + "\n"
+    # optim.report renders Markdown and HTML from one set of blocks; imported here because it
+    # imports this module.
+    from optim.report import analysis_blocks, blocks_to_markdown
 
-
-def _md(text: str) -> str:
-    """Text safe inside a Markdown table cell."""
-    return str(text).replace("|", "\\|").replace("\n", " ")
+    return blocks_to_markdown(analysis_blocks(analysis, level=heading_level, plots=plots))
 
 
 def write_analysis(analysis: LoadTransferAnalysis, runs: Sequence[Run], out_dir: str | Path,
