@@ -196,6 +196,8 @@ class Run:
 
     @property
     def dt_s(self) -> float:
+        if self.n_samples < 2:
+            return float("nan")
         return float(np.median(np.diff(self.time_s)))
 
     @property
@@ -272,22 +274,24 @@ def parse_thesis_name(text: str) -> tuple[float, float] | None:
     return float(int(m.group(1)) * 1000), float(int(m.group(2)))
 
 
-def _check_time(raw: RawRun) -> None:
+def _check_time(raw: RawRun, min_samples: int = MIN_SAMPLES) -> None:
     t = raw.time_s
     if t.ndim != 1 or t.shape[0] != raw.data.shape[0]:
         raise RunFormatError("time column and data disagree in length", source=raw.source)
-    if t.shape[0] < MIN_SAMPLES:
+    if t.shape[0] < max(min_samples, 1):
         raise RunFormatError(
-            f"only {t.shape[0]} samples; a fit needs at least {MIN_SAMPLES}", source=raw.source
+            f"only {t.shape[0]} samples; a fit needs at least {min_samples}", source=raw.source
         )
     if not np.all(np.isfinite(t)):
         bad = int(np.flatnonzero(~np.isfinite(t))[0])
         raise RunFormatError("time is NaN or inf", source=raw.source, location=f"sample {bad}")
+    if t.shape[0] < 2:
+        return
     dt = np.diff(t)
     if np.any(dt <= 0):
         bad = int(np.flatnonzero(dt <= 0)[0]) + 1
         raise RunFormatError(
-            f"time not strictly increasing ({t[bad - 1]!r} then {t[bad]!r} s)",
+            f"time not strictly increasing ({float(t[bad - 1])!r} then {float(t[bad])!r} s)",
             source=raw.source, location=f"sample {bad}",
         )
     med = float(np.median(dt))
@@ -295,7 +299,7 @@ def _check_time(raw: RawRun) -> None:
     if np.any(dev):
         bad = int(np.flatnonzero(dev)[0]) + 1
         raise RunFormatError(
-            f"time not uniformly sampled: interval {dt[bad - 1]!r} s where {med!r} s was expected "
+            f"time not uniformly sampled: interval {float(dt[bad - 1]):.6g} s where {med:.6g} s was expected "
             f"(tolerance {UNIFORM_TOLERANCE:.0%})",
             source=raw.source, location=f"sample {bad}",
         )
@@ -334,6 +338,7 @@ def build_run(
     payload_kg: float | None = None,
     speed_kmh: float | None = None,
     channel_map: Mapping[str, str] | None = None,
+    min_samples: int = MIN_SAMPLES,
 ) -> Run:
     """Interpret a :class:`RawRun` as a :class:`Run` in SI units.
 
@@ -348,6 +353,9 @@ def build_run(
         and for the speed, the speed channel at brake onset.
     channel_map
         Role -> channel name overrides of :data:`DEFAULT_CHANNELS`.
+    min_samples
+        Fewest samples accepted; :data:`MIN_SAMPLES` for anything that will be fitted, less for
+        inspection only.
 
     Raises
     ------
@@ -363,7 +371,7 @@ def build_run(
             f"{', '.join(ROLE_QUANTITIES)}",
             source=raw.source,
         )
-    _check_time(raw)
+    _check_time(raw, min_samples)
     warnings: list[str] = []
     used: dict[str, str] = {}
     si: dict[str, np.ndarray] = {}
@@ -389,7 +397,7 @@ def build_run(
     displacement = None
     if speed is not None:
         if accel is None:
-            accel = np.gradient(speed, t)
+            accel = np.gradient(speed, t) if t.shape[0] > 1 else np.zeros_like(speed)
             accel_source = "differentiated speed"
         displacement = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
 

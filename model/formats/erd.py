@@ -161,8 +161,10 @@ def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> Ra
     names = [n or s for n, s in zip(names, short, strict=True)]
     for j, name in enumerate(names):
         if not name:
-            raise RunFormatError(f"channel {j + 1} has a blank name",
-                                 source=source, location=f"line {by_key['SHORTNAM'].line}")
+            raise RunFormatError(
+                f"channel {j + 1} of {nchan} has a blank name: the SHORTNAM record holds fewer "
+                f"names than NCHAN (line 2) says", source=source,
+                location=f"line {by_key['SHORTNAM'].line}")
     units = tuple(u or None for u in fields.get("UNITSNAM", [""] * nchan))
 
     def text(key: str) -> str:

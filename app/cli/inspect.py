@@ -1,0 +1,155 @@
+"""``hitchfit inspect FILE...``: what a run file holds, in any TruckSim format.
+
+Works on any readable run: what the channels cannot give (a CarSim run has no hitch force) is
+reported as ``null`` / ``-``; only fitting needs the hitch channels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+import numpy as np
+
+from model.errors import RunFormatError
+from model.formats import expand_inputs, read_raw
+from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, Run, build_run
+from model.units import G0, VEHICLESIM_DEFAULTS
+
+HELP = "show format, samples, channels, load case and braking figures of run files"
+
+STATIC_WINDOW_S = 1.0
+"""Without a brake channel, static F_zh is the mean over this first stretch of the run."""
+
+
+def _channel_arg(text: str) -> tuple[str, str]:
+    role, sep, name = text.partition("=")
+    if not sep or not role.strip() or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected ROLE=NAME (e.g. brake=PbkCh_L1), got {text!r}")
+    return role.strip(), name.strip()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("files", nargs="+", metavar="FILE",
+                        help="run files (.csv, .erd, .vs, .mat; format by content) or directories")
+    parser.add_argument("--json", action="store_true", help="print a JSON array, one object per run")
+    parser.add_argument("--payload-kg", type=float, default=None,
+                        help="payload of every run (default: BRmmsss name, or manifest.json)")
+    parser.add_argument("--speed-kmh", type=float, default=None,
+                        help="initial speed of every run (default: name, manifest, or speed channel)")
+    parser.add_argument("--channel", type=_channel_arg, action="append", default=[], metavar="ROLE=NAME",
+                        help=f"use channel NAME for ROLE (roles: {', '.join(ROLE_QUANTITIES)}); repeatable")
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def summarize(run: Run) -> dict[str, Any]:
+    """The ``inspect`` record of one run (the keys of the ``--json`` output).
+
+    ``hitch_fz_static_N`` is the mean of F_zh before brake onset, or over the first
+    :data:`STATIC_WINDOW_S` seconds when the run has no brake channel (or never brakes);
+    ``null`` when braking starts at the first sample.
+    """
+    t = run.time_s
+    role_of = {channel: role for role, channel in run.channels.items()}
+    channels = []
+    for name, unit in zip(run.raw.names, run.raw.units, strict=True):
+        role = role_of.get(name)
+        if unit is None and role is not None:
+            unit = VEHICLESIM_DEFAULTS[ROLE_QUANTITIES[role]]  # what build_run assumed
+        channels.append({"name": name, "units": unit})
+    onset = run.brake_onset_s
+    decel = None if run.accel_mps2 is None else float(np.max(-run.accel_mps2)) / G0
+    fx_min = None if run.hitch_fx_N is None else float(np.min(run.hitch_fx_N))
+    fz_static = None
+    if run.hitch_fz_N is not None:
+        before = t < onset if onset is not None else t < t[0] + STATIC_WINDOW_S
+        fz_static = float(np.mean(run.hitch_fz_N[before])) if before.any() else None
+    n = run.n_samples
+    return {
+        "name": run.name,
+        "format": run.format,
+        "n_samples": n,
+        "duration_s": float(t[-1] - t[0]),
+        "sample_interval_s": _finite(run.dt_s) if n > 1 else None,
+        "channels": channels,
+        "payload_kg": run.payload_kg,
+        "speed_kmh": run.speed_kmh,
+        "brake_onset_s": onset,
+        "peak_decel_g": _finite(decel),
+        "hitch_fx_min_N": _finite(fx_min),
+        "hitch_fz_static_N": _finite(fz_static),
+    }
+
+
+def _fmt(value: Any, unit: str = "", spec: str = ".6g") -> str:
+    if value is None:
+        return "-"
+    return f"{value:{spec}}{(' ' + unit) if unit else ''}"
+
+
+TABLE_CHANNELS = 40
+"""The human table lists this many channels; ``--json`` lists all."""
+
+
+def _table(rec: dict[str, Any]) -> str:
+    shown = rec["channels"][:TABLE_CHANNELS]
+    chans = ", ".join(f"{c['name']} [{c['units']}]" if c["units"] else c["name"] for c in shown)
+    if len(rec["channels"]) > TABLE_CHANNELS:
+        chans += f", ... and {len(rec['channels']) - TABLE_CHANNELS} more (--json lists all)"
+    rows = [
+        ("format", rec["format"]),
+        ("samples", _fmt(rec["n_samples"], spec="d")),
+        ("duration", _fmt(rec["duration_s"], "s")),
+        ("sample interval", _fmt(rec["sample_interval_s"], "s")),
+        ("payload", _fmt(rec["payload_kg"], "kg")),
+        ("initial speed", _fmt(rec["speed_kmh"], "km/h")),
+        ("brake onset", _fmt(rec["brake_onset_s"], "s")),
+        ("peak deceleration", _fmt(rec["peak_decel_g"], "g", ".3f")),
+        ("min hitch Fx", _fmt(rec["hitch_fx_min_N"], "N", ".1f")),
+        ("static hitch Fz", _fmt(rec["hitch_fz_static_N"], "N", ".1f")),
+        (f"channels ({len(rec['channels'])})", chans),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join([rec["name"], *(f"  {k:<{width}}  {v}" for k, v in rows)])
+
+
+def run(args: argparse.Namespace) -> int:
+    channel_map = dict(args.channel)
+    unknown = sorted(set(channel_map) - set(DEFAULT_CHANNELS))
+    if unknown:
+        print(f"hitchfit: error: unknown channel role(s) {', '.join(map(repr, unknown))}; "
+              f"expected some of {', '.join(ROLE_QUANTITIES)}", file=sys.stderr)
+        return 2
+    records: list[dict[str, Any]] = []
+    failed = 0
+    try:
+        inputs = expand_inputs(args.files)
+    except RunFormatError as exc:
+        print(f"hitchfit: error: {exc}", file=sys.stderr)
+        return 2
+    for path, kwargs in inputs:
+        if args.payload_kg is not None:
+            kwargs["payload_kg"] = args.payload_kg
+        if args.speed_kmh is not None:
+            kwargs["speed_kmh"] = args.speed_kmh
+        try:
+            # inspection takes any readable run, even one too short to fit
+            one = build_run(read_raw(path), channel_map=channel_map, min_samples=1, **kwargs)
+        except RunFormatError as exc:
+            print(f"hitchfit: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        for warning in one.metadata.get("warnings", []):
+            print(f"hitchfit: warning: {one.name}: {warning}", file=sys.stderr)
+        records.append(summarize(one))
+    if args.json:
+        print(json.dumps(records, indent=2, allow_nan=False))
+    else:
+        print("\n\n".join(_table(r) for r in records))
+    return 2 if failed else 0
