@@ -1,20 +1,71 @@
 """Fit hitch models to runs: one fit per load case, with oracle, polish, validation, comparison.
 
-Work in progress: the signature and :class:`FitOptions` are the team contract.
+For each load case (the runs of one payload, all speeds together):
+
+1. the swarm (:func:`optim.pso.minimize`) searches the free parameters inside data-derived,
+   sign-free bounds (``model.default_bounds``, with the caller's overrides), on the exact
+   sufficient-statistics cost for linear models, or on the simulator / separable cost for
+   nonlinear ones (:mod:`optim.objective`);
+2. :func:`optim.polish.polish` refines the best point by local least squares and gives standard
+   errors, correlations, the condition number and identifiability warnings;
+3. for models linear in their free coefficients the least-squares optimum
+   (:mod:`optim.oracle`) is reported beside it, with the gap;
+4. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
+   procedure for each ``compare`` model on the same runs.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import metadata
 from typing import Any
 
-from model.run import Run
-from optim.result import FitCancelled, FitInputError, FitProgress, FitReport
+import numpy as np
 
-__all__ = ["FitCancelled", "FitInputError", "FitOptions", "FitProgress", "FitReport", "fit_runs"]
+from model.hitch import HitchModel, get_model
+from model.run import Run
+from optim import metrics, oracle, pso
+from optim import polish as polish_mod
+from optim.objective import (
+    LinearObjective,
+    ParameterLayout,
+    SeparableObjective,
+    SimulatorObjective,
+    build_simulator,
+    make_objective,
+)
+from optim.result import (
+    CrossValidationFold,
+    FitCancelled,
+    FitInputError,
+    FitProgress,
+    FitReport,
+    LoadCaseFit,
+    ModelComparison,
+    PolishInfo,
+    PSOInfo,
+)
+
+__all__ = [
+    "FitCancelled",
+    "FitInputError",
+    "FitOptions",
+    "FitProgress",
+    "FitReport",
+    "fit_load_case",
+    "fit_runs",
+    "group_by_payload",
+]
 
 ProgressCallback = Callable[[FitProgress], "bool | None"]
+
+ORACLE_GAP_WARN_PCT = 0.1
+"""A swarm further than this above the least-squares optimum gets a warning."""
+
+RESTART_SPREAD_WARN = 0.01
+"""Restarts whose best costs differ by more than this fraction disagree (warning)."""
 
 
 @dataclass(frozen=True)
@@ -27,6 +78,7 @@ class FitOptions:
         Catalogue name and options (``fz_source``, ...) of the primary model.
     compare
         Models also fitted on the same runs, for the comparison (default the thesis's old model).
+        The primary's options are passed to them when they accept them.
     particles, iterations, restarts, seed
         Swarm size, iteration budget per restart, independent restarts, and the seed they derive
         from.
@@ -43,16 +95,21 @@ class FitOptions:
     cross_validate
         Leave-one-speed-out cross-validation within each load case.
     time_budget_s
-        Wall-time budget for each swarm (``None``: iterations only).
+        Wall-time budget of each restart of each swarm (``None``: iterations only).
     ftol, stall_iterations
-        Stall stop: a restart ends when the best cost improved by less than ``ftol`` (relative)
-        over ``stall_iterations`` iterations.
+        Stall stop: a restart ends when its best cost improved by no more than ``ftol``
+        (relative) over ``stall_iterations`` iterations.
     polish
         Local least-squares refinement from the PSO best (also gives the standard errors).
     method
         ``"auto"``, ``"full"`` (PSO over every free parameter) or ``"separable"`` (PSO over the
-        nonlinear parameters, least squares for the linear ones per particle). ``"auto"`` picks
-        sufficient statistics for linear models and the benchmark's winner for nonlinear ones.
+        nonlinear parameters, least squares for the linear ones per particle). ``"auto"`` uses
+        sufficient statistics for linear models and
+        :data:`optim.objective.DEFAULT_NONLINEAR_METHOD` for nonlinear ones.
+    search_space
+        ``"whitened"`` (linear coefficients rotated and scaled by the data's normal matrix,
+        nonlinear ones box-scaled; see :func:`optim.pso.whitened_space`) or ``"box"`` (every
+        bound mapped to [-1, 1]).
     """
 
     model: str = "velocity"
@@ -69,10 +126,473 @@ class FitOptions:
     single_group: bool = False
     cross_validate: bool = True
     time_budget_s: float | None = None
-    ftol: float = 1e-6
-    stall_iterations: int = 25
+    ftol: float = 1e-5
+    stall_iterations: int = 20
     polish: bool = True
     method: str = "auto"
+    search_space: str = "whitened"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe settings for the report."""
+        return {
+            "model": self.model,
+            "model_options": {k: _plain(v) for k, v in dict(self.model_options).items()},
+            "compare": list(self.compare),
+            "particles": self.particles,
+            "iterations": self.iterations,
+            "restarts": self.restarts,
+            "seed": self.seed,
+            "window_s": None if self.window_s is None else list(self.window_s),
+            "bounds": {k: [float(v[0]), float(v[1])] for k, v in dict(self.bounds).items()},
+            "fixed": {k: float(v) for k, v in dict(self.fixed).items()},
+            "weights": {k: float(v) for k, v in dict(self.weights).items()},
+            "single_group": self.single_group,
+            "cross_validate": self.cross_validate,
+            "time_budget_s": self.time_budget_s,
+            "ftol": self.ftol,
+            "stall_iterations": self.stall_iterations,
+            "polish": self.polish,
+            "method": self.method,
+            "search_space": self.search_space,
+            "pso_constants": dict(pso.CLERC),
+            "bh_strategy": "intermediate",
+        }
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, bool | int | float | str) or v is None:
+        return v
+    if hasattr(v, "__dataclass_fields__"):
+        return {k: _plain(getattr(v, k)) for k in v.__dataclass_fields__}
+    return str(v)
+
+
+# -- input checks ---------------------------------------------------------------------------
+
+
+def _build_model(name: str, options: Mapping[str, Any]) -> HitchModel:
+    try:
+        return get_model(name, **dict(options))
+    except KeyError as exc:
+        raise FitInputError(str(exc.args[0]) if exc.args else str(exc)) from None
+    except (TypeError, ValueError) as exc:
+        raise FitInputError(f"bad options {dict(options)} for model {name!r}: {exc}") from None
+
+
+def _compare_model(name: str, options: Mapping[str, Any]) -> tuple[HitchModel, str | None]:
+    """A compared model with the primary's options if it takes them, else with none."""
+    if options:
+        try:
+            return get_model(name, **dict(options)), None
+        except KeyError as exc:
+            raise FitInputError(str(exc.args[0]) if exc.args else str(exc)) from None
+        except (TypeError, ValueError):
+            note = f"compared model {name!r} does not take the options {dict(options)}; fitted with its defaults"
+            return _build_model(name, {}), note
+    return _build_model(name, {}), None
+
+
+def _check_options(options: FitOptions, runs: Sequence[Run]) -> None:
+    if options.particles < 2:
+        raise FitInputError(f"particles must be at least 2, got {options.particles}")
+    if options.iterations < 1:
+        raise FitInputError(f"iterations must be at least 1, got {options.iterations}")
+    if options.restarts < 1:
+        raise FitInputError(f"restarts must be at least 1, got {options.restarts}")
+    if options.stall_iterations < 1:
+        raise FitInputError(f"stall_iterations must be at least 1, got {options.stall_iterations}")
+    if options.time_budget_s is not None and not options.time_budget_s > 0:
+        raise FitInputError(f"time_budget_s must be positive, got {options.time_budget_s}")
+    if options.method not in ("auto", "full", "separable"):
+        raise FitInputError(f"unknown method {options.method!r}; expected auto, full or separable")
+    if options.search_space not in ("whitened", "box"):
+        raise FitInputError(f"unknown search_space {options.search_space!r}; expected whitened or box")
+    if options.window_s is not None:
+        w = tuple(options.window_s)
+        if len(w) != 2:
+            raise FitInputError(f"window_s must be (start, stop) in s after brake onset, got {w}")
+        if w[0] is not None and w[1] is not None and not w[1] > w[0]:
+            raise FitInputError(f"window_s stop {w[1]} s must be after start {w[0]} s")
+    names = [r.name for r in runs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise FitInputError(f"several runs are named {', '.join(map(repr, dup))}; give each run its own name")
+    unknown = sorted(set(options.weights) - set(names))
+    if unknown:
+        raise FitInputError(
+            f"weights name unknown run(s) {', '.join(map(repr, unknown))}; runs: {', '.join(names)}"
+        )
+    for k, v in options.weights.items():
+        if not (np.isfinite(v) and v >= 0):
+            raise FitInputError(f"weight of run {k!r} must be a finite number >= 0, got {v}")
+
+
+def _check_params(model: HitchModel, options: FitOptions) -> None:
+    names = model.param_names
+    for what, mapping in (("bounds", options.bounds), ("fixed", options.fixed)):
+        unknown = sorted(set(mapping) - set(names))
+        if unknown:
+            raise FitInputError(
+                f"{what} name unknown parameter(s) {', '.join(unknown)} of model {model.name!r}; "
+                f"its parameters: {', '.join(names)}"
+            )
+    for k, (lo, hi) in options.bounds.items():
+        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+            raise FitInputError(f"bounds of {k} must be finite with low < high, got ({lo}, {hi})")
+    for k, v in options.fixed.items():
+        if not np.isfinite(v):
+            raise FitInputError(f"fixed value of {k} must be finite, got {v}")
+    if len(options.fixed) >= len(names):
+        raise FitInputError(f"every parameter of {model.name!r} is fixed; nothing left to fit")
+
+
+def group_by_payload(runs: Sequence[Run], *, single_group: bool = False) -> list[tuple[float | None, list[Run]]]:
+    """``[(payload_kg, runs)]`` ascending by payload; one group of all runs if ``single_group``.
+
+    Raises
+    ------
+    FitInputError
+        No runs, or a run without payload (unless ``single_group``), saying how to give one.
+    """
+    if not runs:
+        raise FitInputError("no runs to fit")
+    if single_group:
+        payloads = {r.payload_kg for r in runs}
+        return [(payloads.pop() if len(payloads) == 1 else None, list(runs))]
+    missing = [r.name for r in runs if r.payload_kg is None]
+    if missing:
+        raise FitInputError(
+            f"run(s) {', '.join(map(repr, missing))} have no payload, so they cannot be grouped "
+            "into load cases: name the file BRmmsss (e.g. BR20080 = 20 000 kg at 80 km/h), list "
+            "its payload_kg in a manifest.json beside it, pass payload_kg (CLI --payload-kg), or "
+            "fit all runs as one group (single_group=True)"
+        )
+    groups: dict[float, list[Run]] = {}
+    for r in runs:
+        key = next((k for k in groups if abs(k - r.payload_kg) < 1e-6), float(r.payload_kg))
+        groups.setdefault(key, []).append(r)
+    return [(k, groups[k]) for k in sorted(groups)]
+
+
+# -- progress -------------------------------------------------------------------------------
+
+
+class _Progress:
+    def __init__(self, callback: ProgressCallback | None, total_swarms: int, options: FitOptions,
+                 n_load_cases: int, t0: float):
+        self.callback = callback
+        self.per_swarm = options.restarts * options.iterations
+        self.total = max(1, total_swarms * self.per_swarm)
+        self.done = 0
+        self.options = options
+        self.n_load_cases = n_load_cases
+        self.t0 = t0
+
+    def swarm(self, *, stage: str, load_case: int, payload_kg: float | None, model: str):
+        base = self.done
+        iterations = self.options.iterations
+
+        def on_iteration(restart: int, iteration: int, best: float) -> bool | None:
+            self.done = base + restart * iterations + iteration
+            if self.callback is None:
+                return None
+            return self.callback(FitProgress(
+                fraction=min(1.0, self.done / self.total),
+                load_case=load_case,
+                n_load_cases=self.n_load_cases,
+                payload_kg=payload_kg,
+                model=model,
+                restart=restart,
+                iteration=iteration,
+                best_cost_rms_N=float(best),
+                elapsed_s=time.perf_counter() - self.t0,
+                n_restarts=self.options.restarts,
+                max_iterations=iterations,
+                stage=stage,
+            ))
+
+        def finish() -> None:
+            self.done = base + self.per_swarm
+
+        return on_iteration, finish
+
+
+# -- one fit --------------------------------------------------------------------------------
+
+
+@dataclass
+class _Solved:
+    """Internal outcome of one fit of one model to one set of runs."""
+
+    model: HitchModel
+    layout: ParameterLayout
+    sim: Any
+    objective: Any
+    evaluator: Any
+    theta: np.ndarray
+    theta_free: np.ndarray
+    cost_rms_N: float
+    pso_cost_rms_N: float
+    swarm: pso.SwarmResult
+    lower: np.ndarray
+    upper: np.ndarray
+    polish: polish_mod.PolishOutcome | None
+    oracle: oracle.OracleResult | None
+
+
+def _bounds(model: HitchModel, runs: Sequence[Run], overrides: Mapping[str, tuple[float, float]]):
+    lo, hi = model.default_bounds(runs)
+    lo, hi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
+    for k, (a, b) in overrides.items():
+        i = model.param_names.index(k)
+        lo[i], hi[i] = float(a), float(b)
+    # A regressor that is zero throughout gives a zero-width box; any value explains it equally.
+    zero = ~(hi > lo)
+    lo[zero], hi[zero] = lo[zero] - 1.0, hi[zero] + 1.0
+    return lo, hi
+
+
+def _search_space(objective, lo: np.ndarray, hi: np.ndarray, search: np.ndarray, kind: str):
+    lo_s, hi_s = lo[search], hi[search]
+    if kind == "box" or isinstance(objective, SeparableObjective):
+        return pso.box_space(lo_s, hi_s)
+    if isinstance(objective, LinearObjective):
+        return pso.whitened_space(lo_s, hi_s, objective.gram)
+    # Full search of a nonlinear model: whiten the linear block by its normal matrix at the
+    # middle of the nonlinear bounds; the nonlinear parameters stay box-scaled.
+    nl = objective.model.nonlinear_index
+    mid_nl = np.where(np.isin(nl, search), 0.5 * (lo[nl] + hi[nl]), objective.layout.fixed_values[nl])
+    pos, G = objective.linear_gram(mid_nl)
+    return pso.whitened_space(lo_s, hi_s, G, pos) if pos.size else pso.box_space(lo_s, hi_s)
+
+
+def _solve(
+    model: HitchModel,
+    runs: Sequence[Run],
+    options: FitOptions,
+    on_iteration,
+    *,
+    polish: bool,
+) -> _Solved:
+    try:
+        sim = build_simulator(model, runs, window_s=options.window_s, weights=options.weights)
+    except ValueError as exc:
+        raise FitInputError(str(exc)) from None
+    layout = ParameterLayout.build(model, options.fixed)
+    lo, hi = _bounds(model, runs, options.bounds)
+    objective = make_objective(model, sim, layout, options.method)
+    if isinstance(objective, SeparableObjective):
+        search = objective.search_index
+        evaluator = SimulatorObjective(model, sim, layout)
+    else:
+        search = layout.free
+        evaluator = objective
+    space = _search_space(objective, lo, hi, search, options.search_space)
+    swarm = pso.minimize(
+        objective, lo[search], hi[search], space=space,
+        particles=options.particles, iterations=options.iterations, restarts=options.restarts,
+        seed=options.seed, ftol=options.ftol, stall_iterations=options.stall_iterations,
+        time_budget_s=options.time_budget_s, callback=on_iteration,
+    )
+    if isinstance(objective, SeparableObjective):
+        theta_free = objective.assemble(swarm.x[None, :])[0]
+    else:
+        theta_free = swarm.x
+    pso_cost = evaluator.cost_full(theta_free)
+    polished = None
+    if polish:
+        bounded = np.isin(layout.free, model.nonlinear_index)
+        polished = polish_mod.polish(evaluator, theta_free, lo[layout.free], hi[layout.free],
+                                     bounded=bounded)
+        theta_free = polished.theta_free
+    cost = evaluator.cost_full(theta_free)
+    orc = oracle.least_squares_optimum(objective) if isinstance(objective, LinearObjective) else None
+    return _Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
+                   cost, pso_cost, swarm, lo, hi, polished, orc)
+
+
+def _speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:
+    groups: dict[Any, list[Run]] = {}
+    for r in runs:
+        key = round(r.speed_kmh, 6) if r.speed_kmh is not None else ("run", r.name)
+        groups.setdefault(key, []).append(r)
+    out = []
+    for key, members in groups.items():
+        speed = None if isinstance(key, tuple) else float(key)
+        out.append(("+".join(m.name for m in members), speed, members))
+    return sorted(out, key=lambda g: (g[1] is None, g[1] or 0.0, g[0]))
+
+
+def _pso_info(s: _Solved, options: FitOptions) -> PSOInfo:
+    sw = s.swarm
+    return PSOInfo(
+        particles=options.particles,
+        iterations_run=int(sum(sw.iterations)),
+        restarts=options.restarts,
+        seed=options.seed,
+        best_costs=[float(c) for c in sw.restart_costs],
+        history=[[float(c) for c in h] for h in sw.history],
+        iterations_per_restart=list(sw.iterations),
+        stop_reasons=list(sw.stop_reasons),
+        restart_seeds=list(sw.seeds),
+        best_restart=sw.best_restart,
+        spread_cost_rms_N=sw.spread,
+        n_dims=int(sw.x.size),
+        mode=s.objective.mode,
+        options=dict(sw.options),
+        elapsed_s=sw.elapsed_s,
+        objective_s=sw.objective_s,
+    )
+
+
+def _bound_warnings(s: _Solved) -> list[str]:
+    out = []
+    names = s.layout.free_names
+    lo, hi = s.lower[s.layout.free], s.upper[s.layout.free]
+    span = hi - lo
+    x = s.swarm.x if not isinstance(s.objective, SeparableObjective) else None
+    for j, name in enumerate(names):
+        v = s.theta_free[j]
+        if v < lo[j] or v > hi[j]:
+            out.append(
+                f"{name} = {v:.6g} lies outside the search bounds [{lo[j]:.4g}, {hi[j]:.4g}] (the "
+                "polish went there); widen them with bounds if the swarm should search that far"
+            )
+        elif x is not None and min(x[j] - lo[j], hi[j] - x[j]) < 1e-3 * span[j]:
+            out.append(
+                f"the swarm's best {name} = {x[j]:.6g} is at its search bound "
+                f"[{lo[j]:.4g}, {hi[j]:.4g}]; the optimum may lie beyond it"
+            )
+    return out
+
+
+def fit_load_case(
+    model: HitchModel,
+    runs: Sequence[Run],
+    options: FitOptions = FitOptions(),  # noqa: B008 - frozen, so a shared default is safe
+    *,
+    payload_kg: float | None = None,
+    load_case: int = 0,
+    progress: _Progress | None = None,
+) -> tuple[LoadCaseFit, _Solved]:
+    """Fit ``model`` to the runs of one load case (see the module docstring for the steps)."""
+    t0 = time.perf_counter()
+    progress = progress or _Progress(None, 1 + len(runs), options, 1, t0)
+    on_it, finish = progress.swarm(stage="fit", load_case=load_case, payload_kg=payload_kg, model=model.name)
+    s = _solve(model, runs, options, on_it, polish=options.polish)
+    finish()
+    names = model.param_names
+    free_names = s.layout.free_names
+    warnings: list[str] = []
+    std = {n: None for n in names}
+    corr: dict[str, dict[str, float]] = {}
+    polish_info = None
+    cond = None
+    if s.polish is not None:
+        unc = polish_mod.uncertainty(s.evaluator, s.theta_free, s.polish.jacobian)
+        for j, n in enumerate(free_names):
+            std[n] = float(unc.std_errors[j]) if np.isfinite(unc.std_errors[j]) else None
+        corr = {a: {b: float(unc.correlation[i, j]) for j, b in enumerate(free_names)}
+                for i, a in enumerate(free_names)}
+        cond = unc.condition_number
+        warnings += polish_mod.identifiability_warnings(free_names, unc)
+        polish_info = PolishInfo(
+            success=s.polish.success, message=s.polish.message, nfev=s.polish.nfev,
+            cost_before_rms_N=s.polish.cost_before_rms_N, cost_after_rms_N=s.polish.cost_rms_N,
+            accepted=s.polish.accepted, condition_number=cond,
+            residual_lag1_autocorrelation=unc.lag1_autocorrelation,
+            std_error_inflation=unc.inflation, dof=unc.dof,
+        )
+    warnings += _bound_warnings(s)
+    sw = s.swarm
+    if len(sw.restart_costs) > 1 and sw.spread > RESTART_SPREAD_WARN * max(sw.cost, 1e-300):
+        warnings.append(
+            f"the {len(sw.restart_costs)} restarts disagree: best costs "
+            f"{', '.join(f'{c:.6g}' for c in sw.restart_costs)} N; more particles or iterations "
+            "may find a better optimum"
+        )
+    oracle_cost = oracle_gap = pso_gap = None
+    oracle_params = None
+    if s.oracle is not None:
+        oracle_cost = s.oracle.cost_rms_N
+        oracle_params = {n: float(v) for n, v in zip(names, s.oracle.theta, strict=True)}
+        oracle_gap = oracle.oracle_gap_pct(s.cost_rms_N, oracle_cost)
+        pso_gap = oracle.oracle_gap_pct(s.pso_cost_rms_N, oracle_cost)
+        if pso_gap > ORACLE_GAP_WARN_PCT:
+            warnings.append(
+                f"the swarm stopped {pso_gap:.3g} % above the least-squares optimum "
+                f"({s.pso_cost_rms_N:.6g} N against {oracle_cost:.6g} N)"
+                + ("; the polish closed the gap" if oracle_gap <= ORACLE_GAP_WARN_PCT else "")
+            )
+    per_run = []
+    preds = s.evaluator.predict_runs(s.theta)
+    for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
+        per_run.append(metrics.per_run_metrics(
+            run.name, run.speed_kmh, pred, s.sim.y[sl],
+            weight=float(options.weights.get(run.name, 1.0)),
+        ))
+
+    cv: list[CrossValidationFold] = []
+    if options.cross_validate:
+        groups = _speed_groups(runs)
+        if len(groups) < 2:
+            warnings.append("cross-validation skipped: the load case has runs of a single speed")
+        else:
+            for label, speed, held in groups:
+                train = [r for r in runs if r not in held]
+                on_it, finish = progress.swarm(stage="cross-validation", load_case=load_case,
+                                               payload_kg=payload_kg, model=model.name)
+                fold = _solve(model, train, options, on_it, polish=options.polish)
+                finish()
+                held_sim = build_simulator(model, held, window_s=options.window_s)
+                pred = held_sim.predict_windowed(fold.theta[None, :])[0]
+                ref = held_sim.y
+                cv.append(CrossValidationFold(
+                    held_out=label, speed_kmh=speed,
+                    nrmse_pct=metrics.nrmse_pct(pred, ref), rmse_N=metrics.rmse(pred, ref),
+                    rms_error_pct=metrics.rms_error_pct(pred, ref), r2=metrics.r2(pred, ref),
+                    parameters={n: float(v) for n, v in zip(names, fold.theta, strict=True)},
+                ))
+
+    fit = LoadCaseFit(
+        payload_kg=payload_kg,
+        runs=[r.name for r in runs],
+        model=model.name,
+        parameters={n: float(v) for n, v in zip(names, s.theta, strict=True)},
+        std_errors=std,
+        correlation=corr,
+        cost_rms_N=s.cost_rms_N,
+        oracle_cost_rms_N=oracle_cost,
+        pso=_pso_info(s, options),
+        warnings=warnings,
+        cross_validation=cv,
+        per_run=per_run,
+        model_options={k: _plain(v) for k, v in model.options().items()},
+        units=dict(zip(names, model.param_units, strict=True)),
+        oracle_parameters=oracle_params,
+        oracle_gap_pct=oracle_gap,
+        pso_cost_rms_N=s.pso_cost_rms_N,
+        pso_oracle_gap_pct=pso_gap,
+        polish=polish_info,
+        condition_number=cond,
+        bounds={n: [float(s.lower[i]), float(s.upper[i])] for i, n in enumerate(names)
+                if i in set(s.layout.free.tolist())},
+        fixed={k: float(v) for k, v in options.fixed.items()},
+        n_samples=s.sim.n_windowed,
+        elapsed_s=time.perf_counter() - t0,
+    )
+    return fit, s
+
+
+def _versions() -> tuple[str, dict[str, str]]:
+    def v(pkg: str) -> str:
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return "unknown"
+
+    own = v("hitchfit")
+    return own, {"hitchfit": own, "numpy": np.__version__, "scipy": v("scipy"), "pyswarms": v("pyswarms")}
 
 
 def fit_runs(
@@ -99,8 +619,94 @@ def fit_runs(
     Raises
     ------
     FitInputError
-        No runs, a run without payload, an unknown model or parameter name, bad bounds.
+        No runs, a run without payload, an unknown model or parameter name, bad bounds, weights
+        or window.
     FitCancelled
-        When the callback returned ``True``.
+        When the callback returned ``True`` (within one PSO iteration).
+    model.errors.RunFormatError
+        A run lacks a channel the model needs (the message names it).
     """
-    raise NotImplementedError("fit_runs is being written")
+    t0 = time.perf_counter()
+    runs = list(runs)
+    groups = group_by_payload(runs, single_group=options.single_group)
+    _check_options(options, runs)
+    model = _build_model(options.model, options.model_options)
+    _check_params(model, options)
+    compared: list[tuple[HitchModel, FitOptions]] = []
+    report_warnings: list[str] = []
+    for name in dict.fromkeys(options.compare):
+        if name == options.model:
+            continue
+        cm, note = _compare_model(name, options.model_options)
+        if note:
+            report_warnings.append(note)
+        # Bounds and fixed values name the primary's parameters; keep those the compared model shares.
+        copt = FitOptions(**{
+            **{f: getattr(options, f) for f in options.__dataclass_fields__},
+            "bounds": {k: v for k, v in options.bounds.items() if k in cm.param_names},
+            "fixed": {k: v for k, v in options.fixed.items() if k in cm.param_names},
+            "cross_validate": False,
+        })
+        compared.append((cm, copt))
+    for run in runs:
+        run.require("hitch_fx", *model.required_roles())
+        for cm, _ in compared:
+            run.require(*cm.required_roles())
+        for w in run.metadata.get("warnings", []) or []:
+            report_warnings.append(f"{run.name}: {w}")
+
+    n_swarms = 0
+    for _, members in groups:
+        n_speeds = len(_speed_groups(members))
+        n_swarms += 1 + len(compared) + (n_speeds if options.cross_validate and n_speeds >= 2 else 0)
+    progress = _Progress(callback, n_swarms, options, len(groups), t0)
+
+    load_cases: list[LoadCaseFit] = []
+    comparison: list[ModelComparison] = []
+    for index, (payload, members) in enumerate(groups):
+        fit, _ = fit_load_case(model, members, options, payload_kg=payload, load_case=index,
+                               progress=progress)
+        load_cases.append(fit)
+        costs = {model.name: fit.cost_rms_N}
+        params: dict[str, dict[str, float]] = {}
+        nrmse = {model.name: {p.name: p.nrmse_pct for p in fit.per_run}}
+        thesis = {model.name: {p.name: p.rms_error_pct for p in fit.per_run}}
+        for cm, copt in compared:
+            on_it, finish = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
+                                           model=cm.name)
+            s = _solve(cm, members, copt, on_it, polish=copt.polish)
+            finish()
+            costs[cm.name] = s.cost_rms_N
+            params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
+            preds = s.evaluator.predict_runs(s.theta)
+            nrmse[cm.name], thesis[cm.name] = {}, {}
+            for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
+                ref = s.sim.y[sl]
+                nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, ref)
+                thesis[cm.name][run.name] = metrics.rms_error_pct(pred, ref)
+        improvement = {
+            name: ((c - fit.cost_rms_N) / c * 100.0 if c > 0 else 0.0)
+            for name, c in costs.items() if name != model.name
+        }
+        comparison.append(ModelComparison(
+            payload_kg=payload, model=model.name, cost_rms_N=costs, improvement_pct=improvement,
+            parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis,
+        ))
+
+    version, software = _versions()
+    return FitReport(
+        model=model.name,
+        settings=options.to_dict(),
+        load_cases=load_cases,
+        comparison=comparison,
+        version=version,
+        software=software,
+        inputs=[{
+            "name": r.name, "sha256": r.sha256, "format": r.format, "source": r.raw.source,
+            "payload_kg": r.payload_kg, "speed_kmh": r.speed_kmh, "n_samples": r.n_samples,
+        } for r in runs],
+        input_sha256={r.name: r.sha256 for r in runs},
+        model_options={k: _plain(v) for k, v in model.options().items()},
+        elapsed_s=time.perf_counter() - t0,
+        warnings=report_warnings,
+    )

@@ -243,8 +243,15 @@ class PolishInfo:
     accepted
         Whether the polished point was kept (it is unless it made the cost worse).
     condition_number
-        Of the scaled Jacobian at the reported parameters (huge: parameters not separately
-        identifiable).
+        Of the Jacobian at the reported parameters with unit-norm columns (huge: parameters not
+        separately identifiable).
+    residual_lag1_autocorrelation
+        Lag-1 autocorrelation of the residual (pooled over runs).
+    std_error_inflation
+        Factor applied to the covariance for that autocorrelation, ``(1 + rho) / (1 - rho)``
+        (1 for white residuals): samples of a smooth residual are not independent evidence.
+    dof
+        Degrees of freedom of the residual variance (samples minus free parameters).
     """
 
     success: bool
@@ -254,6 +261,9 @@ class PolishInfo:
     cost_after_rms_N: float
     accepted: bool
     condition_number: float | None = None
+    residual_lag1_autocorrelation: float | None = None
+    std_error_inflation: float | None = None
+    dof: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return _json_safe(dataclasses.asdict(self))
@@ -268,6 +278,9 @@ class PolishInfo:
             cost_after_rms_N=_nan_if_none(d.get("cost_after_rms_N")),
             accepted=bool(d.get("accepted", False)),
             condition_number=_float_or_none(d.get("condition_number")),
+            residual_lag1_autocorrelation=_float_or_none(d.get("residual_lag1_autocorrelation")),
+            std_error_inflation=_float_or_none(d.get("std_error_inflation")),
+            dof=int(d.get("dof", 0)),
         )
 
 
@@ -338,8 +351,9 @@ class LoadCaseFit:
         The least-squares optimum for models linear in their coefficients, and
         ``(cost_rms_N - oracle_cost_rms_N) / oracle_cost_rms_N x 100``; ``None`` for nonlinear
         models.
-    pso_cost_rms_N
-        The swarm's best before polishing.
+    pso_cost_rms_N, pso_oracle_gap_pct
+        The swarm's best before polishing (recomputed from the full residual), and its gap to the
+        oracle in percent: the measure of whether the swarm itself found the optimum.
     pso
         :class:`PSOInfo`.
     polish
@@ -379,6 +393,7 @@ class LoadCaseFit:
     oracle_parameters: dict[str, float] | None = None
     oracle_gap_pct: float | None = None
     pso_cost_rms_N: float | None = None
+    pso_oracle_gap_pct: float | None = None
     polish: PolishInfo | None = None
     condition_number: float | None = None
     bounds: dict[str, list[float]] = field(default_factory=dict)
@@ -416,6 +431,7 @@ class LoadCaseFit:
             ),
             oracle_gap_pct=_float_or_none(d.get("oracle_gap_pct")),
             pso_cost_rms_N=_float_or_none(d.get("pso_cost_rms_N")),
+            pso_oracle_gap_pct=_float_or_none(d.get("pso_oracle_gap_pct")),
             polish=None if d.get("polish") is None else PolishInfo.from_dict(d["polish"]),
             condition_number=_float_or_none(d.get("condition_number")),
             bounds={k: [float(v[0]), float(v[1])] for k, v in d.get("bounds", {}).items()},

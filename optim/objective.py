@@ -1,0 +1,350 @@
+"""The load-case objective: weighted RMS of the F_xh residual over all samples of a load case.
+
+``cost = sqrt( sum_r w_r sum_i e_ri^2 / sum_r w_r n_r )`` over the windowed samples (the
+definition of :class:`model.simulate.LoadCaseSimulator`, which every evaluator here is built on).
+Three evaluators of that cost, one per kind of search:
+
+:class:`LinearObjective`
+    Every free parameter enters linearly (``legacy``, ``velocity``, ``two-mode`` with its fixed
+    blend, or any model with its nonlinear parameters fixed). The mean-square residual of a
+    coefficient vector follows exactly from sufficient statistics computed once per load case,
+    ``G = X'WX / W``, ``b = X'Wy / W``, ``c = y'Wy / W``::
+
+        cost(theta)^2 = c - 2 theta.b + theta' G theta
+
+    so a swarm costs O(particles x params^2) whatever the number of samples.
+:class:`SimulatorObjective`
+    Any model: the simulator predicts every run for the whole swarm (``residual_rms``).
+:class:`SeparableObjective`
+    Models with nonlinear parameters: the swarm searches only the nonlinear ones; for each
+    particle the free linear ones are the weighted least-squares solution there (batched over the
+    swarm from the simulator's per-particle normal equations), so a particle's cost is the best
+    cost reachable with its nonlinear values.
+
+All share a :class:`ParameterLayout` (which parameters are free, which fixed). Costs are in N.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from model.hitch import HitchModel
+from model.run import Run
+from model.simulate import LoadCaseSimulator
+
+__all__ = [
+    "DEFAULT_NONLINEAR_METHOD",
+    "LinearObjective",
+    "ParameterLayout",
+    "SeparableObjective",
+    "SimulatorObjective",
+    "build_simulator",
+    "make_objective",
+]
+
+DEFAULT_NONLINEAR_METHOD = "separable"
+"""How ``method="auto"`` searches models with free nonlinear parameters; chosen by
+``bench/bench_fit.py``, where the separable search reached lower costs than the full one with the
+same budget on every load case (see its printed table)."""
+
+
+def build_simulator(
+    model: HitchModel,
+    runs: Sequence[Run],
+    *,
+    window_s: tuple[float | None, float | None] | None = None,
+    weights: Mapping[str, float] | None = None,
+) -> LoadCaseSimulator:
+    """The simulator of ``runs`` with only the weights that name them."""
+    names = {r.name for r in runs}
+    w = {k: v for k, v in dict(weights or {}).items() if k in names}
+    return LoadCaseSimulator(model, runs, window_s=window_s, weights=w or None)
+
+
+class ParameterLayout:
+    """Which of a model's parameters are searched and which are held fixed.
+
+    Attributes
+    ----------
+    names
+        All parameter names, model order.
+    free
+        Positions of the free parameters.
+    fixed_values
+        ``(n_params,)`` with the fixed values in place (free slots 0).
+    """
+
+    def __init__(self, names: Sequence[str], free: np.ndarray, fixed_values: np.ndarray):
+        self.names = tuple(names)
+        self.free = np.asarray(free, dtype=int)
+        self.fixed_values = np.asarray(fixed_values, dtype=np.float64)
+
+    @classmethod
+    def build(cls, model: HitchModel, fixed: Mapping[str, float] | None = None) -> ParameterLayout:
+        """Layout for ``model`` with ``fixed`` (name -> value); unknown names raise ``KeyError``."""
+        fixed = dict(fixed or {})
+        names = model.param_names
+        unknown = sorted(set(fixed) - set(names))
+        if unknown:
+            raise KeyError(
+                f"unknown parameter(s) {', '.join(unknown)} of model {model.name!r}; "
+                f"its parameters: {', '.join(names)}"
+            )
+        values = np.zeros(len(names))
+        for k, v in fixed.items():
+            values[names.index(k)] = float(v)
+        free = np.array([i for i, n in enumerate(names) if n not in fixed], dtype=int)
+        return cls(names, free, values)
+
+    @property
+    def free_names(self) -> tuple[str, ...]:
+        return tuple(self.names[i] for i in self.free)
+
+    def full(self, theta_free: np.ndarray) -> np.ndarray:
+        """``(P, n_params)`` (or ``(n_params,)``) from free values ``(P, n_free)`` (or ``(n_free,)``)."""
+        theta_free = np.asarray(theta_free, dtype=np.float64)
+        out = np.broadcast_to(self.fixed_values, theta_free.shape[:-1] + (len(self.names),)).copy()
+        out[..., self.free] = theta_free
+        return out
+
+
+class _Base:
+    """What all evaluators share: the simulator, the layout, full-residual evaluation."""
+
+    mode = ""
+
+    def __init__(self, model: HitchModel, sim: LoadCaseSimulator, layout: ParameterLayout):
+        self.model, self.sim, self.layout = model, sim, layout
+        self.sqrt_w = np.sqrt(sim.sample_weights / sim.weight_sum)
+        """``sqrt(w / W)`` per windowed sample: weighted residuals' sum of squares is the cost^2."""
+
+    @property
+    def n_free(self) -> int:
+        return int(self.layout.free.size)
+
+    def predict_runs(self, theta: np.ndarray) -> list[np.ndarray]:
+        """Per run, the prediction of the full vector ``theta`` ``(n_params,)`` on its windowed
+        samples."""
+        preds = self.sim.predict(np.asarray(theta, dtype=np.float64)[None, :])
+        return [p[0][m] for p, m in zip(preds, self.sim.masks, strict=True)]
+
+    def residual_from_predictions(self, theta_free: np.ndarray) -> np.ndarray:
+        """Weighted residual ``sqrt(w / W) (prediction - y)`` of one free vector through the
+        simulator's predictions (no shortcuts): its sum of squares is the cost^2."""
+        theta = self.layout.full(np.asarray(theta_free, dtype=np.float64))
+        return self.sqrt_w * self.sim.residuals(theta[None, :])[0]
+
+    def residual(self, theta_free: np.ndarray) -> np.ndarray:
+        """Weighted residual of one free vector (what the polish minimises)."""
+        return self.residual_from_predictions(theta_free)
+
+    def jacobian(self, theta_free: np.ndarray) -> np.ndarray | None:
+        """Jacobian of :meth:`residual` in native units, or ``None`` where it is estimated
+        numerically."""
+        return None
+
+    def cost_full(self, theta_free: np.ndarray) -> float:
+        """The cost (N) of one free vector recomputed from the full residual."""
+        r = self.residual_from_predictions(theta_free)
+        return float(np.sqrt(r @ r))
+
+
+class SimulatorObjective(_Base):
+    """Cost of the whole swarm by predicting every run (any model), one vectorised call."""
+
+    mode = "simulator"
+
+    def linear_gram(self, theta_nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (in the free vector) of the free linear parameters and their normal matrix
+        ``X' W X / W`` at the nonlinear values ``theta_nl`` (for whitening the search)."""
+        free = self.layout.free.tolist()
+        lin = self.model.linear_index.tolist()
+        pos = np.array([k for k, i in enumerate(free) if i in lin], dtype=int)
+        cols = [lin.index(free[k]) for k in pos]
+        ne = self.sim.normal_equations(np.atleast_2d(theta_nl))
+        G = ne.gram[0] / ne.weight_sum
+        return pos, G[np.ix_(cols, cols)]
+
+    def __call__(self, theta_free: np.ndarray) -> np.ndarray:
+        theta = self.layout.full(np.atleast_2d(theta_free))
+        with np.errstate(all="ignore"):
+            try:
+                return self.sim.residual_rms(theta)
+            except ValueError:
+                # Some particles outside the model's domain (e.g. a lag's wn <= 0): score the
+                # valid ones together, penalise the rest.
+                return self._masked(theta)
+
+    def _masked(self, theta: np.ndarray) -> np.ndarray:
+        lo, hi = self.model.nonlinear_bounds(self.sim.runs)
+        nl = theta[:, self.model.nonlinear_index]
+        ok = np.all((nl >= lo) & (nl <= hi), axis=1)
+        out = np.full(theta.shape[0], np.inf)
+        if ok.any():
+            out[ok] = self.sim.residual_rms(theta[ok])
+        return out
+
+
+class LinearObjective(_Base):
+    """Exact cost from sufficient statistics, for layouts whose free parameters are all linear.
+
+    Nonlinear parameters, if the model has any, must be fixed: the design is built at their fixed
+    values. Columns are scaled to unit norm before the statistics are formed, so the quadratic
+    form is well conditioned whatever the units.
+
+    Raises
+    ------
+    ValueError
+        A free nonlinear parameter.
+    """
+
+    mode = "sufficient-statistics"
+
+    def __init__(self, model: HitchModel, sim: LoadCaseSimulator, layout: ParameterLayout):
+        super().__init__(model, sim, layout)
+        lin, nl = model.linear_index, model.nonlinear_index
+        free = set(layout.free.tolist())
+        free_nl = sorted(free & set(nl.tolist()))
+        if free_nl:
+            raise ValueError(
+                "sufficient statistics need every free parameter linear; free nonlinear: "
+                + ", ".join(layout.names[i] for i in free_nl)
+            )
+        X = sim.design_stack(layout.fixed_values[nl][None, :] if nl.size else None)
+        if X.ndim == 3:
+            X = X[0]
+        lin_list = lin.tolist()
+        free_cols = [lin_list.index(i) for i in layout.free]
+        fixed_cols = [j for j, i in enumerate(lin_list) if i not in free]
+        y = sim.y
+        if fixed_cols:
+            y = y - X[:, fixed_cols] @ layout.fixed_values[lin[fixed_cols]]
+        A = X[:, free_cols] * self.sqrt_w[:, None]
+        t = y * self.sqrt_w
+        scale = np.sqrt(np.sum(A * A, axis=0))
+        self.column_scale = np.where(scale > 0, scale, 1.0)
+        As = A / self.column_scale
+        self.design_weighted = A
+        """``sqrt(w / W) X_free``: the (constant) Jacobian of :meth:`residual`."""
+        self.target_weighted = t
+        """``sqrt(w / W) (y - X_fixed theta_fixed)``."""
+        self.G = As.T @ As
+        self.b = As.T @ t
+        self.c = float(t @ t)
+
+    @property
+    def gram(self) -> np.ndarray:
+        """``X_free' W X_free / W`` in native units (for whitening the search)."""
+        return self.G * np.outer(self.column_scale, self.column_scale)
+
+    def __call__(self, theta_free: np.ndarray) -> np.ndarray:
+        z = np.atleast_2d(theta_free) * self.column_scale
+        ms = self.c - 2.0 * z @ self.b + np.einsum("pk,pk->p", z @ self.G, z)
+        return np.sqrt(np.maximum(ms, 0.0))
+
+    def residual(self, theta_free: np.ndarray) -> np.ndarray:
+        return self.design_weighted @ np.asarray(theta_free, dtype=np.float64) - self.target_weighted
+
+    def jacobian(self, theta_free: np.ndarray) -> np.ndarray | None:
+        return self.design_weighted
+
+
+class SeparableObjective(_Base):
+    """PSO over the free nonlinear parameters; the free linear ones solved per particle.
+
+    ``__call__`` takes ``(P, n_free_nonlinear)`` (in :attr:`search_index` order) and returns per
+    particle the least cost over the free linear parameters; :meth:`assemble` gives the whole free
+    vector.
+    """
+
+    mode = "separable"
+
+    def __init__(self, model: HitchModel, sim: LoadCaseSimulator, layout: ParameterLayout):
+        super().__init__(model, sim, layout)
+        free = set(layout.free.tolist())
+        self.nl = model.nonlinear_index
+        self.lin = model.linear_index
+        self.search_index = np.array([i for i in self.nl if i in free], dtype=int)
+        """Positions (model order) of the parameters the swarm searches."""
+        if self.search_index.size == 0:
+            raise ValueError("the separable objective needs a free nonlinear parameter")
+        lin_list = self.lin.tolist()
+        self._a = np.array([j for j, i in enumerate(lin_list) if i in free], dtype=int)
+        self._f = np.array([j for j, i in enumerate(lin_list) if i not in free], dtype=int)
+        self._theta_f = layout.fixed_values[self.lin[self._f]] if self._f.size else np.zeros(0)
+        self._nl_pos = [self.nl.tolist().index(i) for i in self.search_index]
+
+    def _theta_nl(self, x: np.ndarray) -> np.ndarray:
+        out = np.broadcast_to(self.layout.fixed_values[self.nl], (x.shape[0], self.nl.size)).copy()
+        out[:, self._nl_pos] = x
+        return out
+
+    def _reduced(self, x: np.ndarray):
+        """Per particle ``(G_aa, b_a, c)`` of the free linear part, normalised by ``W``."""
+        ne = self.sim.normal_equations(self._theta_nl(x))
+        W = ne.weight_sum
+        G, m = ne.gram / W, ne.moment / W
+        a, f = self._a, self._f
+        Gaa = G[:, a][:, :, a]
+        ba = m[:, a]
+        c = np.full(G.shape[0], ne.yy / W)
+        if f.size:
+            tf = self._theta_f
+            ba = ba - np.einsum("pij,j->pi", G[:, a][:, :, f], tf)
+            c = c - 2.0 * m[:, f] @ tf + np.einsum("i,pij,j->p", tf, G[:, f][:, :, f], tf)
+        return Gaa, ba, c
+
+    @staticmethod
+    def _solve(G: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d = np.sqrt(np.abs(np.einsum("pii->pi", G)))
+        ok = np.all(np.isfinite(G), axis=(1, 2)) & np.all(np.isfinite(b), axis=1)
+        d = np.where(np.isfinite(d) & (d > 0), d, 1.0)
+        Gs = np.where(ok[:, None, None], G / (d[:, :, None] * d[:, None, :]), np.eye(G.shape[1]))
+        bs = np.where(ok[:, None], b / d, 0.0)
+        z = np.einsum("pij,pj->pi", np.linalg.pinv(Gs, rcond=1e-13, hermitian=True), bs)
+        z[~ok] = np.nan
+        return z / d
+
+    def solve_linear(self, x: np.ndarray) -> np.ndarray:
+        """``(P, n_free_linear)``: the least-squares linear values at each particle's nonlinear ones."""
+        G, b, _ = self._reduced(np.atleast_2d(x))
+        return self._solve(G, b)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(x)
+        with np.errstate(all="ignore"):
+            G, b, c = self._reduced(x)
+            theta_a = self._solve(G, b)
+            ms = c - np.einsum("pi,pi->p", theta_a, b)
+        return np.sqrt(np.maximum(ms, 0.0))
+
+    def assemble(self, x: np.ndarray) -> np.ndarray:
+        """Free vectors (layout order) from the nonlinear values ``x`` and their linear solution."""
+        x = np.atleast_2d(x)
+        full = np.zeros((x.shape[0], len(self.layout.names)))
+        full[:, self.search_index] = x
+        full[:, self.lin[self._a]] = self.solve_linear(x)
+        return full[:, self.layout.free]
+
+
+def make_objective(
+    model: HitchModel, sim: LoadCaseSimulator, layout: ParameterLayout, method: str = "auto"
+) -> LinearObjective | SimulatorObjective | SeparableObjective:
+    """The evaluator for ``method``: ``"auto"`` (sufficient statistics when every free parameter is
+    linear, else :data:`DEFAULT_NONLINEAR_METHOD`), ``"full"`` or ``"separable"``.
+
+    With every free parameter linear, sufficient statistics are used whatever ``method`` says
+    (same cost, exactly, and nothing to separate).
+    """
+    if method not in ("auto", "full", "separable"):
+        raise ValueError(f"unknown method {method!r}; expected 'auto', 'full' or 'separable'")
+    free = set(layout.free.tolist())
+    if not any(i in free for i in model.nonlinear_index.tolist()):
+        return LinearObjective(model, sim, layout)
+    if method == "auto":
+        method = DEFAULT_NONLINEAR_METHOD
+    if method == "separable":
+        return SeparableObjective(model, sim, layout)
+    return SimulatorObjective(model, sim, layout)

@@ -1,0 +1,270 @@
+"""Local refinement from the swarm's best, and what the data say about each coefficient.
+
+:func:`polish` runs :func:`scipy.optimize.least_squares` on the weighted residual from the PSO
+best, in the swarm's scaled coordinates (each free parameter's search bounds mapped to
+``[-1, 1]``), so the trust region treats coefficients of very different magnitudes alike. Linear
+parameters are unbounded there (the swarm's box is a search aid, not a constraint); nonlinear ones
+keep their bounds (they carry physical limits, e.g. a positive natural frequency).
+
+:func:`uncertainty` turns the Jacobian at the result into standard errors and a correlation
+matrix, ``cov = s^2 (J'J)^-1`` with the residual variance ``s^2 = SSE / (n - p)``. Residuals of a
+hitch-force fit are a smooth time series, not white noise: neighbouring samples carry almost the
+same information, and ``n`` overstates the evidence. The covariance is therefore inflated by the
+AR(1) factor ``(1 + rho) / (1 - rho)`` of the residual's lag-1 autocorrelation ``rho`` (1 for
+white residuals), which also keeps the errors from shrinking merely because a run was sampled at
+1 kHz instead of 40 Hz. :func:`identifiability_warnings` says in words when coefficients cannot be
+told apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+__all__ = [
+    "CONDITION_WARN",
+    "CORRELATION_WARN",
+    "PolishOutcome",
+    "Uncertainty",
+    "identifiability_warnings",
+    "polish",
+    "uncertainty",
+]
+
+CORRELATION_WARN = 0.99
+"""|correlation| above which two coefficients are reported as not separately identifiable."""
+
+CONDITION_WARN = 1e3
+"""Condition number of the column-equilibrated Jacobian above which the fit is reported as
+ill-conditioned (Belsley's collinearity diagnostics call 30-100 strong dependence)."""
+
+
+@dataclass(frozen=True)
+class PolishOutcome:
+    """Result of :func:`polish`.
+
+    Attributes
+    ----------
+    theta_free
+        The kept free vector (polished, or the start if polishing made it worse).
+    cost_rms_N, cost_before_rms_N
+        Objective (full residual) at ``theta_free`` and at the start.
+    accepted
+        Whether the polished point was kept.
+    success, message, nfev
+        From :func:`scipy.optimize.least_squares`.
+    jacobian
+        Jacobian of the weighted residual in native units at ``theta_free`` (``(n, n_free)``).
+    """
+
+    theta_free: np.ndarray
+    cost_rms_N: float
+    cost_before_rms_N: float
+    accepted: bool
+    success: bool
+    message: str
+    nfev: int
+    jacobian: np.ndarray
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Standard errors and correlations of the free coefficients.
+
+    Attributes
+    ----------
+    std_errors
+        ``(n_free,)``, ``nan`` where the Jacobian is singular.
+    covariance, correlation
+        ``(n_free, n_free)``.
+    condition_number
+        Of the Jacobian with unit-norm columns (``inf`` when singular).
+    smallest_direction
+        Unit right-singular vector of that Jacobian for its smallest singular value: the
+        combination of coefficients the data determine worst.
+    lag1_autocorrelation
+        Of the residual (pooled over runs, each demeaned).
+    inflation
+        Factor applied to the covariance, ``(1 + rho) / (1 - rho)`` for ``rho > 0``, else 1.
+    dof
+        ``n - p`` used for the residual variance.
+    """
+
+    std_errors: np.ndarray
+    covariance: np.ndarray
+    correlation: np.ndarray
+    condition_number: float
+    smallest_direction: np.ndarray
+    lag1_autocorrelation: float
+    inflation: float
+    dof: int
+
+
+def polish(
+    objective,
+    theta0_free: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    *,
+    bounded: np.ndarray | None = None,
+    max_nfev: int | None = None,
+) -> PolishOutcome:
+    """Refine ``theta0_free`` by least squares on ``objective.residual``.
+
+    Parameters
+    ----------
+    objective
+        An :mod:`optim.objective` evaluator (``residual``, ``jacobian``, ``cost_full``).
+    theta0_free
+        Start (the PSO best), free parameters in layout order.
+    lower, upper
+        The free parameters' search bounds (define the scaling; enforced where ``bounded``).
+    bounded
+        Boolean mask of the free parameters whose bounds are enforced (default none).
+    max_nfev
+        Evaluation budget (scipy's default when ``None``).
+    """
+    theta0 = np.asarray(theta0_free, dtype=np.float64)
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    mid, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
+    bounded = np.zeros(theta0.size, bool) if bounded is None else np.asarray(bounded, bool)
+    lb = np.where(bounded, -1.0, -np.inf)
+    ub = np.where(bounded, 1.0, np.inf)
+    u0 = (theta0 - mid) / half
+    u0 = np.where(bounded, np.clip(u0, -1.0 + 1e-9, 1.0 - 1e-9), u0)
+
+    def fun(u: np.ndarray) -> np.ndarray:
+        with np.errstate(all="ignore"):
+            r = objective.residual(mid + half * u)
+        return np.where(np.isfinite(r), r, 1e15)
+
+    exact = objective.jacobian(theta0)
+    jac = "2-point" if exact is None else (lambda u: exact * half)
+    cost_before = objective.cost_full(theta0)
+    res = least_squares(fun, u0, jac=jac, bounds=(lb, ub), method="trf", x_scale=1.0,
+                        max_nfev=max_nfev, ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    theta = mid + half * res.x
+    cost_after = objective.cost_full(theta)
+    accepted = bool(np.isfinite(cost_after) and cost_after <= cost_before)
+    kept = theta if accepted else theta0
+    if exact is not None:
+        J = exact
+    elif accepted:
+        J = np.asarray(res.jac) / half
+    else:
+        J = _numerical_jacobian(objective, kept, half)
+    return PolishOutcome(
+        theta_free=kept,
+        cost_rms_N=cost_after if accepted else cost_before,
+        cost_before_rms_N=cost_before,
+        accepted=accepted,
+        success=bool(res.success),
+        message=str(res.message),
+        nfev=int(res.nfev),
+        jacobian=J,
+    )
+
+
+def _numerical_jacobian(objective, theta: np.ndarray, half: np.ndarray) -> np.ndarray:
+    r0 = objective.residual(theta)
+    J = np.empty((r0.size, theta.size))
+    for j in range(theta.size):  # one column per parameter, not per particle
+        step = 1e-6 * half[j]
+        t = theta.copy()
+        t[j] += step
+        J[:, j] = (objective.residual(t) - r0) / step
+    return J
+
+
+def _lag1(objective, theta_free: np.ndarray) -> float:
+    r = objective.residual_from_predictions(theta_free)
+    sw = objective.sqrt_w
+    num = den = 0.0
+    for sl in objective.sim.slices:
+        keep = sw[sl] > 0
+        e = (r[sl][keep] / sw[sl][keep]) if keep.any() else np.zeros(0)
+        if e.size < 3:
+            continue
+        e = e - e.mean()
+        num += float(e[1:] @ e[:-1])
+        den += float(e @ e)
+    return num / den if den > 0 else 0.0
+
+
+def uncertainty(objective, theta_free: np.ndarray, jacobian: np.ndarray) -> Uncertainty:
+    """Standard errors, correlation and conditioning at ``theta_free`` from ``jacobian``.
+
+    ``jacobian`` is that of the weighted residual ``sqrt(w / W) (prediction - y)`` in native
+    units, so ``sum(residual^2)`` is the cost^2 and ``cov = SSE / (n - p) (J'J)^-1``.
+    """
+    J = np.asarray(jacobian, dtype=np.float64)
+    p = J.shape[1]
+    n = int(np.count_nonzero(objective.sim.sample_weights > 0))
+    r = objective.residual_from_predictions(theta_free)
+    sse = float(r @ r)
+    dof = max(n - p, 1)
+    norms = np.sqrt(np.sum(J * J, axis=0))
+    safe = np.where(norms > 0, norms, 1.0)
+    _, s, vt = np.linalg.svd(J / safe, full_matrices=False)
+    cond = float(s[0] / s[-1]) if s[-1] > 0 and np.all(norms > 0) else float("inf")
+    rho = _lag1(objective, theta_free)
+    rho = min(rho, 1.0 - 1e-9)
+    inflation = (1.0 + rho) / (1.0 - rho) if rho > 0 else 1.0
+    if np.isfinite(cond) and cond < 1e12:
+        inv = (vt.T / s**2) @ vt
+        cov = inv / np.outer(safe, safe) * (sse / dof) * inflation
+        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(se, se)
+        corr = np.clip(np.where(np.isfinite(corr), corr, np.nan), -1.0, 1.0)
+        np.fill_diagonal(corr, 1.0)
+    else:
+        cov = np.full((p, p), np.nan)
+        se = np.full(p, np.nan)
+        # With a singular Jacobian the correlation of the unscaled normal matrix still shows
+        # which coefficients move together.
+        G = (J / safe).T @ (J / safe)
+        corr = G / np.sqrt(np.outer(np.diag(G), np.diag(G)))
+    return Uncertainty(
+        std_errors=se,
+        covariance=cov,
+        correlation=corr,
+        condition_number=cond,
+        smallest_direction=vt[-1],
+        lag1_autocorrelation=float(rho),
+        inflation=float(inflation),
+        dof=dof,
+    )
+
+
+def identifiability_warnings(names: Sequence[str], unc: Uncertainty) -> list[str]:
+    """Plain-language warnings naming the coefficients the data cannot tell apart."""
+    out: list[str] = []
+    corr = unc.correlation
+    p = len(names)
+    for i in range(p):
+        for j in range(i + 1, p):
+            c = corr[i, j]
+            if np.isfinite(c) and abs(c) > CORRELATION_WARN:
+                out.append(
+                    f"{names[i]} and {names[j]} are {'' if c > 0 else 'anti-'}correlated "
+                    f"({c:+.4f}): the data determine only a combination of the two, not each on "
+                    "its own; their individual values and standard errors are not meaningful"
+                )
+    if not np.isfinite(unc.condition_number) or unc.condition_number > CONDITION_WARN:
+        v = unc.smallest_direction
+        order = np.argsort(-np.abs(v))
+        weights = np.abs(v) / np.max(np.abs(v))
+        involved = [names[k] for k in order if weights[k] > 0.2]
+        cond = "infinite" if not np.isfinite(unc.condition_number) else f"{unc.condition_number:.3g}"
+        out.append(
+            f"ill-conditioned fit (condition number {cond}): the combination of "
+            f"{', '.join(involved)} is barely constrained by these runs (typical when F_zh is "
+            "quasi-static, so B24 F_zh mimics the acceleration and offset terms); fix one of "
+            "them or add runs that excite them differently"
+        )
+    return out

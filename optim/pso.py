@@ -1,0 +1,446 @@
+"""Particle swarm minimisation through pyswarms, isolated, reproducible and cancellable.
+
+pyswarms 1.3.0 has three habits a service cannot live with (DOMAIN.md section 5):
+
+- It configures logging every time it builds an optimiser (adds a console handler and a
+  ``report.log`` file handler to the root logger). :func:`quiet_pyswarms` points ``LOG_CFG`` at the
+  bundled ``pyswarms_logging.yaml`` (``version: 1, incremental: true``: a no-op) unless the user
+  set ``LOG_CFG`` to a file of their own, and restores the root logger's handlers and level and
+  every logger's ``disabled`` flag afterwards in any case, so a foreign ``LOG_CFG`` cannot touch the
+  host process's logging either.
+- It has no seed and draws from the global ``np.random``, so two fits in threads of one process
+  would interleave their draws. Choice made here: we drive the swarm ourselves, one iteration at a
+  time, with pyswarms' own machinery (``GlobalBestPSO`` builds the swarm; ``compute_pbest``, the
+  ``Star`` topology's ``compute_gbest`` and ``compute_position``, its velocity handler and its
+  ``intermediate`` boundary handler do the updates) and a private ``RandomState`` per restart.
+  Building the optimiser draws the initial positions and velocities from the global state: that
+  happens under a process-wide lock with the global state swapped for the restart's and swapped
+  back. The velocity update, the one per-iteration step that draws, is pyswarms' formula
+  (``ops.compute_velocity``: ``w v + c1 r1 (pbest - x) + c2 r2 (gbest - x)``, then the velocity
+  handler) with ``r1``, ``r2`` drawn in the same order from the restart's own ``RandomState``.
+  The global state is never touched per iteration (swapping it costs ~0.1 ms, more than a whole
+  swarm evaluation of a linear model), and no lock is held while iterating, so fits in threads
+  run side by side. A restart with seed ``s`` is draw for draw pyswarms' own
+  ``GlobalBestPSO.optimize`` after ``np.random.seed(s)`` (``tests/optim/test_pso.py`` checks the
+  cost histories agree exactly), whatever runs beside it.
+- All-infinite costs on the first iteration crash it; non-finite costs become :data:`PENALTY_COST`.
+
+The swarm searches a scaled space (:class:`SearchSpace`), never raw units: by default each
+dimension's bounds are mapped to ``[-1, 1]`` (:func:`box_space`), so coefficients that differ by
+six orders of magnitude move alike. For linear coefficients :func:`whitened_space` goes further
+and rotates and scales them by the data (the eigenvectors of the weighted normal matrix), so that
+the cost's level sets become spheres: a swarm in box coordinates crawls along the narrow valleys
+that correlated regressors make (B24 against O_ff with a quasi-static F_zh), a swarm in whitened
+coordinates does not. The swarm never sees the least-squares solution, only a change of variables.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from optim.result import FitCancelled
+
+__all__ = [
+    "CLERC",
+    "LOGGING_CONFIG",
+    "PENALTY_COST",
+    "SearchSpace",
+    "SwarmResult",
+    "box_space",
+    "minimize",
+    "quiet_pyswarms",
+    "restart_seeds",
+    "whitened_space",
+]
+
+CLERC = {"w": 0.7298, "c1": 1.49618, "c2": 1.49618}
+"""Clerc and Kennedy's constriction constants, a sound default (DOMAIN.md section 5)."""
+
+PENALTY_COST = 1e30
+"""Cost given to particles whose objective is NaN or infinite (large, finite, comparable)."""
+
+LOGGING_CONFIG = Path(__file__).with_name("pyswarms_logging.yaml")
+
+_LOCK = threading.RLock()
+"""Guards the global ``np.random`` state, ``LOG_CFG`` and logging configuration while pyswarms
+code that touches them runs."""
+
+Objective = Callable[[np.ndarray], np.ndarray]
+"""``(n_particles, n_dims)`` parameters in native units -> ``(n_particles,)`` costs."""
+
+IterationCallback = Callable[[int, int, float], "bool | None"]
+"""``callback(restart, iteration, best_cost)`` after every iteration; ``True`` cancels."""
+
+
+def _user_log_cfg() -> str | None:
+    value = os.environ.get("LOG_CFG")
+    return value if value and Path(value).is_file() else None
+
+
+@contextmanager
+def quiet_pyswarms():
+    """Run pyswarms code (import, building an optimiser) without it touching logging.
+
+    Holds the process-wide lock. ``LOG_CFG`` is set to the bundled no-op config unless it already
+    names an existing file (the user's choice, respected for pyswarms' own loggers) and is put back
+    as it was afterwards; the root logger's handlers and level and all loggers' ``disabled`` flags
+    are restored whatever the config did.
+    """
+    with _LOCK:
+        root = logging.getLogger()
+        handlers, level = list(root.handlers), root.level
+        disabled = {
+            name: lg.disabled
+            for name, lg in logging.root.manager.loggerDict.items()
+            if isinstance(lg, logging.Logger)
+        }
+        saved_env = os.environ.get("LOG_CFG")
+        if _user_log_cfg() is None:
+            os.environ["LOG_CFG"] = str(LOGGING_CONFIG)
+        try:
+            yield
+        finally:
+            if saved_env is None:
+                os.environ.pop("LOG_CFG", None)
+            else:
+                os.environ["LOG_CFG"] = saved_env
+            for h in list(root.handlers):
+                if h not in handlers:
+                    root.removeHandler(h)
+                    h.close()
+            for h in handlers:
+                if h not in root.handlers:
+                    root.addHandler(h)
+            root.setLevel(level)
+            for name, lg in logging.root.manager.loggerDict.items():
+                if isinstance(lg, logging.Logger) and name in disabled:
+                    lg.disabled = disabled[name]
+
+
+with quiet_pyswarms():
+    from pyswarms.backend.operators import compute_pbest
+    from pyswarms.single.global_best import GlobalBestPSO
+
+
+@contextmanager
+def _global_random(state: list):
+    """Swap the global ``np.random`` state for ``state[0]`` (a legacy MT19937 state tuple) under
+    the lock, and store the advanced state back into ``state[0]`` on exit."""
+    # The legacy global state is the point here: it is what pyswarms draws from.
+    with _LOCK:
+        saved = np.random.get_state()  # noqa: NPY002
+        np.random.set_state(state[0])  # noqa: NPY002
+        try:
+            yield
+        finally:
+            state[0] = np.random.get_state()  # noqa: NPY002
+            np.random.set_state(saved)  # noqa: NPY002
+
+
+def restart_seeds(seed: int, restarts: int) -> list[int]:
+    """Independent 32-bit seeds for ``restarts`` swarms, derived from ``seed``."""
+    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(int(restarts))]
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """Coordinates the swarm moves in: ``x = origin + basis @ u`` with ``u`` in ``[lower, upper]``.
+
+    Attributes
+    ----------
+    origin
+        ``(n,)`` native point at ``u = 0``.
+    basis
+        ``(n, n)`` native displacement per unit of each ``u`` coordinate (columns).
+    lower, upper
+        ``(n,)`` bounds of ``u``.
+    kind
+        ``"box"`` or ``"whitened"``, for reports.
+    """
+
+    origin: np.ndarray
+    basis: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    kind: str = "box"
+
+    def to_native(self, u: np.ndarray) -> np.ndarray:
+        """``(P, n)`` native positions of ``(P, n)`` swarm coordinates."""
+        return self.origin + u @ self.basis.T
+
+
+def box_space(lower: np.ndarray, upper: np.ndarray) -> SearchSpace:
+    """Each dimension's ``[lower, upper]`` mapped to ``[-1, 1]``."""
+    lower = np.asarray(lower, dtype=np.float64).ravel()
+    upper = np.asarray(upper, dtype=np.float64).ravel()
+    _check_bounds(lower, upper)
+    n = lower.size
+    return SearchSpace(0.5 * (upper + lower), np.diag(0.5 * (upper - lower)),
+                       -np.ones(n), np.ones(n), "box")
+
+
+def whitened_space(
+    lower: np.ndarray,
+    upper: np.ndarray,
+    gram: np.ndarray,
+    index: np.ndarray | None = None,
+) -> SearchSpace:
+    """Whiten the dimensions ``index`` by the normal matrix ``gram``; box-scale the others.
+
+    With ``gram = G`` (``(k, k)``, ``k = len(index)``, of the weighted design in native units of
+    those dimensions) the cost's quadratic part is ``d' G d``; with ``G = V L V'`` the coordinates
+    ``u = L^(1/2) V' d`` make it ``|u|^2``. ``u``'s bounds are the smallest box that contains the
+    image of the ``[lower, upper]`` box, centred on its middle, so the swarm still covers every
+    point the box bounds allow.
+
+    Parameters
+    ----------
+    lower, upper
+        ``(n,)`` native bounds (they define the origin and the extent of the search).
+    gram
+        ``(k, k)`` symmetric positive semi-definite.
+    index
+        Positions of the whitened dimensions (default all).
+    """
+    lower = np.asarray(lower, dtype=np.float64).ravel()
+    upper = np.asarray(upper, dtype=np.float64).ravel()
+    _check_bounds(lower, upper)
+    n = lower.size
+    index = np.arange(n) if index is None else np.asarray(index, dtype=int)
+    origin, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
+    basis = np.diag(half)
+    lo, hi = -np.ones(n), np.ones(n)
+    if index.size:
+        G = np.asarray(gram, dtype=np.float64)
+        # Equilibrate first so the eigen-decomposition does not depend on units.
+        d = np.sqrt(np.abs(np.diag(G)))
+        d = np.where(d > 0, d, 1.0 / half[index])
+        lam, V = np.linalg.eigh(G / np.outer(d, d))
+        lam = np.maximum(lam, lam.max() * 1e-14 if lam.max() > 0 else 1.0)
+        root = np.sqrt(lam)
+        block = (V / root) / d[:, None]          # native displacement per unit u
+        extent = np.abs((V * root).T * d) @ half[index]   # |L^(1/2) V' D| @ half
+        B = basis.copy()
+        B[np.ix_(index, index)] = block
+        basis = B
+        lo[index], hi[index] = -extent, extent
+    return SearchSpace(origin, basis, lo, hi, "whitened")
+
+
+def _check_bounds(lower: np.ndarray, upper: np.ndarray) -> None:
+    if lower.shape != upper.shape or lower.size == 0:
+        raise ValueError("lower and upper must be non-empty and of the same length")
+    ok = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
+    if not np.all(ok):
+        bad = int(np.flatnonzero(~ok)[0])
+        raise ValueError(f"bounds of dimension {bad} are not finite with lower < upper: "
+                         f"[{lower[bad]}, {upper[bad]}]")
+
+
+@dataclass
+class SwarmResult:
+    """Outcome of :func:`minimize`.
+
+    Attributes
+    ----------
+    x, cost
+        Best position (native units) and its cost over all restarts.
+    restart_x, restart_costs
+        Best position and cost of each restart.
+    history
+        ``history[r][i]``: best cost of restart ``r`` after iteration ``i``.
+    iterations
+        Iterations run by each restart.
+    stop_reasons
+        ``"stall"``, ``"iterations"`` or ``"time"`` per restart.
+    seeds
+        Seed of each restart.
+    best_restart
+        Index of the restart that gave ``x``.
+    elapsed_s, objective_s
+        Wall time of all restarts and the part spent inside the objective.
+    options
+        The swarm's settings.
+    """
+
+    x: np.ndarray
+    cost: float
+    restart_x: list[np.ndarray]
+    restart_costs: list[float]
+    history: list[list[float]]
+    iterations: list[int]
+    stop_reasons: list[str]
+    seeds: list[int]
+    best_restart: int
+    elapsed_s: float
+    objective_s: float
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def spread(self) -> float:
+        return float(max(self.restart_costs) - min(self.restart_costs))
+
+
+def _velocity(swarm, opt, rng: np.random.RandomState) -> np.ndarray:
+    """pyswarms' ``ops.compute_velocity`` with the restart's own generator instead of the global
+    one: same formula, same order of draws, then pyswarms' velocity handler."""
+    size = swarm.position.shape
+    o = swarm.options
+    cognitive = o["c1"] * rng.uniform(0, 1, size) * (swarm.pbest_pos - swarm.position)
+    social = o["c2"] * rng.uniform(0, 1, size) * (swarm.best_pos - swarm.position)
+    temp = o["w"] * swarm.velocity + cognitive + social
+    return opt.vh(temp, opt.velocity_clamp, position=swarm.position, bounds=opt.bounds)
+
+
+def _evaluate(objective: Objective, x: np.ndarray) -> np.ndarray:
+    cost = np.asarray(objective(x), dtype=np.float64)
+    if cost.shape != (x.shape[0],):
+        raise ValueError(
+            f"objective returned shape {cost.shape}; expected ({x.shape[0]},), one cost per particle"
+        )
+    return np.where(np.isfinite(cost), cost, PENALTY_COST)
+
+
+def minimize(
+    objective: Objective,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    *,
+    particles: int = 40,
+    iterations: int = 200,
+    restarts: int = 3,
+    seed: int = 0,
+    ftol: float = 1e-5,
+    stall_iterations: int = 20,
+    time_budget_s: float | None = None,
+    callback: IterationCallback | None = None,
+    options: dict[str, float] | None = None,
+    space: SearchSpace | None = None,
+) -> SwarmResult:
+    """Minimise ``objective`` over the box ``[lower, upper]`` with ``restarts`` global-best swarms.
+
+    Parameters
+    ----------
+    objective
+        Maps ``(particles, n_dims)`` positions in native units to ``(particles,)`` costs, the whole
+        swarm in one call. NaN and inf become :data:`PENALTY_COST`.
+    lower, upper
+        ``(n_dims,)`` bounds, ``lower < upper``.
+    particles, iterations, restarts
+        Swarm size, iteration budget of each restart, number of independent swarms.
+    seed
+        Seed the restarts' seeds derive from (:func:`restart_seeds`).
+    ftol, stall_iterations
+        A restart stops when its best cost improved by no more than ``ftol`` (relative) over the
+        last ``stall_iterations`` iterations.
+    time_budget_s
+        Wall-time budget of each restart, ``None`` for none.
+    callback
+        ``callback(restart, iteration, best_cost)`` after every iteration (``iteration`` counts
+        from 1); returning ``True`` raises :class:`~optim.result.FitCancelled`.
+    options
+        ``w``, ``c1``, ``c2``; default :data:`CLERC`.
+    space
+        The swarm's coordinates; default :func:`box_space` of ``lower``, ``upper``.
+
+    Returns
+    -------
+    SwarmResult
+    """
+    if space is None:
+        space = box_space(lower, upper)
+    if particles < 2 or iterations < 1 or restarts < 1:
+        raise ValueError("need particles >= 2, iterations >= 1, restarts >= 1")
+    opts = dict(CLERC if options is None else options)
+    n_dims = space.lower.size
+    unit = (space.lower.copy(), space.upper.copy())
+    seeds = restart_seeds(seed, restarts)
+    to_native = space.to_native
+
+    objective_s = 0.0
+    t_start = time.perf_counter()
+    restart_x: list[np.ndarray] = []
+    restart_costs: list[float] = []
+    history: list[list[float]] = []
+    iters_run: list[int] = []
+    reasons: list[str] = []
+    opt = None
+    for r, rseed in enumerate(seeds):
+        t_restart = time.perf_counter()
+        state = [np.random.RandomState(rseed).get_state()]
+        with _global_random(state), quiet_pyswarms():
+            if opt is None:
+                opt = GlobalBestPSO(
+                    n_particles=int(particles), dimensions=n_dims, options=opts, bounds=unit,
+                    bh_strategy="intermediate",
+                )
+            else:
+                # A fresh optimiser resets twice (SwarmOptimizer.__init__ and GlobalBestPSO's):
+                # do the same so every restart draws exactly like a newly built one.
+                opt.reset()
+                opt.reset()
+        rng = np.random.RandomState()
+        rng.set_state(state[0])
+        swarm = opt.swarm
+        opt.bh.memory = swarm.position
+        opt.vh.memory = swarm.position
+        swarm.pbest_cost = np.full(int(particles), np.inf)
+        hist: list[float] = []
+        reason = "iterations"
+        for i in range(int(iterations)):
+            t0 = time.perf_counter()
+            swarm.current_cost = _evaluate(objective, to_native(swarm.position))
+            objective_s += time.perf_counter() - t0
+            swarm.pbest_pos, swarm.pbest_cost = compute_pbest(swarm)
+            swarm.best_pos, swarm.best_cost = opt.top.compute_gbest(swarm)
+            best = float(swarm.best_cost)
+            hist.append(best)
+            if callback is not None and callback(r, i + 1, best):
+                raise FitCancelled(f"cancelled by the caller at restart {r}, iteration {i + 1}")
+            if len(hist) > stall_iterations:
+                past = hist[-1 - stall_iterations]
+                if past - best <= ftol * abs(past):
+                    reason = "stall"
+                    break
+            if time_budget_s is not None and time.perf_counter() - t_restart >= time_budget_s:
+                reason = "time"
+                break
+            if i + 1 == iterations:
+                break
+            swarm.velocity = _velocity(swarm, opt, rng)
+            swarm.position = opt.top.compute_position(swarm, opt.bounds, opt.bh)
+        best_u = swarm.pbest_pos[int(np.argmin(swarm.pbest_cost))].copy()
+        restart_x.append(to_native(best_u))
+        restart_costs.append(float(np.min(swarm.pbest_cost)))
+        history.append(hist)
+        iters_run.append(len(hist))
+        reasons.append(reason)
+    best_restart = int(np.argmin(restart_costs))
+    return SwarmResult(
+        x=restart_x[best_restart],
+        cost=restart_costs[best_restart],
+        restart_x=restart_x,
+        restart_costs=restart_costs,
+        history=history,
+        iterations=iters_run,
+        stop_reasons=reasons,
+        seeds=seeds,
+        best_restart=best_restart,
+        elapsed_s=time.perf_counter() - t_start,
+        objective_s=objective_s,
+        options={
+            **opts, "bh_strategy": "intermediate", "ftol": ftol,
+            "stall_iterations": stall_iterations, "max_iterations": int(iterations),
+            "time_budget_s": time_budget_s, "space": space.kind,
+        },
+    )
