@@ -29,6 +29,7 @@ __all__ = ["format_csv", "parse_csv", "sniff_csv", "write_csv"]
 
 _SNIFF_BYTES = 1 << 16
 _NAME = re.compile(r"^[^\s,\"']+$")
+_NONBLANK = re.compile(rb"\S")
 
 
 def _first_lines(data: bytes, n: int) -> list[str]:
@@ -51,7 +52,8 @@ def sniff_csv(data: bytes) -> str | None:
     if not lines or "\t" in lines[0] or "," not in lines[0]:
         return None
     header = [h.strip() for h in lines[0].split(",")]
-    if not all(_NAME.match(h) for h in header):
+    # a blank name (trailing comma) still makes a CSV: parse_csv then says which column is blank
+    if not all(_NAME.match(h) or not h for h in header) or sum(bool(h) for h in header) < 2:
         return None
     if any(_is_number(h) for h in header):
         return None  # a header of numbers is data without a header
@@ -103,7 +105,7 @@ def parse_csv(data: bytes, source: str) -> RawRun:
             f"no 'Time' column in the header (first columns: {', '.join(header[:4])})",
             source=source, location="line 1",
         )
-    if end < 0 or not data[end:].strip():
+    if end < 0 or _NONBLANK.search(data, end) is None:
         raise RunFormatError("the CSV has a header but no data rows", source=source, location="line 2")
     ncols = len(header)
     with ThreadPoolExecutor(1) as pool:

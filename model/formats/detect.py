@@ -8,17 +8,21 @@ appended), the ``.vsb`` of ``name.vs`` is ``name.vsb``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path, PurePath
 from typing import Any
+
+import numpy as np
 
 from model.errors import RunFormatError
 from model.formats.csv import parse_csv, sniff_csv, write_csv
 from model.formats.erd import is_erd, parse_erd, write_erd
 from model.formats.mat import is_mat, parse_mat, write_mat
 from model.formats.vs import is_vs, parse_vs, vsb_header, write_vs
-from model.run import RawRun, Run, build_run
+from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, RawRun, Run, build_run
+from model.units import VEHICLESIM_DEFAULTS, si_factor
 
 __all__ = [
     "FORMATS",
@@ -264,10 +268,14 @@ def write_run(raw: RawRun | Run, path: str | Path, fmt: str) -> list[Path]:
     """Write ``raw`` in ``fmt`` (one of :data:`FORMATS`) to ``path``, the primary file.
 
     ERD writes ``path`` and its ``.bin``, VS its ``.vsb`` beside it. Returns the files written,
-    primary first.
+    primary first. CSV and MAT have no units: channels of the roles in
+    :data:`~model.run.DEFAULT_CHANNELS` are converted to VehicleSim's default units (``Vx`` km/h,
+    ``Ax`` g, ...) so that they read back as what they are; other channels are written as they are.
     """
     if isinstance(raw, Run):
         raw = raw.raw
+    if fmt in ("csv-native", "csv-converted", "mat"):
+        raw = _in_vehiclesim_units(raw)
     if fmt in ("csv-native", "csv-converted"):
         return write_csv(raw, path, fmt)
     if fmt == "erd":
@@ -277,6 +285,31 @@ def write_run(raw: RawRun | Run, path: str | Path, fmt: str) -> list[Path]:
     if fmt == "mat":
         return write_mat(raw, path)
     raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
+
+
+def _in_vehiclesim_units(raw: RawRun) -> RawRun:
+    """``raw`` with the channels of known roles in VehicleSim's default units.
+
+    CSV and MAT carry no units and are read with VehicleSim's defaults, so a ``Vx`` in m/s would
+    come back as km/h: convert what we know the quantity of. Other channels keep their values.
+    """
+    data = None
+    units = list(raw.units)
+    for role, channel in DEFAULT_CHANNELS.items():
+        col = raw.column(channel)
+        if col is None or raw.units[col] is None:
+            continue
+        quantity = ROLE_QUANTITIES[role]
+        target = VEHICLESIM_DEFAULTS[quantity]
+        factor = si_factor(raw.units[col], quantity, source=raw.source, channel=raw.names[col])
+        factor /= si_factor(target, quantity)
+        if factor != 1.0:
+            data = raw.data.astype(np.float64, copy=True) if data is None else data
+            data[:, col] *= factor
+        units[col] = target
+    if data is None:
+        return raw
+    return dataclasses.replace(raw, data=data, units=tuple(units))
 
 
 def _manifest_runs(directory: Path, cache: dict[Path, dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:

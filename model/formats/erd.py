@@ -16,6 +16,7 @@ blanks. ``NAME`` (the full names) is present when some name is longer than 8 cha
 
 The ``.bin`` has no header: RECBYTES-byte records of little-endian float32, all channels of one
 time step together, ``n = size / RECBYTES`` exactly; time is implicit, ``t_i = XSTART + i DT``.
+A RECBYTES of 8 per channel is read as float64 (no solver was seen writing it; it costs nothing).
 """
 
 from __future__ import annotations

@@ -122,6 +122,11 @@ def test_header_only():
     assert "no data rows" in str(err) and err.source == "bad.csv"
 
 
+def test_blank_header_name():
+    err = _bad("Time,Vx,\n0, 1, 2\n")
+    assert err.location == "line 1" and "blank channel name in the header, column 3" in str(err)
+
+
 def test_no_time_column():
     err = _bad("Vx,Ax\n1, 2\n3, 4\n")
     assert "no 'Time' column" in str(err) and err.location == "line 1"

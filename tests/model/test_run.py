@@ -271,6 +271,20 @@ def test_same_run_in_every_format_gives_the_same_si_signals(tmp_path):
                                        err_msg=f"{fmt} {attr}")
 
 
+@pytest.mark.parametrize(("fmt", "suffix"), [("csv-native", ".csv"), ("mat", ".mat")])
+def test_unitless_formats_are_written_in_vehiclesim_units(tmp_path, fmt, suffix):
+    raw = braking(n=40)
+    si = RawRun(raw.source, raw.format, raw.names[:4], ("m/s", "m/s2", "km", "kN"),
+                np.column_stack([raw.data[:, 0] / 3.6, raw.data[:, 1] * G0, raw.data[:, 2] / 1e3,
+                                 raw.data[:, 3] / 1e3]), raw.time_s)
+    run = read_run(write_run(si, tmp_path / f"si{suffix}", fmt)[0])
+    ref = read_run(write_run(raw, tmp_path / f"ref{suffix}", fmt)[0])
+    np.testing.assert_allclose(run.speed_mps, ref.speed_mps, rtol=1e-12)
+    np.testing.assert_allclose(run.accel_mps2, ref.accel_mps2, rtol=1e-12)
+    np.testing.assert_allclose(run.hitch_fx_N, ref.hitch_fx_N, rtol=1e-12)
+    assert read_raw(tmp_path / f"si{suffix}").data[0, 2] == pytest.approx(1000.0 + 80 / 3.6 * DT)
+
+
 def test_expand_inputs_reads_the_manifest_and_skips_siblings(tmp_path):
     raw = braking(n=40)
     write_run(raw, tmp_path / "BR10060.csv", "csv-native")
