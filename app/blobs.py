@@ -1,0 +1,90 @@
+"""Content-addressed store of uploaded bytes.
+
+A blob is named by the sha256 of its bytes (``<root>/ab/abcdef...``), written to a temporary file
+in the store and renamed into place, so a reader never sees a partial blob and a crash leaves at
+worst a temporary file that :meth:`BlobStore.sweep` removes. Callers' file names never become
+paths: they are metadata in the database.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+__all__ = ["BlobStore", "sha256_hex"]
+
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class BlobStore:
+    """Blobs under ``root``; safe for several processes writing the same blob at once."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+        self._tmp = self.root / "tmp"
+        self._tmp.mkdir(parents=True, exist_ok=True)
+
+    def path(self, sha256: str) -> Path:
+        if not _SHA256.match(sha256):
+            raise ValueError(f"not a sha256 hex digest: {sha256!r}")
+        return self.root / sha256[:2] / sha256
+
+    def exists(self, sha256: str) -> bool:
+        return self.path(sha256).is_file()
+
+    def put(self, data: bytes) -> str:
+        """Store ``data`` (if not already there) and return its sha256."""
+        digest = sha256_hex(data)
+        final = self.path(digest)
+        if final.is_file():
+            return digest
+        final.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=self._tmp, prefix="put-")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp_name, final)
+        except BaseException:
+            Path(tmp_name).unlink(missing_ok=True)
+            raise
+        return digest
+
+    def get(self, sha256: str) -> bytes:
+        """The bytes of blob ``sha256``; :class:`FileNotFoundError` if absent."""
+        return self.path(sha256).read_bytes()
+
+    def delete(self, sha256: str) -> None:
+        self.path(sha256).unlink(missing_ok=True)
+
+    def __iter__(self) -> Iterator[str]:
+        for sub in sorted(self.root.iterdir()):
+            if sub.is_dir() and len(sub.name) == 2:
+                for f in sorted(sub.iterdir()):
+                    if _SHA256.match(f.name):
+                        yield f.name
+
+    def sweep(self, referenced: Iterable[str]) -> list[str]:
+        """Remove temporary files and every blob not in ``referenced``; return what was removed.
+
+        Only safe when nothing is uploading (the server calls it at start-up).
+        """
+        keep = set(referenced)
+        removed = []
+        for f in self._tmp.iterdir():
+            f.unlink(missing_ok=True)
+            removed.append(f"tmp/{f.name}")
+        for digest in list(self):
+            if digest not in keep:
+                self.delete(digest)
+                removed.append(digest)
+        return removed

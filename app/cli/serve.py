@@ -1,0 +1,41 @@
+"""``hitchfit serve``: the REST service on uvicorn, with the embedded defaults."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+HELP = "start the REST service (uvicorn; SQLite and files under ./hitchfit-data by default)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default=os.environ.get("HITCHFIT_HOST", "127.0.0.1"),
+                        help="interface to listen on (default 127.0.0.1; 0.0.0.0 for all)")
+    parser.add_argument("--port", type=int, default=int(os.environ.get("HITCHFIT_PORT", "8000")),
+                        help="TCP port (default 8000, or $HITCHFIT_PORT)")
+    parser.add_argument("--data-dir", default=None,
+                        help="data directory (default $HITCHFIT_DATA_DIR or ./hitchfit-data)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="fit worker processes (default $HITCHFIT_WORKERS or one per core, "
+                        "up to 4)")
+    parser.add_argument("--log-level", default=None,
+                        choices=["critical", "error", "warning", "info", "debug"],
+                        help="uvicorn log level (default info)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    if args.data_dir:
+        os.environ["HITCHFIT_DATA_DIR"] = args.data_dir
+    if args.workers is not None:
+        os.environ["HITCHFIT_WORKERS"] = str(args.workers)
+
+    from app.main import create_app
+    from app.settings import get_settings
+
+    get_settings.cache_clear()
+    settings = get_settings()
+    uvicorn.run(create_app(settings), host=args.host, port=args.port,
+                log_level=args.log_level or settings.log_level, proxy_headers=False)
+    return 0

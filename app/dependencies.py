@@ -1,0 +1,90 @@
+"""Dependencies of the routes, as ``Annotated`` aliases (FastAPI's "Bigger Applications" layout).
+
+The lifespan puts the process's services (engine, session factory, blob store, job runner) on
+``app.state.services``; the aliases here hand them to routes, so tests can override any one.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request, Security
+from fastapi.security import APIKeyHeader
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.blobs import BlobStore
+from app.jobs import JobRunner
+from app.problems import ProblemError
+from app.settings import Settings, get_settings
+
+__all__ = [
+    "BlobsDep",
+    "RunnerDep",
+    "Services",
+    "ServicesDep",
+    "SessionDep",
+    "SettingsDep",
+    "require_api_key",
+]
+
+
+@dataclass
+class Services:
+    settings: Settings
+    engine: Engine
+    factory: sessionmaker[Session]
+    blobs: BlobStore
+    runner: JobRunner
+
+
+def get_services(request: Request) -> Services:
+    services = getattr(request.app.state, "services", None)
+    if services is None:
+        raise ProblemError(503, "the service is starting or stopping; retry in a moment",
+                           kind="unavailable")
+    return services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_session(services: ServicesDep) -> Iterator[Session]:
+    with services.factory() as session:
+        yield session
+
+
+def get_blobs(services: ServicesDep) -> BlobStore:
+    return services.blobs
+
+
+def get_runner(services: ServicesDep) -> JobRunner:
+    return services.runner
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
+RunnerDep = Annotated[JobRunner, Depends(get_runner)]
+
+api_key_header = APIKeyHeader(
+    name="X-API-Key", auto_error=False,
+    description="Needed on every route but /health and the docs when the server sets "
+    "HITCHFIT_API_KEY.",
+)
+
+
+def require_api_key(settings: SettingsDep,
+                    supplied: Annotated[str | None, Security(api_key_header)] = None) -> None:
+    """401 unless the server has no API key or the request carries the right one."""
+    expected = settings.api_key.get_secret_value() if settings.api_key else None
+    if not expected:
+        return
+    if not supplied:
+        raise ProblemError(401, "this server needs an API key: send it in header X-API-Key",
+                           kind="unauthorized")
+    if not hmac.compare_digest(supplied.encode(), expected.encode()):
+        raise ProblemError(401, "wrong API key in header X-API-Key", kind="unauthorized")

@@ -1,0 +1,157 @@
+"""The FastAPI application: :func:`create_app` and its lifespan.
+
+The lifespan owns everything with a life longer than a request: it creates or migrates the
+database (Alembic ``upgrade head``), recovers from a crash (fits left ``running`` become
+``failed``, see :mod:`app.jobs`; stray temporary files and unreferenced blobs are swept), and
+starts and stops the worker process pool that runs the fits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import Depends, FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+from sqlalchemy import select
+
+from app import __version__
+from app.blobs import BlobStore
+from app.body_limit import BodySizeLimit
+from app.db import make_engine, make_sessionmaker, redacted_url, upgrade_database
+from app.dependencies import Services, require_api_key
+from app.jobs import JobRunner, WorkerConfig, recover_interrupted_jobs
+from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
+from app.routers import analysis, fits, health, models, runs
+from app.settings import Settings, get_settings
+from app.tables import RunFileRow
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("hitchfit.app")
+
+DESCRIPTION = """Fit hitch-force models of a tractor-semitrailer to TruckSim braking runs.
+
+1. Upload runs: `POST /runs` (multipart field `files`: one CSV or MAT, an `.erd`+`.bin` pair or a
+   `.vs`+`.vsb` pair).
+2. Start a fit: `POST /fits` with their ids; it answers 202 with `Location: /fits/{id}`.
+3. Poll `GET /fits/{id}` until `status` is `succeeded`, then fetch `GET /fits/{id}/report?format=md`
+   and the plots listed in `links.plots`.
+
+Errors are RFC 9457 problem details (`application/problem+json`) whose `detail` says what to
+change. When the server sets `HITCHFIT_API_KEY`, every route but `/health` and the docs needs
+header `X-API-Key`.
+"""
+
+TAGS = [
+    {"name": "runs", "description": "Uploaded TruckSim runs."},
+    {"name": "fits", "description": "Fit jobs and their reports."},
+    {"name": "analysis", "description": "Load-transfer analysis (no fitting)."},
+    {"name": "models", "description": "The hitch-model catalogue."},
+    {"name": "health", "description": "Liveness, database and workers."},
+]
+
+
+def _prepare(settings: Settings) -> Services:
+    """Blocking start-up work (database, recovery, sweep), done off the event loop."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    url = settings.resolved_database_url
+    engine = make_engine(url)
+    upgrade_database(engine)
+    factory = make_sessionmaker(engine)
+    blobs = BlobStore(settings.blob_dir)
+    recovered = recover_interrupted_jobs(factory, settings.fits_dir)
+    if recovered["failed"]:
+        log.warning("%d fit(s) were running when the server stopped; marked failed",
+                    recovered["failed"])
+    with factory() as session:
+        referenced = set(session.scalars(select(RunFileRow.sha256)))
+    swept = blobs.sweep(referenced)
+    if swept:
+        log.info("removed %d stray blob file(s) left by an interrupted upload", len(swept))
+    config = WorkerConfig(database_url=url, data_dir=str(settings.data_dir.resolve()),
+                          progress_interval_s=settings.progress_interval_s,
+                          fit_time_budget_s=settings.fit_time_budget_s)
+    runner = JobRunner(factory, config, settings.workers, warm=settings.warm_workers)
+    log.info("hitchfit %s: database %s, data in %s, %d worker(s)", __version__,
+             redacted_url(url), settings.data_dir.resolve(), settings.workers)
+    return Services(settings=settings, engine=engine, factory=factory, blobs=blobs,
+                    runner=runner)
+
+
+def _problem_openapi(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI document, with error responses typed ``application/problem+json``."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                         routes=app.routes, tags=app.openapi_tags)
+    problem_ref = {"$ref": "#/components/schemas/Problem"}
+    for path_item in schema.get("paths", {}).values():
+        for op in path_item.values():
+            for status, response in op.get("responses", {}).items():
+                if not status.isdigit() or int(status) < 400:
+                    continue
+                content = response.setdefault("content", {})
+                json_part = content.pop("application/json", None) or {}
+                ref = json_part.get("schema", {}).get("$ref", "")
+                if ref.endswith("/HTTPValidationError") or not ref:
+                    json_part["schema"] = problem_ref
+                if ref.endswith("/Health"):
+                    content["application/json"] = json_part
+                    continue
+                problem = content.setdefault(PROBLEM_MEDIA_TYPE, {})
+                problem.setdefault("schema", json_part.get("schema", problem_ref))
+    components = schema.get("components", {}).get("schemas", {})
+    for unused in ("HTTPValidationError", "ValidationError"):
+        components.pop(unused, None)
+    app.openapi_schema = schema
+    return schema
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The hitchfit application.
+
+    Parameters
+    ----------
+    settings
+        Default :func:`app.settings.get_settings` (the environment). Given settings also answer
+        the app's ``get_settings`` dependency.
+    """
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        services = await asyncio.to_thread(_prepare, settings)
+        await services.runner.start()
+        app.state.services = services
+        try:
+            yield
+        finally:
+            app.state.services = None
+            await services.runner.stop()
+            services.engine.dispose()
+
+    app = FastAPI(title="hitchfit", version=__version__, description=DESCRIPTION,
+                  openapi_tags=TAGS, lifespan=lifespan)
+    app.state.services = None
+    app.dependency_overrides[get_settings] = lambda: settings
+    install_problem_handlers(app)
+
+    protected = [Depends(require_api_key)]
+    app.include_router(health.router)
+    for module in (runs, fits, analysis, models):
+        app.include_router(module.router, dependencies=protected)
+
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
+                           allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["X-API-Key", "Idempotency-Key", "Content-Type"],
+                           expose_headers=["Location"])
+    # Outermost, so an oversize body is refused before anything reads it.
+    app.add_middleware(BodySizeLimit, upload_limit=settings.max_upload_bytes,
+                       upload_limit_mb=settings.max_upload_mb)
+    app.openapi = lambda: _problem_openapi(app)  # type: ignore[method-assign]
+    return app

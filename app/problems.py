@@ -1,0 +1,210 @@
+"""Errors as RFC 9457 problem details (``application/problem+json``).
+
+Every error the service returns is a :class:`Problem` whose ``detail`` tells the caller what to
+change. Routes raise :class:`ProblemError`; the handlers here also turn framework errors (unknown
+route, validation, malformed body) and, as a last resort, unexpected exceptions into problems, so
+no caller ever sees a bare traceback.
+"""
+
+from __future__ import annotations
+
+import http
+import logging
+import uuid
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from model.errors import RunFormatError
+
+__all__ = [
+    "PROBLEM_MEDIA_TYPE",
+    "Problem",
+    "ProblemError",
+    "install_problem_handlers",
+    "problem_response",
+    "problem_responses",
+    "run_format_problem",
+]
+
+log = logging.getLogger("hitchfit.app")
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+TYPE_PREFIX = "urn:hitchfit:problem:"
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details, plus the extension members hitchfit adds where they help."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"additionalProperties": True})
+
+    type: str = Field("about:blank", description="URI naming the kind of problem.")
+    title: str = Field(..., description="Short summary of the kind of problem.")
+    status: int = Field(..., description="The HTTP status code.")
+    detail: str | None = Field(None, description="What went wrong and what to change.")
+    instance: str | None = Field(None, description="The request path the problem arose on.")
+
+
+class ProblemError(Exception):
+    """Raise from a route to answer with a problem.
+
+    Parameters
+    ----------
+    status
+        HTTP status.
+    detail
+        What is wrong and what the caller should change.
+    kind
+        Short slug, becomes ``type`` ``urn:hitchfit:problem:<kind>``.
+    title
+        Defaults to the status phrase.
+    headers
+        Extra response headers.
+    extensions
+        Extension members (``file``, ``location``, ``cap``, ``limit``, ...).
+    """
+
+    def __init__(self, status: int, detail: str, *, kind: str | None = None,
+                 title: str | None = None, headers: dict[str, str] | None = None,
+                 **extensions: Any):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.kind = kind
+        self.title = title or _phrase(status)
+        self.headers = headers
+        self.extensions = extensions
+
+
+def _phrase(status: int) -> str:
+    try:
+        return http.HTTPStatus(status).phrase
+    except ValueError:
+        return "Error"
+
+
+def problem_response(status: int, detail: str | None, *, kind: str | None = None,
+                     title: str | None = None, instance: str | None = None,
+                     headers: dict[str, str] | None = None, **extensions: Any) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": f"{TYPE_PREFIX}{kind}" if kind else "about:blank",
+        "title": title or _phrase(status),
+        "status": status,
+        "detail": detail,
+    }
+    if instance:
+        body["instance"] = instance
+    body.update({k: v for k, v in extensions.items() if v is not None})
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+
+
+def run_format_problem(exc: RunFormatError, *, status: int = 422) -> ProblemError:
+    """The problem for a file that cannot be read or used: names the file and where."""
+    where = ", ".join(p for p in (exc.source, exc.location) if p)
+    detail = f"{where}: {exc.message}" if where else exc.message
+    return ProblemError(status, detail, kind="run-format", title="Unusable run file",
+                        file=exc.source, location=exc.location)
+
+
+def _loc_text(loc: Any) -> str:
+    parts = [str(p) for p in loc if p not in ("body",)] or [str(p) for p in loc]
+    return ".".join(parts)
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    """Register the handlers that make every error a problem."""
+
+    @app.exception_handler(ProblemError)
+    async def _problem(request: Request, exc: ProblemError) -> JSONResponse:
+        return problem_response(exc.status, exc.detail, kind=exc.kind, title=exc.title,
+                                instance=request.url.path, headers=exc.headers, **exc.extensions)
+
+    @app.exception_handler(RunFormatError)
+    async def _run_format(request: Request, exc: RunFormatError) -> JSONResponse:
+        p = run_format_problem(exc)
+        return problem_response(p.status, p.detail, kind=p.kind, title=p.title,
+                                instance=request.url.path, **p.extensions)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = f"no route {request.url.path}; the routes are listed at /docs"
+        elif exc.status_code == 405:
+            detail = f"{request.method} is not allowed on {request.url.path}; see /docs"
+        elif exc.status_code == 400 and "parsing the body" in detail:
+            detail = ("the request body could not be parsed: send multipart/form-data for "
+                      "uploads and a JSON object (Content-Type: application/json) elsewhere")
+        return problem_response(exc.status_code, detail, instance=request.url.path,
+                                headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = []
+        for err in exc.errors():
+            loc = _loc_text(err.get("loc", ()))
+            errors.append({"loc": loc, "msg": err.get("msg", ""), "type": err.get("type", "")})
+        detail = "; ".join(f"{e['loc']}: {e['msg']}" for e in errors) or "invalid request"
+        return problem_response(422, f"invalid request: {detail}", kind="request-validation",
+                                title="Invalid request", instance=request.url.path, errors=errors)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        incident = uuid.uuid4().hex[:12]
+        log.exception("unexpected error on %s %s (incident %s)", request.method,
+                      request.url.path, incident)
+        return problem_response(500, f"unexpected server error (incident {incident}); this is a "
+                                "bug in hitchfit, please report it with the incident id",
+                                kind="internal", instance=request.url.path, incident=incident)
+
+
+_DESCRIPTIONS = {
+    400: "Malformed request body.",
+    401: "Missing or wrong API key (header `X-API-Key`), when the server has one configured.",
+    404: "No such resource.",
+    409: "Conflicts with the resource's current state.",
+    413: "The upload is larger than `HITCHFIT_MAX_UPLOAD_MB`.",
+    415: "Wrong content type.",
+    422: "The request cannot be used as sent; `detail` says what to change.",
+    503: "A dependency (the database) is unavailable.",
+}
+
+_EXAMPLES = {
+    400: {"detail": "the request body could not be parsed: send multipart/form-data for uploads "
+                    "and a JSON object (Content-Type: application/json) elsewhere"},
+    401: {"detail": "this server needs an API key: send it in header X-API-Key"},
+    404: {"type": f"{TYPE_PREFIX}not-found", "detail": "no run 4f1c0b2a9d7e4e35a1f6c3b8d2e0a9f1"},
+    409: {"type": f"{TYPE_PREFIX}conflict",
+          "detail": "run 4f1c... is used by fit 9a2b... which is running; cancel it "
+                    "(DELETE /fits/9a2b...) or wait for it to finish"},
+    413: {"type": f"{TYPE_PREFIX}too-large",
+          "detail": "the upload is 120.0 MB, larger than the limit of 100 MB "
+                    "(HITCHFIT_MAX_UPLOAD_MB); upload a smaller file or raise the limit",
+          "limit": "HITCHFIT_MAX_UPLOAD_MB"},
+    415: {"type": f"{TYPE_PREFIX}unsupported-media-type",
+          "detail": "send the run files as multipart/form-data (field 'files'), not application/json"},
+    422: {"type": f"{TYPE_PREFIX}run-format", "title": "Unusable run file",
+          "detail": "BR10060.csv, line 7: ragged row: 12 values where the header names 14 columns",
+          "file": "BR10060.csv", "location": "line 7"},
+    503: {"detail": "the database is not reachable"},
+}
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for error statuses, documented as problem details."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for status in statuses:
+        example = {"type": "about:blank", "title": _phrase(status), "status": status,
+                   "instance": "/runs"}
+        example.update(_EXAMPLES.get(status, {"detail": _phrase(status)}))
+        example["status"] = status
+        out[status] = {
+            "model": Problem,
+            "description": _DESCRIPTIONS.get(status, _phrase(status)),
+            "content": {PROBLEM_MEDIA_TYPE: {"example": example}},
+        }
+    return out

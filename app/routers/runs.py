@@ -1,0 +1,264 @@
+"""``/runs``: upload TruckSim runs, list them, read their channels in SI units, delete them."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, File, Form, Path, Query, Request, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+
+from app.dependencies import ServicesDep, SessionDep
+from app.problems import ProblemError, problem_responses
+from app.run_store import (
+    CANONICAL_COLUMNS,
+    delete_run,
+    delete_run_blobs,
+    rebuild_run,
+    run_columns,
+    store_upload,
+)
+from app.schemas import RunOut
+from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+
+RunId = Annotated[str, Path(description="Run id (from POST /runs or GET /runs).", max_length=64)]
+
+
+def run_out(row: RunRow) -> RunOut:
+    s = row.summary or {}
+    return RunOut(
+        id=row.id,
+        sha256=row.sha256,
+        name=row.name,
+        format=row.format,
+        n_samples=row.n_samples,
+        duration_s=s.get("duration_s"),
+        sample_interval_s=s.get("sample_interval_s"),
+        channels=s.get("channels") or [],
+        payload_kg=row.payload_kg,
+        speed_kmh=row.speed_kmh,
+        brake_onset_s=s.get("brake_onset_s"),
+        peak_decel_g=s.get("peak_decel_g"),
+        hitch_fx_min_N=s.get("hitch_fx_min_N"),
+        hitch_fz_static_N=s.get("hitch_fz_static_N"),
+        files=[{"name": f.name, "sha256": f.sha256, "size_bytes": f.size_bytes} for f in row.files],
+        channel_map=dict(row.channels_used or {}),
+        warnings=list(row.warnings or []),
+        created_at=row.created_at,
+    )
+
+
+def get_run_row(session, run_id: str) -> RunRow:
+    row = session.get(RunRow, run_id)
+    if row is None:
+        raise ProblemError(404, f"no run {run_id}; GET /runs lists the runs", kind="not-found")
+    return row
+
+
+def require_multipart(request: Request) -> None:
+    content_type = request.headers.get("content-type", "")
+    if not content_type.lower().startswith("multipart/form-data"):
+        got = content_type.split(";")[0] or "no content type"
+        raise ProblemError(
+            415, f"send the run files as multipart/form-data (field 'files'), not {got}: e.g. "
+            "curl -F files=@BR10060.csv http://127.0.0.1:8000/runs", kind="unsupported-media-type")
+
+
+def _channel_map(text: str | None) -> dict[str, str] | None:
+    if text is None or not text.strip():
+        return None
+    example = '{"brake": "PbkCh_L1", "hitch_fx": "Fx_H2"}'
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ProblemError(422, f"channel_map is not valid JSON ({exc.msg} at character "
+                           f"{exc.pos}); send a JSON object role -> channel, e.g. {example}",
+                           kind="channel-map") from exc
+    if not isinstance(value, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in value.items()):
+        raise ProblemError(422, f"channel_map must be a JSON object of role -> channel name "
+                           f"strings, e.g. {example}", kind="channel-map")
+    return value
+
+
+_UPLOAD_DOC = """Upload one run: one CSV or MAT file, or an `.erd` + `.bin` pair, or a `.vs` + `.vsb`
+pair, as multipart field `files` (repeat it for a pair). The format is detected from the content;
+file names only pair the files and appear in messages.
+
+Payload and initial speed come from the form fields if given, else from a thesis-style name
+(`BR20080` = 20 000 kg at 80 km/h) in the file name or title. `channel_map` renames roles to the
+file's channels, e.g. `{"brake": "PbkCh_L1"}`.
+
+Answers 201 with the new run, or 200 with the existing run when the same bytes were uploaded
+before with the same fields. A file that cannot be used is a 422 naming the file and the line,
+record or channel; nothing is stored then.
+
+    curl -F files=@BR20080.csv http://127.0.0.1:8000/runs
+    curl -F files=@run.erd -F files=@run.bin -F payload_kg=20000 http://127.0.0.1:8000/runs
+"""
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=RunOut,
+    summary="Upload a run",
+    description=_UPLOAD_DOC,
+    dependencies=[Depends(require_multipart)],
+    responses={
+        200: {"model": RunOut, "description": "The same upload was stored before: that run."},
+        201: {"description": "Stored; `Location` is the new run.",
+              "headers": {"Location": {"description": "/runs/{id}",
+                                       "schema": {"type": "string"}}}},
+        **problem_responses(400, 401, 413, 415, 422),
+    },
+)
+async def upload_run(
+    response: Response,
+    services: ServicesDep,
+    files: Annotated[list[UploadFile], File(
+        description="The run's file(s): one .csv/.mat, or .erd + .bin, or .vs + .vsb.")],
+    payload_kg: Annotated[float | None, Form(ge=0, le=1e6, description="Cargo mass (kg).")] = None,
+    speed_kmh: Annotated[float | None, Form(gt=0, le=1000, description="Initial speed (km/h).")]
+    = None,
+    name: Annotated[str | None, Form(max_length=255, description="Run name (default: the file "
+                                     "name's stem).")] = None,
+    channel_map: Annotated[str | None, Form(
+        max_length=10_000, description='JSON object role -> channel, e.g. {"brake": "PbkCh_L1"}; '
+        'roles: speed, accel, hitch_fx, hitch_fz, brake, station, trailer_speed, trailer_accel.')]
+    = None,
+) -> RunOut:
+    cmap = _channel_map(channel_map)
+    uploads = []
+    for f in files:
+        uploads.append((f.filename or "", await f.read()))
+    stored = await run_in_threadpool(
+        store_upload, services.factory, services.blobs, uploads, name=name or None,
+        payload_kg=payload_kg, speed_kmh=speed_kmh, channel_map=cmap)
+    response.status_code = 201 if stored.created else 200
+    response.headers["Location"] = f"/runs/{stored.row.id}"
+    return run_out(stored.row)
+
+
+@router.get(
+    "",
+    response_model=list[RunOut],
+    summary="List runs",
+    responses=problem_responses(401, 422),
+)
+def list_runs(
+    session: SessionDep,
+    payload_kg: Annotated[float | None, Query(ge=0, le=1e6, description="Only runs of this "
+                                              "payload (kg).")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> list[RunOut]:
+    """Runs in upload order, optionally those of one load case."""
+    stmt = select(RunRow).order_by(RunRow.created_at, RunRow.id)
+    if payload_kg is not None:
+        stmt = stmt.where(RunRow.payload_kg.between(payload_kg - 0.5, payload_kg + 0.5))
+    rows = session.scalars(stmt.offset(offset).limit(limit)).all()
+    return [run_out(r) for r in rows]
+
+
+@router.get(
+    "/{run_id}",
+    response_model=RunOut,
+    summary="One run",
+    responses=problem_responses(401, 404, 422),
+)
+def get_run(run_id: RunId, session: SessionDep) -> RunOut:
+    return run_out(get_run_row(session, run_id))
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x)) if math.isfinite(x) else ""
+
+
+@router.get(
+    "/{run_id}/data",
+    summary="A run's channels in SI units",
+    response_class=Response,
+    responses={
+        200: {"description": "The channels, as JSON (`columns`, `units`, `data`) or CSV (header "
+                             "row, then one row per sample).",
+              "content": {
+                  "application/json": {"schema": {"type": "object"}, "example": {
+                      "run_id": "4f1c0b2a9d7e4e35a1f6c3b8d2e0a9f1", "name": "BR20080",
+                      "n_samples": 3, "columns": ["time_s", "hitch_fx_N"],
+                      "units": {"time_s": "s", "hitch_fx_N": "N"},
+                      "data": {"time_s": [0.0, 0.025, 0.05],
+                               "hitch_fx_N": [-512.0, -515.2, -519.8]}}},
+                  "text/csv": {"schema": {"type": "string"},
+                               "example": "time_s,hitch_fx_N\n0.0,-512.0\n0.025,-515.2\n"}}},
+        **problem_responses(401, 404, 422),
+    },
+)
+def get_run_data(
+    run_id: RunId,
+    services: ServicesDep,
+    session: SessionDep,
+    channels: Annotated[list[str] | None, Query(
+        description="Channels to return (repeat or comma-separate). Canonical SI channels: "
+        + ", ".join(CANONICAL_COLUMNS) + "; any other name is a channel of the file, converted "
+        "to SI where the file states its unit. Default: all canonical channels the run has.",
+        max_length=2000)] = None,
+    fmt: Annotated[Literal["json", "csv"], Query(alias="format")] = "json",
+) -> Response:
+    row = get_run_row(session, run_id)
+    run = rebuild_run(row, services.blobs)
+    names = [n.strip() for item in (channels or []) for n in item.split(",") if n.strip()]
+    if names and "time_s" not in names:
+        names = ["time_s", *names]
+    cols = run_columns(run, names or None)
+    if fmt == "csv":
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow([c for c, _, _ in cols])
+        for i in range(run.n_samples):
+            writer.writerow([_fmt(v[i]) for _, _, v in cols])
+        return Response(buf.getvalue(), media_type="text/csv; charset=utf-8",
+                        headers={"Content-Disposition": f'inline; filename="{run_id}.csv"'})
+    body = {
+        "run_id": row.id,
+        "name": row.name,
+        "n_samples": run.n_samples,
+        "columns": [c for c, _, _ in cols],
+        "units": {c: u for c, u, _ in cols},
+        "data": {c: [x if math.isfinite(x) else None for x in v.tolist()] for c, _, v in cols},
+    }
+    return JSONResponse(body)
+
+
+@router.delete(
+    "/{run_id}",
+    status_code=204,
+    summary="Delete a run",
+    response_class=Response,
+    responses={204: {"description": "Deleted, with its bytes unless another run shares them."},
+               **problem_responses(401, 404, 409, 422)},
+)
+def remove_run(run_id: RunId, services: ServicesDep, session: SessionDep) -> Response:
+    """Refused (409) while a queued or running fit uses the run; finished fits keep their
+    reports."""
+    row = get_run_row(session, run_id)
+    active = session.execute(
+        select(FitRow.id, FitRow.status).join(FitRunRow, FitRunRow.fit_id == FitRow.id)
+        .where(FitRunRow.run_id == run_id, FitRow.status.in_(ACTIVE_STATUSES))
+    ).all()
+    if active:
+        listed = ", ".join(f"{fid} ({status})" for fid, status in active)
+        raise ProblemError(409, f"run {run_id} is used by fit(s) {listed}; cancel them "
+                           "(DELETE /fits/{id}) or wait for them to finish, then delete the run",
+                           kind="conflict", fits=[fid for fid, _ in active])
+    digests = delete_run(session, row)
+    session.commit()
+    delete_run_blobs(services.factory, services.blobs, digests)
+    return Response(status_code=204)

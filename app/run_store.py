@@ -1,0 +1,287 @@
+"""Runs at rest: an upload becomes blobs plus a database row, and a row becomes a Run again.
+
+The database holds what a run is (its files by sha256, how to interpret them, its summary); the
+blob store holds the bytes. An upload is validated completely (read, interpreted, summarised)
+before anything is stored, so a bad file leaves neither a row nor a blob behind. Runs are rebuilt
+from their bytes with the reader, never unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.blobs import BlobStore, sha256_hex
+from app.cli.inspect import summarize as run_summary  # the same record as `hitchfit inspect --json`
+from app.problems import ProblemError, run_format_problem
+from app.tables import RunFileRow, RunRow, utcnow
+from model.errors import RunFormatError
+from model.run import Run
+from model.units import SI_UNITS, si_factor
+
+__all__ = [
+    "CANONICAL_COLUMNS",
+    "StoredUpload",
+    "clean_file_name",
+    "delete_run_blobs",
+    "rebuild_run",
+    "run_columns",
+    "store_upload",
+]
+
+log = logging.getLogger("hitchfit.app")
+
+MAX_FILES_PER_RUN = 2
+
+CANONICAL_COLUMNS: dict[str, tuple[str, str]] = {
+    "time_s": ("time_s", "s"),
+    "speed_mps": ("speed_mps", "m/s"),
+    "accel_mps2": ("accel_mps2", "m/s2"),
+    "displacement_m": ("displacement_m", "m"),
+    "hitch_fx_N": ("hitch_fx_N", "N"),
+    "hitch_fz_N": ("hitch_fz_N", "N"),
+    "brake_MPa": ("brake_MPa", "MPa"),
+    "trailer_speed_mps": ("trailer_speed_mps", "m/s"),
+    "trailer_accel_mps2": ("trailer_accel_mps2", "m/s2"),
+}
+"""The run's canonical SI channels: column name -> (Run attribute, unit)."""
+
+
+def clean_file_name(name: str | None, index: int) -> str:
+    """The caller's file name reduced to a bare name for messages and pairing (never a path)."""
+    base = (name or "").replace("\\", "/").rsplit("/", 1)[-1].strip()
+    base = "".join(ch for ch in base if ch.isprintable())[:255]
+    return base or f"upload-{index + 1}"
+
+
+def _read(files: dict[str, bytes], build: dict[str, Any]) -> Run:
+    from model.formats import read_run_files  # the formats engineer's reader
+
+    return read_run_files(files, **build)
+
+
+def _build_options(name: str | None, payload_kg: float | None, speed_kmh: float | None,
+                   channel_map: dict[str, str] | None) -> dict[str, Any]:
+    build: dict[str, Any] = {}
+    if name:
+        build["name"] = name
+    if payload_kg is not None:
+        build["payload_kg"] = float(payload_kg)
+    if speed_kmh is not None:
+        build["speed_kmh"] = float(speed_kmh)
+    if channel_map:
+        build["channel_map"] = dict(sorted(channel_map.items()))
+    return build
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):
+        return _jsonable(value.tolist())
+    return value
+
+
+@dataclass
+class StoredUpload:
+    row: RunRow
+    created: bool
+
+
+def read_upload(files: Sequence[tuple[str, bytes]], *, name: str | None = None,
+                payload_kg: float | None = None, speed_kmh: float | None = None,
+                channel_map: dict[str, str] | None = None) -> tuple[Run, dict[str, bytes], dict]:
+    """Read and interpret an upload; raise :class:`ProblemError` (422) naming what to change."""
+    if not files:
+        raise ProblemError(422, "no file uploaded: send the run as multipart field 'files' (one "
+                           "CSV or MAT, or an .erd+.bin pair, or a .vs+.vsb pair)", kind="upload")
+    if len(files) > MAX_FILES_PER_RUN:
+        raise ProblemError(422, f"{len(files)} files uploaded as one run; a run is one CSV or MAT "
+                           "file, or an .erd+.bin pair, or a .vs+.vsb pair: upload one run per "
+                           "request", kind="upload")
+    named: dict[str, bytes] = {}
+    for i, (fname, data) in enumerate(files):
+        clean = clean_file_name(fname, i)
+        if clean in named:
+            raise ProblemError(422, f"two uploaded files are both named {clean!r}; a pair needs "
+                               "its two files (e.g. run.erd and run.bin)", kind="upload",
+                               file=clean)
+        named[clean] = data
+    build = _build_options(name, payload_kg, speed_kmh, channel_map)
+    try:
+        run = _read(named, build)
+    except RunFormatError as exc:
+        raise run_format_problem(exc) from exc
+    except ProblemError:
+        raise
+    except Exception as exc:  # a reader bug must still answer the caller, not crash the request
+        log.exception("reader failed on upload %s", ", ".join(named))
+        raise ProblemError(422, f"{', '.join(named)}: the file could not be read "
+                           f"({type(exc).__name__}: {exc}); check that it is a TruckSim CSV, ERD, "
+                           "VS or MAT output", kind="run-format", file=next(iter(named))) from exc
+    return run, named, build
+
+
+def store_upload(factory: sessionmaker[Session], blobs: BlobStore,
+                 files: Sequence[tuple[str, bytes]], **kwargs: Any) -> StoredUpload:
+    """Validate an upload and store it; the same upload twice returns the first run."""
+    run, named, build = read_upload(files, **kwargs)
+    summary = _jsonable(run_summary(run))
+    primary = run.raw.source if run.raw.source in named else next(iter(named))
+    order = [primary] + [n for n in named if n != primary]
+    sha = run.sha256 or hashlib.sha256(b"".join(named[n] for n in order)).hexdigest()
+    upload_key = hashlib.sha256(
+        (sha + json.dumps(build, sort_keys=True, separators=(",", ":"))).encode()
+    ).hexdigest()
+
+    with factory() as session:
+        existing = session.scalar(select(RunRow).where(RunRow.upload_key == upload_key))
+        if existing is not None:
+            return StoredUpload(existing, created=False)
+
+    digests: list[str] = []
+    try:
+        for n in order:
+            digests.append(blobs.put(named[n]))
+        row = RunRow(
+            id=uuid.uuid4().hex,
+            upload_key=upload_key,
+            sha256=sha,
+            name=run.name,
+            format=run.format,
+            payload_kg=run.payload_kg,
+            speed_kmh=run.speed_kmh,
+            n_samples=run.n_samples,
+            build_options=build,
+            channels_used=dict(run.channels),
+            summary=summary,
+            warnings=[str(w) for w in run.metadata.get("warnings", [])],
+            created_at=utcnow(),
+            files=[RunFileRow(position=i, name=n, sha256=d, size_bytes=len(named[n]))
+                   for i, (n, d) in enumerate(zip(order, digests, strict=True))],
+        )
+        with factory() as session:
+            session.add(row)
+            try:
+                session.commit()
+            except IntegrityError:
+                # The same upload raced us in; theirs won and shares our blobs.
+                session.rollback()
+                existing = session.scalar(select(RunRow).where(RunRow.upload_key == upload_key))
+                if existing is None:
+                    raise
+                return StoredUpload(existing, created=False)
+            session.refresh(row)
+        # A concurrent DELETE of another run sharing these bytes may have removed a blob between
+        # our put and our commit (it could not see our row yet): put it back.
+        for n, d in zip(order, digests, strict=True):
+            if not blobs.exists(d):
+                blobs.put(named[n])
+        return StoredUpload(row, created=True)
+    except BaseException:
+        delete_run_blobs(factory, blobs, digests)
+        raise
+
+
+def delete_run_blobs(factory: sessionmaker[Session], blobs: BlobStore, digests: Sequence[str]) -> None:
+    """Delete those of ``digests`` that no run references any more."""
+    if not digests:
+        return
+    with factory() as session:
+        still = set(session.scalars(select(RunFileRow.sha256).where(
+            RunFileRow.sha256.in_(list(digests)))))
+    for d in set(digests) - still:
+        try:
+            blobs.delete(d)
+        except OSError:
+            log.warning("could not delete blob %s", d, exc_info=True)
+
+
+def delete_run(session: Session, row: RunRow) -> list[str]:
+    """Delete ``row`` and its file rows (the caller commits, then deletes unreferenced blobs)."""
+    from app.tables import FitRunRow
+
+    digests = [f.sha256 for f in row.files]
+    session.execute(delete(FitRunRow).where(FitRunRow.run_id == row.id))
+    session.delete(row)
+    return digests
+
+
+def rebuild_run(row: RunRow, blobs: BlobStore) -> Run:
+    """The :class:`Run` of a stored row, read again from its bytes."""
+    files = {f.name: blobs.get(f.sha256) for f in row.files}
+    return _read(files, dict(row.build_options or {}))
+
+
+def _quantity_of(unit: str | None) -> str | None:
+    if not unit:
+        return None
+    for quantity in SI_UNITS:
+        if quantity == "time":
+            continue
+        try:
+            si_factor(unit, quantity)
+        except (RunFormatError, ValueError):
+            continue
+        return quantity
+    return None
+
+
+def run_columns(run: Run, names: Sequence[str] | None) -> list[tuple[str, str | None, np.ndarray]]:
+    """``(column, unit, values)`` for the requested channels in SI units.
+
+    Canonical names (:data:`CANONICAL_COLUMNS`) are the run's SI channels; any other name is a raw
+    channel of the file, converted to SI where the file states a unit hitchfit knows and returned
+    as in the file otherwise (unit ``None``). Raises :class:`ProblemError` 422 naming an unknown
+    channel and the closest names.
+    """
+    if not names:
+        names = [c for c, (attr, _) in CANONICAL_COLUMNS.items()
+                 if getattr(run, attr) is not None]
+    out: list[tuple[str, str | None, np.ndarray]] = []
+    for name in names:
+        if name in CANONICAL_COLUMNS:
+            attr, unit = CANONICAL_COLUMNS[name]
+            values = getattr(run, attr)
+            if values is None:
+                raise ProblemError(422, f"run {run.name!r} has no channel for {name!r} (its file "
+                                   "lacks the channel for that role)", kind="unknown-channel",
+                                   channel=name)
+            out.append((name, unit, np.asarray(values, dtype=np.float64)))
+            continue
+        col = run.raw.column(name)
+        if col is None:
+            close = run.raw.closest_names(name)
+            hint = f"; closest: {', '.join(close)}" if close else ""
+            raise ProblemError(
+                422, f"no channel {name!r} in run {run.name!r}{hint}; canonical SI channels: "
+                f"{', '.join(CANONICAL_COLUMNS)}", kind="unknown-channel", channel=name)
+        unit = run.raw.units[col]
+        values = run.raw.data[:, col]
+        quantity = _quantity_of(unit)
+        if quantity is not None:
+            values = values * si_factor(unit, quantity)
+            unit = SI_UNITS[quantity]
+        out.append((run.raw.names[col], unit, np.asarray(values, dtype=np.float64)))
+    return out
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+__all__ += ["delete_run", "new_id", "read_upload", "sha256_hex"]

@@ -1,0 +1,264 @@
+"""Request and response bodies of the REST API (pydantic), with the examples the docs show."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+__all__ = [
+    "AnalysisOut",
+    "AnalysisRequest",
+    "ChannelInfo",
+    "FitLinks",
+    "FitOut",
+    "FitRequest",
+    "FitStatus",
+    "Health",
+    "ModelInfo",
+    "ModelParameter",
+    "PSOSettings",
+    "RunFile",
+    "RunOut",
+    "Window",
+]
+
+FitStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+RUN_ID_EXAMPLE = "4f1c0b2a9d7e4e35a1f6c3b8d2e0a9f1"
+FIT_ID_EXAMPLE = "9a2b7c1d3e4f45a6b7c8d9e0f1a2b3c4"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# -- runs ------------------------------------------------------------------------------------
+
+class ChannelInfo(BaseModel):
+    name: str
+    units: str | None = Field(None, description="As the file states them; null for CSV, which "
+                              "carries none (VehicleSim's defaults apply).")
+
+
+class RunFile(BaseModel):
+    name: str = Field(..., description="The uploaded file name (metadata only).")
+    sha256: str
+    size_bytes: int
+
+
+class RunOut(BaseModel):
+    """A stored run: its id, the sha256 of its bytes and the fields of `hitchfit inspect --json`."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": RUN_ID_EXAMPLE,
+        "sha256": "3a7bd3e2360a3d29eea436fcfb7e44c735d117c42d1c1835420b6b9942dd4f1b",
+        "name": "BR20080", "format": "csv-native", "n_samples": 481, "duration_s": 12.0,
+        "sample_interval_s": 0.025,
+        "channels": [{"name": "Vx", "units": None}, {"name": "Fx_H", "units": None}],
+        "payload_kg": 20000.0, "speed_kmh": 80.0, "brake_onset_s": 1.0, "peak_decel_g": 0.55,
+        "hitch_fx_min_N": -98000.0, "hitch_fz_static_N": 147100.0,
+        "files": [{"name": "BR20080.csv", "sha256": "3a7b...", "size_bytes": 81234}],
+        "channel_map": {"speed": "Vx", "hitch_fx": "Fx_H"}, "warnings": [],
+        "created_at": "2026-01-01T12:00:00Z",
+    }]})
+
+    id: str
+    sha256: str = Field(..., description="sha256 of the primary file's bytes followed by the "
+                        "sibling's (.bin/.vsb).")
+    name: str
+    format: str
+    n_samples: int
+    duration_s: float | None
+    sample_interval_s: float | None
+    channels: list[ChannelInfo]
+    payload_kg: float | None
+    speed_kmh: float | None
+    brake_onset_s: float | None
+    peak_decel_g: float | None
+    hitch_fx_min_N: float | None
+    hitch_fz_static_N: float | None
+    files: list[RunFile]
+    channel_map: dict[str, str] = Field(..., description="Role -> channel actually used.")
+    warnings: list[str]
+    created_at: datetime
+
+
+# -- fits ------------------------------------------------------------------------------------
+
+class PSOSettings(_Strict):
+    """Swarm settings; anything left out takes the fitting engine's default."""
+
+    particles: int | None = Field(None, ge=2, le=100_000, description="Swarm size.")
+    iterations: int | None = Field(None, ge=1, le=1_000_000, description="Iteration budget per "
+                                   "restart.")
+    restarts: int | None = Field(None, ge=1, le=1000, description="Independent restarts.")
+    seed: int | None = Field(None, ge=0, le=2**32 - 1, description="Seed the restarts derive "
+                             "from (same seed, same result).")
+
+
+class Window(_Strict):
+    """Time window of the objective, relative to brake onset (either end open when null)."""
+
+    start_s: float | None = Field(None, ge=-1e6, le=1e6)
+    stop_s: float | None = Field(None, ge=-1e6, le=1e6)
+
+
+class FitRequest(_Strict):
+    """What to fit: runs, model, swarm settings, optional window, bounds and fixed values."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={
+        "examples": [{
+            "run_ids": [RUN_ID_EXAMPLE],
+            "model": "velocity",
+            "compare": ["legacy"],
+            "pso": {"particles": 40, "iterations": 200, "restarts": 3, "seed": 0},
+            "window": {"start_s": 0.0, "stop_s": 9.0},
+            "bounds": {"A22": [-60000.0, 60000.0]},
+            "fixed": {},
+        }]})
+
+    run_ids: list[str] = Field(..., min_length=1, description="Ids of uploaded runs.")
+    model: str = Field("velocity", description="Catalogue name (GET /models).")
+    model_options: dict[str, Any] = Field(default_factory=dict,
+                                          description="Model options, e.g. {\"fz_source\": "
+                                          "\"load-transfer\"}.")
+    compare: list[str] | None = Field(None, description="Models fitted beside it for the "
+                                      "comparison (default: legacy).")
+    pso: PSOSettings = Field(default_factory=PSOSettings)
+    window: Window | None = None
+    bounds: dict[str, tuple[float, float]] = Field(default_factory=dict,
+                                                   description="Parameter -> [low, high].")
+    fixed: dict[str, float] = Field(default_factory=dict, description="Parameter -> value held "
+                                    "fixed.")
+    weights: dict[str, float] = Field(default_factory=dict, description="Run id -> weight of its "
+                                      "samples (default 1).")
+    single_group: bool = Field(False, description="Fit all runs as one group even without "
+                               "payloads.")
+    cross_validate: bool = Field(True, description="Leave-one-speed-out cross-validation.")
+
+    @field_validator("run_ids")
+    @classmethod
+    def _unique(cls, v: list[str]) -> list[str]:
+        seen: list[str] = []
+        for x in v:
+            if x not in seen:
+                seen.append(x)
+        return seen
+
+
+class FitLinks(BaseModel):
+    self: str
+    report: dict[str, str] = Field(default_factory=dict, description="Format -> URL, once "
+                                   "succeeded.")
+    plots: list[str] = Field(default_factory=list, description="Plot URLs, once succeeded.")
+
+
+class FitOut(BaseModel):
+    """A fit job and, once succeeded, its report (the fitting engine's report object)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": FIT_ID_EXAMPLE, "status": "running", "progress": 0.42, "best_cost_rms_N": 1530.2,
+        "error": None, "created_at": "2026-01-01T12:00:00Z", "started_at": "2026-01-01T12:00:01Z",
+        "finished_at": None, "report": None, "run_ids": [RUN_ID_EXAMPLE],
+        "cancel_requested": False,
+        "progress_detail": {"load_case": 1, "n_load_cases": 3, "payload_kg": 20000.0,
+                            "model": "velocity", "restart": 0, "iteration": 57},
+        "links": {"self": f"/fits/{FIT_ID_EXAMPLE}", "report": {}, "plots": []},
+    }]})
+
+    id: str
+    status: FitStatus
+    progress: float = Field(..., ge=0, le=1, description="Share of the whole job done.")
+    best_cost_rms_N: float | None = Field(None, description="While running: the best cost of the "
+                                          "swarm at work; once succeeded: the RMS residual over "
+                                          "all samples of all load cases (N).")
+    error: str | None = Field(None, description="Why it failed, and what to change.")
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    report: dict[str, Any] | None = Field(None, description="report.json once succeeded.")
+    run_ids: list[str]
+    request: dict[str, Any] = Field(default_factory=dict, description="The request as accepted.")
+    cancel_requested: bool
+    progress_detail: dict[str, Any] | None = None
+    links: FitLinks
+
+
+# -- analysis --------------------------------------------------------------------------------
+
+class AnalysisRequest(_Strict):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False,
+                              json_schema_extra={"examples": [{"run_ids": [RUN_ID_EXAMPLE]}]})
+
+    run_ids: list[str] = Field(..., min_length=1)
+
+
+class AnalysisOut(BaseModel):
+    id: str = Field(..., description="Addresses this analysis's plots: "
+                    "/analysis/{id}/plots/{name}.png")
+    run_ids: list[str]
+    analysis: dict[str, Any] = Field(..., description="analysis.json")
+    plots: list[str] = Field(default_factory=list, description="Plot URLs.")
+
+
+# -- models ----------------------------------------------------------------------------------
+
+class ModelParameter(BaseModel):
+    name: str
+    unit: str
+    description: str
+    linear: bool
+    default_bounds: tuple[float, float] | None = Field(
+        None, description="Data-derived default search bounds for the runs given in ?run_ids=.")
+
+
+class ModelInfo(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "name": "velocity", "description": "thesis Eq. 5, the new braking hitch model",
+        "is_linear": True, "required_channels": ["speed", "accel", "displacement", "hitch_fz",
+                                                 "brake"],
+        "options": {},
+        "parameters": [{"name": "A21", "unit": "N s/m", "description": "velocity coefficient",
+                        "linear": True, "default_bounds": None}],
+        "default_bounds_rule": "±10 rms(F_xh) / rms(regressor) for each linear coefficient",
+    }]})
+
+    name: str
+    description: str
+    is_linear: bool
+    required_channels: list[str]
+    options: dict[str, Any]
+    parameters: list[ModelParameter]
+    default_bounds_rule: str
+
+
+# -- health ----------------------------------------------------------------------------------
+
+class DatabaseHealth(BaseModel):
+    ok: bool
+    backend: str
+    revision: str | None = None
+    error: str | None = None
+
+
+class WorkerHealth(BaseModel):
+    ok: bool
+    configured: int
+    running: int
+    queued: int
+    pool: str = Field(..., description="ok, broken (being restarted) or stopped")
+
+
+class Health(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "status": "ok", "version": "0.1.0",
+        "database": {"ok": True, "backend": "sqlite", "revision": "0001", "error": None},
+        "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
+    }]})
+
+    status: Literal["ok", "degraded"]
+    version: str
+    database: DatabaseHealth
+    workers: WorkerHealth

@@ -1,0 +1,117 @@
+"""Service settings from ``HITCHFIT_*`` environment variables, with embedded defaults.
+
+With nothing configured, ``hitchfit serve`` keeps everything under ``./hitchfit-data``: a SQLite
+database (WAL) and the content-addressed store of uploaded bytes and fit reports. Point
+``HITCHFIT_DATABASE_URL`` at ``postgresql+psycopg://...`` when one server process on one disk is
+no longer enough.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings"]
+
+
+def _default_workers() -> int:
+    # One fit per core: PSO over sufficient statistics is CPU-bound numpy, and more processes
+    # than cores only share the same cycles.
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+class Settings(BaseSettings):
+    """Everything the service can be configured with (environment variable ``HITCHFIT_<NAME>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="HITCHFIT_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(
+        Path("hitchfit-data"),
+        description="Directory of the embedded database, uploaded bytes and fit reports.",
+    )
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy URL; default SQLite `<data_dir>/hitchfit.db`. PostgreSQL: "
+        "`postgresql+psycopg://user:password@host:5432/dbname`.",
+    )
+    api_key: SecretStr | None = Field(
+        None,
+        description="When set, every route but /health and the docs needs header `X-API-Key`.",
+    )
+    max_upload_mb: float = Field(
+        100.0, gt=0, description="Largest upload request (all files of one run together), MB."
+    )
+    workers: int = Field(
+        default_factory=_default_workers, ge=1, le=64,
+        description="Worker processes that run fits (fits beyond this wait queued).",
+    )
+    max_fit_work: float = Field(
+        5e9, gt=0,
+        description="Cap on particles x iterations x restarts x samples of one fit (the number of "
+        "sample evaluations its swarms may do).",
+    )
+    max_runs_per_fit: int = Field(200, ge=1, description="Most runs one fit may name.")
+    max_particles: int = Field(1000, ge=1, description="Largest swarm one fit may ask for.")
+    max_iterations: int = Field(10000, ge=1, description="Most PSO iterations per restart.")
+    max_restarts: int = Field(20, ge=1, description="Most PSO restarts per swarm.")
+    fit_time_budget_s: float | None = Field(
+        None, gt=0, description="Wall-time budget of each swarm of a fit (unset: iterations only)."
+    )
+    progress_interval_s: float = Field(
+        0.25, gt=0, description="Fit progress is written to (and the cancel flag read from) the "
+        "database at most this often, in seconds."
+    )
+    warm_workers: bool = Field(
+        True, description="Start the worker processes at start-up (else at the first fit)."
+    )
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Origins allowed by CORS, comma-separated (empty: CORS off).",
+    )
+    log_level: str = Field("info", description="uvicorn log level for `hitchfit serve`.")
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [part.strip() for part in text.split(",") if part.strip()]
+        return value
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The database URL, defaulting to the SQLite file inside :attr:`data_dir`."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'hitchfit.db').resolve()}"
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * 1024 * 1024)
+
+    @property
+    def blob_dir(self) -> Path:
+        return self.data_dir / "blobs"
+
+    @property
+    def fits_dir(self) -> Path:
+        return self.data_dir / "fits"
+
+    @property
+    def analyses_dir(self) -> Path:
+        return self.data_dir / "analyses"
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings, read from the environment once (tests call ``cache_clear()`` or
+    override the dependency)."""
+    return Settings()

@@ -1,0 +1,174 @@
+"""Fixtures of the service tests: databases (SQLite and a real PostgreSQL), app clients, runs.
+
+PostgreSQL: ``HITCHFIT_TEST_POSTGRES_URL`` (default ``postgresql+psycopg://postgres@127.0.0.1:5432/
+test``). Each test gets a schema of its own (``search_path`` in the URL), dropped afterwards, so
+tests never see each other's rows. Unreachable server: the PostgreSQL variants skip, unless
+``HITCHFIT_REQUIRE_POSTGRES=1`` (CI), where they fail.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, make_url, text
+
+from app.main import create_app
+from app.settings import Settings
+from model.formats import write_run
+from model.run import run_from_arrays
+
+DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+_pg_state: dict[str, object] = {}
+
+
+def postgres_base_url() -> str:
+    return os.environ.get("HITCHFIT_TEST_POSTGRES_URL", DEFAULT_PG)
+
+
+def postgres_available() -> tuple[bool, str]:
+    if "ok" not in _pg_state:
+        url = make_url(postgres_base_url()).update_query_dict({"connect_timeout": "3"})
+        try:
+            engine = create_engine(url)
+            with engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+            engine.dispose()
+            _pg_state.update(ok=True, why="")
+        except Exception as exc:  # any failure to connect means "not reachable"
+            _pg_state.update(ok=False, why=f"{type(exc).__name__}: {exc}")
+    return bool(_pg_state["ok"]), str(_pg_state["why"])
+
+
+def require_postgres() -> None:
+    ok, why = postgres_available()
+    if ok:
+        return
+    if os.environ.get("HITCHFIT_REQUIRE_POSTGRES") == "1":
+        pytest.fail(f"PostgreSQL at {postgres_base_url()} is required but unreachable: {why}")
+    pytest.skip(f"PostgreSQL at {postgres_base_url()} unreachable: {why}")
+
+
+def _postgres_schema_url() -> Iterator[str]:
+    require_postgres()
+    schema = f"hitchfit_test_{uuid.uuid4().hex[:12]}"
+    base = make_url(postgres_base_url())
+    admin = create_engine(base)
+    with admin.begin() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    try:
+        yield base.update_query_dict({"options": f"-csearch_path={schema}"}).render_as_string(
+            hide_password=False)
+    finally:
+        with admin.begin() as conn:
+            conn.execute(text(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE'))
+        admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def database_url(request, tmp_path: Path) -> Iterator[str]:
+    """The database of one test: a SQLite file, or a fresh schema of the PostgreSQL server."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'db' / 'hitchfit.db'}"
+    else:
+        yield from _postgres_schema_url()
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path) -> Path:
+    return tmp_path / "data"
+
+
+@pytest.fixture
+def make_client(database_url: str, data_dir: Path):
+    """``make_client(**settings)`` -> a TestClient whose lifespan runs (closed at teardown)."""
+    opened: list[TestClient] = []
+
+    def make(**overrides) -> TestClient:
+        values = dict(data_dir=data_dir, database_url=database_url, workers=1,
+                      progress_interval_s=0.05, warm_workers=False)
+        values.update(overrides)
+        client = TestClient(create_app(Settings(**values)))
+        client.__enter__()
+        opened.append(client)
+        return client
+
+    yield make
+    for client in reversed(opened):
+        client.__exit__(None, None, None)
+
+
+@pytest.fixture
+def client(make_client) -> TestClient:
+    return make_client()
+
+
+# -- runs in real TruckSim formats -----------------------------------------------------------
+
+def synthetic_run(name: str, payload_kg: float, speed_kmh: float, *, dt: float = 0.05,
+                  duration_s: float = 8.0, seed: int = 0):
+    """A braking run whose F_xh follows thesis Eq. 5 with plausible coefficients plus noise.
+
+    Small (160 samples) so that fits over HTTP take a fraction of a second.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, dt)
+    onset = 1.0
+    ramp = np.clip((t - onset) / 0.5, 0.0, 1.0)
+    v = np.empty_like(t)
+    v[0] = speed_kmh / 3.6
+    decel = 0.5 * 9.80665 * ramp
+    for i in range(1, t.size):
+        v[i] = max(0.0, v[i - 1] - decel[i] * dt)
+    a = np.gradient(v, t)
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+    m2 = 8000.0 + payload_kg
+    fz = 0.48 * m2 * 9.80665 - 0.2 * m2 * a
+    brake = 0.9 * ramp * (v > 0)
+    fx = (-30.0 * v + 0.45 * m2 * a + 2.0 * x - 0.01 * fz - 4000.0 * brake - 500.0
+          + rng.normal(0.0, 50.0, t.size))
+    channels = {"Vx": v * 3.6, "Ax": a / 9.80665, "Fx_H": fx, "Fz_H": fz, "Pbk_Con": brake,
+                "Station": 100.0 + x}
+    return run_from_arrays(name, t, channels)
+
+
+def write_synthetic(directory: Path, name: str, payload_kg: float, speed_kmh: float,
+                    fmt: str = "csv-native", **kwargs) -> list[Path]:
+    """Write a synthetic run in ``fmt``; returns the files (primary first)."""
+    run = synthetic_run(name, payload_kg, speed_kmh, **kwargs)
+    suffix = {"csv-native": ".csv", "csv-converted": ".csv", "erd": ".erd", "vs32": ".vs",
+              "vs64": ".vs", "mat": ".mat"}[fmt]
+    directory.mkdir(parents=True, exist_ok=True)
+    return write_run(run.raw, directory / f"{name}{suffix}", fmt)
+
+
+@pytest.fixture
+def run_files(tmp_path: Path):
+    """``run_files(name, payload_kg, speed_kmh, fmt)`` -> list of (filename, bytes)."""
+
+    def make(name: str = "BR10060", payload_kg: float = 10000, speed_kmh: float = 60,
+             fmt: str = "csv-native", **kwargs) -> list[tuple[str, bytes]]:
+        paths = write_synthetic(tmp_path / "runs" / uuid.uuid4().hex[:8], name, payload_kg,
+                                speed_kmh, fmt, **kwargs)
+        return [(p.name, p.read_bytes()) for p in paths]
+
+    return make
+
+
+def upload(client: TestClient, files: list[tuple[str, bytes]], **form):
+    """POST /runs with ``files`` as multipart field ``files``."""
+    parts = [("files", (name, data, "application/octet-stream")) for name, data in files]
+    return client.post("/runs", files=parts, data={k: str(v) for k, v in form.items()})
+
+
+def stray_files(data_dir: Path) -> list[str]:
+    """Every file in the blob store (temporary files included)."""
+    root = data_dir / "blobs"
+    if not root.exists():
+        return []
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
