@@ -33,9 +33,10 @@ _NONBLANK = re.compile(rb"\S")
 
 
 def _first_lines(data: bytes, n: int) -> list[str]:
-    head = data[:_SNIFF_BYTES].decode("latin-1")
-    lines = head.replace("\r\n", "\n").split("\n")
-    if len(data) > _SNIFF_BYTES:
+    header_end = data.find(b"\n", 0, 1 << 24)  # a wide header (many channels) is read whole
+    limit = max(_SNIFF_BYTES, header_end + 1 + _SNIFF_BYTES)
+    lines = data[:limit].decode("latin-1").replace("\r\n", "\n").split("\n")
+    if len(data) > limit:
         lines = lines[:-1]  # the last one may be cut
     return lines[:n]
 
@@ -44,9 +45,10 @@ def sniff_csv(data: bytes) -> str | None:
     """``"csv-native"`` or ``"csv-converted"`` when ``data`` looks like a VehicleSim CSV, else ``None``.
 
     A VehicleSim CSV has a comma-separated header of channel names and no tabs, and its rows are
-    numbers. The converter pads its cells to 13 characters, so any data cell with more than the
-    one blank after the comma (or a row starting with a blank) marks it; failing that, a cell
-    with 13 significant digits can only come from the solver's ``%.13g``.
+    numbers. The converter pads its cells to 13 characters, so a data cell with more than the one
+    blank after the comma, or a row starting with a blank, marks it. The time cell of the first
+    rows (``0``, ``0.025``) is always padded by the converter, so this does not miss in practice;
+    without padding the file is the solver's own.
     """
     lines = _first_lines(data, 21)
     if not lines or "\t" in lines[0] or "," not in lines[0]:
