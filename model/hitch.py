@@ -67,6 +67,7 @@ __all__ = [
     "LegacyModel",
     "Parameter",
     "RunInputs",
+    "StepKernel",
     "TwoModeModel",
     "VelocityModel",
     "apply_response",
@@ -138,6 +139,59 @@ class RunInputs:
     design_k2: np.ndarray | None
     hitch_fz_N: np.ndarray
     metadata: dict[str, Any] = field(default_factory=dict)
+    _spectra: dict[int, tuple[np.ndarray, np.ndarray | None]] = field(
+        default_factory=dict, repr=False)
+
+    def windowed(self, mask: np.ndarray | slice) -> RunInputs:
+        """The inputs restricted to the samples of ``mask`` (boolean or slice), for models without
+        dynamics only (a lag needs the whole history; :meth:`HitchModel.predict_inputs` refuses
+        these)."""
+        design0 = self.design0[mask]
+        return dataclasses.replace(
+            self, n_samples=int(design0.shape[0]), design0=design0,
+            design_k2=None if self.design_k2 is None else self.design_k2[mask],
+            hitch_fz_N=self.hitch_fz_N[mask], metadata={**self.metadata, "windowed": True},
+            _spectra={},
+        )
+
+    def delta_spectra(self, nfft: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Real FFTs (length ``nfft``) of the sample-to-sample increments of the design columns,
+        ``(n_linear, nfft // 2 + 1)`` each for ``design0`` and ``design_k2``; cached per ``nfft``.
+
+        A lag's output is ``row 0 + increments * step response``; the increments do not depend
+        on the particle, so their spectra are computed once per run.
+        """
+        cached = self._spectra.get(nfft)
+        if cached is None:
+            def spec(X):
+                dX = np.diff(X, axis=0, prepend=X[:1])
+                return np.ascontiguousarray(scipy.fft.rfft(dX, nfft, axis=0).T)
+            cached = (spec(self.design0),
+                      None if self.design_k2 is None else spec(self.design_k2))
+            self._spectra[nfft] = cached
+        return cached
+
+
+class StepKernel:
+    """Sampled unit step responses ``(P, n_max)`` of a swarm's output dynamics.
+
+    One kernel serves every run of its sample interval that is at most ``n_max`` long: the FFT
+    length ``nfft >= 2 n_max - 1`` keeps the linear convolution free of wrap-around, and the
+    kernel's spectrum is computed once.
+    """
+
+    def __init__(self, step_response: np.ndarray) -> None:
+        self.step = np.atleast_2d(np.asarray(step_response, dtype=np.float64))
+        self.n_max = int(self.step.shape[1])
+        self.nfft = scipy.fft.next_fast_len(2 * self.n_max - 1, real=True)
+        self._spectrum: np.ndarray | None = None
+
+    @property
+    def spectrum(self) -> np.ndarray:
+        """``(P, nfft // 2 + 1)`` real FFT of the step responses."""
+        if self._spectrum is None:
+            self._spectrum = scipy.fft.rfft(self.step, self.nfft, axis=1)
+        return self._spectrum
 
 
 def _as_vehicle(vehicle: VehicleParams | Mapping[str, float] | None) -> VehicleParams:
@@ -333,8 +387,9 @@ class HitchModel(ABC):
         )
 
     # -- evaluation ------------------------------------------------------------------------
-    def _split_nonlinear(self, theta_nl) -> tuple[np.ndarray, np.ndarray | None]:
-        """``(P, n_dynamic)`` dynamic parameters and ``(P,)`` K2 (or ``None``)."""
+    def split_nonlinear(self, theta_nl) -> tuple[np.ndarray, np.ndarray | None]:
+        """Nonlinear values ``(P, n_nonlinear)`` split into the ``(P, n_dynamic)`` parameters of
+        the model's own dynamics (``wn``, ``zeta``) and ``(P,)`` K2 (``None`` without)."""
         nl = np.atleast_2d(np.asarray(theta_nl, dtype=np.float64))
         n_nl = self.nonlinear_index.size
         if nl.shape[1] != n_nl:
@@ -344,49 +399,80 @@ class HitchModel(ABC):
         k2 = nl[:, -1] if self.uses_load_transfer else None
         return nl[:, : self.n_dynamic], k2
 
-    def _kernel_for(self, inp: RunInputs, theta_dyn: np.ndarray, kernel) -> np.ndarray | None:
+    def _kernel_for(self, inp: RunInputs, theta_dyn: np.ndarray, kernel) -> StepKernel | None:
         if self.n_dynamic == 0:
             return None
+        if inp.metadata.get("windowed"):
+            raise ValueError(f"model {self.name!r} has output dynamics: evaluate it on the whole "
+                             f"run {inp.name!r}, then window the prediction")
         if kernel is None:
             kernel = self.response_kernel(theta_dyn, inp.dt_s, inp.n_samples)
-        return kernel[:, : inp.n_samples]
+        if not isinstance(kernel, StepKernel):
+            kernel = StepKernel(kernel)
+        if kernel.n_max < inp.n_samples:
+            raise ValueError(f"run {inp.name!r}: a response kernel of {kernel.n_max} samples is "
+                             f"shorter than the run ({inp.n_samples})")
+        return kernel
 
     def design_inputs(self, inp: RunInputs, theta_nl=None, *, kernel=None) -> np.ndarray:
-        """:meth:`design` on prepared inputs (``kernel``: a precomputed :meth:`response_kernel`
-        at least ``n_samples`` long)."""
+        """:meth:`design` on prepared inputs.
+
+        ``kernel``: a precomputed :class:`StepKernel` (or step-response array) of
+        :meth:`response_kernel` for this swarm, at least ``n_samples`` long.
+        """
         if self.is_linear:
             return inp.design0
         if theta_nl is None:
             raise ValueError(f"model {self.name!r} is nonlinear: design needs theta_nl "
                              f"({[self.param_names[i] for i in self.nonlinear_index]})")
-        theta_dyn, k2 = self._split_nonlinear(theta_nl)
+        theta_dyn, k2 = self.split_nonlinear(theta_nl)
         P = theta_dyn.shape[0]
-        if k2 is not None:
-            X = inp.design0 + k2[:, None, None] * inp.design_k2
-        else:
-            X = np.broadcast_to(inp.design0, (P, *inp.design0.shape))
         kern = self._kernel_for(inp, theta_dyn, kernel)
-        if kern is not None:
-            return apply_response(X, kern)
-        return np.array(X)
+        if kern is None:
+            if k2 is not None:
+                return inp.design0 + k2[:, None, None] * inp.design_k2
+            return np.array(np.broadcast_to(inp.design0, (P, *inp.design0.shape)))
+        # lagged columns: first row + (column increments) * (step response), per particle
+        f0, f1 = inp.delta_spectra(kern.nfft)
+        row0 = np.broadcast_to(inp.design0[0], (P, f0.shape[0]))
+        if k2 is not None:
+            fx = f0[None] + k2[:, None, None] * f1[None]
+            row0 = row0 + k2[:, None] * inp.design_k2[0][None]
+        else:
+            fx = f0[None]
+        lagged = scipy.fft.irfft(fx * kern.spectrum[:, None, :], kern.nfft, axis=2)
+        out = np.ascontiguousarray(lagged[:, :, : inp.n_samples].transpose(0, 2, 1))
+        out += row0[:, None, :]
+        return out
 
     def predict_inputs(self, theta, inp: RunInputs, *, kernel=None) -> np.ndarray:
-        """:meth:`predict` on prepared inputs."""
+        """:meth:`predict` on prepared inputs (``kernel`` as in :meth:`design_inputs`)."""
         theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
         if theta.shape[1] != self.n_params:
             raise ValueError(f"model {self.name!r} has {self.n_params} parameters "
                              f"{list(self.param_names)}, got theta of shape {theta.shape}")
         lin = theta[:, self.linear_index]
-        u = lin @ inp.design0.T
         if self.is_linear:
-            return u
-        theta_dyn, k2 = self._split_nonlinear(theta[:, self.nonlinear_index])
-        if k2 is not None:
-            u += k2[:, None] * (lin @ inp.design_k2.T)
+            return lin @ inp.design0.T
+        theta_dyn, k2 = self.split_nonlinear(theta[:, self.nonlinear_index])
         kern = self._kernel_for(inp, theta_dyn, kernel)
-        if kern is not None:
-            u = apply_response(u, kern)
-        return u
+        if kern is None:
+            u = lin @ inp.design0.T
+            if k2 is not None:
+                u += k2[:, None] * (lin @ inp.design_k2.T)
+            return u
+        # The lag is linear: transform the particle-independent column increments once per run
+        # and combine them per particle in the frequency domain; one inverse FFT per particle.
+        f0, f1 = inp.delta_spectra(kern.nfft)
+        spec = lin @ f0
+        u0 = lin @ inp.design0[0]
+        if k2 is not None:
+            spec += k2[:, None] * (lin @ f1)
+            u0 += k2 * (lin @ inp.design_k2[0])
+        spec *= kern.spectrum
+        y = scipy.fft.irfft(spec, kern.nfft, axis=1)[:, : inp.n_samples]
+        y += u0[:, None]
+        return y
 
     def design(self, run: Run, theta_nl: np.ndarray | None = None) -> np.ndarray:
         """Design matrix of the linear parameters.
@@ -575,8 +661,8 @@ def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarra
 
     Sampling the continuous step response is exact for the zero-order-hold discretisation (it is
     step invariant). Closed forms per regime, written so that nothing overflows or cancels badly:
-    underdamped ``e^{mu t} [cos(wd t) + zeta wn t sinc(wd t)]`` (``sinc`` stays accurate as
-    ``zeta -> 1``), overdamped/critical with the two decaying exponentials and ``expm1`` where
+    underdamped ``1 - e^{mu t} [cos(wd t) + zeta wn sin(wd t) / wd]`` (``sin(wd t) / wd`` stays
+    accurate as ``zeta -> 1``), overdamped/critical with the two decaying exponentials and ``expm1`` where
     they nearly coincide.
 
     Parameters
@@ -597,15 +683,14 @@ def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarra
     t = np.arange(n, dtype=np.float64)[None, :] * float(dt_s)
     out = np.empty((wn.shape[0], n))
     mu = -z * wn
-    q = z * z - 1.0
+    q = (z - 1.0) * (z + 1.0)
     r = wn * np.sqrt(np.abs(q))
     under = (q < 0).ravel()
     if under.any():
         wd, m, zw = r[under], mu[under], (z * wn)[under]
-        em = np.exp(m * t)
-        c = em * np.cos(wd * t)
-        s = em * t * np.sinc(wd * t / np.pi)
-        out[under] = 1.0 - c - zw * s
+        angle = wd * t
+        # sin(wd t) / wd stays accurate as wd -> 0 (no cancellation), unlike zeta / sqrt(1 - zeta^2)
+        out[under] = 1.0 - np.exp(m * t) * (np.cos(angle) + (zw / wd) * np.sin(angle))
     over = ~under
     if over.any():
         rb, m, zw = r[over], mu[over], (z * wn)[over]

@@ -20,13 +20,21 @@ from typing import NamedTuple
 
 import numpy as np
 
-from model.hitch import HitchModel, RunInputs
+from model.hitch import HitchModel, RunInputs, StepKernel
 from model.run import Run
 
 __all__ = ["LoadCaseSimulator", "NormalEquations"]
 
 _DT_RTOL = 1e-12
 """Runs whose sample intervals agree to this share one lag kernel."""
+
+
+def _span(mask: np.ndarray) -> slice:
+    idx = np.flatnonzero(mask)
+    first, last = int(idx[0]), int(idx[-1])
+    if last - first + 1 != idx.size:  # not expected for increasing time; keep it honest anyway
+        raise ValueError("window mask is not one span of samples")
+    return slice(first, last + 1)
 
 
 class NormalEquations(NamedTuple):
@@ -113,12 +121,14 @@ class LoadCaseSimulator:
         self.inputs: tuple[RunInputs, ...] = tuple(inputs)
         self.window_s = None if window_s is None else (window_s[0], window_s[1])
         self.masks: tuple[np.ndarray, ...] = tuple(self._mask(r) for r in self.runs)
+        # Time increases, so a window is one span of samples: index with slices (views, no copies).
+        self._spans = tuple(_span(m) for m in self.masks)
         self.run_weights = self._run_weights(weights)
 
         counts = [int(m.sum()) for m in self.masks]
         edges = np.concatenate([[0], np.cumsum(counts)])
         self.slices: tuple[slice, ...] = tuple(slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True))
-        self._targets = [r.hitch_fx_N[m] for r, m in zip(self.runs, self.masks, strict=True)]
+        self._targets = [r.hitch_fx_N[sp] for r, sp in zip(self.runs, self._spans, strict=True)]
         self.y = np.concatenate(self._targets)
         self.sample_weights = np.repeat(self.run_weights, counts)
         self._weight_sum = float(np.dot(self.run_weights, counts))
@@ -136,6 +146,19 @@ class LoadCaseSimulator:
             else:
                 groups.append((inp.dt_s, inp.n_samples, [i]))
         self._dt_groups = groups
+        # Without output dynamics a sample's prediction needs only that sample: evaluate the
+        # windowed samples alone.
+        self._windowed_inputs = None
+        self._residual_ops: tuple[np.ndarray, ...] | None = None
+        if model.n_dynamic == 0:
+            self._windowed_inputs = tuple(inp.windowed(sp)
+                                          for inp, sp in zip(self.inputs, self._spans, strict=True))
+            # residual = [lin, K2 lin, 1] @ [design0, design_k2, -y]^T: one product per run
+            self._residual_ops = tuple(
+                np.ascontiguousarray(np.column_stack(
+                    [inp.design0] + ([] if inp.design_k2 is None else [inp.design_k2])
+                    + [-target]).T)
+                for inp, target in zip(self._windowed_inputs, self._targets, strict=True))
 
     # -- construction helpers --------------------------------------------------------------
     def _mask(self, run: Run) -> np.ndarray:
@@ -194,15 +217,15 @@ class LoadCaseSimulator:
                              f"{list(self.model.param_names)}, got {theta.shape}")
         return theta
 
-    def _kernels(self, theta_nl: np.ndarray | None) -> list[np.ndarray | None]:
+    def _kernels(self, theta_nl: np.ndarray | None) -> list[StepKernel | None]:
         """Per run, the shared lag kernel of its sample-rate group (``None`` without dynamics)."""
-        kernels: list[np.ndarray | None] = [None] * len(self.runs)
+        kernels: list[StepKernel | None] = [None] * len(self.runs)
         n_dyn = self.model.n_dynamic
         if n_dyn == 0 or theta_nl is None:
             return kernels
         theta_dyn = np.atleast_2d(theta_nl)[:, :n_dyn]
         for dt, n_max, members in self._dt_groups:
-            kern = self.model.response_kernel(theta_dyn, dt, n_max)
+            kern = StepKernel(self.model.response_kernel(theta_dyn, dt, n_max))
             for i in members:
                 kernels[i] = kern
         return kernels
@@ -215,10 +238,15 @@ class LoadCaseSimulator:
         return [self.model.predict_inputs(theta, inp, kernel=k)
                 for inp, k in zip(self.inputs, kernels, strict=True)]
 
+    def _predict_each_windowed(self, theta) -> list[np.ndarray]:
+        if self._windowed_inputs is not None:
+            theta = self._check_theta(theta)
+            return [self.model.predict_inputs(theta, inp) for inp in self._windowed_inputs]
+        return [p[:, sp] for p, sp in zip(self.predict(theta), self._spans, strict=True)]
+
     def predict_windowed(self, theta) -> np.ndarray:
         """Predictions over the windowed samples, stacked like :attr:`y`: ``(P, N)``."""
-        preds = self.predict(theta)
-        return np.concatenate([p[:, m] for p, m in zip(preds, self.masks, strict=True)], axis=1)
+        return np.concatenate(self._predict_each_windowed(theta), axis=1)
 
     def residuals(self, theta) -> np.ndarray:
         """Prediction minus target over the windowed samples, ``(P, N)`` (N)."""
@@ -226,27 +254,43 @@ class LoadCaseSimulator:
 
     def residual_rms(self, theta) -> np.ndarray:
         """Weighted RMS of the windowed residual per particle, ``(P,)`` (N)."""
-        preds = self.predict(theta)
+        if self._residual_ops is not None:
+            return self._static_residual_rms(self._check_theta(theta))
+        preds = self._predict_each_windowed(theta)
         acc = np.zeros(preds[0].shape[0])
-        for pred, mask, target, w in zip(preds, self.masks, self._targets, self.run_weights,
-                                         strict=True):
+        for pred, target, w in zip(preds, self._targets, self.run_weights, strict=True):
             if w == 0:
                 continue
-            e = pred[:, mask] - target[None, :]
+            e = pred - target[None, :]
+            acc += w * np.einsum("ps,ps->p", e, e)
+        return np.sqrt(acc / self._weight_sum)
+
+    def _static_residual_rms(self, theta: np.ndarray) -> np.ndarray:
+        lin = theta[:, self.model.linear_index]
+        parts = [lin]
+        if self.model.uses_load_transfer:
+            _, k2 = self.model.split_nonlinear(theta[:, self.model.nonlinear_index])
+            parts.append(k2[:, None] * lin)
+        coef = np.concatenate([*parts, np.ones((theta.shape[0], 1))], axis=1)
+        acc = np.zeros(theta.shape[0])
+        for op, w in zip(self._residual_ops, self.run_weights, strict=True):
+            if w == 0:
+                continue
+            e = coef @ op
             acc += w * np.einsum("ps,ps->p", e, e)
         return np.sqrt(acc / self._weight_sum)
 
     # -- linear structure ------------------------------------------------------------------
     def _designs(self, theta_nl) -> list[np.ndarray]:
         if self.model.is_linear:
-            return [inp.design0[m] for inp, m in zip(self.inputs, self.masks, strict=True)]
+            return [inp.design0[sp] for inp, sp in zip(self.inputs, self._spans, strict=True)]
         if theta_nl is None:
             raise ValueError(f"model {self.model.name!r} is nonlinear: give theta_nl for "
                              f"{[self.model.param_names[i] for i in self.model.nonlinear_index]}")
         theta_nl = np.atleast_2d(np.asarray(theta_nl, dtype=np.float64))
         kernels = self._kernels(theta_nl)
-        return [self.model.design_inputs(inp, theta_nl, kernel=k)[:, m, :]
-                for inp, k, m in zip(self.inputs, kernels, self.masks, strict=True)]
+        return [self.model.design_inputs(inp, theta_nl, kernel=k)[:, sp, :]
+                for inp, k, sp in zip(self.inputs, kernels, self._spans, strict=True)]
 
     def design_stack(self, theta_nl=None) -> np.ndarray:
         """Windowed design matrices of all runs stacked like :attr:`y`.

@@ -12,6 +12,7 @@ from model.errors import RunFormatError
 from model.hitch import (
     MODELS,
     LaggedModel,
+    StepKernel,
     apply_response,
     get_model,
     second_order_step_response,
@@ -315,3 +316,23 @@ def test_lagged_is_a_lagged_velocity_model(runs):
     assert np.all(np.diff(static[rise]) < 0)
     assert np.all(lagged[rise] > static[rise])
     assert isinstance(get_model("lagged"), LaggedModel)
+
+
+def test_a_lag_is_never_evaluated_on_a_windowed_or_truncated_history(runs):
+    model = get_model("lagged")
+    theta = random_theta(model, runs, 2, seed=2)
+    inp = model.prepare(runs[0])
+    with pytest.raises(ValueError, match="whole run"):
+        model.predict_inputs(theta, inp.windowed(runs[0].window(0.0, 5.0)))
+    short = StepKernel(model.response_kernel(theta[:, 6:8], runs[0].dt_s, runs[0].n_samples - 1))
+    with pytest.raises(ValueError, match="shorter than the run"):
+        model.predict_inputs(theta, inp, kernel=short)
+    # a longer kernel (a longer run of the same rate) gives the same result as the run's own
+    long = StepKernel(model.response_kernel(theta[:, 6:8], runs[0].dt_s, runs[0].n_samples + 333))
+    assert_rel_close(model.predict_inputs(theta, inp, kernel=long), model.predict(theta, runs[0]),
+                     rtol=1e-12)
+    static = get_model("velocity")
+    mask = runs[0].window(0.0, 5.0)
+    np.testing.assert_array_equal(
+        static.predict_inputs(theta[:, :6], static.prepare(runs[0]).windowed(mask)),
+        static.predict(theta[:, :6], runs[0])[:, mask])
