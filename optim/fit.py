@@ -338,6 +338,7 @@ class _Solved:
     upper: np.ndarray
     polish: polish_mod.PolishOutcome | None
     oracle: oracle.OracleResult | None
+    search: np.ndarray
 
 
 def _bounds(model: HitchModel, runs: Sequence[Run], overrides: Mapping[str, tuple[float, float]]):
@@ -408,7 +409,7 @@ def _solve(
     cost = evaluator.cost_full(theta_free)
     orc = oracle.least_squares_optimum(objective) if isinstance(objective, LinearObjective) else None
     return _Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
-                   cost, pso_cost, swarm, lo, hi, polished, orc)
+                   cost, pso_cost, swarm, lo, hi, polished, orc, search)
 
 
 def _speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:
@@ -447,21 +448,25 @@ def _pso_info(s: _Solved, options: FitOptions) -> PSOInfo:
 
 def _bound_warnings(s: _Solved) -> list[str]:
     out = []
-    names = s.layout.free_names
-    lo, hi = s.lower[s.layout.free], s.upper[s.layout.free]
-    span = hi - lo
-    x = s.swarm.x if not isinstance(s.objective, SeparableObjective) else None
-    for j, name in enumerate(names):
+    names = s.model.param_names
+    free = s.layout.free
+    for j, i in enumerate(free):
         v = s.theta_free[j]
-        if v < lo[j] or v > hi[j]:
+        if v < s.lower[i] or v > s.upper[i]:
             out.append(
-                f"{name} = {v:.6g} lies outside the search bounds [{lo[j]:.4g}, {hi[j]:.4g}] (the "
-                "polish went there); widen them with bounds if the swarm should search that far"
+                f"{names[i]} = {v:.6g} lies outside the search bounds [{s.lower[i]:.4g}, "
+                f"{s.upper[i]:.4g}] (the polish went there); widen them with bounds if the swarm "
+                "should search that far"
             )
-        elif x is not None and min(x[j] - lo[j], hi[j] - x[j]) < 1e-3 * span[j]:
+    search = s.search
+    for j, i in enumerate(search):
+        x, lo, hi = s.swarm.x[j], s.lower[i], s.upper[i]
+        if min(x - lo, hi - x) < 1e-3 * (hi - lo):
+            nonlinear = i in set(s.model.nonlinear_index.tolist())
             out.append(
-                f"the swarm's best {name} = {x[j]:.6g} is at its search bound "
-                f"[{lo[j]:.4g}, {hi[j]:.4g}]; the optimum may lie beyond it"
+                f"the swarm's best {names[i]} = {x:.6g} is at its search bound [{lo:.4g}, {hi:.4g}]"
+                + ("; the data may want a value beyond the model's range" if nonlinear
+                   else "; the optimum may lie beyond it")
             )
     return out
 

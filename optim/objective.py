@@ -63,6 +63,10 @@ def build_simulator(
     return LoadCaseSimulator(model, runs, window_s=window_s, weights=w or None)
 
 
+_RCOND = 1e-12
+"""Relative eigenvalue of an equilibrated normal matrix below which its direction is null."""
+
+
 class ParameterLayout:
     """Which of a model's parameters are searched and which are held fixed.
 
@@ -297,28 +301,38 @@ class SeparableObjective(_Base):
         return Gaa, ba, c
 
     @staticmethod
-    def _solve(G: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def _solve(G: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per particle the least-squares solution and its mean-square residual.
+
+        The normal matrix is equilibrated and pseudo-inverted with eigenvalues below
+        ``_RCOND`` of the largest treated as null (they are rounding noise: the normal matrix
+        squares the design's condition number). The mean square is the quadratic form evaluated
+        at that solution, ``c - 2 theta.b + theta' G theta``: the cost of an actual coefficient
+        vector, never the shortcut ``c - theta.b``, which is only exact at an exact solution and
+        can fall below the true minimum when the design is nearly rank-deficient.
+        """
         d = np.sqrt(np.abs(np.einsum("pii->pi", G)))
-        ok = np.all(np.isfinite(G), axis=(1, 2)) & np.all(np.isfinite(b), axis=1)
+        ok = (np.all(np.isfinite(G), axis=(1, 2)) & np.all(np.isfinite(b), axis=1)
+              & np.isfinite(c))
         d = np.where(np.isfinite(d) & (d > 0), d, 1.0)
         Gs = np.where(ok[:, None, None], G / (d[:, :, None] * d[:, None, :]), np.eye(G.shape[1]))
         bs = np.where(ok[:, None], b / d, 0.0)
-        z = np.einsum("pij,pj->pi", np.linalg.pinv(Gs, rcond=1e-13, hermitian=True), bs)
+        z = np.einsum("pij,pj->pi", np.linalg.pinv(Gs, rcond=_RCOND, hermitian=True), bs)
+        ms = c - 2.0 * np.einsum("pi,pi->p", z, bs) + np.einsum("pi,pij,pj->p", z, Gs, z)
         z[~ok] = np.nan
-        return z / d
+        ms[~ok] = np.nan
+        return z / d, np.maximum(ms, 0.0)
 
     def solve_linear(self, x: np.ndarray) -> np.ndarray:
         """``(P, n_free_linear)``: the least-squares linear values at each particle's nonlinear ones."""
-        G, b, _ = self._reduced(np.atleast_2d(x))
-        return self._solve(G, b)
+        G, b, c = self._reduced(np.atleast_2d(x))
+        return self._solve(G, b, c)[0]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        x = np.atleast_2d(x)
         with np.errstate(all="ignore"):
-            G, b, c = self._reduced(x)
-            theta_a = self._solve(G, b)
-            ms = c - np.einsum("pi,pi->p", theta_a, b)
-        return np.sqrt(np.maximum(ms, 0.0))
+            G, b, c = self._reduced(np.atleast_2d(x))
+            _, ms = self._solve(G, b, c)
+        return np.sqrt(ms)
 
     def assemble(self, x: np.ndarray) -> np.ndarray:
         """Free vectors (layout order) from the nonlinear values ``x`` and their linear solution."""

@@ -9,20 +9,22 @@ pyswarms 1.3.0 has three habits a service cannot live with (DOMAIN.md section 5)
   every logger's ``disabled`` flag afterwards in any case, so a foreign ``LOG_CFG`` cannot touch the
   host process's logging either.
 - It has no seed and draws from the global ``np.random``, so two fits in threads of one process
-  would interleave their draws. Choice made here: we drive the swarm ourselves, one iteration at a
-  time, with pyswarms' own machinery (``GlobalBestPSO`` builds the swarm; ``compute_pbest``, the
+  would interleave their draws (and anything else in the process drawing from ``np.random``
+  would shift them). Choice made here: we drive the swarm ourselves, one iteration at a time,
+  with pyswarms' own machinery (``GlobalBestPSO`` holds the swarm; ``compute_pbest``, the
   ``Star`` topology's ``compute_gbest`` and ``compute_position``, its velocity handler and its
-  ``intermediate`` boundary handler do the updates) and a private ``RandomState`` per restart.
-  Building the optimiser draws the initial positions and velocities from the global state: that
-  happens under a process-wide lock with the global state swapped for the restart's and swapped
-  back. The velocity update, the one per-iteration step that draws, is pyswarms' formula
-  (``ops.compute_velocity``: ``w v + c1 r1 (pbest - x) + c2 r2 (gbest - x)``, then the velocity
-  handler) with ``r1``, ``r2`` drawn in the same order from the restart's own ``RandomState``.
-  The global state is never touched per iteration (swapping it costs ~0.1 ms, more than a whole
-  swarm evaluation of a linear model), and no lock is held while iterating, so fits in threads
-  run side by side. A restart with seed ``s`` is draw for draw pyswarms' own
-  ``GlobalBestPSO.optimize`` after ``np.random.seed(s)`` (``tests/optim/test_pso.py`` checks the
-  cost histories agree exactly), whatever runs beside it.
+  ``intermediate`` boundary handler do the updates) and a private ``RandomState`` per restart
+  for every random number the swarm uses: the initial positions and velocities (drawn as
+  pyswarms' ``create_swarm`` draws them, handed over as ``init_pos`` and the swarm's velocity)
+  and the velocity update (pyswarms' formula ``w v + c1 r1 (pbest - x) + c2 r2 (gbest - x)``
+  from ``ops.compute_velocity``, with ``r1``, ``r2`` drawn in the same order). Nothing the
+  results depend on comes from the global state, so no lock is held while iterating and fits in
+  threads run side by side, whatever else draws from ``np.random`` meanwhile. (Building the
+  swarm still makes pyswarms draw an unused velocity from the global state: that happens under a
+  lock with the global state saved and restored, so a sequential caller's ``np.random`` stream
+  is not advanced.) A restart with seed ``s`` is draw for draw pyswarms' own
+  ``GlobalBestPSO.optimize`` after ``np.random.seed(s)``: ``tests/optim/test_pso.py`` checks
+  that the cost histories agree exactly.
 - All-infinite costs on the first iteration crash it; non-finite costs become :data:`PENALTY_COST`.
 
 The swarm searches a scaled space (:class:`SearchSpace`), never raw units: by default each
@@ -133,18 +135,30 @@ with quiet_pyswarms():
 
 
 @contextmanager
-def _global_random(state: list):
-    """Swap the global ``np.random`` state for ``state[0]`` (a legacy MT19937 state tuple) under
-    the lock, and store the advanced state back into ``state[0]`` on exit."""
+def _global_random_preserved():
+    """Under the lock, give the global ``np.random`` state back as it was on entry."""
     # The legacy global state is the point here: it is what pyswarms draws from.
     with _LOCK:
         saved = np.random.get_state()  # noqa: NPY002
-        np.random.set_state(state[0])  # noqa: NPY002
         try:
             yield
         finally:
-            state[0] = np.random.get_state()  # noqa: NPY002
             np.random.set_state(saved)  # noqa: NPY002
+
+
+def _initial_swarm(rng: np.random.RandomState, n_particles: int, lower: np.ndarray,
+                   upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities as a freshly built ``GlobalBestPSO`` draws them after
+    ``np.random.seed``: ``generate_swarm`` then ``generate_velocity`` (clamp ``(0, 1)``), twice,
+    since its constructor resets twice (``SwarmOptimizer.__init__`` and its own); the second
+    draw is the swarm it starts from."""
+    size = (n_particles, lower.size)
+    for _ in range(2):
+        low = np.repeat(lower[np.newaxis, :], n_particles, axis=0)
+        high = np.repeat(upper[np.newaxis, :], n_particles, axis=0)
+        position = 1.0 * rng.uniform(low=low, high=high, size=size)
+        velocity = (1 - 0) * rng.random_sample(size=size) + 0
+    return position, velocity
 
 
 def restart_seeds(seed: int, restarts: int) -> list[int]:
@@ -377,20 +391,18 @@ def minimize(
     opt = None
     for r, rseed in enumerate(seeds):
         t_restart = time.perf_counter()
-        state = [np.random.RandomState(rseed).get_state()]
-        with _global_random(state), quiet_pyswarms():
+        rng = np.random.RandomState(rseed)
+        position, velocity = _initial_swarm(rng, int(particles), unit[0], unit[1])
+        with _global_random_preserved(), quiet_pyswarms():
             if opt is None:
                 opt = GlobalBestPSO(
                     n_particles=int(particles), dimensions=n_dims, options=opts, bounds=unit,
-                    bh_strategy="intermediate",
+                    bh_strategy="intermediate", init_pos=position,
                 )
             else:
-                # A fresh optimiser resets twice (SwarmOptimizer.__init__ and GlobalBestPSO's):
-                # do the same so every restart draws exactly like a newly built one.
+                opt.init_pos = position
                 opt.reset()
-                opt.reset()
-        rng = np.random.RandomState()
-        rng.set_state(state[0])
+        opt.swarm.velocity = velocity
         swarm = opt.swarm
         opt.bh.memory = swarm.position
         opt.vh.memory = swarm.position
