@@ -254,6 +254,24 @@ def _predict(model_name: str, model_options: Mapping, parameters: Mapping[str, f
     return model.predict(theta, run)[0]
 
 
+def _predict_compared(name: str, primary_options: Mapping, parameters: Mapping[str, float],
+                      run: Run) -> np.ndarray | None:
+    """A compared model's prediction: built with the primary's options when its fitted parameters
+    say so (e.g. a K2 from ``fz_source="load-transfer"``), else with none; ``None`` if neither
+    matches (an overlay is not worth failing the report for)."""
+    for options in (primary_options or {}, {}):
+        try:
+            model = get_model(name, **dict(options))
+        except (KeyError, ValueError):
+            continue
+        if set(model.param_names) == set(parameters):
+            try:
+                return _predict(name, options, parameters, run)
+            except (KeyError, ValueError):  # RunFormatError is a ValueError
+                return None
+    return None
+
+
 def fit_predictions(report, runs: Sequence[Run]) -> dict[str, dict[str, np.ndarray]]:
     """Run name -> model name -> predicted F_xh with the fitted coefficients of its load case.
 
@@ -273,7 +291,9 @@ def fit_predictions(report, runs: Sequence[Run]) -> dict[str, dict[str, np.ndarr
             if comp is not None:
                 for other, params in comp.parameters.items():
                     if other != lc.model and params:
-                        preds[other] = _predict(other, {}, params, run)
+                        pred = _predict_compared(other, lc.model_options, params, run)
+                        if pred is not None:
+                            preds[other] = pred
             out[name] = preds
     return out
 

@@ -7,7 +7,6 @@ import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
-import pytest
 
 from model.hitch import get_model
 from model.run import run_from_arrays
@@ -152,14 +151,13 @@ def test_analysis_plots(tmp_path):
     assert labels == ["measured (Fz_H)", "Eq. 2"]
 
 
-@pytest.mark.parametrize("call", ["fit", "analysis"])
-def test_plotting_never_imports_pyplot(tmp_path, call):
+def test_plotting_never_imports_pyplot(tmp_path):
     code = f"""
 import sys, numpy as np
 from optim import plots
 t = np.linspace(0, 1, 50)
-fig = plots.fit_figure(t, t, t) if {call!r} == "fit" else plots.convergence_figure([[3.0, 2.0]])
-plots.save_figure(fig, {str(tmp_path)!r}, "x")
+plots.save_figure(plots.fit_figure(t, t, t), {str(tmp_path)!r}, "a")
+plots.save_figure(plots.convergence_figure([[3.0, 2.0]]), {str(tmp_path)!r}, "b")
 assert "matplotlib.pyplot" not in sys.modules, "pyplot imported"
 """
     subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)

@@ -289,7 +289,7 @@ def test_report_from_dict_renders_the_same(report, runs):
 
 
 def test_write_report_writes_every_file_and_links_existing_plots(tmp_path, report, runs):
-    given = [r for r in runs if r.speed_kmh != 80]  # plots only for the runs at hand
+    given = [runs[0], runs[5]]  # BR10060, BR20100: plots only for the runs at hand
     written = write_report(report, given, tmp_path)
     for name in ("report.json", "report.md", "report.html", "runs.csv"):
         assert written[name] == tmp_path / name and written[name].is_file()
@@ -301,7 +301,7 @@ def test_write_report_writes_every_file_and_links_existing_plots(tmp_path, repor
     expected = {"plots/fit_BR10060.png", "plots/convergence_20000kg.png", "plots/coefficients.png",
                 "plots/peaks_vs_speed.png", "plots/load_transfer_BR20100.png"}
     assert expected <= set(linked)
-    assert not any("BR10080" in rel for rel in linked)
+    assert not any("BR10080" in rel or "BR20060" in rel for rel in linked)
     for rel in linked:
         assert (tmp_path / rel).is_file() and (tmp_path / rel).with_suffix(".svg").is_file()
         assert rel in written

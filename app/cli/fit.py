@@ -1,0 +1,287 @@
+"""``hitchfit fit``: fit a hitch model to runs, write the report, print the Table-3-style table.
+
+Also home of the input helpers ``hitchfit analyze`` shares: reading files or directories
+(payload and speed from ``BRmmsss`` names or a ``manifest.json``), ``ROLE=NAME`` channel maps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from model.errors import RunFormatError
+from model.run import ROLE_QUANTITIES, Run
+
+HELP = "fit a hitch model to runs and write report.json/.md/.html, runs.csv and plots"
+
+EXIT_BAD_INPUT = 2
+
+
+class CliError(Exception):
+    """Bad input the user can fix; printed as one line, exit status 2."""
+
+
+# -- argument parsing helpers (shared with analyze) ----------------------------------------
+
+def _key_value(text: str, what: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip() or not value.strip():
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return key.strip(), value.strip()
+
+
+def channel_arg(text: str) -> tuple[str, str]:
+    role, name = _key_value(text, "ROLE=CHANNEL, e.g. hitch_fx=Fx_H2")
+    if role not in ROLE_QUANTITIES:
+        raise argparse.ArgumentTypeError(
+            f"unknown channel role {role!r}; roles: {', '.join(ROLE_QUANTITIES)}")
+    return role, name
+
+
+def float_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def window_arg(text: str) -> tuple[float | None, float | None]:
+    """``A:B`` seconds relative to brake onset; either side may be empty (open)."""
+    start, sep, stop = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected START:STOP in seconds (e.g. 0:9 or :9), got {text!r}")
+    a = float_arg(start) if start.strip() else None
+    b = float_arg(stop) if stop.strip() else None
+    if a is not None and b is not None and b <= a:
+        raise argparse.ArgumentTypeError(f"window stop must be after its start, got {text!r}")
+    return a, b
+
+
+def _json_or_text(value: str) -> Any:
+    try:
+        return json.loads(value)
+    except json.JSONDecodeError:
+        return value
+
+
+def option_arg(text: str) -> tuple[str, Any]:
+    key, value = _key_value(text, "KEY=VALUE, e.g. fz_source=load-transfer")
+    return key, _json_or_text(value)
+
+
+def param_value_arg(text: str) -> tuple[str, float]:
+    name, value = _key_value(text, "PARAMETER=VALUE, e.g. A23=0")
+    return name, float_arg(value)
+
+
+def bound_arg(text: str) -> tuple[str, tuple[float, float]]:
+    name, value = _key_value(text, "PARAMETER=LOW:HIGH, e.g. A21=-5e3:5e3")
+    low, sep, high = value.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected PARAMETER=LOW:HIGH, got {text!r}")
+    lo, hi = float_arg(low), float_arg(high)
+    if hi <= lo:
+        raise argparse.ArgumentTypeError(f"bound HIGH must exceed LOW, got {text!r}")
+    return name, (lo, hi)
+
+
+def add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="run files (CSV, ERD, VS, MAT) or directories of them")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR",
+                        help="directory to write into (created if missing)")
+    parser.add_argument("--payload-kg", type=float_arg, metavar="N",
+                        help="payload of every run, overriding names and manifest.json")
+    parser.add_argument("--channel", type=channel_arg, action="append", default=[],
+                        metavar="ROLE=NAME",
+                        help="use channel NAME for ROLE (repeatable), e.g. hitch_fx=Fx_H2")
+    parser.add_argument("--no-plots", action="store_true", help="do not write plots/")
+
+
+def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,
+              channel_map: dict[str, str] | None = None) -> list[Run]:
+    """Read every run of ``inputs`` (files or directories).
+
+    Raises
+    ------
+    RunFormatError
+        An unreadable or malformed file (the message names it).
+    CliError
+        Two runs with the same name.
+    """
+    from model.formats import expand_inputs, read_run
+
+    runs: list[Run] = []
+    origin: dict[str, Path] = {}
+    for path, kwargs in expand_inputs(inputs):
+        kw = dict(kwargs)
+        if payload_kg is not None:
+            kw["payload_kg"] = payload_kg
+        try:
+            run = read_run(path, channel_map=channel_map or None, **kw)
+        except OSError as exc:
+            raise RunFormatError(f"cannot read the file: {exc.strerror or exc}", source=str(path)) from None
+        if run.name in origin:
+            raise CliError(f"two runs are named {run.name!r}: {origin[run.name]} and {path}; "
+                           "give them distinct file names")
+        origin[run.name] = path
+        runs.append(run)
+    return runs
+
+
+def progress_callback(enabled: bool):
+    """A ``(callback, close)`` pair driving a tqdm bar on stderr, or doing nothing."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    try:
+        size = os.get_terminal_size(sys.stderr.fileno())
+    except (OSError, ValueError):
+        size = os.terminal_size((0, 0))
+    # A terminal that reports no size (a fresh pty) would get an invisible bar: tqdm hides bars
+    # beyond the screen height.
+    sizing: dict[str, Any] = {"dynamic_ncols": True} if size.columns > 0 else {"ncols": 80}
+    if size.lines <= 0:
+        sizing["nrows"] = 24
+    bar = tqdm(total=100, file=sys.stderr, unit="%", leave=False, **sizing,
+               bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}] {postfix}")
+
+    def callback(p) -> None:
+        bar.n = round(100.0 * min(max(p.fraction, 0.0), 1.0), 1)
+        payload = "all" if p.payload_kg is None else f"{p.payload_kg / 1e3:g} t"
+        bar.set_description_str(f"{p.stage} {p.model} {payload}", refresh=False)
+        bar.set_postfix_str(f"best {p.best_cost_rms_N:.4g} N", refresh=False)
+        bar.refresh()
+
+    return callback, bar.close
+
+
+def error(command: str, message: str) -> int:
+    print(f"hitchfit {command}: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+# -- the command -----------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_input_arguments(parser)
+    parser.add_argument("--model", default="velocity",
+                        help="hitch model to fit (see 'hitchfit models'; default velocity)")
+    parser.add_argument("--model-option", type=option_arg, action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="model option (repeatable), e.g. fz_source=load-transfer")
+    parser.add_argument("--compare", action="append", metavar="MODEL",
+                        help="also fit MODEL on the same runs (repeatable; default legacy; "
+                             "'none' for no comparison)")
+    parser.add_argument("--particles", type=positive_int, metavar="N", help="swarm size")
+    parser.add_argument("--iterations", type=positive_int, metavar="N",
+                        help="iteration budget per restart")
+    parser.add_argument("--restarts", type=positive_int, metavar="N", help="independent swarms")
+    parser.add_argument("--seed", type=int, metavar="S", help="random seed (default 0)")
+    parser.add_argument("--window", type=window_arg, metavar="A:B",
+                        help="fit only the samples from A to B seconds after brake onset")
+    parser.add_argument("--fix", type=param_value_arg, action="append", default=[],
+                        metavar="PARAM=VALUE", help="hold a parameter fixed (repeatable)")
+    parser.add_argument("--bound", type=bound_arg, action="append", default=[],
+                        metavar="PARAM=LOW:HIGH", help="search bounds of a parameter (repeatable)")
+    parser.add_argument("--weight", type=param_value_arg, action="append", default=[],
+                        metavar="RUN=W", help="weight of a run's samples (repeatable)")
+    parser.add_argument("--single-group", action="store_true",
+                        help="fit all runs together, payload or not")
+    parser.add_argument("--no-cross-validation", action="store_true",
+                        help="skip leave-one-speed-out cross-validation")
+    parser.add_argument("--time-budget", type=float_arg, metavar="S",
+                        help="wall-time budget of each swarm (s)")
+    parser.add_argument("--embed-plots", action="store_true",
+                        help="embed the PNGs into report.html instead of linking plots/")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _fit_options(args: argparse.Namespace):
+    from optim.fit import FitOptions
+
+    kw: dict[str, Any] = {"model": args.model, "model_options": dict(args.model_option)}
+    if args.compare is not None:
+        names = [n.strip() for item in args.compare for n in item.split(",") if n.strip()]
+        kw["compare"] = () if names == ["none"] else tuple(n for n in names if n != args.model)
+    for name in ("particles", "iterations", "restarts", "seed"):
+        if getattr(args, name) is not None:
+            kw[name] = getattr(args, name)
+    if args.window is not None:
+        kw["window_s"] = args.window
+    kw["fixed"] = dict(args.fix)
+    kw["bounds"] = dict(args.bound)
+    kw["weights"] = dict(args.weight)
+    kw["single_group"] = args.single_group
+    kw["cross_validate"] = not args.no_cross_validation
+    if args.time_budget is not None:
+        kw["time_budget_s"] = args.time_budget
+    return FitOptions(**kw)
+
+
+def _check_models(options) -> None:
+    from model.hitch import MODELS, get_model
+
+    for name in (options.model, *options.compare):
+        if name not in MODELS:
+            raise CliError(f"unknown hitch model {name!r}; known: {', '.join(sorted(MODELS))} "
+                           "(see 'hitchfit models')")
+    try:
+        get_model(options.model, **dict(options.model_options))
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _check_payloads(runs: Sequence[Run], single_group: bool) -> None:
+    missing = [r.name for r in runs if r.payload_kg is None]
+    if missing and not single_group:
+        raise CliError(
+            f"no payload for {', '.join(missing)}: name the file BRmmsss (mm tonnes, sss km/h, "
+            "e.g. BR20080.csv), list it with payload_kg in a manifest.json beside it, pass "
+            "--payload-kg N, or fit everything as one group with --single-group")
+
+
+def run(args: argparse.Namespace) -> int:
+    from optim.fit import fit_runs
+    from optim.report import table3_text, write_report
+    from optim.result import FitInputError
+
+    try:
+        options = _fit_options(args)
+        _check_models(options)
+        runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel))
+        _check_payloads(runs, options.single_group)
+        callback, close = progress_callback(sys.stderr.isatty() and not args.quiet)
+        try:
+            report = fit_runs(runs, options, callback=callback)
+        finally:
+            close()
+        written = write_report(report, runs, args.out, plots=not args.no_plots,
+                               embed_plots=args.embed_plots)
+    except (RunFormatError, FitInputError, CliError) as exc:
+        return error("fit", str(exc))
+    except OSError as exc:
+        return error("fit", f"cannot write {exc.filename or args.out}: {exc.strerror or exc}")
+    sys.stdout.write(table3_text(report))
+    n_plots = sum(1 for k in written if k.startswith("plots/") and k.endswith(".png"))
+    print(f"\nwrote report.json, report.md, report.html, runs.csv and {n_plots} plots to {args.out}")
+    return 0
