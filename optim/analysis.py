@@ -52,8 +52,19 @@ wheels. Axle 3 is the semitrailer's axle of a two-axle tractor with a single-axl
 LINEAR_R2 = 0.95
 """R^2 from which a trend across speeds is called linear in the verdicts."""
 
+INDEPENDENT_CHANGE_PCT = 2.0
+"""A quantity whose trend line moves less than this (%) over the speeds tested is called
+practically independent of speed, however well the line fits."""
+
+PROPORTIONAL_TOLERANCE = 0.2
+"""Elasticity within 1 +- this is called "in proportion to speed"."""
+
+RMS_WINDOW_S = 9.0
+"""The thesis's Table 3 scores F_xh by its RMS over the 9 s after brake onset."""
+
 TREND_QUANTITIES: dict[str, str] = {
     "peak_abs_hitch_fx_N": "peak |F_xh|",
+    "rms_hitch_fx_N": f"RMS F_xh over {RMS_WINDOW_S:g} s after brake onset",
     "peak_abs_load_transfer_N": "peak |load transfer|",
 }
 """Quantities trended against initial speed, and how the reports name them."""
@@ -103,6 +114,11 @@ class RunLoadTransfer:
         The channel(s) the measured axle load came from, e.g. ``"Fz_A3"`` or ``"Fz_L3+Fz_R3"``.
     hitch_fx_N
         Measured F_xh (``None`` without the channel).
+    static_hitch_fz_N, static_axle_load_N
+        The static shares of Eq. 2-3 (N).
+    rms_hitch_fx_N
+        RMS of the measured F_xh over :data:`RMS_WINDOW_S` after brake onset (the whole run when
+        the onset is unknown): the thesis's Table 3 reference value.
     warnings
         What the reader should know (missing channels, assumed mass).
     """
@@ -123,6 +139,7 @@ class RunLoadTransfer:
     hitch_fx_N: np.ndarray | None
     static_hitch_fz_N: float
     static_axle_load_N: float
+    rms_hitch_fx_N: float | None = None
     warnings: tuple[str, ...] = ()
 
     @property
@@ -171,6 +188,7 @@ class RunLoadTransfer:
             "t_peak_load_transfer_s": t_dw,
             "peak_abs_hitch_fx_N": peak_fx,
             "t_peak_hitch_fx_s": t_fx,
+            "rms_hitch_fx_N": self.rms_hitch_fx_N,
             "static_hitch_fz_N": self.static_hitch_fz_N,
             "static_axle_load_N": self.static_axle_load_N,
             "hitch_fz_model_N": _extremes(self.hitch_fz_model_N, t),
@@ -206,6 +224,11 @@ class RunLoadTransfer:
 class SpeedTrend:
     """A least-squares line ``value = slope * speed + intercept`` across the runs of one payload.
 
+    "Grows in proportion to velocity" is a claim about the *size* of the change, not only about
+    the fit of a line: a value can lie perfectly on a line and barely move. So besides R^2 the
+    trend reports how much the line changes over the speeds tested and its elasticity
+    ``d ln(value) / d ln(speed)`` at the mean (1: in proportion, 0: independent of speed).
+
     Attributes
     ----------
     payload_kg
@@ -217,10 +240,6 @@ class SpeedTrend:
     slope_per_kmh, intercept, r2
         The line (value units per km/h, value units, 1); ``None`` with fewer than two distinct
         speeds, ``r2`` ``None`` also when the values do not vary.
-    proportional_r2
-        R^2 of the best line through the origin (``value = k * speed``) measured against the mean,
-        so that "in proportion to velocity" can be told from "linear with an offset"; ``None`` as
-        ``r2``.
     """
 
     payload_kg: float | None
@@ -231,11 +250,39 @@ class SpeedTrend:
     slope_per_kmh: float | None
     intercept: float | None
     r2: float | None
-    proportional_r2: float | None
 
     @property
     def n(self) -> int:
         return len(self.runs)
+
+    def _line(self, speed_kmh: float) -> float:
+        return self.slope_per_kmh * speed_kmh + self.intercept
+
+    @property
+    def change_pct(self) -> float | None:
+        """Change of the line from the lowest to the highest speed, % of its value at the lowest."""
+        if self.slope_per_kmh is None:
+            return None
+        lo, hi = min(self.speeds_kmh), max(self.speeds_kmh)
+        base = self._line(lo)
+        return None if base == 0 else (self._line(hi) - base) / abs(base) * 100.0
+
+    @property
+    def proportional_change_pct(self) -> float | None:
+        """The change ``change_pct`` would be if the value were proportional to speed."""
+        if self.slope_per_kmh is None:
+            return None
+        lo, hi = min(self.speeds_kmh), max(self.speeds_kmh)
+        return None if lo <= 0 else (hi - lo) / lo * 100.0
+
+    @property
+    def elasticity(self) -> float | None:
+        """``slope * mean(speed) / line(mean(speed))``: 1 in proportion, 0 independent of speed."""
+        if self.slope_per_kmh is None:
+            return None
+        mean_speed = float(np.mean(self.speeds_kmh))
+        at_mean = self._line(mean_speed)
+        return None if at_mean == 0 else self.slope_per_kmh * mean_speed / at_mean
 
     @property
     def verdict(self) -> str:
@@ -243,22 +290,31 @@ class SpeedTrend:
         label = TREND_QUANTITIES.get(self.quantity, self.quantity)
         if self.slope_per_kmh is None:
             return f"{label}: fewer than two distinct speeds, no trend can be fitted."
-        change = f"{self.slope_per_kmh / 1e3:+.3g} kN per km/h"
         if self.r2 is None:
             return f"{label} is the same at every speed."
+        lo, hi = min(self.speeds_kmh), max(self.speeds_kmh)
+        change, prop, e = self.change_pct, self.proportional_change_pct, self.elasticity
+        span = f"from {lo:g} to {hi:g} km/h"
+        moved = (f"{change:+.3g} % {span}" if change is not None
+                 else f"{self.slope_per_kmh / 1e3:+.3g} kN per km/h {span}")
+        prop_text = f"; in proportion to speed would be {prop:+.3g} %" if prop is not None else ""
+        e_text = f", elasticity {e:.2f}" if e is not None else ""
         if len(set(self.speeds_kmh)) == 2:
-            return (f"{label} changes by {change} between the two speeds; two speeds always fit a "
-                    "line exactly (R^2 = 1), so linearity is not tested.")
+            return (f"{label} changes {moved}{prop_text}{e_text}; two speeds always fit a line "
+                    "exactly, so linearity is not tested.")
+        if change is not None and abs(change) < INDEPENDENT_CHANGE_PCT:
+            return (f"{label} is practically independent of speed: {moved}{prop_text} "
+                    f"(R^2 = {self.r2:.3f}{e_text}).")
         if self.r2 < LINEAR_R2:
-            return f"{label} is not linear in speed: R^2 = {self.r2:.3f} ({change})."
-        if self.slope_per_kmh <= 0:
-            return f"{label} falls with speed ({change}, R^2 = {self.r2:.3f})."
-        if self.proportional_r2 is not None and self.proportional_r2 >= LINEAR_R2:
-            return (f"{label} grows in proportion to speed ({change}, R^2 = {self.r2:.3f}; "
-                    f"through the origin R^2 = {self.proportional_r2:.3f}).")
-        return (f"{label} grows linearly with speed ({change}, R^2 = {self.r2:.3f}) but not in "
-                f"proportion: the line crosses zero speed at {self.intercept / 1e3:.3g} kN "
-                f"(through the origin R^2 = {self.proportional_r2:.3f}).")
+            return f"{label} is not linear in speed (R^2 = {self.r2:.3f}): {moved}{prop_text}."
+        if self.slope_per_kmh < 0:
+            return f"{label} falls with speed: {moved} (R^2 = {self.r2:.3f}{e_text})."
+        if e is not None and abs(e - 1.0) <= PROPORTIONAL_TOLERANCE:
+            return (f"{label} grows in proportion to speed: {moved}{prop_text} "
+                    f"(R^2 = {self.r2:.3f}{e_text}).")
+        how = "less" if e is None or e < 1.0 else "more"
+        return (f"{label} grows linearly with speed but {how} than in proportion: "
+                f"{moved}{prop_text} (R^2 = {self.r2:.3f}{e_text}).")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -271,7 +327,9 @@ class SpeedTrend:
             "slope_per_kmh": self.slope_per_kmh,
             "intercept": self.intercept,
             "r2": self.r2,
-            "proportional_r2": self.proportional_r2,
+            "change_pct": self.change_pct,
+            "proportional_change_pct": self.proportional_change_pct,
+            "elasticity": self.elasticity,
             "verdict": self.verdict,
         }
 
@@ -280,7 +338,7 @@ def _fit_trend(payload_kg, quantity, points: list[tuple[float, float, str]]) -> 
     points = sorted(points)
     x = np.array([p[0] for p in points], dtype=float)
     y = np.array([p[1] for p in points], dtype=float)
-    slope = intercept = r2 = r2_origin = None
+    slope = intercept = r2 = None
     if np.unique(x).size >= 2:
         slope_f, intercept_f = np.polyfit(x, y, 1)
         slope, intercept = float(slope_f), float(intercept_f)
@@ -289,13 +347,11 @@ def _fit_trend(payload_kg, quantity, points: list[tuple[float, float, str]]) -> 
         ss_tot = float(np.sum((y - y.mean()) ** 2))
         if ss_tot > 1e-12 * max(1.0, float(np.sum(y**2))):
             r2 = 1.0 - float(np.sum((y - (slope * x + intercept)) ** 2)) / ss_tot
-            k = float(np.dot(x, y) / np.dot(x, x))
-            r2_origin = 1.0 - float(np.sum((y - k * x) ** 2)) / ss_tot
     return SpeedTrend(
         payload_kg=payload_kg, quantity=quantity,
         runs=tuple(p[2] for p in points), speeds_kmh=tuple(float(v) for v in x),
         values=tuple(float(v) for v in y),
-        slope_per_kmh=slope, intercept=intercept, r2=r2, proportional_r2=r2_origin,
+        slope_per_kmh=slope, intercept=intercept, r2=r2,
     )
 
 
@@ -432,6 +488,10 @@ def analyze_run(
         warnings.append("no vertical hitch force (Fz_H) in the file: F_zh from the equations only")
     if axle_measured is None:
         warnings.append("no trailer axle load (Fz_A3) in the file: axle load from the equations only")
+    rms_fx = None
+    if run.hitch_fx_N is not None:
+        window = run.window(0.0, RMS_WINDOW_S) if run.brake_onset_s is not None else slice(None)
+        rms_fx = float(np.sqrt(np.mean(run.hitch_fx_N[window] ** 2)))
     return RunLoadTransfer(
         name=run.name,
         payload_kg=run.payload_kg,
@@ -449,6 +509,7 @@ def analyze_run(
         hitch_fx_N=run.hitch_fx_N,
         static_hitch_fz_N=static_fz,
         static_axle_load_N=static_axle,
+        rms_hitch_fx_N=rms_fx,
         warnings=tuple(warnings),
     )
 
@@ -499,7 +560,7 @@ def analyze_runs(
         for quantity in TREND_QUANTITIES:
             points = [(r.speed_kmh, getattr(r, quantity), r.name) for r in members
                       if getattr(r, quantity) is not None]
-            if quantity == "peak_abs_hitch_fx_N" and len(points) < len(members):
+            if quantity == "peak_abs_hitch_fx_N" and len(points) < len(members):  # once
                 missing = [r.name for r in members if r.hitch_fx_N is None]
                 warnings.append(f"no F_xh (Fx_H) in {', '.join(missing)}: left out of the peak "
                                 "|F_xh| trend")

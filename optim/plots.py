@@ -13,8 +13,8 @@ deterministic, so a service can serve ``plots/{name}.png``:
 ``convergence_<payload>kg``   PSO best cost per iteration of every restart (log scale);
                               ``convergence_all`` for a single group without payload
 ``coefficients``              fitted coefficients against payload, one panel per parameter
-``peaks_vs_speed``            peak |F_xh| and peak |load transfer| against initial speed per
-                              payload, with their linear trends (thesis Figs. 3.5-3.7)
+``peaks_vs_speed``            peak |F_xh|, RMS F_xh and peak |load transfer| against initial
+                              speed per payload, with linear trends (thesis Figs. 3.5-3.7)
 ``load_transfer_<run>``       F_zh, trailer axle load (measured and from the equations) and
                               the load transfer of one run over time
 ============================  =================================================================
@@ -362,10 +362,12 @@ def _unique(name: str, used: set[str]) -> str:
 # -- analysis plots -----------------------------------------------------------------------------
 
 def peaks_vs_speed_figure(analysis, *, title: str = "") -> Figure:
-    """Peak |F_xh| and peak |dW_T2| against initial speed, per payload, with trend lines."""
-    fig = _new_figure(10.0, 4.2)
-    axes = fig.subplots(1, 2)
+    """Peak |F_xh|, RMS F_xh (thesis Table 3's measure) and peak |dW_T2| against initial speed,
+    per payload, with trend lines."""
+    fig = _new_figure(14.0, 4.4)
+    axes = fig.subplots(1, 3)
     quantities = (("peak_abs_hitch_fx_N", "peak |F_xh| (kN)"),
+                  ("rms_hitch_fx_N", "RMS F_xh, 9 s after brake onset (kN)"),
                   ("peak_abs_load_transfer_N", "peak |load transfer| (kN)"))
     payloads = analysis.payloads_kg
     for ax, (quantity, ylabel) in zip(axes, quantities, strict=True):
@@ -389,7 +391,7 @@ def peaks_vs_speed_figure(analysis, *, title: str = "") -> Figure:
         ax.grid(True, lw=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="best", fontsize="small")
-    fig.suptitle(title or "Peaks against initial speed")
+    fig.suptitle(title or "Against initial speed, per payload")
     return fig
 
 

@@ -499,9 +499,18 @@ def analysis_blocks(analysis: LoadTransferAnalysis | Mapping[str, Any], *, level
         rows.append((_payload(t["payload_kg"]), TREND_QUANTITIES.get(t["quantity"], t["quantity"]),
                      str(t["n"]),
                      "n/a" if t["slope_per_kmh"] is None else f"{t['slope_per_kmh'] / 1e3:.4g}",
-                     kn(t["intercept"], 2), _fix(t["r2"], 4), _fix(t["proportional_r2"], 4)))
+                     kn(t["intercept"], 2), _fix(t["r2"], 4),
+                     "n/a" if not _finite(t.get("change_pct")) else f"{t['change_pct']:+.3g}",
+                     ("n/a" if not _finite(t.get("proportional_change_pct"))
+                      else f"{t['proportional_change_pct']:+.3g}"),
+                     _fix(t.get("elasticity"), 2)))
+    blocks.append(Paragraph(
+        "Change: of the trend line from the lowest to the highest speed tested, next to the change "
+        "that proportionality to speed would give. Elasticity d ln(value) / d ln(speed): 1 means "
+        "in proportion to speed, 0 independent of it."))
     blocks.append(Table(("payload", "quantity", "runs", "slope (kN per km/h)", "intercept (kN)",
-                         "R^2", "R^2 through origin"), tuple(rows), "llrrrrr"))
+                         "R^2", "change (%)", "in proportion (%)", "elasticity"),
+                        tuple(rows), "llrrrrrrr"))
     blocks.append(Bullets(tuple(f"{_payload(t['payload_kg'])}: {t['verdict']}" for t in d["trends"])))
     notes = list(d.get("warnings", []))
     for r in d["runs"]:

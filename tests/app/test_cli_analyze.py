@@ -75,7 +75,7 @@ def test_analyze_writes_json_markdown_and_plots(runs_dir, tmp_path):
                  if t["payload_kg"] == 30000 and t["quantity"] == "peak_abs_hitch_fx_N")
     assert trend["slope_per_kmh"] == pytest.approx(FX_PER_KMH, rel=1e-4)
     assert trend["r2"] == pytest.approx(1.0, abs=1e-6)
-    assert "not in proportion" in trend["verdict"]
+    assert "less than in proportion" in trend["verdict"]
     for r in d["runs"]:
         m2 = DEFAULT_TRAILER_TARE_KG + r["payload_kg"]
         assert r["peak_abs_load_transfer_N"] == pytest.approx(

@@ -80,6 +80,16 @@ def test_load_transfer_follows_eq1_from_the_trailer_acceleration():
     assert s["warnings"] == []
 
 
+def test_rms_of_fx_over_the_nine_seconds_after_brake_onset():
+    run = braking_run("BR20080", 20000, 80, duration_s=14.0)
+    lt = analyze_run(run)
+    t = run.time_s - run.brake_onset_s
+    inside = (t >= -1e-9) & (t <= 9.0 + 1e-9)
+    assert inside.sum() < run.n_samples  # the window matters
+    assert lt.rms_hitch_fx_N == pytest.approx(float(np.sqrt(np.mean(run.hitch_fx_N[inside] ** 2))))
+    assert lt.summary()["rms_hitch_fx_N"] == lt.rms_hitch_fx_N
+
+
 def test_measured_and_equation_agree_when_the_file_follows_the_equations():
     lt = analyze_run(braking_run("BR30100", 30000, 100))
     s = lt.summary(VEHICLE)
@@ -147,8 +157,10 @@ def test_trend_recovers_slope_and_says_linear_not_proportional():
         assert fx.slope_per_kmh == pytest.approx(300.0, rel=1e-9)
         assert fx.intercept == pytest.approx(0.2 * m2 * 0.5 * G0, rel=1e-9)
         assert fx.r2 == pytest.approx(1.0, abs=1e-12)
-        assert fx.proportional_r2 < 0.95
-        assert "not in proportion" in fx.verdict
+        assert fx.change_pct == pytest.approx(300.0 * 40 / (fx.intercept + 300.0 * 60) * 100)
+        assert fx.proportional_change_pct == pytest.approx(200 / 3)
+        assert 0.0 < fx.elasticity < 0.8
+        assert "less than in proportion" in fx.verdict
         dw = analysis.trend(payload, "peak_abs_load_transfer_N")
         assert dw.slope_per_kmh == 0.0 and dw.r2 is None
         assert "same at every speed" in dw.verdict
@@ -159,8 +171,9 @@ def test_trend_says_proportional_when_the_line_goes_through_the_origin():
             for s in (60, 80, 100)]
     fx = analyze_runs(runs).trend(20000.0, "peak_abs_hitch_fx_N")
     assert fx.intercept == pytest.approx(0.0, abs=1e-6)
-    assert fx.proportional_r2 == pytest.approx(1.0)
-    assert "in proportion" in fx.verdict and "not" not in fx.verdict
+    assert fx.elasticity == pytest.approx(1.0)
+    assert fx.change_pct == pytest.approx(fx.proportional_change_pct)
+    assert fx.verdict.startswith("peak |F_xh| grows in proportion to speed")
 
 
 def test_trend_with_noisy_peaks_reports_r2_below_one():
@@ -171,7 +184,24 @@ def test_trend_with_noisy_peaks_reports_r2_below_one():
     slope, intercept = np.polyfit([60.0, 80.0, 100.0], peaks, 1)
     assert fx.slope_per_kmh == pytest.approx(slope)
     assert fx.intercept == pytest.approx(intercept)
-    assert 0.0 < fx.r2 < 0.99
+    assert 0.0 < fx.r2 < 0.95
+    assert "not linear in speed" in fx.verdict
+
+
+def test_a_perfect_line_that_barely_moves_is_independent_of_speed():
+    runs = [braking_run(f"BR20{s:03d}", 20000, s, fx_per_kmh=2.0) for s in (60, 80, 100)]
+    fx = analyze_runs(runs).trend(20000.0, "peak_abs_hitch_fx_N")
+    assert fx.r2 == pytest.approx(1.0)
+    assert abs(fx.change_pct) < 1.0 and fx.elasticity < 0.02
+    assert "practically independent of speed" in fx.verdict
+
+
+def test_falling_trend():
+    runs = [braking_run(f"BR20{s:03d}", 20000, s, fx_per_kmh=k)
+            for s, k in ((60, 600.0), (80, 300.0), (100, 60.0))]
+    fx = analyze_runs(runs).trend(20000.0, "peak_abs_hitch_fx_N")
+    assert fx.slope_per_kmh < 0 and fx.r2 > 0.95
+    assert "falls with speed" in fx.verdict
 
 
 def test_two_speeds_do_not_test_linearity():
@@ -188,7 +218,7 @@ def test_runs_without_payload_or_speed():
     analysis = analyze_runs([no_payload, no_speed])
     assert analysis.run("stop-a").semitrailer_mass_kg == VEHICLE.m2_kg
     assert any("no payload" in w for w in analysis.run("stop-a").warnings)
-    assert [t.payload_kg for t in analysis.trends] == [None, None]
+    assert [t.payload_kg for t in analysis.trends] == [None, None, None]  # one per quantity
     assert any("stop-b" in w and "speed" in w for w in analysis.warnings)
 
 
@@ -202,7 +232,8 @@ def test_to_dict_is_strict_json_and_series_are_optional():
     d = json.loads(json.dumps(analysis.to_dict(), allow_nan=False))
     assert [r["name"] for r in d["runs"]] == ["BR10060", "BR10080", "BR10100"]
     assert "series" not in d["runs"][0]
-    assert {t["quantity"] for t in d["trends"]} == {"peak_abs_hitch_fx_N", "peak_abs_load_transfer_N"}
+    assert {t["quantity"] for t in d["trends"]} == {"peak_abs_hitch_fx_N", "rms_hitch_fx_N",
+                                                    "peak_abs_load_transfer_N"}
     full = analysis.to_dict(series=True)
     s = full["runs"][1]["series"]
     assert len(s["time_s"]) == analysis.runs[1].time_s.size
@@ -214,10 +245,10 @@ def test_markdown_lists_every_run_and_verdict():
     md = render_analysis_markdown(analyze_runs(runs))
     for r in runs:
         assert f"| {r.name} |" in md
-    assert md.count("not in proportion") == 3
+    assert md.count("peak |F_xh| grows linearly with speed but less than in proportion") == 3
     # Table cells with |F_xh| are escaped so the table keeps its columns.
     table = [line for line in md.splitlines() if line.startswith("| 10 t |")]
-    assert table and all(line.count(" | ") == 6 for line in table)
+    assert table and all(line.count(" | ") == 8 for line in table)
 
 
 def test_write_analysis_writes_json_markdown_and_plots(tmp_path):

@@ -141,7 +141,8 @@ def test_analysis_plots(tmp_path):
     runs = [velocity_run(f"BR{p:02d}{s:03d}", p * 1000, s, theta) for p in (10, 20) for s in (60, 80)]
     analysis = analyze_runs(runs)
     fig = plots.peaks_vs_speed_figure(analysis)
-    left, right = fig.axes
+    left, middle, right = fig.axes
+    assert middle.get_ylabel().startswith("RMS F_xh")
     assert left.get_xlabel() == "initial speed (km/h)"
     assert len(left.get_legend().get_texts()) == 2  # one entry per payload
     written = plots.write_analysis_plots(analysis, tmp_path, run_names=["BR10060"])
