@@ -107,7 +107,7 @@ def fit_options_from_request(request: dict[str, Any], run_names: dict[str, str],
         kw["compare"] = tuple(request["compare"])
     for key, value in (request.get("pso") or {}).items():
         if value is not None:
-            kw[key] = int(value)
+            kw[key] = float(value) if key == "ftol" else int(value)
     window = request.get("window")
     if window:
         kw["window_s"] = (window.get("start_s"), window.get("stop_s"))
@@ -162,8 +162,10 @@ def _warm_worker() -> int:
 def _worker_db(config: WorkerConfig) -> tuple[sessionmaker[Session], BlobStore]:
     key = (config.database_url, config.data_dir)
     if _WORKER.get("key") != key:
+        if _WORKER.get("engine") is not None:
+            _WORKER["engine"].dispose()
         engine = make_engine(config.database_url)
-        _WORKER.update(key=key, factory=make_sessionmaker(engine),
+        _WORKER.update(key=key, engine=engine, factory=make_sessionmaker(engine),
                        blobs=BlobStore(Path(config.data_dir) / "blobs"))
     return _WORKER["factory"], _WORKER["blobs"]
 
@@ -369,6 +371,7 @@ class JobRunner:
         self._state = "stopped"
         self._failures = 0
         self._retry_at = 0.0
+        self._dispatching = threading.Lock()
 
     # lifecycle
     def _new_pool(self) -> ProcessPoolExecutor:
@@ -404,6 +407,10 @@ class JobRunner:
         self._state = "stopped"
 
     def _shutdown_pool(self) -> None:
+        # A dispatch pass may still be running in its thread (cancelling the task does not stop
+        # it): let it finish before the pool and the database go away.
+        with self._dispatching:
+            pass
         with self._lock:
             inflight = dict(self._inflight)
         if inflight:
@@ -417,13 +424,14 @@ class JobRunner:
         pool, self._pool = self._pool, None
         if pool is None:
             return
-        processes = list(getattr(pool, "_processes", {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in processes:
-            if p.is_alive():
-                p.terminate()
-        for p in processes:
-            p.join(timeout=5)
+        if any(not f.done() for f in inflight.values()):
+            # Fits that ignored the cancel flag past the grace period: stop their processes
+            # (ProcessPoolExecutor has no public way to before Python 3.14).
+            for p in list((getattr(pool, "_processes", None) or {}).values()):
+                if p.is_alive():
+                    p.terminate()
+        # Joins the pool's management thread, so every done-callback has run when this returns.
+        pool.shutdown(wait=True, cancel_futures=True)
         leftovers = [jid for jid, fut in inflight.items() if not fut.done()]
         if leftovers:
             self._mark_failed(leftovers, INTERRUPTED.format(why="server shut down"))
@@ -447,6 +455,11 @@ class JobRunner:
             self._wake.clear()
 
     def _dispatch_once(self) -> None:
+        with self._dispatching:
+            if self._state in ("ok", "broken"):
+                self._dispatch_locked()
+
+    def _dispatch_locked(self) -> None:
         if self._state == "broken":
             if time.monotonic() < self._retry_at:
                 return
@@ -512,16 +525,20 @@ class JobRunner:
         if fut.cancelled():
             exc = RuntimeError("the server shut down before the fit started")
         if exc is not None:
-            if isinstance(exc, BrokenProcessPool):
+            if isinstance(exc, BrokenProcessPool) and self._state in ("stopping", "stopped"):
+                why = None
+            elif isinstance(exc, BrokenProcessPool):
                 if self._state == "ok":
                     self._state = "broken"
                 why = ("its worker process died (out of memory or killed?); try fewer particles "
                        "or runs")
             else:
                 why = f"{type(exc).__name__}: {exc}"
-            log.error("fit %s did not finish: %s", job_id, why)
+            message = (INTERRUPTED.format(why="server shut down") if why is None
+                       else f"the fit failed: {why}")
+            log.error("fit %s did not finish: %s", job_id, message)
             try:
-                self._mark_failed([job_id], f"the fit failed: {why}")
+                self._mark_failed([job_id], message)
             except Exception:
                 log.exception("could not record the failure of fit %s", job_id)
         self.wake()

@@ -147,7 +147,12 @@ def install_problem_handlers(app: FastAPI) -> None:
         errors = []
         for err in exc.errors():
             loc = _loc_text(err.get("loc", ()))
-            errors.append({"loc": loc, "msg": err.get("msg", ""), "type": err.get("type", "")})
+            msg = err.get("msg", "")
+            if err.get("type") == "extra_forbidden":
+                msg = "unknown field (check its spelling; /docs lists the fields of this request)"
+            elif err.get("type") == "missing":
+                msg = "required field missing"
+            errors.append({"loc": loc, "msg": msg, "type": err.get("type", "")})
         detail = "; ".join(f"{e['loc']}: {e['msg']}" for e in errors) or "invalid request"
         return problem_response(422, f"invalid request: {detail}", kind="request-validation",
                                 title="Invalid request", instance=request.url.path, errors=errors)

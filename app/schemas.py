@@ -96,6 +96,11 @@ class PSOSettings(_Strict):
     restarts: int | None = Field(None, ge=1, le=1000, description="Independent restarts.")
     seed: int | None = Field(None, ge=0, le=2**32 - 1, description="Seed the restarts derive "
                              "from (same seed, same result).")
+    ftol: float | None = Field(None, ge=0, le=1, description="Stall stop: a restart ends when "
+                               "its best cost improved by less than this (relative) over "
+                               "stall_iterations iterations; 0 never stops early.")
+    stall_iterations: int | None = Field(None, ge=1, le=1_000_000,
+                                         description="Window of the stall stop.")
 
 
 class Window(_Strict):

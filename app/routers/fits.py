@@ -156,7 +156,8 @@ def validate_fit_request(body: FitRequest, rows: dict[str, RunRow], settings: Se
 
     defaults = fit_option_defaults()
     pso = {k: (v if v is not None else defaults[k])
-           for k, v in body.pso.model_dump().items() if k != "seed"}
+           for k, v in body.pso.model_dump().items() if k in ("particles", "iterations",
+                                                              "restarts")}
     for key, cap_name, cap in (("particles", "HITCHFIT_MAX_PARTICLES", settings.max_particles),
                                ("iterations", "HITCHFIT_MAX_ITERATIONS", settings.max_iterations),
                                ("restarts", "HITCHFIT_MAX_RESTARTS", settings.max_restarts)):

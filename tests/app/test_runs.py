@@ -1,0 +1,360 @@
+"""``/runs`` through the app (TestClient), on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import pytest
+from conftest import stray_files, synthetic_run, upload
+
+from model.formats import write_run
+from model.run import RawRun
+
+FORMATS = ["csv-native", "csv-converted", "erd", "vs32", "vs64", "mat"]
+INSPECT_KEYS = ["name", "format", "n_samples", "duration_s", "sample_interval_s", "channels",
+                "payload_kg", "speed_kmh", "brake_onset_s", "peak_decel_g", "hitch_fx_min_N",
+                "hitch_fz_static_N"]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_upload_every_format(client, run_files, fmt):
+    files = run_files("BR20080", 20000, 80, fmt)
+    r = upload(client, files)
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert r.headers["location"] == f"/runs/{body['id']}"
+    for key in INSPECT_KEYS:
+        assert key in body
+    assert body["format"] == fmt
+    assert body["name"] == "BR20080"
+    assert body["payload_kg"] == 20000 and body["speed_kmh"] == 80
+    assert body["n_samples"] == 160
+    assert body["hitch_fx_min_N"] < 0
+    assert [f["name"] for f in body["files"]] == [n for n, _ in files]
+    assert len(body["sha256"]) == 64
+    assert client.get(f"/runs/{body['id']}").json() == body
+
+
+def test_same_bytes_again_return_the_existing_run(client, run_files, data_dir):
+    files = run_files()
+    first = upload(client, files)
+    again = upload(client, files)
+    assert first.status_code == 201 and again.status_code == 200
+    assert again.json()["id"] == first.json()["id"]
+    assert len(client.get("/runs").json()) == 1
+    # Read differently (another payload), the same bytes are another run sharing the blob.
+    other = upload(client, files, payload_kg=12000)
+    assert other.status_code == 201 and other.json()["payload_kg"] == 12000
+    assert other.json()["sha256"] == first.json()["sha256"]
+    assert len(stray_files(data_dir)) == 1
+
+
+def test_form_fields_set_payload_speed_name_and_channels(client, tmp_path):
+    run = synthetic_run("x", 10000, 60)
+    raw = run.raw
+    # A user whose brake signal is PbkCh_L1 says so with channel_map.
+    renamed = RawRun(source="mytest.csv", format=raw.format,
+                     names=tuple("PbkCh_L1" if n == "Pbk_Con" else n for n in raw.names),
+                     units=raw.units, data=raw.data, time_s=raw.time_s)
+    path = write_run(renamed, tmp_path / "mytest.csv", "csv-native")[0]
+    r = upload(client, [(path.name, path.read_bytes())], payload_kg=15000, speed_kmh=70,
+               name="trial 7", channel_map=json.dumps({"brake": "PbkCh_L1"}))
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert (body["name"], body["payload_kg"], body["speed_kmh"]) == ("trial 7", 15000, 70)
+    assert body["channel_map"]["brake"] == "PbkCh_L1"
+    assert body["brake_onset_s"] is not None
+
+
+def test_list_filters_by_payload(client, run_files):
+    for name, payload, speed in (("BR10060", 10000, 60), ("BR10080", 10000, 80),
+                                 ("BR20060", 20000, 60)):
+        assert upload(client, run_files(name, payload, speed)).status_code == 201
+    assert [r["name"] for r in client.get("/runs").json()] == ["BR10060", "BR10080", "BR20060"]
+    assert [r["name"] for r in client.get("/runs", params={"payload_kg": 10000}).json()] == [
+        "BR10060", "BR10080"]
+    assert client.get("/runs", params={"payload_kg": 30000}).json() == []
+    assert len(client.get("/runs", params={"limit": 1, "offset": 1}).json()) == 1
+
+
+def test_data_in_si_units_as_json_and_csv(client, run_files):
+    run_id = upload(client, run_files("BR10060", 10000, 60)).json()["id"]
+    r = client.get(f"/runs/{run_id}/data", params={"channels": "speed_mps,hitch_fx_N,Vx"})
+    assert r.status_code == 200
+    body = r.json()
+    assert body["columns"] == ["time_s", "speed_mps", "hitch_fx_N", "Vx"]
+    assert body["units"]["speed_mps"] == "m/s"
+    # Vx is km/h in the file, m/s here: the same numbers as the canonical speed.
+    assert body["data"]["speed_mps"][0] == pytest.approx(60 / 3.6)
+    assert len(body["data"]["time_s"]) == body["n_samples"] == 160
+
+    r = client.get(f"/runs/{run_id}/data", params={"channels": ["hitch_fx_N", "brake_MPa"],
+                                                   "format": "csv"})
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    rows = list(csv.reader(io.StringIO(r.text)))
+    assert rows[0] == ["time_s", "hitch_fx_N", "brake_MPa"]
+    assert len(rows) == 161
+    assert float(rows[1][0]) == 0.0
+
+    default = client.get(f"/runs/{run_id}/data").json()
+    assert {"time_s", "speed_mps", "accel_mps2", "displacement_m", "hitch_fx_N", "hitch_fz_N",
+            "brake_MPa"} <= set(default["columns"])
+
+
+def test_unknown_channel_is_a_422_naming_the_closest(client, run_files):
+    run_id = upload(client, run_files()).json()["id"]
+    r = client.get(f"/runs/{run_id}/data", params={"channels": "Fx_HH"})
+    assert r.status_code == 422
+    assert r.headers["content-type"] == "application/problem+json"
+    assert "Fx_HH" in r.json()["detail"] and "Fx_H" in r.json()["detail"]
+
+
+def test_unknown_run_is_a_404_problem(client):
+    for path in ("/runs/nope", "/runs/nope/data"):
+        r = client.get(path)
+        assert r.status_code == 404
+        assert r.headers["content-type"] == "application/problem+json"
+        assert r.json()["status"] == 404 and "nope" in r.json()["detail"]
+    assert client.delete("/runs/nope").status_code == 404
+
+
+def test_delete_removes_the_run_and_its_bytes(client, run_files, data_dir):
+    run_id = upload(client, run_files(fmt="erd")).json()["id"]
+    assert len(stray_files(data_dir)) == 2
+    r = client.delete(f"/runs/{run_id}")
+    assert r.status_code == 204
+    assert client.get(f"/runs/{run_id}").status_code == 404
+    assert stray_files(data_dir) == []
+
+
+def test_delete_keeps_bytes_another_run_shares(client, run_files, data_dir):
+    files = run_files()
+    a = upload(client, files).json()["id"]
+    upload(client, files, payload_kg=11000)
+    assert client.delete(f"/runs/{a}").status_code == 204
+    assert len(stray_files(data_dir)) == 1
+
+
+def test_delete_is_refused_while_an_active_fit_uses_the_run(client, run_files):
+    from app.tables import FitRow, FitRunRow, utcnow
+
+    run_id = upload(client, run_files()).json()["id"]
+    factory = client.app.state.services.factory
+    with factory() as session:
+        # A row as another server instance running this fit would have left it.
+        session.add(FitRow(id="f" * 32, status="running", request={}, run_ids=[run_id],
+                           request_sha256="0" * 64, progress=0.3, cancel_requested=False,
+                           created_at=utcnow()))
+        session.flush()
+        session.add(FitRunRow(fit_id="f" * 32, run_id=run_id))
+        session.commit()
+    r = client.delete(f"/runs/{run_id}")
+    assert r.status_code == 409
+    assert "f" * 32 in r.json()["detail"] and "running" in r.json()["detail"]
+    with factory() as session:
+        session.get(FitRow, "f" * 32).status = "succeeded"
+        session.commit()
+    assert client.delete(f"/runs/{run_id}").status_code == 204
+
+
+def test_client_paths_in_file_names_are_only_names(client, run_files, data_dir, tmp_path):
+    (name, data), = run_files()
+    r = upload(client, [("../../../../tmp/evil/BR10060.csv", data)])
+    assert r.status_code == 201
+    assert r.json()["files"][0]["name"] == "BR10060.csv"
+    assert not (tmp_path / "evil").exists()
+
+
+# -- bad uploads: a problem naming the file and where, and nothing stored ----------------------
+
+def _csv_lines(run_files, **kw) -> list[str]:
+    (_, data), = run_files(**kw)
+    return data.decode().splitlines(keepends=True)
+
+
+def _mutate_csv(run_files, line_no: int, fn) -> bytes:
+    lines = _csv_lines(run_files)
+    lines[line_no - 1] = fn(lines[line_no - 1])
+    return "".join(lines).encode()
+
+
+def _raw_with_units(units: dict[str, str]) -> RawRun:
+    raw = synthetic_run("BR10060", 10000, 60).raw
+    return RawRun(source="BR10060.erd", format="erd", names=raw.names,
+                  units=tuple(units.get(n, u) for n, u in zip(raw.names, raw.units, strict=True)),
+                  data=raw.data, time_s=raw.time_s)
+
+
+def _bad_cases(run_files, tmp_path) -> dict[str, tuple[list[tuple[str, bytes]], list[str]]]:
+    """name -> (files, words the problem's detail must contain)."""
+    cases: dict[str, tuple[list[tuple[str, bytes]], list[str]]] = {}
+    cases["empty file"] = ([("BR10060.csv", b"")], ["BR10060.csv", "empty"])
+    cases["unknown format"] = ([("notes.csv", b"just some notes\nnothing numeric here\n")],
+                               ["notes.csv"])
+    cases["ragged row"] = ([("BR10060.csv", _mutate_csv(
+        run_files, 7, lambda s: s.rsplit(",", 1)[0] + "\n"))], ["BR10060.csv", "line 7"])
+    cases["non-numeric cell"] = ([("BR10060.csv", _mutate_csv(
+        run_files, 9, lambda s: s.replace(", ", ", abc, ", 1).rsplit(",", 1)[0] + "\n"))],
+        ["BR10060.csv", "line 9"])
+    lines = _csv_lines(run_files)
+    header = lines[0].strip().split(",")
+    fx = header.index("Fx_H")
+
+    def set_cell(line: str, col: int, value: str) -> str:
+        cells = line.rstrip("\n").split(", ")
+        cells[col] = value
+        return ", ".join(cells) + "\n"
+
+    nan_lines = list(lines)
+    nan_lines[30] = set_cell(nan_lines[30], fx, "nan")
+    cases["NaN in a used channel"] = ([("BR10060.csv", "".join(nan_lines).encode())],
+                                      ["BR10060.csv", "Fx_H"])
+    back = list(lines)
+    back[20], back[21] = set_cell(back[20], 0, "0.95"), set_cell(back[21], 0, "0.9")
+    cases["time not increasing"] = ([("BR10060.csv", "".join(back).encode())],
+                                    ["BR10060.csv", "increasing"])
+    jitter = list(lines)
+    jitter[40] = set_cell(jitter[40], 0, "1.9875")
+    cases["time not uniform"] = ([("BR10060.csv", "".join(jitter).encode())],
+                                 ["BR10060.csv", "uniform"])
+    cases["too few samples"] = ([("BR10060.csv", "".join(lines[:6]).encode())],
+                                ["BR10060.csv", "samples"])
+
+    erd = run_files(fmt="erd")
+    cases["bin not whole records"] = ([erd[0], (erd[1][0], erd[1][1][:-2])],
+                                      ["BR10060", "record"])
+    cases["ERD without its .bin"] = ([erd[0]], ["BR10060.erd", ".bin"])
+    vs = run_files(fmt="vs32")
+    vsb = bytearray(vs[1][1])
+    vsb[20:24] = (7).to_bytes(4, "little")
+    cases["vsb header disagrees with vs"] = ([vs[0], (vs[1][0], bytes(vsb))], ["BR10060"])
+    cases["VS without its .vsb"] = ([vs[0]], ["BR10060.vs", ".vsb"])
+    cases["mismatched pair"] = ([erd[0], vs[1]], ["BR10060.erd", "mismatched"])
+    cases["two runs at once"] = ([run_files("BR10060")[0], ("BR10080.csv",
+                                  run_files("BR10080", 10000, 80)[0][1])], ["mismatched"])
+    (tmp_path / "u").mkdir(exist_ok=True)
+    paths = write_run(_raw_with_units({"Vx": "furlong"}), tmp_path / "u" / "BR10060.erd",
+                      "erd")
+    cases["unknown unit"] = ([(p.name, p.read_bytes()) for p in paths],
+                             ["BR10060.erd", "furlong", "Vx"])
+    return cases
+
+
+CASE_NAMES = ["empty file", "unknown format", "ragged row", "non-numeric cell",
+              "NaN in a used channel", "time not increasing", "time not uniform",
+              "too few samples", "bin not whole records", "ERD without its .bin",
+              "vsb header disagrees with vs", "VS without its .vsb", "mismatched pair",
+              "two runs at once", "unknown unit"]
+
+
+@pytest.mark.parametrize("case", CASE_NAMES)
+def test_bad_upload_is_a_problem_and_stores_nothing(client, run_files, tmp_path, data_dir, case):
+    files, words = _bad_cases(run_files, tmp_path)[case]
+    r = upload(client, files)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    problem = r.json()
+    assert problem["status"] == 422 and problem["title"]
+    for word in words:
+        assert word.lower() in problem["detail"].lower(), problem["detail"]
+    assert problem["file"]
+    assert client.get("/runs").json() == []
+    assert stray_files(data_dir) == []
+
+
+def test_oversize_upload_is_a_413_naming_the_limit(make_client, run_files, data_dir):
+    client = make_client(max_upload_mb=0.005)
+    r = upload(client, run_files())  # ~25 kB
+    assert r.status_code == 413
+    assert r.headers["content-type"] == "application/problem+json"
+    assert "HITCHFIT_MAX_UPLOAD_MB" in r.json()["detail"]
+    assert client.get("/runs").json() == []
+    assert stray_files(data_dir) == []
+
+
+def test_oversize_upload_without_content_length_is_cut_off(make_client, run_files, data_dir):
+    client = make_client(max_upload_mb=0.005)
+    (name, data), = run_files()
+    boundary = "hitchfitboundary"
+    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"files\"; filename=\"{name}\""
+            f"\r\nContent-Type: text/csv\r\n\r\n").encode() + data + f"\r\n--{boundary}--\r\n".encode()
+
+    def chunks():
+        for i in range(0, len(body), 4096):
+            yield body[i:i + 4096]
+
+    r = client.post("/runs", content=chunks(),
+                    headers={"content-type": f"multipart/form-data; boundary={boundary}"})
+    assert r.status_code == 413
+    assert stray_files(data_dir) == []
+
+
+def test_wrong_content_type_is_a_415(client, run_files, data_dir):
+    (name, data), = run_files()
+    r = client.post("/runs", content=data, headers={"content-type": "text/csv"})
+    assert r.status_code == 415
+    assert r.headers["content-type"] == "application/problem+json"
+    assert "multipart/form-data" in r.json()["detail"]
+    r = client.post("/runs", json={"files": name})
+    assert r.status_code == 415
+    assert stray_files(data_dir) == []
+
+
+def test_no_files_field_is_a_422(client):
+    r = client.post("/runs", data={"payload_kg": "10000"},
+                    files=[("other", ("x.csv", b"1", "text/csv"))])
+    assert r.status_code == 422
+    assert "files" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("value, words", [
+    ("{not json", ["not valid JSON"]),
+    ('["brake"]', ["JSON object"]),
+    ('{"brakes": "PbkCh_L1"}', ["brakes", "role"]),
+    ('{"brake": "NoSuchChannel"}', ["NoSuchChannel"]),
+])
+def test_bad_channel_map_is_a_422(client, run_files, data_dir, value, words):
+    r = upload(client, run_files(), channel_map=value)
+    assert r.status_code == 422, r.text
+    for word in words:
+        assert word in r.json()["detail"]
+    assert stray_files(data_dir) == []
+
+
+@pytest.mark.parametrize("field, value", [("payload_kg", "-5"), ("speed_kmh", "fast"),
+                                          ("payload_kg", "inf")])
+def test_bad_form_values_are_a_422_naming_the_field(client, run_files, field, value):
+    r = upload(client, run_files(), **{field: value})
+    assert r.status_code == 422
+    assert field in r.json()["detail"]
+
+
+def test_a_run_without_hitch_force_uploads_but_cannot_be_fitted(client, tmp_path):
+    raw = synthetic_run("BR10060", 10000, 60).raw
+    keep = [i for i, n in enumerate(raw.names) if n != "Fx_H"]
+    carsim = RawRun(source="BR10060.csv", format=raw.format,
+                    names=tuple(raw.names[i] for i in keep),
+                    units=tuple(raw.units[i] for i in keep), data=raw.data[:, keep],
+                    time_s=raw.time_s)
+    path = write_run(carsim, tmp_path / "BR10060.csv", "csv-native")[0]
+    r = upload(client, [(path.name, path.read_bytes())])
+    assert r.status_code == 201
+    assert r.json()["hitch_fx_min_N"] is None
+    f = client.post("/fits", json={"run_ids": [r.json()["id"]]})
+    assert f.status_code == 422
+    assert "hitch_fx" in f.json()["detail"] and "channel_map" in f.json()["detail"]
+
+
+def test_interrupted_upload_leaves_no_stray_file_after_restart(make_client, data_dir):
+    from app.blobs import BlobStore
+
+    # A crash between writing a blob and committing its row leaves an unreferenced blob and a
+    # temporary file; the next start sweeps both.
+    store = BlobStore(data_dir / "blobs")
+    store.put(b"orphan bytes")
+    (data_dir / "blobs" / "tmp" / "put-xyz").write_bytes(b"half")
+    assert len(stray_files(data_dir)) == 2
+    make_client()
+    assert stray_files(data_dir) == []
