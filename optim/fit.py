@@ -95,7 +95,9 @@ class FitOptions:
     cross_validate
         Leave-one-speed-out cross-validation within each load case.
     time_budget_s
-        Wall-time budget of each restart of each swarm (``None``: iterations only).
+        Wall-time budget of each restart of each swarm (``None``: iterations only); a fit runs
+        ``restarts`` swarms per load case for the primary model, each compared model and each
+        cross-validation fold.
     ftol, stall_iterations
         Stall stop: a restart ends when its best cost improved by no more than ``ftol``
         (relative) over ``stall_iterations`` iterations.
@@ -157,6 +159,31 @@ class FitOptions:
             "pso_constants": dict(pso.CLERC),
             "bh_strategy": "intermediate",
         }
+
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> FitOptions:
+        """Options from :meth:`to_dict` output (or a JSON request); informational keys
+        (``pso_constants``, ``bh_strategy``) are ignored, unknown ones refused.
+
+        Raises
+        ------
+        FitInputError
+            An unknown key.
+        """
+        info = {"pso_constants", "bh_strategy"}
+        fields = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - fields - info)
+        if unknown:
+            raise FitInputError(f"unknown fit option(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+        kw = {k: v for k, v in d.items() if k in fields}
+        if "compare" in kw:
+            kw["compare"] = tuple(kw["compare"])
+        if kw.get("window_s") is not None:
+            kw["window_s"] = tuple(kw["window_s"])
+        if "bounds" in kw:
+            kw["bounds"] = {k: (float(v[0]), float(v[1])) for k, v in kw["bounds"].items()}
+        return cls(**kw)
 
 
 def _plain(v: Any) -> Any:
@@ -399,14 +426,15 @@ def _solve(
         theta_free = objective.assemble(swarm.x[None, :])[0]
     else:
         theta_free = swarm.x
-    pso_cost = evaluator.cost_full(theta_free)
     polished = None
     if polish:
         bounded = np.isin(layout.free, model.nonlinear_index)
         polished = polish_mod.polish(evaluator, theta_free, lo[layout.free], hi[layout.free],
                                      bounded=bounded)
+        pso_cost, cost = polished.cost_before_rms_N, polished.cost_rms_N
         theta_free = polished.theta_free
-    cost = evaluator.cost_full(theta_free)
+    else:
+        pso_cost = cost = evaluator.cost_full(theta_free)
     orc = oracle.least_squares_optimum(objective) if isinstance(objective, LinearObjective) else None
     return _Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
                    cost, pso_cost, swarm, lo, hi, polished, orc, search)

@@ -149,6 +149,15 @@ class _Base:
         numerically."""
         return None
 
+    def polish_residual(self, theta_free: np.ndarray) -> np.ndarray:
+        """What the polish minimises: a residual whose sum of squares is the cost^2 up to a
+        constant (by default :meth:`residual` itself)."""
+        return self.residual(theta_free)
+
+    def polish_jacobian(self, theta_free: np.ndarray) -> np.ndarray | None:
+        """Jacobian of :meth:`polish_residual` (``J'J`` is that of the full residual), or ``None``."""
+        return self.jacobian(theta_free)
+
     def cost_full(self, theta_free: np.ndarray) -> float:
         """The cost (N) of one free vector recomputed from the full residual."""
         r = self.residual_from_predictions(theta_free)
@@ -237,6 +246,10 @@ class LinearObjective(_Base):
         self.G = As.T @ As
         self.b = As.T @ t
         self.c = float(t @ t)
+        # ``A = Q R``: |A theta - t|^2 = |R theta - Q't|^2 + const, so the polish and the
+        # standard errors work on k rows instead of every sample (J'J = R'R).
+        Q, self._R = np.linalg.qr(A)
+        self._qt = Q.T @ t
 
     @property
     def gram(self) -> np.ndarray:
@@ -253,6 +266,12 @@ class LinearObjective(_Base):
 
     def jacobian(self, theta_free: np.ndarray) -> np.ndarray | None:
         return self.design_weighted
+
+    def polish_residual(self, theta_free: np.ndarray) -> np.ndarray:
+        return self._R @ np.asarray(theta_free, dtype=np.float64) - self._qt
+
+    def polish_jacobian(self, theta_free: np.ndarray) -> np.ndarray | None:
+        return self._R
 
 
 class SeparableObjective(_Base):

@@ -57,7 +57,8 @@ class PolishOutcome:
     success, message, nfev
         From :func:`scipy.optimize.least_squares`.
     jacobian
-        Jacobian of the weighted residual in native units at ``theta_free`` (``(n, n_free)``).
+        Jacobian of the weighted residual in native units at ``theta_free``: ``(n, n_free)``, or
+        for a linear model its ``(n_free, n_free)`` triangular factor with the same ``J'J``.
     """
 
     theta_free: np.ndarray
@@ -139,10 +140,10 @@ def polish(
 
     def fun(u: np.ndarray) -> np.ndarray:
         with np.errstate(all="ignore"):
-            r = objective.residual(mid + half * u)
+            r = objective.polish_residual(mid + half * u)
         return np.where(np.isfinite(r), r, 1e15)
 
-    exact = objective.jacobian(theta0)
+    exact = objective.polish_jacobian(theta0)
     jac = "2-point" if exact is None else (lambda u: exact * half)
     cost_before = objective.cost_full(theta0)
     res = least_squares(fun, u0, jac=jac, bounds=(lb, ub), method="trf", x_scale=1.0,

@@ -191,6 +191,17 @@ def test_weights_favour_a_run(load_case_runs):
     assert heavy.per_run_by_name()["BR20060"].weight == 50.0
 
 
+def test_time_budget_and_options_round_trip(load_case_runs):
+    options = FitOptions(compare=(), cross_validate=False, time_budget_s=1e-4, ftol=-1.0,
+                         iterations=10**6, restarts=2, window_s=(0.0, 9.0), bounds={"A21": (-1.0, 1.0)})
+    lc = fit_runs(load_case_runs, options).load_cases[0]
+    assert lc.pso.stop_reasons == ["time", "time"]
+    back = FitOptions.from_dict(options.to_dict())
+    assert back == options
+    with pytest.raises(FitInputError, match="unknown fit option.*swarm_size"):
+        FitOptions.from_dict({"swarm_size": 3})
+
+
 def test_progress_and_cancellation(nine_runs):
     seen = []
 
@@ -280,6 +291,21 @@ def reference_runs(request):
     from model.formats import expand_inputs, read_run
 
     return [read_run(path, **kwargs) for path, kwargs in expand_inputs([directory])]
+
+
+def test_reference_simulator_runs_pso_reaches_the_oracle():
+    """Realistic data now: the 12-DOF reference simulator's nine runs at 40 Hz."""
+    reference = pytest.importorskip("model.reference")
+    from model.run import build_run
+
+    cases = [(p, v) for p in (10000.0, 20000.0, 30000.0) for v in (60.0, 80.0, 100.0)]
+    runs = [build_run(r) for r in reference.simulate_braking(cases, interval_s=0.025)]
+    rep = fit_runs(runs, FitOptions(cross_validate=False))
+    assert len(rep.load_cases) == 3
+    for lc in rep.load_cases:
+        assert lc.pso_oracle_gap_pct < 0.1, (lc.payload_kg, lc.pso_oracle_gap_pct)
+    for cmp in rep.comparison:
+        assert cmp.cost_rms_N["legacy"] >= cmp.cost_rms_N["velocity"]
 
 
 def test_reference_dataset_pso_reaches_the_oracle(reference_runs):
