@@ -594,6 +594,9 @@ def write_analysis(analysis: LoadTransferAnalysis, runs: Sequence[Run], out_dir:
                    *, plots: bool = True) -> dict[str, Path]:
     """Write ``analysis.json``, ``analysis.md`` and (``plots=True``) ``plots/*.png|svg``.
 
+    ``runs`` are the analysed runs; the analysis already carries every series it plots, so they
+    are only part of the signature for symmetry with :func:`optim.report.write_report`.
+
     Returns
     -------
     dict

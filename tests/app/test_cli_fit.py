@@ -245,3 +245,23 @@ def test_channel_map_renames_the_hitch_force(tmp_path, capsys):
 def test_bad_parameter_name_is_a_clear_error(runs_dir, tmp_path, capsys):
     proc = hitchfit_inprocess(capsys, "fit", runs_dir, "--out", tmp_path, "--fix", "Z99=0", *FAST)
     assert_clean_error(proc, "Z99")
+
+
+@pytest.mark.slow  # nine runs, default swarm, 23 plots
+def test_fit_on_the_reference_dataset(reference_dir, tmp_path):
+    out = tmp_path / "ref"
+    proc = hitchfit("fit", reference_dir, "--out", out, "--window", "0:9")
+    assert proc.returncode == 0, proc.stderr
+    names = [f"BR{p}{s:03d}" for p in (10, 20, 30) for s in (60, 80, 100)]
+    for name in names:
+        assert any(f"({name})" in line for line in proc.stdout.splitlines()), name
+    d = json.loads((out / "report.json").read_text())
+    assert [lc["payload_kg"] for lc in d["load_cases"]] == [10000.0, 20000.0, 30000.0]
+    for lc in d["load_cases"]:
+        assert lc["oracle_gap_pct"] is not None and abs(lc["oracle_gap_pct"]) < 0.1
+        assert len(lc["cross_validation"]) == 3
+    # Table 3's measure (RMS of F_xh over 9 s after onset) rises with speed in every load case.
+    trends = [t for t in d["load_transfer"]["trends"] if t["quantity"] == "rms_hitch_fx_N"]
+    assert len(trends) == 3 and all(t["slope_per_kmh"] > 0 for t in trends)
+    pngs = sorted(p.stem for p in (out / "plots").glob("*.png"))
+    assert len(pngs) == 9 + 3 + 1 + 1 + 9
