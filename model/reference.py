@@ -383,7 +383,8 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         d_ty = d_ty0 * np.clip(1.0 - auw / v_low, 0.0, 1.0)
         denom = np.maximum(k_v + d_ty, 1e-9)
         edot = (k_v * slip_v - c_ty * e) / denom
-        ftyre = c_ty * e + d_ty * edot
+        # the contact patch slides rather than carry more than the friction limit
+        ftyre = np.clip(c_ty * e + d_ty * edot, -D, D)
         # ---- brakes, drive
         tb = gains * pch                                     # per wheel, per axle (n, 3)
         tbw = tb[:, _WHEEL_AXLE]
@@ -450,6 +451,7 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         z = lam * dt
         phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
         e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
+        e = np.clip(e, -D / c_ty, D / c_ty)
         # ---- chamber pressures: delayed treadle through a first-order lag
         tm = t + 0.5 * dt
         cmd = np.array([_treadle_MPa(tm - d, p) for d in delays])

@@ -9,10 +9,17 @@ and speed. All configurations are simulated in one vectorised integration
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+from typing import Any
 
-from model.reference import DEFAULT_PAYLOADS_KG, DEFAULT_SPEEDS_KMH, FORMAT_ALIASES, generate_dataset
+from model.reference import (
+    DEFAULT_PAYLOADS_KG,
+    DEFAULT_SPEEDS_KMH,
+    FORMAT_ALIASES,
+    generate_dataset,
+)
 
 HELP = "simulate full-treadle stops with the reference model and write them as TruckSim files"
 
@@ -72,7 +79,16 @@ def run(args: argparse.Namespace) -> int:
     if sys.stderr.isatty():
         from tqdm import tqdm
 
-        bar = tqdm(total=1.0, unit="run", unit_scale=False, file=sys.stderr, leave=False,
+        try:
+            size = os.get_terminal_size(sys.stderr.fileno())
+        except (OSError, ValueError):
+            size = os.terminal_size((0, 0))
+        # a terminal that reports no size (a fresh pty) would hide the bar: tqdm draws nothing
+        # beyond the screen's height
+        sizing: dict[str, Any] = {"dynamic_ncols": True} if size.columns > 0 else {"ncols": 80}
+        if size.lines <= 0:
+            sizing["nrows"] = 24
+        bar = tqdm(total=1.0, file=sys.stderr, leave=False, **sizing,
                    bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}")
 
         def progress(stage: str, done: int, total: int) -> None:
