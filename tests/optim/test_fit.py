@@ -293,21 +293,6 @@ def reference_runs(request):
     return [read_run(path, **kwargs) for path, kwargs in expand_inputs([directory])]
 
 
-def test_reference_simulator_runs_pso_reaches_the_oracle():
-    """Realistic data now: the 12-DOF reference simulator's nine runs at 40 Hz."""
-    reference = pytest.importorskip("model.reference")
-    from model.run import build_run
-
-    cases = [(p, v) for p in (10000.0, 20000.0, 30000.0) for v in (60.0, 80.0, 100.0)]
-    runs = [build_run(r) for r in reference.simulate_braking(cases, interval_s=0.025)]
-    rep = fit_runs(runs, FitOptions(cross_validate=False))
-    assert len(rep.load_cases) == 3
-    for lc in rep.load_cases:
-        assert lc.pso_oracle_gap_pct < 0.1, (lc.payload_kg, lc.pso_oracle_gap_pct)
-    for cmp in rep.comparison:
-        assert cmp.cost_rms_N["legacy"] >= cmp.cost_rms_N["velocity"]
-
-
 def test_reference_dataset_pso_reaches_the_oracle(reference_runs):
     rep = fit_runs(reference_runs)
     assert [lc.payload_kg for lc in rep.load_cases] == [10000.0, 20000.0, 30000.0]
@@ -315,3 +300,6 @@ def test_reference_dataset_pso_reaches_the_oracle(reference_runs):
         assert len(lc.runs) == 3
         assert lc.pso_oracle_gap_pct < 0.1, (lc.payload_kg, lc.pso_oracle_gap_pct)
         assert all(p.nrmse_pct < 50 for p in lc.per_run)
+        assert [f.held_out for f in lc.cross_validation] == lc.runs
+    for cmp in rep.comparison:
+        assert cmp.cost_rms_N["legacy"] >= cmp.cost_rms_N["velocity"]
