@@ -277,9 +277,9 @@ def _static_state(cases: Sequence[BrakingCase], vehicle: VehicleParams, params: 
     )
 
 
-def _treadle_MPa(t: float, params: ReferenceParams) -> float:
+def _treadle_MPa(t: np.ndarray, params: ReferenceParams) -> np.ndarray:
     x = (t - params.run_in_s) / params.treadle_ramp_s
-    return params.brake_pressure_MPa * min(max(x, 0.0), 1.0)
+    return params.brake_pressure_MPa * np.clip(x, 0.0, 1.0)
 
 
 def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, interval_s: float,
@@ -342,9 +342,16 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
 
     out = np.empty((n, n_samples, len(CHANNELS)))
     times = np.arange(n_samples) * interval_s
+    # Inputs known in advance: treadle, its delayed copy at each chamber (sampled at mid-step),
+    # the drive torque's release.
+    t_steps = np.arange(n_steps + 1) * dt
+    treadle = _treadle_MPa(t_steps, p)
+    chamber_cmd = _treadle_MPa((t_steps + 0.5 * dt)[:, None] - delays[None, :], p)
+    release = np.clip(1.0 - (t_steps - p.run_in_s) / p.drive_release_s, 0.0, 1.0)
+    drive_torque = batch.drive_torque[:, None]
+    ax, az, aq = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
 
     for step in range(n_steps + 1):
-        t = step * dt
         # ---- kinematics
         cth, sth = np.cos(TH), np.sin(TH)
         cb, sb = cth[:, _AXLE_BODY], sth[:, _AXLE_BODY]
@@ -380,16 +387,15 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         small = np.abs(kappa) < 1e-8
         secant = np.where(small, B * C * D, f_mf / np.where(small, 1.0, kappa))
         k_v = secant / vref                                  # N per m/s of slip velocity
-        d_ty = d_ty0 * np.clip(1.0 - auw / v_low, 0.0, 1.0)
+        d_ty = d_ty0 * np.maximum(1.0 - auw * (1.0 / v_low), 0.0)
         denom = np.maximum(k_v + d_ty, 1e-9)
         edot = (k_v * slip_v - c_ty * e) / denom
         # the contact patch slides rather than carry more than the friction limit
-        ftyre = np.clip(c_ty * e + d_ty * edot, -D, D)
+        ftyre = np.minimum(np.maximum(c_ty * e + d_ty * edot, -D), D)
         # ---- brakes, drive
         tb = gains * pch                                     # per wheel, per axle (n, 3)
         tbw = tb[:, _WHEEL_AXLE]
         cap = tbw + wheel_cap_rr * fz[:, _WHEEL_AXLE]
-        release = min(max(1.0 - (t - p.run_in_s) / p.drive_release_s, 0.0), 1.0)
         fx_ax = ftyre[:, 0::2] + ftyre[:, 1::2]
         # ---- body forces
         drag = drag_coef * U * np.abs(U)
@@ -401,9 +407,12 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         mom = -Zb * fx_ax - rx * fz
         my_t = mom[:, 0] + mom[:, 1] - (r1z * fhx - r1x * fhz)
         my_s = mom[:, 2] + (r2z * fhx - r2x * fhz)
-        ax = np.column_stack([fx_t, fx_s]) / m
-        az = np.column_stack([fz_t, fz_s]) / m
-        aq = np.column_stack([my_t, my_s]) / inertia
+        ax[:, 0], ax[:, 1] = fx_t, fx_s
+        az[:, 0], az[:, 1] = fz_t, fz_s
+        aq[:, 0], aq[:, 1] = my_t, my_s
+        ax /= m
+        az /= m
+        aq /= inertia
 
         if step % substeps == 0:
             k = step // substeps
@@ -417,7 +426,7 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
             o[:, 6] = p2x
             o[:, 7] = fhx
             o[:, 8] = fhz
-            o[:, 9] = _treadle_MPa(t, p)
+            o[:, 9] = treadle[step]
             o[:, 10:13] = fz
             o[:, 13:16] = fx_ax
             o[:, 16:18] = np.degrees(TH)
@@ -433,7 +442,7 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         jac = r * d_ty * k_v / denom
         m_eff = iw / dt + r * jac
         torque = -r * ftyre
-        torque[:, 2:4] += batch.drive_torque[:, None] * release
+        torque[:, 2:4] += drive_torque * release[step]
         w_free = omega + torque / m_eff
         thr = cap / m_eff
         omega = np.where(np.abs(w_free) <= thr, 0.0, w_free - np.sign(w_free) * thr)
@@ -451,11 +460,10 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         z = lam * dt
         phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
         e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
-        e = np.clip(e, -D / c_ty, D / c_ty)
+        e_max = D / c_ty
+        e = np.minimum(np.maximum(e, -e_max), e_max)
         # ---- chamber pressures: delayed treadle through a first-order lag
-        tm = t + 0.5 * dt
-        cmd = np.array([_treadle_MPa(tm - d, p) for d in delays])
-        pch = cmd + (pch - cmd) * lag_keep
+        pch = chamber_cmd[step] + (pch - chamber_cmd[step]) * lag_keep
     return times, out
 
 
