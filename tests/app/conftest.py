@@ -98,6 +98,12 @@ def make_client(database_url: str, data_dir: Path):
         opened.append(client)
         return client
 
+    def close(client: TestClient) -> None:
+        """Stop ``client``'s app (its lifespan shutdown runs) before the test ends."""
+        opened.remove(client)
+        client.__exit__(None, None, None)
+
+    make.close = close
     yield make
     for client in reversed(opened):
         client.__exit__(None, None, None)

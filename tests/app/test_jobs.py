@@ -1,0 +1,166 @@
+"""The job machinery: crash recovery, the worker function run in-process, request mapping."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+from conftest import upload
+
+from app.db import make_engine, make_sessionmaker
+from app.jobs import (
+    INTERRUPTED,
+    WorkerConfig,
+    execute_fit,
+    fit_options_from_request,
+    pooled_cost_rms_N,
+    recover_interrupted_jobs,
+)
+from app.tables import FitRow, FitRunRow, utcnow
+from optim.fit import FitOptions
+
+QUICK_REQUEST = {"model": "velocity", "compare": [], "cross_validate": False,
+                 "pso": {"particles": 10, "iterations": 15, "restarts": 1, "seed": 1}}
+
+
+def _add_fit(factory, fit_id: str, run_ids: list[str], status: str, **extra) -> None:
+    with factory() as session:
+        extra.setdefault("cancel_requested", False)
+        session.add(FitRow(id=fit_id, status=status, request={**QUICK_REQUEST, "run_ids": run_ids},
+                           run_ids=run_ids, request_sha256="0" * 64, progress=0.0,
+                           created_at=utcnow(), **extra))
+        session.flush()
+        session.add_all([FitRunRow(fit_id=fit_id, run_id=r) for r in run_ids])
+        session.commit()
+
+
+def _status(factory, fit_id: str) -> FitRow:
+    with factory() as session:
+        return session.get(FitRow, fit_id)
+
+
+def _three_runs(client, run_files) -> list[str]:
+    return [upload(client, run_files(f"BR10{s:03d}", 10000, s)).json()["id"] for s in (60, 80, 100)]
+
+
+def test_start_up_marks_fits_left_running_as_failed(make_client, run_files, data_dir):
+    client = make_client()
+    ids = _three_runs(client, run_files)
+    factory = client.app.state.services.factory
+    _add_fit(factory, "a" * 32, ids, "running", started_at=utcnow())
+    (data_dir / "fits" / f"{'a' * 32}.partial-123").mkdir(parents=True)
+    recovered = recover_interrupted_jobs(factory, data_dir / "fits")
+    assert recovered["failed"] == 1
+    row = _status(factory, "a" * 32)
+    assert row.status == "failed" and row.finished_at is not None
+    assert row.error.startswith("interrupted") and "POST /fits" in row.error
+    assert not (data_dir / "fits" / f"{'a' * 32}.partial-123").exists()
+    body = client.get(f"/fits/{'a' * 32}").json()
+    assert body["status"] == "failed" and "interrupted" in body["error"]
+
+
+def test_a_restarted_app_recovers_and_runs_what_was_queued(make_client, run_files,
+                                                           database_url, data_dir):
+    first = make_client()
+    ids = _three_runs(first, run_files)
+    make_client.close(first)
+    # The server is gone; its rows as a crash left them:
+    engine = make_engine(database_url)
+    try:
+        factory = make_sessionmaker(engine)
+        _add_fit(factory, "b" * 32, ids, "running", started_at=utcnow())
+        _add_fit(factory, "c" * 32, ids, "queued")
+    finally:
+        engine.dispose()
+    second = make_client()
+    assert second.get(f"/fits/{'b' * 32}").json()["status"] == "failed"
+    deadline = time.monotonic() + 120
+    while second.get(f"/fits/{'c' * 32}").json()["status"] in ("queued", "running"):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    assert second.get(f"/fits/{'c' * 32}").json()["status"] == "succeeded"
+    assert len(second.get("/runs").json()) == 3
+
+
+def _config(client, data_dir: Path) -> WorkerConfig:
+    settings = client.app.state.services.settings
+    return WorkerConfig(database_url=settings.resolved_database_url, data_dir=str(data_dir),
+                        progress_interval_s=0.0)
+
+
+def test_execute_fit_in_process_writes_report_and_artifacts(client, run_files, data_dir):
+    ids = _three_runs(client, run_files)
+    factory = client.app.state.services.factory
+    # Claimed by us (status running) so the server's own runner leaves it alone.
+    _add_fit(factory, "d" * 32, ids, "running", started_at=utcnow())
+    assert execute_fit("d" * 32, _config(client, data_dir)) == "succeeded"
+    row = _status(factory, "d" * 32)
+    assert row.status == "succeeded" and row.progress == 1.0
+    assert row.report["load_cases"][0]["payload_kg"] == 10000
+    assert {"report.json", "report.md", "report.html", "runs.csv"} <= set(row.artifacts)
+    for name in row.artifacts:
+        assert (data_dir / "fits" / ("d" * 32) / name).is_file()
+    assert not list((data_dir / "fits").glob("*.partial-*"))
+    assert row.progress_detail is not None and row.progress_detail["model"] == "velocity"
+
+
+def test_execute_fit_honours_a_cancel_request(client, run_files, data_dir):
+    ids = _three_runs(client, run_files)
+    factory = client.app.state.services.factory
+    _add_fit(factory, "e" * 32, ids, "running", started_at=utcnow(), cancel_requested=True,
+             cancel_reason="user")
+    assert execute_fit("e" * 32, _config(client, data_dir)) == "cancelled"
+    assert _status(factory, "e" * 32).status == "cancelled"
+    _add_fit(factory, "f" * 32, ids, "running", started_at=utcnow(), cancel_requested=True,
+             cancel_reason="shutdown")
+    assert execute_fit("f" * 32, _config(client, data_dir)) == "failed"
+    row = _status(factory, "f" * 32)
+    assert row.error == INTERRUPTED.format(why="server shut down")
+    assert not (data_dir / "fits" / ("f" * 32)).exists()
+
+
+def test_execute_fit_records_a_bad_request_as_failed(client, run_files, data_dir):
+    ids = _three_runs(client, run_files)
+    factory = client.app.state.services.factory
+    with factory() as session:
+        session.add(FitRow(id="9" * 32, status="running",
+                           request={**QUICK_REQUEST, "fixed": {"Z9": 1.5}},
+                           run_ids=ids, request_sha256="0" * 64, progress=0.0,
+                           cancel_requested=False, created_at=utcnow()))
+        session.commit()
+    assert execute_fit("9" * 32, _config(client, data_dir)) == "failed"
+    assert _status(factory, "9" * 32).error.startswith("the fit could not run")
+
+
+def test_a_fit_the_server_gave_up_on_is_not_overwritten(client, run_files, data_dir):
+    ids = _three_runs(client, run_files)
+    factory = client.app.state.services.factory
+    _add_fit(factory, "7" * 32, ids, "failed")
+    assert execute_fit("7" * 32, _config(client, data_dir)) == "failed"
+    assert _status(factory, "7" * 32).report is None
+
+
+def test_request_maps_onto_fit_options():
+    options = fit_options_from_request(
+        {"model": "lagged", "model_options": {"fz_source": "measured"}, "compare": ["legacy"],
+         "pso": {"particles": 20, "iterations": None, "restarts": 2, "seed": 9, "ftol": 0.0},
+         "window": {"start_s": 0.0, "stop_s": 9.0}, "bounds": {"A21": [-1, 1]},
+         "fixed": {"O_ff": 0}, "weights": {"id1": 2.0}, "single_group": True,
+         "cross_validate": False},
+        {"id1": "BR10060"}, time_budget_s=30)
+    assert options.model == "lagged" and options.compare == ("legacy",)
+    assert (options.particles, options.restarts, options.seed, options.ftol) == (20, 2, 9, 0.0)
+    assert options.iterations == FitOptions().iterations  # the engine's default: none asked
+    assert options.window_s == (0.0, 9.0)
+    assert options.bounds == {"A21": (-1.0, 1.0)} and options.fixed == {"O_ff": 0.0}
+    assert options.weights == {"BR10060": 2.0}
+    assert options.single_group and not options.cross_validate
+    assert options.time_budget_s == 30
+
+
+def test_pooled_cost_weights_load_cases_by_samples():
+    report = {"load_cases": [{"cost_rms_N": 3.0, "n_samples": 100},
+                             {"cost_rms_N": 4.0, "n_samples": 300}]}
+    assert pooled_cost_rms_N(report) == pytest.approx((0.25 * 9 + 0.75 * 16) ** 0.5)
+    assert pooled_cost_rms_N({"load_cases": []}) is None
