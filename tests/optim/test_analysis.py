@@ -252,7 +252,7 @@ def test_markdown_lists_every_run_and_verdict():
 
 
 def test_write_analysis_writes_json_markdown_and_plots(tmp_path):
-    runs = nine_runs()[:3]
+    runs = nine_runs()[:3:2]
     written = write_analysis(analyze_runs(runs), runs, tmp_path)
     assert json.loads((tmp_path / "analysis.json").read_text())["runs"][0]["name"] == "BR10060"
     md = (tmp_path / "analysis.md").read_text()

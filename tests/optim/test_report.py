@@ -311,9 +311,14 @@ def test_write_report_writes_every_file_and_links_existing_plots(tmp_path, repor
 
 
 def test_write_report_embeds_plots_and_can_skip_them(tmp_path, report, runs):
-    written = write_report(report, runs[:1], tmp_path / "embedded", embed_plots=True)
+    one_case = FitReport.from_dict({**report.to_dict(), "load_cases": [report.load_cases[0].to_dict()],
+                                    "comparison": []})
+    written = write_report(one_case, [], tmp_path / "embedded", embed_plots=True)
+    assert sorted(k for k in written if k.endswith(".png")) == [
+        "plots/coefficients.png", "plots/convergence_10000kg.png"]  # no runs: no run plots
     page = written["report.html"].read_text()
-    assert "data:image/png;base64," in page and 'src="plots/' not in page
+    assert page.count("data:image/png;base64,") == 2 and 'src="plots/' not in page
+    assert "Load-transfer analysis" not in page
     bare = write_report(report, runs, tmp_path / "bare", plots=False)
     assert sorted(bare) == ["report.html", "report.json", "report.md", "runs.csv"]
     assert "](plots/" not in bare["report.md"].read_text()
