@@ -68,8 +68,8 @@ class ReferenceParams:
         relay valve).
     brake_lag_s
         First-order lag of the chamber pressure after the delay. DOMAIN.md: 0.15-0.20 s; 0.15 on
-        every axle (the short end: full braking is then 90 % reached 0.6-0.75 s after the pedal,
-        and the FMVSS 121 stop has the margin it needs).
+        every axle (the short end: the deceleration reaches 90 % of its level 0.55-0.75 s after
+        the pedal, and the FMVSS 121 stop keeps a margin).
     brake_gain_NmpMPa
         Brake torque per wheel per MPa of chamber pressure (torque = gain x pressure). Calibrated
         (``docs/reference-model.md``): at full application (``brake_pressure_MPa``) 10.5 kN m per
