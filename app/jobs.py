@@ -19,8 +19,9 @@ down (memory, a native crash) would bring it down again on every start. ``queued
 started and simply run. On a graceful shutdown running fits are cancelled with reason
 ``shutdown`` and end ``failed`` with the same "interrupted" message.
 
-A worker whose server died (SIGKILL) notices on its next progress call (its parent process changed,
-or its row is no longer ``running``) and stops.
+A worker whose server died (SIGKILL) notices on its next progress call (the server's process is
+gone, or its row is no longer ``running``), records the fit as interrupted and exits with the
+pool's other processes.
 """
 
 from __future__ import annotations
@@ -142,13 +143,43 @@ def pooled_cost_rms_N(report_dict: dict[str, Any]) -> float | None:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(env: dict[str, str]) -> None:
-    """Worker process start: environment, signals, and who our parent is."""
+def _init_worker(env: dict[str, str], server_pid: int) -> None:
+    """Worker process start: environment, signals, and which server we work for."""
     for key, value in env.items():
         os.environ.setdefault(key, value)
     # Ctrl-C on the server is the server's business; the worker stops through the cancel flag.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _WORKER["parent_pid"] = os.getppid()
+    # Not our parent: with forkserver that is the fork server, which lives as long as we do.
+    _WORKER["server_pid"] = server_pid
+    threading.Thread(target=_watch_server, name="hitchfit-server-watch", daemon=True).start()
+
+
+def _watch_server(poll_s: float = 1.0, grace_s: float = 10.0) -> None:
+    """Exit this worker once its server is gone (SIGKILL leaves the pool's pipes open, so an
+    idle worker would otherwise wait for work forever). A fit in progress first gets
+    ``grace_s`` to notice on its own and record itself as interrupted."""
+    while not _server_gone():
+        time.sleep(poll_s)
+    deadline = time.monotonic() + grace_s
+    while _WORKER.get("busy") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    os._exit(0)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    except OSError:
+        try:  # no /proc: ask the kernel
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+    return stat.rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
 
 
 def _warm_worker() -> int:
@@ -170,9 +201,9 @@ def _worker_db(config: WorkerConfig) -> tuple[sessionmaker[Session], BlobStore]:
     return _WORKER["factory"], _WORKER["blobs"]
 
 
-def _parent_gone() -> bool:
-    parent = _WORKER.get("parent_pid")
-    return parent is not None and os.getppid() != parent
+def _server_gone() -> bool:
+    server = _WORKER.get("server_pid")
+    return server is not None and not _process_alive(server)
 
 
 class _ProgressWriter:
@@ -193,7 +224,7 @@ class _ProgressWriter:
         if now - self._last < self.interval_s:
             return False
         self._last = now
-        if _parent_gone():
+        if _server_gone():
             self._stop, self.reason = True, "orphaned"
             return True
         detail = progress.to_dict() if hasattr(progress, "to_dict") else {}
@@ -234,6 +265,14 @@ def _finish(factory: sessionmaker[Session], job_id: str, **values: Any) -> bool:
 
 def execute_fit(job_id: str, config: WorkerConfig) -> str:
     """Run fit ``job_id`` in this (worker) process and record its outcome; returns the status."""
+    _WORKER["busy"] = True
+    try:
+        return _execute_fit(job_id, config)
+    finally:
+        _WORKER["busy"] = False
+
+
+def _execute_fit(job_id: str, config: WorkerConfig) -> str:
     import numpy as np
 
     from app.run_store import rebuild_run
@@ -377,7 +416,7 @@ class JobRunner:
     def _new_pool(self) -> ProcessPoolExecutor:
         env = {"MPLBACKEND": "Agg"}
         pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=_mp_context(),
-                                   initializer=_init_worker, initargs=(env,))
+                                   initializer=_init_worker, initargs=(env, os.getpid()))
         if self.warm:
             for _ in range(self.workers):
                 pool.submit(_warm_worker).add_done_callback(self._warm_done)

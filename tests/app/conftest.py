@@ -13,15 +13,13 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_helpers import write_synthetic
 from sqlalchemy import create_engine, make_url, text
 
 from app.main import create_app
 from app.settings import Settings
-from model.formats import write_run
-from model.run import run_from_arrays
 
 DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 _pg_state: dict[str, object] = {}
@@ -114,45 +112,6 @@ def client(make_client) -> TestClient:
     return make_client()
 
 
-# -- runs in real TruckSim formats -----------------------------------------------------------
-
-def synthetic_run(name: str, payload_kg: float, speed_kmh: float, *, dt: float = 0.05,
-                  duration_s: float = 8.0, seed: int = 0):
-    """A braking run whose F_xh follows thesis Eq. 5 with plausible coefficients plus noise.
-
-    Small (160 samples) so that fits over HTTP take a fraction of a second.
-    """
-    rng = np.random.default_rng(seed)
-    t = np.arange(0.0, duration_s, dt)
-    onset = 1.0
-    ramp = np.clip((t - onset) / 0.5, 0.0, 1.0)
-    v = np.empty_like(t)
-    v[0] = speed_kmh / 3.6
-    decel = 0.5 * 9.80665 * ramp
-    for i in range(1, t.size):
-        v[i] = max(0.0, v[i - 1] - decel[i] * dt)
-    a = np.gradient(v, t)
-    x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
-    m2 = 8000.0 + payload_kg
-    fz = 0.48 * m2 * 9.80665 - 0.2 * m2 * a
-    brake = 0.9 * ramp * (v > 0)
-    fx = (-30.0 * v + 0.45 * m2 * a + 2.0 * x - 0.01 * fz - 4000.0 * brake - 500.0
-          + rng.normal(0.0, 50.0, t.size))
-    channels = {"Vx": v * 3.6, "Ax": a / 9.80665, "Fx_H": fx, "Fz_H": fz, "Pbk_Con": brake,
-                "Station": 100.0 + x}
-    return run_from_arrays(name, t, channels)
-
-
-def write_synthetic(directory: Path, name: str, payload_kg: float, speed_kmh: float,
-                    fmt: str = "csv-native", **kwargs) -> list[Path]:
-    """Write a synthetic run in ``fmt``; returns the files (primary first)."""
-    run = synthetic_run(name, payload_kg, speed_kmh, **kwargs)
-    suffix = {"csv-native": ".csv", "csv-converted": ".csv", "erd": ".erd", "vs32": ".vs",
-              "vs64": ".vs", "mat": ".mat"}[fmt]
-    directory.mkdir(parents=True, exist_ok=True)
-    return write_run(run.raw, directory / f"{name}{suffix}", fmt)
-
-
 @pytest.fixture
 def run_files(tmp_path: Path):
     """``run_files(name, payload_kg, speed_kmh, fmt)`` -> list of (filename, bytes)."""
@@ -164,17 +123,3 @@ def run_files(tmp_path: Path):
         return [(p.name, p.read_bytes()) for p in paths]
 
     return make
-
-
-def upload(client: TestClient, files: list[tuple[str, bytes]], **form):
-    """POST /runs with ``files`` as multipart field ``files``."""
-    parts = [("files", (name, data, "application/octet-stream")) for name, data in files]
-    return client.post("/runs", files=parts, data={k: str(v) for k, v in form.items()})
-
-
-def stray_files(data_dir: Path) -> list[str]:
-    """Every file in the blob store (temporary files included)."""
-    root = data_dir / "blobs"
-    if not root.exists():
-        return []
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from conftest import upload
+from service_helpers import upload
 
 
 def _runs(client, run_files):

@@ -4,8 +4,8 @@ OpenAPI document."""
 from __future__ import annotations
 
 import pytest
-from conftest import upload
 from openapi_spec_validator import validate
+from service_helpers import upload
 
 PROTECTED = [("get", "/runs"), ("get", "/fits"), ("get", "/models"),
              ("post", "/analysis"), ("get", "/runs/x/data")]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from conftest import upload
+from service_helpers import upload
 
 QUICK = {"pso": {"particles": 12, "iterations": 30, "restarts": 1, "seed": 3},
          "cross_validate": False, "compare": []}

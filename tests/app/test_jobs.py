@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import upload
+from service_helpers import upload
 
 from app.db import make_engine, make_sessionmaker
 from app.jobs import (

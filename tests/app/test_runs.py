@@ -7,7 +7,7 @@ import io
 import json
 
 import pytest
-from conftest import stray_files, synthetic_run, upload
+from service_helpers import CASE_NAMES, bad_cases, stray_files, synthetic_run, upload
 
 from model.formats import write_run
 from model.run import RawRun
@@ -169,89 +169,9 @@ def test_client_paths_in_file_names_are_only_names(client, run_files, data_dir, 
 
 # -- bad uploads: a problem naming the file and where, and nothing stored ----------------------
 
-def _csv_lines(run_files, **kw) -> list[str]:
-    (_, data), = run_files(**kw)
-    return data.decode().splitlines(keepends=True)
-
-
-def _mutate_csv(run_files, line_no: int, fn) -> bytes:
-    lines = _csv_lines(run_files)
-    lines[line_no - 1] = fn(lines[line_no - 1])
-    return "".join(lines).encode()
-
-
-def _raw_with_units(units: dict[str, str]) -> RawRun:
-    raw = synthetic_run("BR10060", 10000, 60).raw
-    return RawRun(source="BR10060.erd", format="erd", names=raw.names,
-                  units=tuple(units.get(n, u) for n, u in zip(raw.names, raw.units, strict=True)),
-                  data=raw.data, time_s=raw.time_s)
-
-
-def _bad_cases(run_files, tmp_path) -> dict[str, tuple[list[tuple[str, bytes]], list[str]]]:
-    """name -> (files, words the problem's detail must contain)."""
-    cases: dict[str, tuple[list[tuple[str, bytes]], list[str]]] = {}
-    cases["empty file"] = ([("BR10060.csv", b"")], ["BR10060.csv", "empty"])
-    cases["unknown format"] = ([("notes.csv", b"just some notes\nnothing numeric here\n")],
-                               ["notes.csv"])
-    cases["ragged row"] = ([("BR10060.csv", _mutate_csv(
-        run_files, 7, lambda s: s.rsplit(",", 1)[0] + "\n"))], ["BR10060.csv", "line 7"])
-    cases["non-numeric cell"] = ([("BR10060.csv", _mutate_csv(
-        run_files, 9, lambda s: s.replace(", ", ", abc, ", 1).rsplit(",", 1)[0] + "\n"))],
-        ["BR10060.csv", "line 9"])
-    lines = _csv_lines(run_files)
-    header = lines[0].strip().split(",")
-    fx = header.index("Fx_H")
-
-    def set_cell(line: str, col: int, value: str) -> str:
-        cells = line.rstrip("\n").split(", ")
-        cells[col] = value
-        return ", ".join(cells) + "\n"
-
-    nan_lines = list(lines)
-    nan_lines[30] = set_cell(nan_lines[30], fx, "nan")
-    cases["NaN in a used channel"] = ([("BR10060.csv", "".join(nan_lines).encode())],
-                                      ["BR10060.csv", "Fx_H"])
-    back = list(lines)
-    back[20], back[21] = set_cell(back[20], 0, "0.95"), set_cell(back[21], 0, "0.9")
-    cases["time not increasing"] = ([("BR10060.csv", "".join(back).encode())],
-                                    ["BR10060.csv", "increasing"])
-    jitter = list(lines)
-    jitter[40] = set_cell(jitter[40], 0, "1.9875")
-    cases["time not uniform"] = ([("BR10060.csv", "".join(jitter).encode())],
-                                 ["BR10060.csv", "uniform"])
-    cases["too few samples"] = ([("BR10060.csv", "".join(lines[:6]).encode())],
-                                ["BR10060.csv", "samples"])
-
-    erd = run_files(fmt="erd")
-    cases["bin not whole records"] = ([erd[0], (erd[1][0], erd[1][1][:-2])],
-                                      ["BR10060", "record"])
-    cases["ERD without its .bin"] = ([erd[0]], ["BR10060.erd", ".bin"])
-    vs = run_files(fmt="vs32")
-    vsb = bytearray(vs[1][1])
-    vsb[20:24] = (7).to_bytes(4, "little")
-    cases["vsb header disagrees with vs"] = ([vs[0], (vs[1][0], bytes(vsb))], ["BR10060"])
-    cases["VS without its .vsb"] = ([vs[0]], ["BR10060.vs", ".vsb"])
-    cases["mismatched pair"] = ([erd[0], vs[1]], ["BR10060.erd", "mismatched"])
-    cases["two runs at once"] = ([run_files("BR10060")[0], ("BR10080.csv",
-                                  run_files("BR10080", 10000, 80)[0][1])], ["mismatched"])
-    (tmp_path / "u").mkdir(exist_ok=True)
-    paths = write_run(_raw_with_units({"Vx": "furlong"}), tmp_path / "u" / "BR10060.erd",
-                      "erd")
-    cases["unknown unit"] = ([(p.name, p.read_bytes()) for p in paths],
-                             ["BR10060.erd", "furlong", "Vx"])
-    return cases
-
-
-CASE_NAMES = ["empty file", "unknown format", "ragged row", "non-numeric cell",
-              "NaN in a used channel", "time not increasing", "time not uniform",
-              "too few samples", "bin not whole records", "ERD without its .bin",
-              "vsb header disagrees with vs", "VS without its .vsb", "mismatched pair",
-              "two runs at once", "unknown unit"]
-
-
 @pytest.mark.parametrize("case", CASE_NAMES)
 def test_bad_upload_is_a_problem_and_stores_nothing(client, run_files, tmp_path, data_dir, case):
-    files, words = _bad_cases(run_files, tmp_path)[case]
+    files, words = bad_cases(run_files, tmp_path)[case]
     r = upload(client, files)
     assert r.status_code == 422, r.text
     assert r.headers["content-type"] == "application/problem+json"

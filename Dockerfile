@@ -1,0 +1,42 @@
+# hitchfit: the REST service by default, or a batch fit:
+#   docker build -t hitchfit .
+#   docker run -p 8000:8000 -v hitchfit-data:/var/lib/hitchfit hitchfit
+#   docker run --rm -v "$PWD/runs:/data:ro" -v "$PWD/out:/out" --user "$(id -u):$(id -g)" \
+#       hitchfit fit /data --out /out
+
+# -- build: install hitchfit and its dependencies into a virtual environment ------------------
+FROM python:3.11-slim AS build
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/hitchfit
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY model ./model
+COPY optim ./optim
+COPY app ./app
+RUN /opt/hitchfit/bin/pip install --no-cache-dir .
+
+# -- run: the virtual environment on a clean slim image, as an unprivileged user --------------
+FROM python:3.11-slim
+# MPLBACKEND: no display in a container. LOG_CFG: pyswarms otherwise reconfigures the root logger
+# and writes report.log into the working directory (failing where that is read-only).
+# MPLCONFIGDIR: matplotlib's cache in a directory any --user can write.
+ENV PATH=/opt/hitchfit/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    MPLBACKEND=Agg \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    LOG_CFG=/opt/hitchfit/pyswarms-logging.yaml \
+    HITCHFIT_DATA_DIR=/var/lib/hitchfit \
+    HITCHFIT_PORT=8000
+RUN useradd --system --uid 10001 --user-group --create-home --home-dir /var/lib/hitchfit hitchfit
+COPY --from=build /opt/hitchfit /opt/hitchfit
+COPY optim/pyswarms_logging.yaml /opt/hitchfit/pyswarms-logging.yaml
+USER 10001:10001
+WORKDIR /var/lib/hitchfit
+VOLUME ["/var/lib/hitchfit"]
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/health' % os.environ.get('HITCHFIT_PORT', '8000'), timeout=4)"]
+ENTRYPOINT ["hitchfit"]
+CMD ["serve", "--host", "0.0.0.0"]

@@ -1,0 +1,147 @@
+"""Helpers of the service tests: runs in real TruckSim formats, uploads, the blob store.
+
+Imported by ``tests/app`` and ``tests/e2e`` (a module name of its own, so it never collides with
+another directory's ``conftest``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from model.formats import write_run
+from model.run import RawRun, run_from_arrays
+
+
+def synthetic_run(name: str, payload_kg: float, speed_kmh: float, *, dt: float = 0.05,
+                  duration_s: float = 8.0, seed: int = 0):
+    """A braking run whose F_xh follows thesis Eq. 5 with plausible coefficients plus noise.
+
+    Small (160 samples) so that fits over HTTP take a fraction of a second.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, dt)
+    onset = 1.0
+    ramp = np.clip((t - onset) / 0.5, 0.0, 1.0)
+    v = np.empty_like(t)
+    v[0] = speed_kmh / 3.6
+    decel = 0.5 * 9.80665 * ramp
+    for i in range(1, t.size):
+        v[i] = max(0.0, v[i - 1] - decel[i] * dt)
+    a = np.gradient(v, t)
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+    m2 = 8000.0 + payload_kg
+    fz = 0.48 * m2 * 9.80665 - 0.2 * m2 * a
+    brake = 0.9 * ramp * (v > 0)
+    fx = (-30.0 * v + 0.45 * m2 * a + 2.0 * x - 0.01 * fz - 4000.0 * brake - 500.0
+          + rng.normal(0.0, 50.0, t.size))
+    channels = {"Vx": v * 3.6, "Ax": a / 9.80665, "Fx_H": fx, "Fz_H": fz, "Pbk_Con": brake,
+                "Station": 100.0 + x}
+    return run_from_arrays(name, t, channels)
+
+
+def write_synthetic(directory: Path, name: str, payload_kg: float, speed_kmh: float,
+                    fmt: str = "csv-native", **kwargs) -> list[Path]:
+    """Write a synthetic run in ``fmt``; returns the files (primary first)."""
+    run = synthetic_run(name, payload_kg, speed_kmh, **kwargs)
+    suffix = {"csv-native": ".csv", "csv-converted": ".csv", "erd": ".erd", "vs32": ".vs",
+              "vs64": ".vs", "mat": ".mat"}[fmt]
+    directory.mkdir(parents=True, exist_ok=True)
+    return write_run(run.raw, directory / f"{name}{suffix}", fmt)
+
+
+def upload(client, files: list[tuple[str, bytes]], **form):
+    """POST /runs with ``files`` as multipart field ``files``."""
+    parts = [("files", (name, data, "application/octet-stream")) for name, data in files]
+    return client.post("/runs", files=parts, data={k: str(v) for k, v in form.items()})
+
+
+def stray_files(data_dir: Path) -> list[str]:
+    """Every file in the blob store (temporary files included)."""
+    root = data_dir / "blobs"
+    if not root.exists():
+        return []
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+# -- every bad-input case of the foundation issue, as uploads ----------------------------------
+
+def _csv_lines(run_files, **kw) -> list[str]:
+    (_, data), = run_files(**kw)
+    return data.decode().splitlines(keepends=True)
+
+
+def _mutate_csv(run_files, line_no: int, fn) -> bytes:
+    lines = _csv_lines(run_files)
+    lines[line_no - 1] = fn(lines[line_no - 1])
+    return "".join(lines).encode()
+
+
+def _raw_with_units(units: dict[str, str]) -> RawRun:
+    raw = synthetic_run("BR10060", 10000, 60).raw
+    return RawRun(source="BR10060.erd", format="erd", names=raw.names,
+                  units=tuple(units.get(n, u) for n, u in zip(raw.names, raw.units, strict=True)),
+                  data=raw.data, time_s=raw.time_s)
+
+
+def bad_cases(run_files, tmp_path) -> dict[str, tuple[list[tuple[str, bytes]], list[str]]]:
+    """name -> (files, words the problem's detail must contain)."""
+    cases: dict[str, tuple[list[tuple[str, bytes]], list[str]]] = {}
+    cases["empty file"] = ([("BR10060.csv", b"")], ["BR10060.csv", "empty"])
+    cases["unknown format"] = ([("notes.csv", b"just some notes\nnothing numeric here\n")],
+                               ["notes.csv"])
+    cases["ragged row"] = ([("BR10060.csv", _mutate_csv(
+        run_files, 7, lambda s: s.rsplit(",", 1)[0] + "\n"))], ["BR10060.csv", "line 7"])
+    cases["non-numeric cell"] = ([("BR10060.csv", _mutate_csv(
+        run_files, 9, lambda s: s.replace(", ", ", abc, ", 1).rsplit(",", 1)[0] + "\n"))],
+        ["BR10060.csv", "line 9"])
+    lines = _csv_lines(run_files)
+    header = lines[0].strip().split(",")
+    fx = header.index("Fx_H")
+
+    def set_cell(line: str, col: int, value: str) -> str:
+        cells = line.rstrip("\n").split(", ")
+        cells[col] = value
+        return ", ".join(cells) + "\n"
+
+    nan_lines = list(lines)
+    nan_lines[30] = set_cell(nan_lines[30], fx, "nan")
+    cases["NaN in a used channel"] = ([("BR10060.csv", "".join(nan_lines).encode())],
+                                      ["BR10060.csv", "Fx_H"])
+    back = list(lines)
+    back[20], back[21] = set_cell(back[20], 0, "0.95"), set_cell(back[21], 0, "0.9")
+    cases["time not increasing"] = ([("BR10060.csv", "".join(back).encode())],
+                                    ["BR10060.csv", "increasing"])
+    jitter = list(lines)
+    jitter[40] = set_cell(jitter[40], 0, "1.9875")
+    cases["time not uniform"] = ([("BR10060.csv", "".join(jitter).encode())],
+                                 ["BR10060.csv", "uniform"])
+    cases["too few samples"] = ([("BR10060.csv", "".join(lines[:6]).encode())],
+                                ["BR10060.csv", "samples"])
+
+    erd = run_files(fmt="erd")
+    cases["bin not whole records"] = ([erd[0], (erd[1][0], erd[1][1][:-2])],
+                                      ["BR10060", "record"])
+    cases["ERD without its .bin"] = ([erd[0]], ["BR10060.erd", ".bin"])
+    vs = run_files(fmt="vs32")
+    vsb = bytearray(vs[1][1])
+    vsb[20:24] = (7).to_bytes(4, "little")
+    cases["vsb header disagrees with vs"] = ([vs[0], (vs[1][0], bytes(vsb))], ["BR10060"])
+    cases["VS without its .vsb"] = ([vs[0]], ["BR10060.vs", ".vsb"])
+    cases["mismatched pair"] = ([erd[0], vs[1]], ["BR10060.erd", "mismatched"])
+    cases["two runs at once"] = ([run_files("BR10060")[0], ("BR10080.csv",
+                                  run_files("BR10080", 10000, 80)[0][1])], ["mismatched"])
+    (tmp_path / "u").mkdir(exist_ok=True)
+    paths = write_run(_raw_with_units({"Vx": "furlong"}), tmp_path / "u" / "BR10060.erd",
+                      "erd")
+    cases["unknown unit"] = ([(p.name, p.read_bytes()) for p in paths],
+                             ["BR10060.erd", "furlong", "Vx"])
+    return cases
+
+
+CASE_NAMES = ["empty file", "unknown format", "ragged row", "non-numeric cell",
+              "NaN in a used channel", "time not increasing", "time not uniform",
+              "too few samples", "bin not whole records", "ERD without its .bin",
+              "vsb header disagrees with vs", "VS without its .vsb", "mismatched pair",
+              "two runs at once", "unknown unit"]

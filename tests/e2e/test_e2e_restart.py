@@ -1,0 +1,55 @@
+"""Crash recovery: SIGKILL the server in the middle of a long fit, start it again."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from conftest import alive, wait_for_fit
+from service_helpers import upload, write_synthetic
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+LONG = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "restarts": 1,
+                                   "ftol": 0, "stall_iterations": 10000},
+        "cross_validate": False, "compare": []}
+QUICK = {"pso": {"particles": 12, "iterations": 30, "restarts": 1}, "cross_validate": False,
+         "compare": []}
+
+
+def test_sigkill_during_a_fit_then_restart(start_server, tmp_path):
+    server = start_server()
+    with server.client() as http:
+        ids = []
+        for speed in (60, 80, 100):
+            paths = write_synthetic(tmp_path / "runs", f"BR10{speed:03d}", 10000, speed)
+            ids.append(upload(http, [(p.name, p.read_bytes()) for p in paths]).json()["id"])
+        fit_id = http.post("/fits", json={"run_ids": ids, **LONG}).json()["id"]
+        running = wait_for_fit(http, fit_id, statuses=("running",), timeout_s=120)
+        deadline = time.monotonic() + 60
+        while running["progress_detail"] is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+            running = http.get(f"/fits/{fit_id}").json()
+        assert running["progress_detail"] is not None
+
+    orphans = server.kill()
+    assert orphans, "the fit should have been running in a worker process"
+    # The workers notice their server is gone and stop, instead of fitting on for nobody.
+    deadline = time.monotonic() + 30
+    while any(alive(p) for p in orphans) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in orphans if alive(p)]
+
+    again = start_server(data_dir=server.data_dir)
+    with again.client() as http:
+        assert sorted(r["id"] for r in http.get("/runs").json()) == sorted(ids)
+        old = http.get(f"/fits/{fit_id}").json()
+        assert old["status"] == "failed"
+        assert old["error"].startswith("interrupted") and "POST /fits" in old["error"]
+        assert old["finished_at"] is not None
+        new = http.post("/fits", json={"run_ids": ids, **QUICK})
+        assert new.status_code == 202
+        done = wait_for_fit(http, new.json()["id"])
+        assert done["status"] == "succeeded", done["error"]
+        assert http.get(f"/fits/{done['id']}/report", params={"format": "md"}).status_code == 200
+        assert http.get("/health").json()["workers"]["running"] == 0
