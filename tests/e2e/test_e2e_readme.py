@@ -1,0 +1,54 @@
+"""The README's walk-through, pasted as a new user would, against ``hitchfit serve`` started with
+no configuration at all (its data lands in ./hitchfit-data)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import Server, hitchfit_exe, server_env
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+
+
+def walkthrough_blocks() -> list[tuple[str, str]]:
+    text = README.read_text()
+    start = text.index("## Walk-through")
+    end = text.index("\n## ", start + 10)
+    return re.findall(r"```(sh|python)\n(.*?)```", text[start:end], flags=re.S)
+
+
+def test_the_walkthrough_works_from_an_unconfigured_server(tmp_path):
+    work = tmp_path / "work"
+    work.mkdir()
+    env = server_env(tmp_path / "unused")
+    del env["HITCHFIT_DATA_DIR"]
+    del env["HITCHFIT_WORKERS"]
+    server = Server(data_dir=work / "hitchfit-data", workdir=work, env=env)
+    server.start()
+    try:
+        shell_env = {**os.environ, "PATH": f"{Path(hitchfit_exe()).parent}:{os.environ['PATH']}",
+                     "HITCHFIT_URL": server.url}
+        blocks = walkthrough_blocks()
+        assert [kind for kind, _ in blocks] == ["sh", "sh", "sh", "python"]
+        for kind, code in blocks:
+            if kind == "sh":
+                code = code.replace("http://127.0.0.1:8000", server.url)
+                argv = ["bash", "-euo", "pipefail", "-c", code]
+            else:
+                argv = [sys.executable, "-c", code]
+            done = subprocess.run(argv, cwd=work, env=shell_env, capture_output=True, text=True,
+                                  timeout=600, check=False)
+            assert done.returncode == 0, f"{code}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
+        assert (work / "hitchfit-data" / "hitchfit.db").is_file()
+        assert (work / "fit_BR20080.png").read_bytes().startswith(b"\x89PNG")
+        assert "BR20080" in (work / "report.md").read_text()
+        assert not (work / "report.log").exists()
+    finally:
+        server.stop()
