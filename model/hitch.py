@@ -16,6 +16,7 @@ Catalogue
 ``lagged``
     The velocity model (option ``base``: any of the above) followed by a second-order response lag
     with natural frequency ``wn`` (rad/s) and damping ratio ``zeta``: nonlinear in those two.
+    First-order-hold discretisation, so it becomes its base model as ``wn -> inf``.
 
 Every model takes ``fz_source="measured"`` (TruckSim ``Fz_H``) or ``"load-transfer"`` (thesis
 Eq. 1-2, see :mod:`model.load_transfer`, with the semitrailer mass tare + the run's payload and a
@@ -73,6 +74,7 @@ __all__ = [
     "apply_response",
     "get_model",
     "register",
+    "second_order_foh_kernel",
     "second_order_step_response",
 ]
 
@@ -158,7 +160,7 @@ class RunInputs:
         """Real FFTs (length ``nfft``) of the sample-to-sample increments of the design columns,
         ``(n_linear, nfft // 2 + 1)`` each for ``design0`` and ``design_k2``; cached per ``nfft``.
 
-        A lag's output is ``row 0 + increments * step response``; the increments do not depend
+        A lag's output is ``row 0 + increments * step kernel``; the increments do not depend
         on the particle, so their spectra are computed once per run.
         """
         cached = self._spectra.get(nfft)
@@ -173,11 +175,12 @@ class RunInputs:
 
 
 class StepKernel:
-    """Sampled unit step responses ``(P, n_max)`` of a swarm's output dynamics.
+    """Step kernels ``(P, n_max)`` of a swarm's output dynamics (see :func:`apply_response`).
 
-    One kernel serves every run of its sample interval that is at most ``n_max`` long: the FFT
-    length ``nfft >= 2 n_max - 1`` keeps the linear convolution free of wrap-around, and the
-    kernel's spectrum is computed once.
+    For the lag, the first-order-hold kernel :func:`second_order_foh_kernel`. One kernel serves
+    every run of its sample interval that is at most ``n_max`` long: the FFT length
+    ``nfft >= 2 n_max - 1`` keeps the linear convolution free of wrap-around, and the kernel's
+    spectrum is computed once.
     """
 
     def __init__(self, step_response: np.ndarray) -> None:
@@ -188,7 +191,7 @@ class StepKernel:
 
     @property
     def spectrum(self) -> np.ndarray:
-        """``(P, nfft // 2 + 1)`` real FFT of the step responses."""
+        """``(P, nfft // 2 + 1)`` real FFT of the step kernels."""
         if self._spectrum is None:
             self._spectrum = scipy.fft.rfft(self.step, self.nfft, axis=1)
         return self._spectrum
@@ -276,10 +279,11 @@ class HitchModel(ABC):
         return np.empty(0), np.empty(0)
 
     def response_kernel(self, theta_dyn: np.ndarray, dt_s: float, n: int) -> np.ndarray | None:
-        """Step response ``(P, n)`` of the model's output dynamics, or ``None`` for none.
+        """Step kernel ``(P, n)`` of the model's output dynamics, or ``None`` for none.
 
-        The output is ``apply_response(u, kernel)`` of the static prediction ``u``; a kernel
-        depends on the run only through ``dt_s``, so runs of one sample rate share one.
+        The kernel fixes the discretisation (see :func:`apply_response`). The output is
+        ``apply_response(u, kernel)`` of the static prediction ``u``; a kernel depends on the run
+        only through ``dt_s``, so runs of one sample rate share one.
         """
         return None
 
@@ -432,7 +436,7 @@ class HitchModel(ABC):
             if k2 is not None:
                 return inp.design0 + k2[:, None, None] * inp.design_k2
             return np.array(np.broadcast_to(inp.design0, (P, *inp.design0.shape)))
-        # lagged columns: first row + (column increments) * (step response), per particle
+        # lagged columns: first row + (column increments) * (step kernel), per particle
         f0, f1 = inp.delta_spectra(kern.nfft)
         row0 = np.broadcast_to(inp.design0[0], (P, f0.shape[0]))
         if k2 is not None:
@@ -656,14 +660,66 @@ def _expm1_over_x(x: np.ndarray) -> np.ndarray:
     return np.where(x == 0.0, 1.0, np.expm1(safe) / safe)
 
 
-def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarray:
-    """Unit step response of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` at ``t = k dt``, ``(P, n)``.
+def _check_lag(wn_radps, zeta) -> tuple[np.ndarray, np.ndarray]:
+    wn = np.asarray(wn_radps, dtype=np.float64).reshape(-1, 1)
+    z = np.asarray(zeta, dtype=np.float64).reshape(-1, 1)
+    if not (np.all(np.isfinite(wn)) and np.all(wn > 0)):
+        raise ValueError(f"lag natural frequency wn must be finite and > 0 rad/s, got {wn.ravel()}")
+    if not (np.all(np.isfinite(z)) and np.all(z >= 0)):
+        raise ValueError(f"lag damping ratio zeta must be finite and >= 0, got {z.ravel()}")
+    if wn.shape[0] != z.shape[0]:
+        raise ValueError(f"wn and zeta must be the same length, got {wn.shape[0]} and {z.shape[0]}")
+    return wn, z
 
-    Sampling the continuous step response is exact for the zero-order-hold discretisation (it is
-    step invariant). Closed forms per regime, written so that nothing overflows or cancels badly:
-    underdamped ``1 - e^{mu t} [cos(wd t) + zeta wn sin(wd t) / wd]`` (``sin(wd t) / wd`` stays
-    accurate as ``zeta -> 1``), overdamped/critical with the two decaying exponentials and ``expm1`` where
-    they nearly coincide.
+
+def _second_order_modes(wn: np.ndarray, z: np.ndarray, t: np.ndarray):
+    """The free response of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` as two functions of ``t``.
+
+    ``c = e^{-zeta wn t} cos(wd t)``, ``s = e^{-zeta wn t} sin(wd t) / wd`` (underdamped) or with
+    cosh/sinh and ``r = wn sqrt(zeta^2 - 1)`` (overdamped), ``s -> t e^{-wn t}`` at critical
+    damping. Written so that nothing overflows or cancels badly: ``sin(wd t) / wd`` stays accurate
+    as ``zeta -> 1``, the two decaying exponentials use the stable slow rate
+    ``wn / (zeta + sqrt(zeta^2 - 1))`` and ``expm1`` where they nearly coincide. Both satisfy
+    ``c' = -zeta wn c + wn^2 (zeta^2 - 1) s`` and ``s' = c - zeta wn s``.
+
+    ``wn``, ``z`` are ``(P, 1)``, ``t`` ``(1, m)``; returns two ``(P, m)`` arrays.
+    """
+    c = np.empty((wn.shape[0], t.shape[1]))
+    s = np.empty_like(c)
+    q = (z - 1.0) * (z + 1.0)
+    root = np.sqrt(np.abs(q))
+    under = (q < 0).ravel()
+    if under.any():
+        w, zu = wn[under], z[under]
+        wd = w * root[under]
+        decay = np.exp(-zu * w * t)
+        angle = wd * t
+        c[under] = decay * np.cos(angle)
+        # sin(wd t) / wd, not zeta / sqrt(1 - zeta^2): no blow-up as zeta -> 1 (wd -> 0)
+        s[under] = decay * np.where(wd > 0, np.sin(angle) / np.where(wd > 0, wd, 1.0), t)
+    over = ~under
+    if over.any():
+        w, zo, ro = wn[over], z[over], root[over]
+        slow_rate = w / (zo + ro)          # = zeta wn - r, without the cancellation
+        fast_rate = w * (zo + ro)          # = zeta wn + r
+        rb = 0.5 * (fast_rate - slow_rate)
+        fast = np.exp(-fast_rate * t)
+        slow = np.exp(-slow_rate * t)
+        c[over] = 0.5 * (slow + fast)
+        rt = rb * t
+        near = rt < 0.5
+        s_near = fast * t * _expm1_over_x(2.0 * np.where(near, rt, 0.0))
+        s_far = (slow - fast) / (2.0 * np.where(rb > 0, rb, 1.0))
+        s[over] = np.where(near, s_near, s_far)
+    return c, s
+
+
+def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarray:
+    """Continuous unit step response of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` at ``t = k dt``.
+
+    ``S(t) = 1 - e^{-zeta wn t} [cos(wd t) + zeta wn sin(wd t) / wd]`` (and its overdamped and
+    critical forms, see :func:`_second_order_modes`), ``(P, n)``, ``S[0] = 0``. This is the
+    zero-order-hold step kernel; the lag itself uses :func:`second_order_foh_kernel`.
 
     Parameters
     ----------
@@ -674,60 +730,76 @@ def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarra
     n
         Number of samples.
     """
-    wn = np.asarray(wn_radps, dtype=np.float64).reshape(-1, 1)
-    z = np.asarray(zeta, dtype=np.float64).reshape(-1, 1)
-    if not (np.all(np.isfinite(wn)) and np.all(wn > 0)):
-        raise ValueError(f"lag natural frequency wn must be finite and > 0 rad/s, got {wn.ravel()}")
-    if not (np.all(np.isfinite(z)) and np.all(z >= 0)):
-        raise ValueError(f"lag damping ratio zeta must be finite and >= 0, got {z.ravel()}")
+    wn, z = _check_lag(wn_radps, zeta)
     t = np.arange(n, dtype=np.float64)[None, :] * float(dt_s)
-    out = np.empty((wn.shape[0], n))
-    mu = -z * wn
-    q = (z - 1.0) * (z + 1.0)
-    r = wn * np.sqrt(np.abs(q))
-    under = (q < 0).ravel()
-    if under.any():
-        wd, m, zw = r[under], mu[under], (z * wn)[under]
-        angle = wd * t
-        # sin(wd t) / wd stays accurate as wd -> 0 (no cancellation), unlike zeta / sqrt(1 - zeta^2)
-        out[under] = 1.0 - np.exp(m * t) * (np.cos(angle) + (zw / wd) * np.sin(angle))
-    over = ~under
-    if over.any():
-        rb, m, zw = r[over], mu[over], (z * wn)[over]
-        fast = np.exp((m - rb) * t)
-        slow = np.exp((m + rb) * t)
-        c = 0.5 * (slow + fast)
-        rt = rb * t
-        near = rt < 0.5
-        s_near = fast * t * _expm1_over_x(2.0 * np.where(near, rt, 0.0))
-        s_far = (slow - fast) / (2.0 * np.where(rb > 0, rb, 1.0))
-        s = np.where(near, s_near, s_far)
-        out[over] = 1.0 - c - zw * s
-    return out
+    c, s = _second_order_modes(wn, z, t)
+    return 1.0 - c - (z * wn) * s
 
 
-def apply_response(u: np.ndarray, step_response: np.ndarray) -> np.ndarray:
-    """Pass ``u`` through the linear system with unit step response ``step_response``.
+def second_order_foh_kernel(wn_radps, zeta, dt_s: float, n: int) -> np.ndarray:
+    """First-order-hold (triangle-hold) step kernel of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``.
 
-    The system starts at rest in steady state with the first sample (``y[0] = u[0]``) and holds
-    each input sample until the next (zero-order hold): ``y[k] = u[0] + sum_i du[i] S[k - i]``
-    with ``du[i] = u[i] - u[i-1]``, one FFT convolution per particle along the sample axis.
+    ``K[j]`` is the output at ``t_j`` when the input rises linearly from 0 at ``t_{-1}`` to 1 at
+    ``t_0`` and stays there: the mean of the continuous step response ``S`` over
+    ``[t_j, t_{j+1}]``. With it, :func:`apply_response` is exact for inputs that are linear
+    between samples. In closed form, with the error ``e = 1 - S`` and its antiderivative
+    ``E = (e' + 2 zeta wn e) / wn^2 = (2 zeta / wn) c + (2 zeta^2 - 1) s`` (``E' = -e`` follows
+    from the ODE; ``c``, ``s`` from :func:`_second_order_modes`)::
+
+        K[j] = 1 - (E(t_j) - E(t_{j+1})) / dt
+
+    Properties: ``K[0]``, the mean of ``S`` over the first interval, is the direct feedthrough
+    (``1 - 2 zeta / (wn dt)`` for a fast lag), so ``K -> 1`` and the lag vanishes as
+    ``wn -> inf``; ``K[j] -> 1`` (unit DC gain) for a damped lag; the poles are the exact
+    ``e^{p dt}``.
+
+    Parameters
+    ----------
+    wn_radps, zeta
+        ``(P,)`` natural frequencies (rad/s, > 0) and damping ratios (>= 0).
+    dt_s
+        Sample interval (s).
+    n
+        Number of samples.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(P, n)``.
+    """
+    wn, z = _check_lag(wn_radps, zeta)
+    dt = float(dt_s)
+    t = np.arange(n + 1, dtype=np.float64)[None, :] * dt
+    c, s = _second_order_modes(wn, z, t)
+    E = (2.0 * z / wn) * c + (2.0 * z * z - 1.0) * s
+    return 1.0 - (E[:, :-1] - E[:, 1:]) / dt
+
+
+def apply_response(u: np.ndarray, step_kernel: np.ndarray) -> np.ndarray:
+    """Pass ``u`` through the linear system whose hold step kernel is ``step_kernel``.
+
+    The system starts at rest in steady state with the first sample (``y[0] = u[0]``); each
+    input increment ``du[i] = u[i] - u[i-1]`` contributes ``du[i] K[k - i]`` to ``y[k]``:
+    ``y[k] = u[0] + sum_{i<=k} du[i] K[k - i]``, one FFT convolution per particle along the
+    sample axis. ``K`` fixes the hold: :func:`second_order_foh_kernel` (the lag's, input linear
+    between samples, ``K[0]`` the direct feedthrough) or :func:`second_order_step_response`
+    (zero-order hold, ``K[0] = 0``: one sample of delay).
 
     Parameters
     ----------
     u
         ``(P, n)`` or ``(P, n, k)`` (broadcastable: a leading 1 is fine) signals, samples on axis 1.
-    step_response
-        ``(P, n)`` sampled step responses, ``S[0] = 0``.
+    step_kernel
+        ``(P, n)`` step kernels.
     """
     u = np.asarray(u, dtype=np.float64)
     n = u.shape[1]
-    S = step_response[:, :n]
+    K = step_kernel[:, :n]
     if u.ndim == 3:
-        S = S[:, :, None]
+        K = K[:, :, None]
     du = np.diff(u, axis=1, prepend=u[:, :1])
     nfft = scipy.fft.next_fast_len(2 * n - 1, real=True)
-    spec = scipy.fft.rfft(du, nfft, axis=1) * scipy.fft.rfft(S, nfft, axis=1)
+    spec = scipy.fft.rfft(du, nfft, axis=1) * scipy.fft.rfft(K, nfft, axis=1)
     conv = scipy.fft.irfft(spec, nfft, axis=1)[:, :n]
     return u[:, :1] + conv
 
@@ -740,18 +812,32 @@ _LAG_PARAMS = (
 ZETA_BOUNDS = (0.1, 2.0)
 """Search range of the lag's damping ratio: lightly damped to well overdamped."""
 
-WN_NYQUIST_FRACTION = 0.25
-"""The lag's natural frequency is searched up to this fraction of the Nyquist frequency of the
-coarsest run: faster lags are not resolved by the samples and look like no lag at all."""
+WN_NYQUIST_MULTIPLE = 4.0
+"""The lag's natural frequency is searched up to this multiple of the Nyquist frequency
+(``pi / dt`` rad/s) of the coarsest run. At 4x even the slow pole of the most damped lag in
+:data:`ZETA_BOUNDS`, ``wn (zeta - sqrt(zeta^2 - 1)) = 0.27 wn`` at zeta 2, lies beyond the Nyquist
+frequency, so every lag the samples resolve is inside the box; at the top the lag is a sub-sample
+delay of ``2 zeta / wn <= 0.32 dt`` (0.016 dt at the lowest zeta: practically the static model,
+which the first-order hold reaches as ``wn -> inf``). Higher would only spread a linearly scaled
+swarm over lags the data cannot tell apart."""
 
 
 class LaggedModel(HitchModel):
     """A static hitch model followed by a second-order response lag.
 
     ``F_xh = L_{wn, zeta}[F_base]`` with ``L`` the system ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``,
-    discretised exactly for inputs held between samples, at rest in steady state with the first
-    sample. The lag is linear, so for fixed ``(wn, zeta)`` the model stays linear in the base
-    coefficients: :meth:`design` returns the lagged design columns ``(P, n, k)``.
+    at rest in steady state with the first sample (``F_xh[0] = F_base[0]``). The lag is linear,
+    so for fixed ``(wn, zeta)`` the model stays linear in the base coefficients: :meth:`design`
+    returns the lagged design columns ``(P, n, k)``.
+
+    Discretisation: first-order (triangle) hold, :func:`second_order_foh_kernel`. It is exact
+    when the input is linear between samples, the natural reading of smooth recorded channels,
+    keeps the exact poles ``e^{p dt}`` and unit DC gain, and has direct feedthrough, so as
+    ``wn -> inf`` the lag vanishes and the model becomes its static base; a zero-order hold
+    instead delays the output by one sample however fast the lag (``S[0] = 0``: ``y[k] ->
+    u[k-1]``), which put the static fit out of the lagged model's reach. Tustin also has
+    feedthrough but warps the frequency axis (pre-warping matches a single frequency and breaks
+    down as ``wn`` nears the Nyquist frequency) and does not reproduce the sampled step response.
 
     Parameters
     ----------
@@ -794,12 +880,12 @@ class LaggedModel(HitchModel):
 
     def response_kernel(self, theta_dyn, dt_s, n):
         theta_dyn = np.atleast_2d(theta_dyn)
-        return second_order_step_response(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)
+        return second_order_foh_kernel(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)
 
     def _dynamic_bounds(self, runs):
         dt_max = max(r.dt_s for r in runs)
         duration = min(float(r.time_s[-1] - r.time_s[0]) for r in runs)
-        hi = WN_NYQUIST_FRACTION * math.pi / dt_max
+        hi = WN_NYQUIST_MULTIPLE * math.pi / dt_max
         lo = min(2.0 * math.pi / duration, 0.1 * hi)
         return np.array([lo, ZETA_BOUNDS[0]]), np.array([hi, ZETA_BOUNDS[1]])
 

@@ -4,7 +4,7 @@ Everything here is written the slow, obvious way, independently of :mod:`model.h
 matrices, FFT convolutions and closed-form step responses: a Python loop over particles, each
 particle's F_xh written out term by term from thesis Eq. 5, F_zh from
 :func:`model.load_transfer.hitch_fz_N` per particle, and for ``lagged`` a loop over samples that
-steps the zero-order-hold discretisation of the lag ODE (state matrices from a matrix
+steps the first-order-hold discretisation of the lag ODE (state matrices from a matrix
 exponential). Never use it for fitting.
 
 :func:`synthetic_braking_run` makes braking-like runs in memory (speed ramping down from the
@@ -52,24 +52,33 @@ def _eq5(p: Mapping[str, float], suffix: str, v, a, x, fz, s):
 def naive_lag(u: np.ndarray, wn: float, zeta: float, dt_s: float) -> np.ndarray:
     """``u`` through ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``, one sample at a time.
 
-    Zero-order-hold discretisation ``x[k+1] = Ad x[k] + Bd u[k]`` with ``Ad``, ``Bd`` from the
-    matrix exponential of the augmented system (Van Loan), started at rest in steady state with
-    ``u[0]``; the output is the first state.
+    First-order-hold discretisation: the input is taken linear between samples, and the exact
+    state transition over one interval is read off the matrix exponential of the system
+    augmented with the input and its slope (Van Loan)::
+
+        expm(dt [[A, B, 0], [0, 0, 1], [0, 0, 0]]) = [[Ad, G0, G1], [0, 1, dt], [0, 0, 1]]
+        x[k+1] = Ad x[k] + G0 u[k] + G1 (u[k+1] - u[k]) / dt
+
+    started at rest in steady state with ``u[0]``; the output is the first state.
     """
     A = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
     B = np.array([0.0, wn * wn])
-    M = np.zeros((3, 3))
+    M = np.zeros((4, 4))
     M[:2, :2] = A
     M[:2, 2] = B
+    M[2, 3] = 1.0
     E = scipy.linalg.expm(M * dt_s)
     a11, a12, a21, a22 = (float(E[0, 0]), float(E[0, 1]), float(E[1, 0]), float(E[1, 1]))
-    b1, b2 = float(E[0, 2]), float(E[1, 2])
+    g01, g02 = float(E[0, 2]), float(E[1, 2])
+    g11, g12 = float(E[0, 3]) / dt_s, float(E[1, 3]) / dt_s
     values = [float(v) for v in u]
     y = [0.0] * len(values)
     x1, x2 = values[0], 0.0
     for k, uk in enumerate(values):
         y[k] = x1
-        x1, x2 = a11 * x1 + a12 * x2 + b1 * uk, a21 * x1 + a22 * x2 + b2 * uk
+        slope = (values[k + 1] - uk) if k + 1 < len(values) else 0.0
+        x1, x2 = (a11 * x1 + a12 * x2 + g01 * uk + g11 * slope,
+                  a21 * x1 + a22 * x2 + g02 * uk + g12 * slope)
     return np.array(y)
 
 

@@ -15,11 +15,13 @@ from model.hitch import (
     StepKernel,
     apply_response,
     get_model,
+    second_order_foh_kernel,
     second_order_step_response,
 )
 from model.hitch_naive import naive_lag, naive_predict, synthetic_braking_run
 from model.load_transfer import hitch_fz_N
 from model.run import run_from_arrays
+from model.simulate import LoadCaseSimulator
 from model.vehicle import TABLE1, semitrailer_mass_kg
 
 RTOL = 1e-9
@@ -259,36 +261,152 @@ def test_lag_bounds_follow_the_sample_rate(runs):
     model = get_model("lagged")
     lo40, hi40 = model.nonlinear_bounds(runs[:2])
     lo1k, hi1k = model.nonlinear_bounds(runs[2:])
-    # wn up to a quarter of the Nyquist frequency (pi / dt rad/s) of the coarsest run
-    assert hi40[0] == pytest.approx(0.25 * math.pi * 40.0)
-    assert hi1k[0] == pytest.approx(0.25 * math.pi * 1000.0)
+    # wn up to four times the Nyquist frequency (pi / dt rad/s) of the coarsest run
+    assert hi40[0] == pytest.approx(4.0 * math.pi * 40.0)
+    assert hi1k[0] == pytest.approx(4.0 * math.pi * 1000.0)
+    assert model.nonlinear_bounds(runs)[1][0] == pytest.approx(hi40[0])
     assert 0 < lo40[0] < hi40[0] and 0 < lo1k[0] < hi1k[0]
     assert 0 < lo40[1] < 1 < hi40[1]
+    # at the top of the box even the slow pole of the most damped lag is past the Nyquist frequency
+    wn, z = hi40[0], hi40[1]
+    assert wn * (z - math.sqrt(z * z - 1.0)) > math.pi * 40.0
     k2 = get_model("lagged", fz_source="load-transfer").nonlinear_bounds(runs)
     assert k2[0][-1] <= 0.95 <= k2[1][-1]
 
 
 @pytest.mark.parametrize("zeta", [0.0, 0.05, 0.7, 1.0 - 1e-9, 1.0, 1.0 + 1e-9, 1.3, 4.0])
-@pytest.mark.parametrize("wn_dt", [0.01, 0.4, 2.5])
-def test_closed_form_step_response_equals_the_recursion(zeta, wn_dt):
+@pytest.mark.parametrize("wn_dt", [0.01, 0.4, 2.5, 40.0])
+def test_closed_form_foh_kernel_equals_the_recursion(zeta, wn_dt):
     dt = 0.025
     n = 400
     wn = wn_dt / dt
-    S = second_order_step_response([wn], [zeta], dt, n)[0]
-    assert S[0] == 0.0
+    K = second_order_foh_kernel([wn], [zeta], dt, n)[0]
+    assert 0.0 < K[0] < 1.0  # direct feedthrough, unlike a zero-order hold's S[0] = 0
     u = np.ones(n)
-    u[0] = 0.0  # a unit step at sample 1, from rest at 0
-    np.testing.assert_allclose(S[:-1], naive_lag(u, wn, zeta, dt)[1:], rtol=0, atol=1e-12)
+    u[0] = 0.0  # a unit step at sample 1 (a ramp over the first interval), from rest at 0
+    y = naive_lag(u, wn, zeta, dt)
+    assert y[0] == 0.0
+    np.testing.assert_allclose(K[:-1], y[1:], rtol=0, atol=1e-12)
 
 
-def test_lag_starts_in_steady_state_and_has_unit_gain():
+def _textbook_step_response(wn, zeta, t):
+    """Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) (Ogata, Modern Control Eng.)."""
+    t = np.asarray(t, dtype=np.float64)
+    if zeta < 1.0:
+        wd = wn * math.sqrt(1.0 - zeta**2)
+        return 1.0 - np.exp(-zeta * wn * t) * (np.cos(wd * t)
+                                               + zeta / math.sqrt(1.0 - zeta**2) * np.sin(wd * t))
+    if zeta == 1.0:
+        return 1.0 - np.exp(-wn * t) * (1.0 + wn * t)
+    r = math.sqrt(zeta**2 - 1.0)
+    s1, s2 = (zeta + r) * wn, (zeta - r) * wn
+    return 1.0 + wn / (2.0 * r) * (np.exp(-s1 * t) / s1 - np.exp(-s2 * t) / s2)
+
+
+@pytest.mark.parametrize(("wn", "zeta"), [(8.0, 0.3), (15.0, 1.0), (20.0, 1.6), (40.0, 0.7)])
+def test_sampled_step_matches_the_continuous_step_response(wn, zeta):
+    """A step in the 40 Hz samples, read with the first-order hold, is the input ramping over the
+    interval before the step sample: to second order a step at the interval's midpoint. The
+    discrete response (the mean of S over an interval) must match the continuous step response
+    shifted by dt / 2 within the midpoint rule's error, dt^2 / 24 max|S''|, with
+    max|S''| = wn^2 / sqrt(1 - zeta^2) underdamped and wn^2 otherwise."""
+    dt, n, k0 = 0.025, 240, 40
+    t = np.arange(n) * dt
+    S = _textbook_step_response(wn, zeta, t)
+    # the continuous step response itself (the zero-order-hold kernel)
+    np.testing.assert_allclose(second_order_step_response([wn], [zeta], dt, n)[0], S,
+                               rtol=0, atol=1e-12)
+    kernel = get_model("lagged").response_kernel(np.array([[wn, zeta]]), dt, n)
+    u = np.where(np.arange(n) >= k0, 1.0, 0.0)[None, :]
+    y = apply_response(u, kernel)[0]
+    assert np.max(np.abs(y[:k0])) <= 1e-12  # causal: nothing before the input moves
+    after = t[k0:] - t[k0] + 0.5 * dt
+    expected = _textbook_step_response(wn, zeta, after)
+    tol = dt**2 * wn**2 / 24.0 / math.sqrt(1.0 - zeta**2 if zeta < 1.0 else 1.0)
+    err = float(np.max(np.abs(y[k0:] - expected)))
+    assert err <= tol
+    assert y[-1] == pytest.approx(1.0, abs=1e-3)
+    # the zero-order hold (the old discretisation) is a whole sample late: it fails this test
+    zoh = apply_response(u, second_order_step_response([wn], [zeta], dt, n))[0]
+    assert float(np.max(np.abs(zoh[k0:] - expected))) > 3.0 * tol
+
+
+@pytest.mark.parametrize("zeta", [0.2, 0.7])
+def test_foh_is_exact_for_a_ramp(zeta):
+    """The first-order hold is exact for inputs linear between samples: a sampled ramp gives the
+    continuous ramp response (Ogata's closed form), to rounding."""
+    dt, n, k0, wn = 0.025, 400, 20, 9.0
+    t = np.arange(n) * dt
+    u = np.clip(t - t[k0], 0.0, None)[None, :]
+    y = apply_response(u, second_order_foh_kernel([wn], [zeta], dt, n))[0]
+    tau = t[k0:] - t[k0]
+    wd = wn * math.sqrt(1.0 - zeta**2)
+    ramp = tau - 2.0 * zeta / wn + np.exp(-zeta * wn * tau) * (
+        2.0 * zeta / wn * np.cos(wd * tau)
+        + (2.0 * zeta**2 - 1.0) / (wn * math.sqrt(1.0 - zeta**2)) * np.sin(wd * tau))
+    np.testing.assert_allclose(y[k0:], ramp, rtol=0, atol=1e-12 * float(np.max(u)))
+    assert np.max(np.abs(y[:k0])) <= 1e-12  # causal: nothing before the input moves
+
+
+@pytest.mark.parametrize("run_index", [0, 2])
+def test_a_vanishing_lag_is_the_static_model(runs, run_index):
+    """wn = 1e4 x the sample rate: the lagged prediction is the static one, not one sample late.
+
+    The first-order hold's feedthrough K[0] = 1 - 2 zeta / (wn dt) leaves a residual of about
+    2 zeta / (wn dt) = 4e-4 (zeta 2) of each sample's increment; the tolerance, 1e-3 of the
+    largest increment, is a thousandth of the one-sample delay a zero-order hold leaves."""
+    run = runs[run_index]
+    rate_hz = 1.0 / run.dt_s
+    lagged, static = get_model("lagged"), get_model("velocity")
+    lin = random_theta(static, runs, 1, seed=21)
+    zetas = np.array([0.1, 0.7, 2.0])
+    theta = np.column_stack([np.repeat(lin, 3, axis=0), np.full(3, 1e4 * rate_hz), zetas])
+    y_static = static.predict(lin, run)[0]
+    y_lagged = lagged.predict(theta, run)
+    step = float(np.max(np.abs(np.diff(y_static))))
+    assert step > 1e-3 * float(np.max(np.abs(y_static)))  # the runs do change between samples
+    for y in y_lagged:
+        assert y[0] == pytest.approx(y_static[0], rel=1e-12)
+        assert float(np.max(np.abs(y - y_static))) <= 1e-3 * step
+    # the same through the simulator's shared kernels and the lagged design columns
+    # (|rms(a) - rms(b)| <= max|a - b|)
+    cost_lagged = LoadCaseSimulator(lagged, [run]).residual_rms(theta)
+    cost_static = LoadCaseSimulator(static, [run]).residual_rms(lin)[0]
+    assert np.all(np.abs(cost_lagged - cost_static) <= 1e-3 * step)
+    X, X_static = lagged.design(run, theta[:1, 6:])[0], static.design(run)
+    column_steps = np.max(np.abs(np.diff(X_static, axis=0)), axis=0)
+    assert np.all(np.abs(X - X_static) <= 1e-3 * column_steps + 1e-9 * np.abs(X_static).max(axis=0))
+    # at the top of the run's search box, with the least damping, it is already nearly static
+    lo, hi = lagged.nonlinear_bounds([run])
+    top = np.concatenate([lin[0], [hi[0], lo[1]]])[None, :]
+    assert float(np.max(np.abs(lagged.predict(top, run)[0] - y_static))) <= 0.03 * step
+
+
+def test_lag_has_unit_dc_gain():
+    dt, n = 0.025, 4000
+    wn = np.array([0.8, 5.0, 30.0, 125.0, 500.0])
+    zeta = np.array([0.7, 0.1, 1.0, 2.0, 0.3])
+    K = second_order_foh_kernel(wn, zeta, dt, n)
+    np.testing.assert_allclose(K[:, -1], 1.0, rtol=0, atol=1e-9)
+    # a constant input passes unchanged and a step settles at the new level
+    u = np.full((5, n), -45e3)
+    np.testing.assert_allclose(apply_response(u, K), u, rtol=1e-12)
+    u[:, 1000:] = 10e3
+    np.testing.assert_allclose(apply_response(u, K)[:, -1], 10e3, rtol=1e-9)
+    # the discrete transfer function at z = 1 from the kernel's impulse response
+    g = np.diff(K, axis=1, prepend=0.0)
+    np.testing.assert_allclose(g.sum(axis=1), 1.0, atol=1e-9)
+
+
+def test_lag_starts_in_steady_state_and_overshoots_only_when_underdamped():
     n, dt = 4000, 1e-3
-    kern = second_order_step_response([20.0, 80.0], [0.4, 1.5], dt, n)
+    kern = second_order_foh_kernel([20.0, 80.0], [0.4, 1.5], dt, n)
     u = np.full((2, n), -45e3)
     np.testing.assert_allclose(apply_response(u, kern), u, rtol=1e-12)
     u[:, 500:] = 10e3
     y = apply_response(u, kern)
-    assert np.all(y[:, :501] == pytest.approx(-45e3, rel=1e-12))
+    assert np.all(y[:, :500] == pytest.approx(-45e3, rel=1e-12))
+    assert np.all(y[:, 500] > -45e3)  # the step sample already responds (first-order hold)
     assert y[0, -1] == pytest.approx(10e3, rel=1e-6)
     assert y[1, -1] == pytest.approx(10e3, rel=1e-6)
     # an underdamped lag overshoots, an overdamped one does not
@@ -297,10 +415,13 @@ def test_lag_starts_in_steady_state_and_has_unit_gain():
 
 
 def test_lag_rejects_unphysical_parameters():
-    with pytest.raises(ValueError, match="wn"):
-        second_order_step_response([0.0], [0.5], 0.01, 10)
-    with pytest.raises(ValueError, match="zeta"):
-        second_order_step_response([3.0], [-0.1], 0.01, 10)
+    for kernel in (second_order_step_response, second_order_foh_kernel):
+        with pytest.raises(ValueError, match="wn"):
+            kernel([0.0], [0.5], 0.01, 10)
+        with pytest.raises(ValueError, match="zeta"):
+            kernel([3.0], [-0.1], 0.01, 10)
+        with pytest.raises(ValueError, match="same length"):
+            kernel([3.0, 4.0], [0.5], 0.01, 10)
 
 
 def test_lagged_is_a_lagged_velocity_model(runs):
