@@ -144,6 +144,7 @@ def test_idempotency_key_returns_the_first_fit(client, run_files):
 
 # -- fits in worker processes ------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_fit_runs_in_a_worker_and_reports(client, run_files):
     ids = load_case(client, run_files) + load_case(client, run_files, 20000)
     r = client.post("/fits", json={"run_ids": ids, **QUICK})
@@ -186,13 +187,17 @@ def test_fit_runs_in_a_worker_and_reports(client, run_files):
     assert client.get(f"/fits/{fit_id}/plots/..%2F..%2Freport.json").status_code == 404
     listed = client.get("/fits", params={"status": "succeeded"}).json()
     assert [f["id"] for f in listed] == [fit_id] and listed[0]["report"] is None
+    r = client.delete(f"/fits/{fit_id}")
+    assert r.status_code == 409 and "succeeded" in r.json()["detail"]
     # A finished fit no longer holds its runs.
     assert client.delete(f"/runs/{ids[0]}").status_code == 204
     assert client.get(f"/fits/{fit_id}/report").status_code == 200
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # about workers, not the DB
 def test_same_seed_same_result(client, run_files):
-    ids = load_case(client, run_files)
+    ids = load_case(client, run_files, speeds=(60, 100))
     a = client.post("/fits", json={"run_ids": ids, **QUICK}).json()["id"]
     b = client.post("/fits", json={"run_ids": ids, **QUICK}).json()["id"]
     fa, fb = wait_for(client, a), wait_for(client, b)
@@ -235,14 +240,6 @@ def test_cancel_a_running_and_a_queued_fit(client, run_files):
     assert r.status_code == 409 and "cancelled" in r.json()["detail"]
     assert client.delete(f"/fits/{running}").status_code == 200
     assert client.delete(f"/runs/{ids[0]}").status_code == 204
-
-
-def test_cancel_a_finished_fit_is_a_409(client, run_files):
-    fit_id = client.post("/fits", json={"run_ids": load_case(client, run_files), **QUICK}
-                         ).json()["id"]
-    assert wait_for(client, fit_id)["status"] == "succeeded"
-    r = client.delete(f"/fits/{fit_id}")
-    assert r.status_code == 409 and "succeeded" in r.json()["detail"]
 
 
 def test_unknown_fit_is_a_404(client):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import free_port, hitchfit_exe
+from live_server import free_port, hitchfit_exe
 
 pytestmark = pytest.mark.e2e
 
@@ -117,7 +117,6 @@ def _healthcheck_argv() -> list[str]:
     return [sys.executable, *argv[1:]]
 
 
-@pytest.mark.slow
 def test_entrypoint_and_cmd_serve_and_pass_the_healthcheck(tmp_path):
     stage = final_stage()
     argv = [hitchfit_exe() if a == "hitchfit" else a
@@ -151,7 +150,6 @@ def test_entrypoint_and_cmd_serve_and_pass_the_healthcheck(tmp_path):
     assert not (work / "report.log").exists()
 
 
-@pytest.mark.slow
 def test_batch_fit_as_the_readme_runs_it(reference_dir, tmp_path):
     data = tmp_path / "data"
     data.mkdir()

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import Server, hitchfit_exe, server_env
+from live_server import Server, hitchfit_exe, server_env
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from conftest import alive, wait_for_fit
+from live_server import alive, wait_for_fit
 from service_helpers import upload, write_synthetic
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]

@@ -7,7 +7,7 @@ import json
 import subprocess
 
 import pytest
-from conftest import hitchfit_exe, wait_for_fit
+from live_server import hitchfit_exe, wait_for_fit
 
 from model.formats import read_run, write_run
 
