@@ -164,3 +164,59 @@ def test_pooled_cost_weights_load_cases_by_samples():
                              {"cost_rms_N": 4.0, "n_samples": 300}]}
     assert pooled_cost_rms_N(report) == pytest.approx((0.25 * 9 + 0.75 * 16) ** 0.5)
     assert pooled_cost_rms_N({"load_cases": []}) is None
+
+
+LONG_REQUEST = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "restarts": 1,
+                                           "ftol": 0, "stall_iterations": 10000},
+                "cross_validate": False, "compare": []}
+
+
+def _wait_running_with_worker(client, fit_id: str) -> dict:
+    deadline = time.monotonic() + 120
+    while True:
+        body = client.get(f"/fits/{fit_id}").json()
+        row = _status(client.app.state.services.factory, fit_id)
+        if body["status"] == "running" and row.worker_pid and body["progress_detail"]:
+            return {**body, "worker_pid": row.worker_pid}
+        assert body["status"] in ("queued", "running"), body
+        assert time.monotonic() < deadline, body
+        time.sleep(0.1)
+
+
+def _wait_done(client, fit_id: str) -> dict:
+    deadline = time.monotonic() + 120
+    while (body := client.get(f"/fits/{fit_id}").json())["status"] in ("queued", "running"):
+        assert time.monotonic() < deadline, body
+        time.sleep(0.1)
+    return body
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_graceful_shutdown_interrupts_a_running_fit(make_client, run_files):
+    client = make_client()
+    ids = _three_runs(client, run_files)
+    fit_id = client.post("/fits", json={"run_ids": ids, **LONG_REQUEST}).json()["id"]
+    _wait_running_with_worker(client, fit_id)
+    t0 = time.monotonic()
+    make_client.close(client)  # lifespan shutdown, as on SIGTERM
+    assert time.monotonic() - t0 < 15
+    again = make_client()
+    body = again.get(f"/fits/{fit_id}").json()
+    assert body["status"] == "failed"
+    assert body["error"] == INTERRUPTED.format(why="server shut down")
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_a_worker_that_dies_fails_its_fit_and_the_pool_recovers(client, run_files):
+    import os
+    import signal
+
+    ids = _three_runs(client, run_files)
+    fit_id = client.post("/fits", json={"run_ids": ids, **LONG_REQUEST}).json()["id"]
+    running = _wait_running_with_worker(client, fit_id)
+    os.kill(running["worker_pid"], signal.SIGKILL)  # the worker this test's app started
+    body = _wait_done(client, fit_id)
+    assert body["status"] == "failed" and "worker process died" in body["error"]
+    quick = client.post("/fits", json={"run_ids": ids, **QUICK_REQUEST}).json()["id"]
+    assert _wait_done(client, quick)["status"] == "succeeded"
+    assert client.get("/health").json()["workers"]["pool"] == "ok"
