@@ -129,10 +129,9 @@ def pooled_cost_rms_N(report_dict: dict[str, Any]) -> float | None:
     """RMS residual over all samples of all load cases, from the per-load-case costs."""
     total = weight = 0.0
     for lc in report_dict.get("load_cases", []):
-        cost, n = lc.get("cost_rms_N"), lc.get("n_samples") or 0
+        cost, n = lc.get("cost_rms_N"), lc.get("n_samples") or 1
         if cost is None:
             continue
-        n = n or 1
         total += n * cost * cost
         weight += n
     return math.sqrt(total / weight) if weight else None
