@@ -3,7 +3,9 @@ cancellation, reports and plots; on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+import re
 import time
+from urllib.parse import urljoin
 
 import pytest
 from service_helpers import upload
@@ -173,6 +175,12 @@ def test_fit_runs_in_a_worker_and_reports(client, run_files):
         assert resp.status_code == 200, fmt
         assert resp.headers["content-type"].startswith(media)
         assert marker in resp.text
+    # The HTML report's relative image links resolve to the fit's plot routes.
+    html = client.get(f"/fits/{fit_id}/report", params={"format": "html"}).text
+    sources = re.findall(r'src="([^"]+)"', html)
+    assert sources
+    for src in sources:
+        assert client.get(urljoin(f"/fits/{fit_id}/report", src)).status_code == 200, src
     assert fit["links"]["plots"]
     for url in fit["links"]["plots"]:
         resp = client.get(url)
