@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +28,7 @@ __all__ = [
     "Run",
     "RunFormatError",
     "build_run",
+    "first_duplicate",
     "parse_thesis_name",
 ]
 
@@ -78,7 +79,8 @@ class RawRun:
     format
         ``"csv-native"``, ``"csv-converted"``, ``"erd"``, ``"vs32"``, ``"vs64"`` or ``"mat"``.
     names
-        Channel short names in column order, without the time channel.
+        Channel short names in column order, without the time channel; unique (readers refuse a
+        file that names two channels alike, see :func:`first_duplicate`).
     units
         Units as the file states them, ``None`` where the format carries none (CSV).
     data
@@ -260,6 +262,19 @@ class Run:
 
     def replace(self, **changes: Any) -> Run:
         return dataclasses.replace(self, **changes)
+
+
+def first_duplicate(names: Sequence[str]) -> tuple[int, int] | None:
+    """Positions ``(i, j)``, ``i < j``, of the first name in ``names`` that occurs again, else ``None``.
+
+    Readers use it to refuse a file whose channels cannot be told apart by name.
+    """
+    seen: dict[str, int] = {}
+    for j, name in enumerate(names):
+        if name in seen:
+            return seen[name], j
+        seen[name] = j
+    return None
 
 
 def parse_thesis_name(text: str) -> tuple[float, float] | None:

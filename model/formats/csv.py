@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from model.errors import RunFormatError
-from model.run import RawRun
+from model.run import RawRun, first_duplicate
 
 __all__ = ["format_csv", "parse_csv", "sniff_csv", "write_csv"]
 
@@ -101,6 +101,15 @@ def parse_csv(data: bytes, source: str) -> RawRun:
         if not h:
             raise RunFormatError(f"blank channel name in the header, column {j + 1}",
                                  source=source, location="line 1")
+    # the time column is found case-insensitively, so a second 'time' is a duplicate too
+    twice = first_duplicate(["Time" if h.lower() == "time" else h for h in header])
+    if twice is not None:
+        i, j = twice
+        raise RunFormatError(
+            f"duplicate channel name {header[j]!r} in the header (columns {i + 1} and {j + 1}): "
+            "each column needs a name of its own",
+            source=source, location="line 1",
+        )
     time_col = next((j for j, h in enumerate(header) if h.lower() == "time"), None)
     if time_col is None:
         raise RunFormatError(

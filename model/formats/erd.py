@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from model.errors import RunFormatError
-from model.run import RawRun
+from model.run import RawRun, first_duplicate
 from model.units import si_factor
 
 __all__ = ["ERD_MAGIC", "format_erd_header", "implicit_time_step", "is_erd", "parse_erd", "write_erd"]
@@ -166,6 +166,15 @@ def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> Ra
                 f"channel {j + 1} of {nchan} has a blank name: the SHORTNAM record holds fewer "
                 f"names than NCHAN (line 2) says", source=source,
                 location=f"line {by_key['SHORTNAM'].line}")
+    twice = first_duplicate(names)
+    if twice is not None:
+        i, j = twice
+        record = by_key["NAME" if "NAME" in fields else "SHORTNAM"]
+        raise RunFormatError(
+            f"duplicate channel name {names[j]!r} in the {record.keyword} record (channels {i + 1} "
+            f"and {j + 1} of {nchan}): each channel needs a name of its own",
+            source=source, location=f"line {record.line}",
+        )
     units = tuple(u or None for u in fields.get("UNITSNAM", [""] * nchan))
 
     def text(key: str) -> str:

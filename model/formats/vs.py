@@ -19,7 +19,7 @@ import numpy as np
 
 from model.errors import RunFormatError
 from model.formats.erd import implicit_time_step
-from model.run import RawRun
+from model.run import RawRun, first_duplicate
 from model.units import si_factor
 
 __all__ = ["VSB_HEADER_BYTES", "format_vs_header", "is_vs", "parse_vs", "vsb_header", "write_vs"]
@@ -94,6 +94,13 @@ def parse_vs(header: bytes, binary: bytes, source: str, binary_name: str) -> Raw
         unit = ch.get("Units")
         units.append(unit.strip() or None if isinstance(unit, str) else None)
         long_names.append(str(ch.get("Long Name", "")))
+    twice = first_duplicate(names)
+    if twice is not None:
+        i, j = twice
+        raise RunFormatError(
+            f"duplicate channel name {names[j]!r} (channels {i + 1} and {j + 1}): each channel "
+            "needs a name of its own", source=source, location=f"channel {j + 1}",
+        )
     try:
         xstart = float(group.get("XStart", 0.0))
         xstep = float(group["XStep"])

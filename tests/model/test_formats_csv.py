@@ -127,6 +127,18 @@ def test_blank_header_name():
     assert err.location == "line 1" and "blank channel name in the header, column 3" in str(err)
 
 
+def test_duplicate_channel_name_names_both_columns():
+    err = _bad("Time,Vx,Ax,Vx\n0, 1, 2, 3\n0.025, 1, 2, 3\n")
+    assert err.source == "bad.csv" and err.location == "line 1"
+    assert "duplicate channel name 'Vx'" in str(err) and "columns 2 and 4" in str(err)
+
+
+def test_second_time_column_is_a_duplicate():
+    err = _bad("Time,Vx,time\n0, 1, 0\n0.025, 1, 0.025\n")
+    assert err.location == "line 1" and "duplicate channel name 'time'" in str(err)
+    assert "columns 1 and 3" in str(err)
+
+
 def test_no_time_column():
     err = _bad("Vx,Ax\n1, 2\n3, 4\n")
     assert "no 'Time' column" in str(err) and err.location == "line 1"

@@ -155,3 +155,23 @@ def test_erd_uploaded_with_a_vsb_is_a_mismatched_pair(tmp_path):
     vsb = write_run(raw, tmp_path / "b.vs", "vs32")[1]
     with pytest.raises(RunFormatError, match=r"a\.erd: mismatched pair: b\.vsb is a VS binary"):
         read_raw_files({"a.erd": erd.read_bytes(), "b.vsb": vsb.read_bytes()})
+
+
+def test_duplicate_channel_name_names_the_record(tmp_path):
+    files = write_run(_raw(["Vx", "Ax", "Fx_H"]), tmp_path / "r.erd", "erd")
+    header = files[0].read_text()
+    files[0].write_text(header.replace("Fx_H    ", "Vx      ", 1))
+    with pytest.raises(RunFormatError) as info:
+        read_raw(files[0])
+    short_line = next(k for k, line in enumerate(header.splitlines(), start=1)
+                      if line.startswith("SHORTNAM"))
+    assert info.value.source == "r.erd" and info.value.location == f"line {short_line}"
+    assert "duplicate channel name 'Vx'" in str(info.value) and "channels 1 and 3" in str(info.value)
+
+
+def test_duplicate_full_name_in_the_name_record(tmp_path):
+    files = write_run(_raw(["GPS_Altitude", "Fx_H", "GPS_Latitude"]), tmp_path / "r.erd", "erd")
+    files[0].write_text(files[0].read_text().replace("GPS_Latitude", "GPS_Altitude"))
+    with pytest.raises(RunFormatError, match=r"r\.erd: line \d+: duplicate channel name "
+                                             r"'GPS_Altitude' in the NAME record \(channels 1 and 3"):
+        read_raw(files[0])

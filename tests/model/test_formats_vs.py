@@ -116,6 +116,16 @@ def test_channel_without_name(tmp_path):
     assert info.value.location == "channel 2"
 
 
+def test_duplicate_channel_name(tmp_path):
+    files = _pair(tmp_path)
+    doc = json.loads(files["r.vs"])
+    doc["VsChannelGroup"]["Channels"][2]["Name Aliases"] = ["Vx"]
+    with pytest.raises(RunFormatError) as info:
+        read_raw_files({"r.vs": json.dumps(doc).encode(), "r.vsb": files["r.vsb"]})
+    assert info.value.source == "r.vs" and info.value.location == "channel 3"
+    assert "duplicate channel name 'Vx'" in str(info.value) and "channels 1 and 3" in str(info.value)
+
+
 def test_upload_names_may_carry_client_paths(tmp_path):
     files = _pair(tmp_path)
     raw = read_raw_files({"C:\\runs\\r.vs": files["r.vs"], "C:\\runs\\r.vsb": files["r.vsb"]})
