@@ -30,12 +30,20 @@ __all__ = ["format_csv", "parse_csv", "sniff_csv", "write_csv"]
 _SNIFF_BYTES = 1 << 16
 _NAME = re.compile(r"^[^\s,\"']+$")
 _NONBLANK = re.compile(rb"\S")
+_BOM = b"\xef\xbb\xbf"
+
+
+def _header_start(data: bytes) -> int:
+    # a UTF-8 byte-order mark (an editor's, e.g. a spreadsheet's "CSV UTF-8") is not part of the
+    # first channel's name
+    return len(_BOM) if data.startswith(_BOM) else 0
 
 
 def _first_lines(data: bytes, n: int) -> list[str]:
-    header_end = data.find(b"\n", 0, 1 << 24)  # a wide header (many channels) is read whole
+    start = _header_start(data)
+    header_end = data.find(b"\n", start, 1 << 24)  # a wide header (many channels) is read whole
     limit = max(_SNIFF_BYTES, header_end + 1 + _SNIFF_BYTES)
-    lines = data[:limit].decode("latin-1").replace("\r\n", "\n").split("\n")
+    lines = data[start:limit].decode("latin-1").replace("\r\n", "\n").split("\n")
     if len(data) > limit:
         lines = lines[:-1]  # the last one may be cut
     return lines[:n]
@@ -95,7 +103,7 @@ def parse_csv(data: bytes, source: str) -> RawRun:
     if fmt is None:
         raise RunFormatError("not a VehicleSim CSV (expected a header 'Time,Name1,...')", source=source)
     end = data.find(b"\n")
-    header_line = data[: end if end >= 0 else len(data)].decode("latin-1").rstrip("\r")
+    header_line = data[_header_start(data): end if end >= 0 else len(data)].decode("latin-1").rstrip("\r")
     header = [h.strip() for h in header_line.split(",")]
     for j, h in enumerate(header):
         if not h:

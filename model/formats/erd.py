@@ -44,11 +44,13 @@ SHORT_WIDTH = 8
 LONG_WIDTH = 32
 _SHORT_KEYS = ("SHORTNAM", "UNITSNAM")
 _LONG_KEYS = ("NAME", "LONGNAME", "GENNAME", "RIGIBODY")
+_BOM = b"\xef\xbb\xbf"
 
 
 def is_erd(data: bytes) -> bool:
-    """Whether ``data`` starts like an ERD header (``ERDFILEV``)."""
-    return data.lstrip(b"\xef\xbb\xbf")[:8].upper() == ERD_MAGIC
+    """Whether ``data`` starts like an ERD header (``ERDFILEV``), after a UTF-8 byte-order mark."""
+    start = len(_BOM) if data.startswith(_BOM) else 0
+    return data[start:start + 8].upper() == ERD_MAGIC
 
 
 @dataclass
@@ -100,7 +102,7 @@ def _fields(record: _Record, n: int, width: int, source: str) -> list[str]:
 
 
 def _header(data: bytes, source: str) -> tuple[int, int, float, list[str]]:
-    text = data.decode("latin-1")
+    text = data.decode("latin-1").removeprefix(_BOM.decode("latin-1"))  # as is_erd: an editor's mark
     lines = text.replace("\r\n", "\n").split("\n")
     if not lines[0].strip().upper().startswith("ERDFILEV"):
         raise RunFormatError("not an ERD header (line 1 should be 'ERDFILEV2.00')",

@@ -75,6 +75,16 @@ def test_windows_line_endings_read_the_same():
     np.testing.assert_array_equal(a.data, b.data)
 
 
+def test_a_byte_order_mark_before_the_header_is_not_part_of_the_first_name():
+    # a spreadsheet's "CSV UTF-8" starts with one; the first column is still 'Time'
+    text = format_csv(_raw(), "csv-native")
+    a = parse_csv(text, "a.csv")
+    b = read_raw_files({"b.csv": b"\xef\xbb\xbf" + text})
+    assert b.format == "csv-native" and b.names == a.names
+    np.testing.assert_array_equal(b.time_s, a.time_s)
+    np.testing.assert_array_equal(b.data, a.data)
+
+
 def test_time_column_need_not_be_first():
     data = b"Vx,Time\n80, 0\n79.5, 0.025\n"
     raw = parse_csv(data, "t.csv")

@@ -77,6 +77,15 @@ def test_header_with_trimmed_trailing_blanks_still_reads(tmp_path):
     assert back.units == ("N", None, "km/h")
 
 
+def test_header_after_a_byte_order_mark_still_reads(tmp_path):
+    raw = _raw(["Vx", "Fx_H"], ["km/h", "N"])
+    files = write_run(raw, tmp_path / "r.erd", "erd")
+    files[0].write_bytes(b"\xef\xbb\xbf" + files[0].read_bytes())
+    back = read_raw(files[0])
+    assert back.format == "erd" and back.names == raw.names and back.units == raw.units
+    np.testing.assert_array_equal(back.data, raw.data.astype(np.float32))
+
+
 def test_units_from_unitsnam_are_converted(tmp_path):
     n = 40
     t = np.arange(n) * 0.025
