@@ -32,7 +32,8 @@ from model.errors import RunFormatError
 from model.run import RawRun, first_duplicate
 from model.units import si_factor
 
-__all__ = ["ERD_MAGIC", "format_erd_header", "implicit_time_step", "is_erd", "parse_erd", "write_erd"]
+__all__ = ["ERD_MAGIC", "decode_records", "format_erd_header", "implicit_time_step", "is_erd",
+           "pair_sha256", "parse_erd", "write_erd"]
 
 ERD_MAGIC = b"ERDFILEV"
 LINE_WIDTH = 1000
@@ -125,6 +126,40 @@ def _header(data: bytes, source: str) -> tuple[int, int, float, list[str]]:
     return nchan, recbytes, dt, lines
 
 
+def decode_records(binary: bytes, *, offset: int, bytes_per_value: int, n_channels: int,
+                   source: str) -> np.ndarray:
+    """The records of a data file (ERD ``.bin``, VS ``.vsb``) as ``(n, n_channels)`` float64.
+
+    Records of ``n_channels`` little-endian float32 (``bytes_per_value`` 4) or float64 (8) values
+    start at byte ``offset``; what follows must be a whole, non-zero number of them.
+
+    Raises
+    ------
+    RunFormatError
+        Bytes over after the last whole record (named by its number), or no record at all.
+    """
+    recbytes = bytes_per_value * n_channels
+    size = len(binary) - offset
+    n, rest = divmod(size, recbytes)
+    if rest:
+        raise RunFormatError(
+            f"{size} data bytes are not a whole number of {recbytes}-byte records "
+            f"({n_channels} channels x {bytes_per_value} bytes): {n} records and {rest} bytes over",
+            source=source, location=f"record {n}",
+        )
+    if n == 0:
+        raise RunFormatError("the data file holds no records", source=source)
+    dtype = "<f4" if bytes_per_value == 4 else "<f8"
+    return np.frombuffer(binary, dtype=dtype, offset=offset).reshape(n, n_channels).astype(np.float64)
+
+
+def pair_sha256(header: bytes, binary: bytes) -> str:
+    """sha256 of a header file's bytes followed by its data file's (:attr:`RawRun.sha256`)."""
+    digest = hashlib.sha256(header)
+    digest.update(binary)  # not header + binary: that would copy the whole data file first
+    return digest.hexdigest()
+
+
 def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> RawRun:
     """Read an ERD pair.
 
@@ -191,19 +226,9 @@ def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> Ra
     xunits = text("XUNITS") or "s"
     scale = si_factor(xunits, "time", source=source, channel="XUNITS")
 
-    size = len(binary)
-    n, rest = divmod(size, recbytes)
-    if rest:
-        raise RunFormatError(
-            f"size {size} bytes is not a whole number of {recbytes}-byte records "
-            f"({nchan} channels x {recbytes // nchan} bytes): {n} records and {rest} bytes over",
-            source=binary_name, location=f"record {n}",
-        )
-    if n == 0:
-        raise RunFormatError("the .bin holds no records", source=binary_name)
-    dtype = "<f4" if recbytes // nchan == 4 else "<f8"
-    data = np.frombuffer(binary, dtype=dtype).reshape(n, nchan).astype(np.float64)
-    time_s = (xstart + np.arange(n) * dt) * scale
+    data = decode_records(binary, offset=0, bytes_per_value=recbytes // nchan, n_channels=nchan,
+                          source=binary_name)
+    time_s = (xstart + np.arange(data.shape[0]) * dt) * scale
     aliases = None
     if "NAME" in fields:
         aliases = tuple((s,) if s and s != nm else () for s, nm in zip(short, names, strict=True))
@@ -215,7 +240,7 @@ def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> Ra
         data=data,
         time_s=time_s,
         title=text("TITLE"),
-        sha256=hashlib.sha256(header + binary).hexdigest(),
+        sha256=pair_sha256(header, binary),
         long_names=tuple(fields["LONGNAME"]) if "LONGNAME" in fields else None,
         aliases=aliases,
     )

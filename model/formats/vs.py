@@ -11,14 +11,13 @@ time column: ``t_i = XStart + i XStep``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 
 from model.errors import RunFormatError
-from model.formats.erd import implicit_time_step
+from model.formats.erd import decode_records, implicit_time_step, pair_sha256
 from model.run import RawRun, first_duplicate
 from model.units import si_factor
 
@@ -125,27 +124,17 @@ def parse_vs(header: bytes, binary: bytes, source: str, binary_name: str) -> Raw
             f"header says {nchan} channels, its .vs header {source} lists {len(names)}",
             source=binary_name, location="header",
         )
-    recbytes = bpv * nchan
-    n, rest = divmod(len(binary) - VSB_HEADER_BYTES, recbytes)
-    if rest:
-        raise RunFormatError(
-            f"{len(binary) - VSB_HEADER_BYTES} data bytes are not a whole number of {recbytes}-byte "
-            f"records ({nchan} channels x {bpv} bytes): {n} records and {rest} bytes over",
-            source=binary_name, location=f"record {n}",
-        )
-    if n == 0:
-        raise RunFormatError("the .vsb holds no records", source=binary_name)
-    dtype = "<f4" if bpv == 4 else "<f8"
-    data = np.frombuffer(binary, dtype=dtype, offset=VSB_HEADER_BYTES).reshape(n, nchan).astype(np.float64)
+    data = decode_records(binary, offset=VSB_HEADER_BYTES, bytes_per_value=bpv, n_channels=nchan,
+                          source=binary_name)
     return RawRun(
         source=source,
         format="vs32" if bpv == 4 else "vs64",
         names=tuple(names),
         units=tuple(units),
         data=data,
-        time_s=(xstart + np.arange(n) * xstep) * scale,
+        time_s=(xstart + np.arange(data.shape[0]) * xstep) * scale,
         title=str(group.get("Title") or ""),
-        sha256=hashlib.sha256(header + binary).hexdigest(),
+        sha256=pair_sha256(header, binary),
         long_names=tuple(long_names),
         aliases=tuple(aliases) if any(aliases) else None,
     )
