@@ -119,7 +119,8 @@ def _header(data: bytes, source: str) -> tuple[int, int, float, list[str]]:
             source=source, location="line 2",
         ) from None
     if nchan <= 0:
-        raise RunFormatError(f"NCHAN is {nchan}", source=source, location="line 2")
+        raise RunFormatError(f"NCHAN is {nchan}; expected at least one channel", source=source,
+                             location="line 2")
     if not (dt > 0 and np.isfinite(dt)):
         raise RunFormatError(f"DT is {parts[5]!r}; expected a positive time step",
                              source=source, location="line 2")

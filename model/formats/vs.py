@@ -106,8 +106,10 @@ def parse_vs(header: bytes, binary: bytes, source: str, binary_name: str) -> Raw
     except (KeyError, TypeError, ValueError):
         raise RunFormatError(f"'XStep' {group.get('XStep')!r} / 'XStart' {group.get('XStart')!r}: "
                              "expected numbers", source=source) from None
-    if not (xstep > 0 and np.isfinite(xstep) and np.isfinite(xstart)):
+    if not (xstep > 0 and np.isfinite(xstep)):
         raise RunFormatError(f"'XStep' is {xstep!r}; expected a positive time step", source=source)
+    if not np.isfinite(xstart):
+        raise RunFormatError(f"'XStart' is {xstart!r}; expected a finite start time", source=source)
     scale = si_factor(str(group.get("XUnits") or "s"), "time", source=source, channel="XUnits")
 
     head = vsb_header(binary)

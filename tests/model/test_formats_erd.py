@@ -151,6 +151,13 @@ def test_bad_second_line(tmp_path):
     assert info.value.location == "line 2" and "NCHAN" in str(info.value)
 
 
+def test_no_channels(tmp_path):
+    files = write_run(_raw(["Vx"]), tmp_path / "r.erd", "erd")
+    files[0].write_text(files[0].read_text().replace("1, -1, -1, 4,", "0, -1, -1, 0,"))
+    with pytest.raises(RunFormatError, match=r"r\.erd: line 2: NCHAN is 0; expected at least one"):
+        read_raw(files[0])
+
+
 def test_recbytes_not_four_per_channel(tmp_path):
     files = write_run(_raw(["Vx", "Ax"]), tmp_path / "r.erd", "erd")
     files[0].write_text(files[0].read_text().replace("2, -1, -1, 8,", "2, -1, -1, 10,"))

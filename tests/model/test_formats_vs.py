@@ -126,6 +126,19 @@ def test_duplicate_channel_name(tmp_path):
     assert "duplicate channel name 'Vx'" in str(info.value) and "channels 1 and 3" in str(info.value)
 
 
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("XStep", 0.0, r"'XStep' is 0\.0; expected a positive time step"),
+    ("XStep", "fast", r"'XStep' 'fast' / 'XStart' 1\.0: expected numbers"),
+    ("XStart", "inf", r"'XStart' is inf; expected a finite start time"),
+])
+def test_bad_time_base_is_named(tmp_path, key, value, message):
+    files = _pair(tmp_path)
+    doc = json.loads(files["r.vs"])
+    doc["VsChannelGroup"][key] = value
+    with pytest.raises(RunFormatError, match=r"r\.vs: " + message):
+        read_raw_files({"r.vs": json.dumps(doc).encode(), "r.vsb": files["r.vsb"]})
+
+
 def test_upload_names_may_carry_client_paths(tmp_path):
     files = _pair(tmp_path)
     raw = read_raw_files({"C:\\runs\\r.vs": files["r.vs"], "C:\\runs\\r.vsb": files["r.vsb"]})
