@@ -70,7 +70,7 @@ from typing import Any
 import numpy as np
 
 from model.reference_params import DEFAULT_PARAMS, ReferenceParams
-from model.run import RawRun
+from model.run import BRAKE_ONSET_FRACTION, RawRun
 from model.units import G0
 from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams
 
@@ -80,9 +80,11 @@ __all__ = [
     "DEFAULT_SPEEDS_KMH",
     "FORMAT_ALIASES",
     "BrakingCase",
+    "TABLE3_TRUCKSIM_RMS_N",
     "RealismFigures",
     "generate_dataset",
     "realism_figures",
+    "realism_table",
     "run_name",
     "simulate_braking",
 ]
@@ -667,8 +669,6 @@ TABLE3_TRUCKSIM_RMS_N: dict[str, float] = {
 }
 """The TruckSim column of the thesis's Table 3: RMS of Fx_H over the 9 s after braking (N)."""
 
-__all__ += ["TABLE3_TRUCKSIM_RMS_N"]
-
 
 @dataclass(frozen=True)
 class RealismFigures:
@@ -687,8 +687,8 @@ class RealismFigures:
     min_fx_h_N, max_fz_h_N
         Most negative ``Fx_H``; largest ``Fz_H``.
     rms_fx_h_N
-        RMS of ``Fx_H`` over the 9 s after brake onset (``Pbk_Con`` above 5 % of its peak, as
-        :func:`model.run.build_run` finds it).
+        RMS of ``Fx_H`` over the 9 s after brake onset (``Pbk_Con`` above
+        :data:`model.run.BRAKE_ONSET_FRACTION` of its peak, as :func:`model.run.build_run` finds it).
     static_fz_h_N
         ``Fz_H`` in the steady run-in (first sample).
     rest_axle_load_sum_N
@@ -714,7 +714,7 @@ def realism_figures(raw: RawRun, *, window_s: float = 9.0) -> RealismFigures:
     brake = col["Pbk_Con"]
     applied = int(np.argmax(brake > 0))
     t_apply = float(t[applied - 1]) if applied > 0 else float(t[0])
-    onset = float(t[int(np.argmax(brake > 0.05 * brake.max()))])
+    onset = float(t[int(np.argmax(brake > BRAKE_ONSET_FRACTION * brake.max()))])
     vx = col["Vx"]
     after = np.flatnonzero((t > t_apply) & (vx <= 0.0))
     if after.size:
@@ -759,8 +759,6 @@ def realism_table(runs: Sequence[RawRun]) -> str:
         )
     return "\n".join(lines)
 
-
-__all__ += ["realism_table"]
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
