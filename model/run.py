@@ -22,6 +22,7 @@ from model.units import G0, VEHICLESIM_DEFAULTS, to_si
 
 __all__ = [
     "DEFAULT_CHANNELS",
+    "G0",
     "MIN_SAMPLES",
     "ROLE_QUANTITIES",
     "RawRun",
@@ -30,6 +31,7 @@ __all__ = [
     "build_run",
     "first_duplicate",
     "parse_thesis_name",
+    "run_from_arrays",
 ]
 
 ROLE_QUANTITIES: dict[str, str] = {
@@ -190,6 +192,7 @@ class Run:
         "brake": "brake_MPa",
         "trailer_speed": "trailer_speed_mps",
         "trailer_accel": "trailer_accel_mps2",
+        "displacement": "displacement_m",
     }
 
     @property
@@ -217,11 +220,10 @@ class Run:
     def require(self, *roles: str) -> None:
         """Raise :class:`RunFormatError` naming the channel if any of ``roles`` is missing."""
         for role in roles:
-            attr = "displacement_m" if role == "displacement" else self._ROLE_FIELDS[role]
-            if getattr(self, attr) is None:
-                wanted = self.channels.get(role) or DEFAULT_CHANNELS.get(role, role)
-                if role == "displacement":
-                    wanted = self.channels.get("speed") or DEFAULT_CHANNELS["speed"]
+            if getattr(self, self._ROLE_FIELDS[role]) is None:
+                # the displacement is integrated from the speed: the speed channel is what is missing
+                channel_role = "speed" if role == "displacement" else role
+                wanted = self.channels.get(channel_role) or DEFAULT_CHANNELS[channel_role]
                 close = self.raw.closest_names(wanted)
                 hint = f"; closest channels in the file: {', '.join(close)}" if close else ""
                 extra = ""
@@ -238,8 +240,7 @@ class Run:
     def signal(self, role: str) -> np.ndarray:
         """The canonical SI array for ``role`` (``"displacement"`` included), checked present."""
         self.require(role)
-        attr = "displacement_m" if role == "displacement" else self._ROLE_FIELDS[role]
-        return getattr(self, attr)
+        return getattr(self, self._ROLE_FIELDS[role])
 
     def raw_si(self, channel: str) -> tuple[np.ndarray, str | None]:
         """A raw channel's values and its unit as in the file (no conversion)."""
@@ -320,9 +321,7 @@ def _check_time(raw: RawRun, min_samples: int = MIN_SAMPLES) -> None:
         )
 
 
-def _channel_si(raw: RawRun, role: str, channel: str) -> np.ndarray:
-    col = raw.column(channel)
-    assert col is not None
+def _channel_si(raw: RawRun, role: str, col: int) -> np.ndarray:
     quantity = ROLE_QUANTITIES[role]
     unit = raw.units[col] or VEHICLESIM_DEFAULTS[quantity]
     values = to_si(raw.data[:, col], unit, quantity, source=raw.source, channel=raw.names[col])
@@ -403,7 +402,7 @@ def build_run(
                 )
             continue
         used[role] = raw.names[col]
-        si[role] = _channel_si(raw, role, raw.names[col])
+        si[role] = _channel_si(raw, role, col)
 
     t = raw.time_s
     speed = si.get("speed")
@@ -493,6 +492,3 @@ def run_from_arrays(
         time_s=np.asarray(time_s, dtype=np.float64),
     )
     return build_run(raw, name=name, **kwargs)
-
-
-__all__ += ["G0", "run_from_arrays"]
