@@ -159,6 +159,14 @@ def trailer_axle_fx_N(
             + m2 * G0 * np.sin(np.asarray(grade_rad, dtype=np.float64)))
 
 
+def _trailer_net_force_N(vehicle: VehicleParams, hitch_fx_N, axle_fx_N, resistance_N,
+                         grade_rad) -> np.ndarray:
+    """The right side of Eq. 4, ``2 F_x3 + F_xh - F_d2 - m2 g sin(phi)`` (N)."""
+    return (np.asarray(axle_fx_N, dtype=np.float64) + np.asarray(hitch_fx_N, dtype=np.float64)
+            - np.asarray(resistance_N, dtype=np.float64)
+            - vehicle.m2_kg * G0 * np.sin(np.asarray(grade_rad, dtype=np.float64)))
+
+
 def trailer_accel_mps2(
     vehicle: VehicleParams,
     hitch_fx_N,
@@ -168,11 +176,7 @@ def trailer_accel_mps2(
     grade_rad=0.0,
 ) -> np.ndarray:
     """Eq. 4 solved for the semitrailer acceleration a_x2 (m/s^2)."""
-    m2 = vehicle.m2_kg
-    total = (np.asarray(axle_fx_N, dtype=np.float64) + np.asarray(hitch_fx_N, dtype=np.float64)
-             - np.asarray(resistance_N, dtype=np.float64)
-             - m2 * G0 * np.sin(np.asarray(grade_rad, dtype=np.float64)))
-    return total / m2
+    return _trailer_net_force_N(vehicle, hitch_fx_N, axle_fx_N, resistance_N, grade_rad) / vehicle.m2_kg
 
 
 def trailer_longitudinal_balance(
@@ -189,8 +193,5 @@ def trailer_longitudinal_balance(
     Zero where the semitrailer's longitudinal forces balance its inertia; a check on recorded or
     simulated channels (``axle_fx_N`` is ``2 F_x3``, the sum over the trailer axle's wheels).
     """
-    m2 = vehicle.m2_kg
-    forces = (np.asarray(axle_fx_N, dtype=np.float64) + np.asarray(hitch_fx_N, dtype=np.float64)
-              - np.asarray(resistance_N, dtype=np.float64)
-              - m2 * G0 * np.sin(np.asarray(grade_rad, dtype=np.float64)))
-    return m2 * np.asarray(a_x2_mps2, dtype=np.float64) - forces
+    return (vehicle.m2_kg * np.asarray(a_x2_mps2, dtype=np.float64)
+            - _trailer_net_force_N(vehicle, hitch_fx_N, axle_fx_N, resistance_N, grade_rad))
