@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _benchutil import best_time
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -43,15 +44,6 @@ def synthetic_run(seconds: float, rate_hz: float, n_channels: int, seed: int = 0
     return RawRun("bench", "memory", tuple(names[:n_channels]), units[:n_channels], data, t)
 
 
-def best(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=12.0)
@@ -74,12 +66,12 @@ def main() -> None:
             files = write_run(raw, path, fmt)
             t_write = time.perf_counter() - t0
             size = sum(f.stat().st_size for f in files) / 1e6
-            t_read = best(lambda p=path: read_raw(p), args.repeat)
-            t_run = best(lambda p=path: read_run(p), 1)
+            t_read, _ = best_time(lambda p=path: read_raw(p), args.repeat)
+            t_run, _ = best_time(lambda p=path: read_run(p), 1)
             loadtxt = ratio = ""
             if fmt.startswith("csv"):
                 data = path.read_bytes()
-                t_lt = best(lambda d=data: np.loadtxt(io.BytesIO(d), delimiter=",", skiprows=1), args.repeat)
+                t_lt, _ = best_time(lambda d=data: np.loadtxt(io.BytesIO(d), delimiter=",", skiprows=1), args.repeat)
                 loadtxt, ratio = f"{t_lt:9.3f}", f"{t_read / t_lt:12.2f}"
             print(f"{fmt:<14} {size:8.1f} {t_write:8.2f} {t_read:10.3f} {t_run:10.3f} {loadtxt:>9} {ratio:>12}")
             for f in files:

@@ -10,21 +10,12 @@ costs little more than a batch of one; this prints by how much. Default settings
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from _benchutil import best_time
 
 from model.reference import DEFAULT_PAYLOADS_KG, DEFAULT_SPEEDS_KMH, simulate_braking
 from model.reference_params import DEFAULT_PARAMS
-
-
-def _best(fn, repeat: int) -> tuple[float, object]:
-    best, result = float("inf"), None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        result = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,9 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     steps = round(DEFAULT_PARAMS.duration_s / DEFAULT_PARAMS.max_step_s)
 
     simulate_braking(cases[:1], params=DEFAULT_PARAMS.replace(duration_s=1.5))  # warm-up
-    t_batch, batch = _best(lambda: simulate_braking(cases), args.repeat)
-    t_one, _ = _best(lambda: simulate_braking(cases[:1]), args.repeat)
-    t_singles, singles = _best(lambda: [simulate_braking([c])[0] for c in cases], args.repeat)
+    t_batch, batch = best_time(lambda: simulate_braking(cases), args.repeat)
+    t_one, _ = best_time(lambda: simulate_braking(cases[:1]), args.repeat)
+    t_singles, singles = best_time(lambda: [simulate_braking([c])[0] for c in cases], args.repeat)
     same = all(np.array_equal(a.data, b.data) for a, b in zip(batch, singles, strict=True))
 
     n = len(cases)

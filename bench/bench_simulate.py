@@ -18,19 +18,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
+from _benchutil import best_time, limit_blas_threads
 
-def _threads_from_argv() -> str:
-    # BLAS reads its thread count when numpy is imported, so this must run first.
-    if "--threads" in sys.argv[1:-1]:
-        return sys.argv[sys.argv.index("--threads") + 1]
-    return "1"
-
-
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = _threads_from_argv()
+limit_blas_threads()  # before numpy is imported: BLAS reads its thread count then
 
 import numpy as np  # noqa: E402
 
@@ -50,15 +42,6 @@ def nine_runs(rate_hz: float) -> list:
                               rate_hz=rate_hz, duration_s=12.0, seed=i)
         for i, (p, s) in enumerate((p, s) for p in PAYLOADS_KG for s in SPEEDS_KMH)
     ]
-
-
-def best_time(fn, repeat: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def main(argv: list[str] | None = None) -> int:
