@@ -87,7 +87,7 @@ def _unknown(name: str, data: bytes) -> RunFormatError:
 def _classify(name: str, data: bytes) -> str | None:
     if not data:
         raise RunFormatError("empty file (0 bytes)", source=name)
-    if not data.strip():
+    if data.isspace():  # not data.strip(): that copies the whole file to look at its ends
         raise RunFormatError(f"empty file ({len(data)} bytes of blanks only)", source=name)
     return _kind(data)
 

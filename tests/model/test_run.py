@@ -221,6 +221,11 @@ def test_empty_file_on_disk(tmp_path):
         read_run(tmp_path / "empty.erd")
 
 
+def test_file_of_blanks_only():
+    with pytest.raises(RunFormatError, match=r"blank\.csv: empty file \(5 bytes of blanks only\)"):
+        read_raw_files({"blank.csv": b"  \r\n\t"})
+
+
 def test_unknown_format(tmp_path):
     (tmp_path / "noise.csv").write_bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8).tobytes())
     with pytest.raises(RunFormatError, match=r"noise\.csv: unknown format: binary data"):
