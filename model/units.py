@@ -54,14 +54,14 @@ _FACTORS: dict[str, dict[str, float]] = {
     "angle": {"rad": 1.0, "deg": np.pi / 180.0, "°": np.pi / 180.0},
 }
 
-# Force and pressure spellings are case-insensitive (TruckSim writes "N", users "kN" or "KN");
-# speed and acceleration are not lowered blindly, since "MPa" vs "mpa" is harmless but "G" is not a unit.
-_CASE_INSENSITIVE = {"force", "pressure"}
+# Spellings are case-insensitive (TruckSim writes "N" and "MPa", users "kN", "KN" or "KM/H"; every
+# key above is lower case) except for accelerations: "g" is gravity, but "G" is not a unit.
+_CASE_SENSITIVE = {"acceleration"}
 
 
 def _normalise(unit: str, quantity: str) -> str:
     u = unit.strip().replace(" ", "")
-    return u.lower() if quantity in _CASE_INSENSITIVE else u
+    return u if quantity in _CASE_SENSITIVE else u.lower()
 
 
 def known_units(quantity: str) -> list[str]:
@@ -81,8 +81,6 @@ def si_factor(unit: str, quantity: str, *, source: str | None = None, channel: s
         raise ValueError(f"unknown quantity {quantity!r}")
     table = _FACTORS[quantity]
     key = _normalise(unit, quantity)
-    if key not in table and key.lower() in {k.lower() for k in table} and quantity != "acceleration":
-        key = next(k for k in table if k.lower() == key.lower())
     if key not in table:
         raise RunFormatError(
             f"unknown {quantity} unit {unit!r}; expected one of {', '.join(known_units(quantity))}",

@@ -53,3 +53,9 @@ def test_unknown_unit_names_the_file_and_channel_and_lists_the_known_ones():
     assert all(u in str(err) for u in known_units("speed"))
     with pytest.raises(ValueError, match="unknown quantity"):
         si_factor("m", "volume")
+
+
+@pytest.mark.parametrize("quantity", sorted(set(SI_UNITS) - {"acceleration"}))
+def test_every_spelling_of_a_case_insensitive_quantity_is_accepted_in_capitals(quantity):
+    for unit in known_units(quantity):
+        assert si_factor(unit.upper(), quantity) == si_factor(unit, quantity), unit
