@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.cli.fit import CliError, add_input_arguments, error, float_arg, load_runs
+from app.cli._args import float_arg
+from app.cli.fit import CliError, add_input_arguments, error, load_runs
 from model.errors import RunFormatError
 
 HELP = "load-transfer analysis of runs: peaks, F_zh and axle load, trends against speed"

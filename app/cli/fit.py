@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from app.cli._args import float_arg, key_value, positive_int
 from model.errors import RunFormatError
 from model.run import ROLE_QUANTITIES, Run
 
@@ -26,41 +27,14 @@ class CliError(Exception):
     """Bad input the user can fix; printed as one line, exit status 2."""
 
 
-# -- argument parsing helpers (shared with analyze) ----------------------------------------
-
-def _key_value(text: str, what: str) -> tuple[str, str]:
-    key, sep, value = text.partition("=")
-    if not sep or not key.strip() or not value.strip():
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-    return key.strip(), value.strip()
-
+# -- argument types of fit (the number types are app.cli._args's) ---------------------------
 
 def channel_arg(text: str) -> tuple[str, str]:
-    role, name = _key_value(text, "ROLE=CHANNEL, e.g. hitch_fx=Fx_H2")
+    role, name = key_value(text, "ROLE=CHANNEL, e.g. hitch_fx=Fx_H2")
     if role not in ROLE_QUANTITIES:
         raise argparse.ArgumentTypeError(
             f"unknown channel role {role!r}; roles: {', '.join(ROLE_QUANTITIES)}")
     return role, name
-
-
-def float_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if value != value or value in (float("inf"), float("-inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return value
 
 
 def window_arg(text: str) -> tuple[float | None, float | None]:
@@ -83,17 +57,17 @@ def _json_or_text(value: str) -> Any:
 
 
 def option_arg(text: str) -> tuple[str, Any]:
-    key, value = _key_value(text, "KEY=VALUE, e.g. fz_source=load-transfer")
+    key, value = key_value(text, "KEY=VALUE, e.g. fz_source=load-transfer")
     return key, _json_or_text(value)
 
 
 def param_value_arg(text: str) -> tuple[str, float]:
-    name, value = _key_value(text, "PARAMETER=VALUE, e.g. A23=0")
+    name, value = key_value(text, "PARAMETER=VALUE, e.g. A23=0")
     return name, float_arg(value)
 
 
 def bound_arg(text: str) -> tuple[str, tuple[float, float]]:
-    name, value = _key_value(text, "PARAMETER=LOW:HIGH, e.g. A21=-5e3:5e3")
+    name, value = key_value(text, "PARAMETER=LOW:HIGH, e.g. A21=-5e3:5e3")
     low, sep, high = value.partition(":")
     if not sep:
         raise argparse.ArgumentTypeError(f"expected PARAMETER=LOW:HIGH, got {text!r}")

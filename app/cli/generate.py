@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from app.cli._args import float_arg, non_negative_float, number_list, positive_float
 from model.reference import (
     DEFAULT_PAYLOADS_KG,
     DEFAULT_SPEEDS_KMH,
@@ -24,50 +25,20 @@ from model.reference import (
 HELP = "simulate full-treadle stops with the reference model and write them as TruckSim files"
 
 
-def _number_list(text: str) -> list[float]:
-    try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one number")
-    return values
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_dir", metavar="OUT_DIR", type=Path, help="directory to write into (created)")
     parser.add_argument("--format", choices=sorted(FORMAT_ALIASES), default="csv",
                         help="csv (TruckSim's native CSV), erd (.erd + .bin) or vs (.vs + .vsb, 32-bit); "
                              "default csv")
-    parser.add_argument("--interval", type=_positive, default=0.025, metavar="S",
+    parser.add_argument("--interval", type=positive_float, default=0.025, metavar="S",
                         help="output interval in seconds (default 0.025, TruckSim's)")
-    parser.add_argument("--payloads", type=_number_list, default=list(DEFAULT_PAYLOADS_KG),
+    parser.add_argument("--payloads", type=number_list, default=list(DEFAULT_PAYLOADS_KG),
                         metavar="KG,...", help="cargo masses in kg, whole tonnes (default 10000,20000,30000)")
-    parser.add_argument("--speeds", type=_number_list, default=list(DEFAULT_SPEEDS_KMH),
+    parser.add_argument("--speeds", type=number_list, default=list(DEFAULT_SPEEDS_KMH),
                         metavar="KMH,...", help="initial speeds in km/h (default 60,80,100)")
-    parser.add_argument("--grade", type=float, default=0.0, metavar="DEG",
+    parser.add_argument("--grade", type=float_arg, default=0.0, metavar="DEG",
                         help="road grade in degrees, uphill positive (default 0)")
-    parser.add_argument("--noise", type=_non_negative, default=0.0, metavar="N",
+    parser.add_argument("--noise", type=non_negative_float, default=0.0, metavar="N",
                         help="sensor noise: Gaussian, N times each channel's standard deviation "
                              "(positions and Pbk_Con stay clean; default 0)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the noise (default 0)")

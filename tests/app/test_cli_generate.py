@@ -84,6 +84,8 @@ def test_generate_options_reach_the_files_and_match_the_library(tmp_path):
         (["--payloads", "ten"], "comma-separated numbers"),
         (["--interval", "-1"], "positive"),
         (["--noise", "-0.1"], ">= 0"),
+        (["--noise", "inf"], "finite"),
+        (["--speeds", "60,nan"], "finite"),
         (["--format", "xls"], "invalid choice"),
     ],
 )
