@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path, PurePath
 from typing import Any
@@ -312,6 +313,20 @@ def _in_vehiclesim_units(raw: RawRun) -> RawRun:
     return dataclasses.replace(raw, data=data, units=tuple(units))
 
 
+def _manifest_number(entry: dict[str, Any], key: str, index: int, manifest: Path) -> float:
+    value = entry[key]
+    try:
+        number = float(value) if not isinstance(value, bool) else math.nan
+    except (TypeError, ValueError):
+        number = math.nan
+    if not math.isfinite(number):
+        raise RunFormatError(
+            f"{key} of {entry.get('file')!r} is {value!r}; expected a finite number",
+            source=str(manifest), location=f"runs[{index}]",
+        )
+    return number
+
+
 def _manifest_runs(directory: Path, cache: dict[Path, dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
     if directory in cache:
         return cache[directory]
@@ -327,10 +342,11 @@ def _manifest_runs(directory: Path, cache: dict[Path, dict[str, dict[str, Any]]]
         runs = doc.get("runs") if isinstance(doc, dict) else None
         if not isinstance(runs, list):
             raise RunFormatError("manifest has no 'runs' list", source=str(manifest))
-        for entry in runs:
+        for index, entry in enumerate(runs):
             if not isinstance(entry, dict):
                 continue
-            kwargs = {k: float(entry[k]) for k in ("payload_kg", "speed_kmh") if entry.get(k) is not None}
+            kwargs = {k: _manifest_number(entry, k, index, manifest)
+                      for k in ("payload_kg", "speed_kmh") if entry.get(k) is not None}
             for file in [entry.get("file"), *(entry.get("files") or [])]:
                 if isinstance(file, str):
                     table.setdefault(file, kwargs)

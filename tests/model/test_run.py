@@ -325,6 +325,21 @@ def test_expand_inputs_errors(tmp_path):
         expand_inputs([tmp_path / "r.csv"])
 
 
+@pytest.mark.parametrize("value", ["ten", [1], True, "NaN", None])
+def test_manifest_number_that_is_not_one_names_the_entry(tmp_path, value):
+    write_run(braking(n=20), tmp_path / "BR10060.csv", "csv-native")
+    entries = [{"file": "other.csv", "payload_kg": 1000},
+               {"file": "BR10060.csv", "payload_kg": 10000, "speed_kmh": value}]
+    (tmp_path / "manifest.json").write_text(json.dumps({"runs": entries}))
+    if value is None:  # absent: the run's name gives the speed
+        assert expand_inputs([tmp_path])[0][1] == {"payload_kg": 10000.0}
+        return
+    with pytest.raises(RunFormatError) as info:
+        expand_inputs([tmp_path])
+    assert info.value.source.endswith("manifest.json") and info.value.location == "runs[1]"
+    assert f"speed_kmh of 'BR10060.csv' is {value!r}; expected a finite number" in str(info.value)
+
+
 def test_read_raw_keeps_aliases_for_lookup(tmp_path):
     raw = braking(names=["Vx", "Ax", "Fx_H", "Pbk_Con"])
     raw = RawRun(raw.source, raw.format, raw.names, raw.units, raw.data, raw.time_s,
