@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli._args import float_arg, key_value
 from model.errors import RunFormatError
 from model.formats import expand_inputs, read_raw
 from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, Run, build_run
@@ -26,19 +27,16 @@ STATIC_WINDOW_S = 1.0
 
 
 def _channel_arg(text: str) -> tuple[str, str]:
-    role, sep, name = text.partition("=")
-    if not sep or not role.strip() or not name.strip():
-        raise argparse.ArgumentTypeError(f"expected ROLE=NAME (e.g. brake=PbkCh_L1), got {text!r}")
-    return role.strip(), name.strip()
+    return key_value(text, "ROLE=NAME (e.g. brake=PbkCh_L1)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="+", metavar="FILE",
                         help="run files (.csv, .erd, .vs, .mat; format by content) or directories")
     parser.add_argument("--json", action="store_true", help="print a JSON array, one object per run")
-    parser.add_argument("--payload-kg", type=float, default=None,
+    parser.add_argument("--payload-kg", type=float_arg, default=None,
                         help="payload of every run (default: BRmmsss name, or manifest.json)")
-    parser.add_argument("--speed-kmh", type=float, default=None,
+    parser.add_argument("--speed-kmh", type=float_arg, default=None,
                         help="initial speed of every run (default: name, manifest, or speed channel)")
     parser.add_argument("--channel", type=_channel_arg, action="append", default=[], metavar="ROLE=NAME",
                         help=f"use channel NAME for ROLE (roles: {', '.join(ROLE_QUANTITIES)}); repeatable")

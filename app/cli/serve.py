@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+
+from app.cli._args import port_arg, positive_int
 
 HELP = "start the REST service (uvicorn; SQLite and files under ./hitchfit-data by default)"
 
@@ -11,11 +14,13 @@ HELP = "start the REST service (uvicorn; SQLite and files under ./hitchfit-data 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=os.environ.get("HITCHFIT_HOST", "127.0.0.1"),
                         help="interface to listen on (default 127.0.0.1; 0.0.0.0 for all)")
-    parser.add_argument("--port", type=int, default=int(os.environ.get("HITCHFIT_PORT", "8000")),
+    # A string default goes through type= like a command-line value: a bad HITCHFIT_PORT is an
+    # argument error of serve, not a crash of every sub-command while the parser is built.
+    parser.add_argument("--port", type=port_arg, default=os.environ.get("HITCHFIT_PORT", "8000"),
                         help="TCP port (default 8000, or $HITCHFIT_PORT)")
     parser.add_argument("--data-dir", default=None,
                         help="data directory (default $HITCHFIT_DATA_DIR or ./hitchfit-data)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="fit worker processes (default $HITCHFIT_WORKERS or one per core, "
                         "up to 4)")
     parser.add_argument("--log-level", default=None,
@@ -25,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import uvicorn
+    from pydantic import ValidationError
 
     if args.data_dir:
         os.environ["HITCHFIT_DATA_DIR"] = args.data_dir
@@ -35,7 +41,14 @@ def run(args: argparse.Namespace) -> int:
     from app.settings import get_settings
 
     get_settings.cache_clear()
-    settings = get_settings()
+    try:
+        settings = get_settings()
+    except ValidationError as exc:
+        for err in exc.errors():
+            name = "HITCHFIT_" + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"hitchfit serve: error: {name}={err.get('input')!r}: {err['msg']}",
+                  file=sys.stderr)
+        return 2
     uvicorn.run(create_app(settings), host=args.host, port=args.port,
                 log_level=args.log_level or settings.log_level, proxy_headers=False)
     return 0

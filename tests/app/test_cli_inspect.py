@@ -123,3 +123,10 @@ def test_bad_file_and_unknown_role(tmp_path):
     proc = _run("--channel", "brakes=Pbk_Con", bad)
     assert proc.returncode != 0 and "unknown channel role(s) 'brakes'" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_non_finite_numbers_are_argument_errors(runs_dir):
+    proc = _run("--json", "--payload-kg", "nan", runs_dir / "BR10060.csv")
+    assert proc.returncode == 2
+    assert "argument --payload-kg: expected a finite number" in proc.stderr
+    assert "Traceback" not in proc.stderr
