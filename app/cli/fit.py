@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from app.cli._args import float_arg, key_value, positive_int
+from app.cli._terminal import progress_bar
 from model.errors import RunFormatError
 from model.run import ROLE_QUANTITIES, Run
 
@@ -125,19 +125,8 @@ def progress_callback(enabled: bool):
     """A ``(callback, close)`` pair driving a tqdm bar on stderr, or doing nothing."""
     if not enabled:
         return None, lambda: None
-    from tqdm import tqdm
-
-    try:
-        size = os.get_terminal_size(sys.stderr.fileno())
-    except (OSError, ValueError):
-        size = os.terminal_size((0, 0))
-    # A terminal that reports no size (a fresh pty) would get an invisible bar: tqdm hides bars
-    # beyond the screen height.
-    sizing: dict[str, Any] = {"dynamic_ncols": True} if size.columns > 0 else {"ncols": 80}
-    if size.lines <= 0:
-        sizing["nrows"] = 24
-    bar = tqdm(total=100, file=sys.stderr, unit="%", leave=False, **sizing,
-               bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}] {postfix}")
+    bar = progress_bar(total=100, unit="%",
+                       bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}] {postfix}")
 
     def callback(p) -> None:
         bar.n = round(100.0 * min(max(p.fraction, 0.0), 1.0), 1)

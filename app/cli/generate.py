@@ -9,12 +9,11 @@ and speed. All configurations are simulated in one vectorised integration
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
-from typing import Any
 
 from app.cli._args import float_arg, non_negative_float, number_list, positive_float
+from app.cli._terminal import progress_bar
 from model.reference import (
     DEFAULT_PAYLOADS_KG,
     DEFAULT_SPEEDS_KMH,
@@ -48,19 +47,7 @@ def run(args: argparse.Namespace) -> int:
     bar = None
     progress = None
     if sys.stderr.isatty():
-        from tqdm import tqdm
-
-        try:
-            size = os.get_terminal_size(sys.stderr.fileno())
-        except (OSError, ValueError):
-            size = os.terminal_size((0, 0))
-        # a terminal that reports no size (a fresh pty) would hide the bar: tqdm draws nothing
-        # beyond the screen's height
-        sizing: dict[str, Any] = {"dynamic_ncols": True} if size.columns > 0 else {"ncols": 80}
-        if size.lines <= 0:
-            sizing["nrows"] = 24
-        bar = tqdm(total=1.0, file=sys.stderr, leave=False, **sizing,
-                   bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}")
+        bar = progress_bar(total=1.0, bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}")
 
         def progress(stage: str, done: int, total: int) -> None:
             # simulation is nine tenths of the work, writing the files the rest
