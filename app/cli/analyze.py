@@ -6,7 +6,14 @@ import argparse
 import sys
 
 from app.cli._args import float_arg
-from app.cli.fit import CliError, add_input_arguments, error, load_runs
+from app.cli.fit import (
+    CliError,
+    add_input_arguments,
+    error,
+    load_runs,
+    plots_written,
+    write_error,
+)
 from model.errors import RunFormatError
 
 HELP = "load-transfer analysis of runs: peaks, F_zh and axle load, trends against speed"
@@ -63,8 +70,7 @@ def run(args: argparse.Namespace) -> int:
     except (RunFormatError, CliError) as exc:
         return error("analyze", str(exc))
     except OSError as exc:
-        return error("analyze", f"cannot write {exc.filename or args.out}: {exc.strerror or exc}")
+        return write_error("analyze", exc, args.out)
     sys.stdout.write(summary_text(analysis))
-    n_plots = sum(1 for k in written if k.startswith("plots/") and k.endswith(".png"))
-    print(f"\nwrote analysis.json, analysis.md and {n_plots} plots to {args.out}")
+    print(f"\nwrote analysis.json, analysis.md and {plots_written(written)} plots to {args.out}")
     return 0

@@ -143,6 +143,16 @@ def error(command: str, message: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def write_error(command: str, exc: OSError, out: Path) -> int:
+    """:func:`error` for an output directory that cannot be written."""
+    return error(command, f"cannot write {exc.filename or out}: {exc.strerror or exc}")
+
+
+def plots_written(written: dict[str, Path]) -> int:
+    """How many plots (PNG; each has an SVG twin) a report writer wrote."""
+    return sum(1 for k in written if k.startswith("plots/") and k.endswith(".png"))
+
+
 # -- the command -----------------------------------------------------------------------------
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -243,8 +253,8 @@ def run(args: argparse.Namespace) -> int:
     except (RunFormatError, FitInputError, CliError) as exc:
         return error("fit", str(exc))
     except OSError as exc:
-        return error("fit", f"cannot write {exc.filename or args.out}: {exc.strerror or exc}")
+        return write_error("fit", exc, args.out)
     sys.stdout.write(table3_text(report))
-    n_plots = sum(1 for k in written if k.startswith("plots/") and k.endswith(".png"))
-    print(f"\nwrote report.json, report.md, report.html, runs.csv and {n_plots} plots to {args.out}")
+    print(f"\nwrote report.json, report.md, report.html, runs.csv and {plots_written(written)} "
+          f"plots to {args.out}")
     return 0

@@ -132,3 +132,12 @@ def test_bad_input_exits_2_without_traceback(tmp_path, capsys):
         rc, out, err = inprocess(capsys, *args)
         assert rc == 2 and "Traceback" not in err and "error:" in err, args
     assert not (tmp_path / "o").exists()
+
+
+def test_an_output_that_cannot_be_written_exits_2(runs_dir, tmp_path, capsys):
+    blocker = tmp_path / "taken"
+    blocker.write_text("a file where the output directory should go")
+    rc, out, err = inprocess(capsys, "analyze", runs_dir / "BR30060.erd", "--out", blocker,
+                             "--no-plots")
+    assert rc == 2 and "Traceback" not in err
+    assert err.startswith("hitchfit analyze: error: cannot write") and "taken" in err
