@@ -2,8 +2,9 @@
 
 A blob is named by the sha256 of its bytes (``<root>/ab/abcdef...``), written to a temporary file
 in the store and renamed into place, so a reader never sees a partial blob and a crash leaves at
-worst a temporary file that :meth:`BlobStore.sweep` removes. Callers' file names never become
-paths: they are metadata in the database.
+worst a temporary file that :meth:`BlobStore.sweep` removes. A read checks the bytes against the
+name, so a blob changed on disk is an error rather than another run, and putting the same bytes
+again repairs it. Callers' file names never become paths: they are metadata in the database.
 """
 
 from __future__ import annotations
@@ -15,13 +16,17 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["BlobStore", "sha256_hex"]
+__all__ = ["BlobStore", "DamagedBlobError", "sha256_hex"]
 
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 
 def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+class DamagedBlobError(ValueError):
+    """A blob whose bytes no longer hash to its name (changed on disk behind the store's back)."""
 
 
 class BlobStore:
@@ -44,7 +49,7 @@ class BlobStore:
         """Store ``data`` (if not already there) and return its sha256."""
         digest = sha256_hex(data)
         final = self.path(digest)
-        if final.is_file():
+        if self._intact(final, digest):
             return digest
         final.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp_name = tempfile.mkstemp(dir=self._tmp, prefix="put-")
@@ -60,8 +65,23 @@ class BlobStore:
         return digest
 
     def get(self, sha256: str) -> bytes:
-        """The bytes of blob ``sha256``; :class:`FileNotFoundError` if absent."""
-        return self.path(sha256).read_bytes()
+        """The bytes of blob ``sha256``.
+
+        Raises :class:`FileNotFoundError` if absent, :class:`DamagedBlobError` if its bytes no
+        longer hash to ``sha256``.
+        """
+        data = self.path(sha256).read_bytes()
+        if sha256_hex(data) != sha256:
+            raise DamagedBlobError(f"blob {sha256} is damaged: its bytes no longer hash to its name")
+        return data
+
+    @staticmethod
+    def _intact(path: Path, digest: str) -> bool:
+        # A damaged blob is rewritten by the next put of its bytes (an upload of the same file).
+        try:
+            return sha256_hex(path.read_bytes()) == digest
+        except FileNotFoundError:
+            return False
 
     def delete(self, sha256: str) -> None:
         self.path(sha256).unlink(missing_ok=True)

@@ -274,6 +274,7 @@ def execute_fit(job_id: str, config: WorkerConfig) -> str:
 def _execute_fit(job_id: str, config: WorkerConfig) -> str:
     import numpy as np
 
+    from app.problems import ProblemError
     from app.run_store import rebuild_run
     from model.errors import RunFormatError
     from optim.fit import FitCancelled, FitInputError, fit_runs
@@ -315,7 +316,8 @@ def _execute_fit(job_id: str, config: WorkerConfig) -> str:
             return "gone"
         _finish(factory, job_id, status="cancelled", error=None)
         return "cancelled"
-    except (FitInputError, RunFormatError) as exc:
+    except (FitInputError, RunFormatError, ProblemError) as exc:
+        # ProblemError: a run's stored bytes are gone (rebuild_run says which and what to do).
         shutil.rmtree(partial, ignore_errors=True)
         _finish(factory, job_id, status="failed", error=f"the fit could not run: {exc}")
         return "failed"

@@ -21,7 +21,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.blobs import BlobStore, sha256_hex
+from app.blobs import BlobStore, DamagedBlobError, sha256_hex
 from app.cli.inspect import summarize as run_summary  # the same record as `hitchfit inspect --json`
 from app.problems import ProblemError, run_format_problem
 from app.tables import RunFileRow, RunRow, utcnow
@@ -150,8 +150,10 @@ def store_upload(factory: sessionmaker[Session], blobs: BlobStore,
 
     with factory() as session:
         existing = session.scalar(select(RunRow).where(RunRow.upload_key == upload_key))
-        if existing is not None:
-            return StoredUpload(existing, created=False)
+    if existing is not None:
+        for n in order:
+            blobs.put(named[n])  # puts back bytes lost from (or damaged in) the data directory
+        return StoredUpload(existing, created=False)
 
     digests: list[str] = []
     try:
@@ -222,8 +224,25 @@ def delete_run(session: Session, row: RunRow) -> list[str]:
 
 
 def rebuild_run(row: RunRow, blobs: BlobStore) -> Run:
-    """The :class:`Run` of a stored row, read again from its bytes."""
-    files = {f.name: blobs.get(f.sha256) for f in row.files}
+    """The :class:`Run` of a stored row, read again from its bytes.
+
+    Raises :class:`ProblemError` 409 naming the run and file when a blob is missing from the
+    data directory or damaged there (an upload of the same bytes restores it).
+    """
+    files: dict[str, bytes] = {}
+    for f in row.files:
+        try:
+            files[f.name] = blobs.get(f.sha256)
+        except (OSError, DamagedBlobError) as exc:
+            state = "damaged in" if isinstance(exc, DamagedBlobError) else "missing from"
+            log.error("run %s: blob %s of %s is %s the data directory", row.id, f.sha256, f.name,
+                      state)
+            names = " + ".join(g.name for g in row.files)
+            raise ProblemError(
+                409, f"the stored bytes of run {row.id} ({row.name}) are {state} the server's "
+                f"data directory (file {f.name}); upload {names} again to restore them, or "
+                f"delete the run (DELETE /runs/{row.id})", kind="run-bytes-lost",
+                title="Stored run bytes lost", run_id=row.id, file=f.name) from exc
     return _read(files, dict(row.build_options or {}))
 
 

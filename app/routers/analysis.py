@@ -103,7 +103,7 @@ _OK = {200: {"description": "The analysis (JSON), or its Markdown summary with ?
     "",
     summary="Load-transfer analysis of runs",
     response_model=AnalysisOut,
-    responses={**_OK, **problem_responses(400, 401, 413, 422)},
+    responses={**_OK, **problem_responses(400, 401, 409, 413, 422)},
 )
 def create_analysis(body: AnalysisRequest, services: ServicesDep, session: SessionDep,
                     settings: SettingsDep, fmt: _FORMAT = "json") -> Response:

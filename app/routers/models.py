@@ -53,7 +53,7 @@ def catalogue(runs=None) -> list[ModelInfo]:
     "/models",
     response_model=list[ModelInfo],
     summary="The hitch-model catalogue",
-    responses=problem_responses(401, 422),
+    responses=problem_responses(401, 409, 422),
 )
 def list_models(
     session: SessionDep,

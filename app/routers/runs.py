@@ -198,7 +198,7 @@ def _fmt(x: float) -> str:
                                "hitch_fx_N": [-512.0, -515.2, -519.8]}}},
                   "text/csv": {"schema": {"type": "string"},
                                "example": "time_s,hitch_fx_N\n0.0,-512.0\n0.025,-515.2\n"}}},
-        **problem_responses(401, 404, 422),
+        **problem_responses(401, 404, 409, 422),
     },
 )
 def get_run_data(

@@ -6,7 +6,7 @@ import hashlib
 
 import pytest
 
-from app.blobs import BlobStore
+from app.blobs import BlobStore, DamagedBlobError
 
 
 def test_put_names_blobs_by_sha256_and_dedupes(tmp_path):
@@ -46,3 +46,13 @@ def test_delete_is_idempotent(tmp_path):
     assert not store.exists(d)
     with pytest.raises(FileNotFoundError):
         store.get(d)
+
+
+def test_a_damaged_blob_is_refused_on_read_and_repaired_by_a_put(tmp_path):
+    store = BlobStore(tmp_path)
+    d = store.put(b"the uploaded bytes")
+    store.path(d).write_bytes(b"changed on disk")
+    with pytest.raises(DamagedBlobError, match=d):
+        store.get(d)
+    assert store.put(b"the uploaded bytes") == d
+    assert store.get(d) == b"the uploaded bytes"

@@ -133,6 +133,19 @@ def test_execute_fit_records_a_bad_request_as_failed(client, run_files, data_dir
     assert _status(factory, "9" * 32).error.startswith("the fit could not run")
 
 
+def test_execute_fit_says_which_stored_file_is_gone(client, run_files, data_dir):
+    ids = _three_runs(client, run_files)
+    run = client.get(f"/runs/{ids[1]}").json()
+    sha = run["files"][0]["sha256"]
+    (data_dir / "blobs" / sha[:2] / sha).unlink()
+    factory = client.app.state.services.factory
+    _add_fit(factory, "8" * 32, ids, "running", started_at=utcnow())
+    assert execute_fit("8" * 32, _config(client, data_dir)) == "failed"
+    error = _status(factory, "8" * 32).error
+    assert error.startswith("the fit could not run") and "bug" not in error
+    assert ids[1] in error and "missing from" in error and "BR10080.csv" in error
+
+
 def test_a_fit_the_server_gave_up_on_is_not_overwritten(client, run_files, data_dir):
     ids = _three_runs(client, run_files)
     factory = client.app.state.services.factory

@@ -278,3 +278,31 @@ def test_interrupted_upload_leaves_no_stray_file_after_restart(make_client, data
     assert len(stray_files(data_dir)) == 2
     make_client()
     assert stray_files(data_dir) == []
+
+
+# -- stored bytes lost from the data directory: a 409 saying what to do, never a 500 ----------
+
+@pytest.mark.parametrize("damage, word", [("deleted", "missing from"), ("overwritten", "damaged")])
+def test_lost_stored_bytes_are_a_409_and_uploading_again_restores_them(client, run_files, data_dir,
+                                                                       damage, word):
+    files = run_files(fmt="erd")
+    run = upload(client, files).json()
+    bin_sha = run["files"][1]["sha256"]
+    blob = data_dir / "blobs" / bin_sha[:2] / bin_sha
+    if damage == "deleted":
+        blob.unlink()
+    else:
+        blob.write_bytes(b"not the bytes that were uploaded")
+    for method, path, kwargs in (("get", f"/runs/{run['id']}/data", {}),
+                                 ("get", "/models", {"params": {"run_ids": [run["id"]]}}),
+                                 ("post", "/analysis", {"json": {"run_ids": [run["id"]]}})):
+        r = getattr(client, method)(path, **kwargs)
+        assert r.status_code == 409, (path, r.text)
+        assert r.headers["content-type"] == "application/problem+json"
+        problem = r.json()
+        assert problem["file"] == "BR10060.bin" and problem["run_id"] == run["id"]
+        assert word in problem["detail"] and "upload BR10060.erd + BR10060.bin again" in \
+            problem["detail"]
+    again = upload(client, files)
+    assert again.status_code == 200 and again.json()["id"] == run["id"]
+    assert client.get(f"/runs/{run['id']}/data").status_code == 200
