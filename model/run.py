@@ -58,6 +58,12 @@ DEFAULT_CHANNELS: dict[str, str] = {
 }
 """TruckSim's channel for each role; a caller's ``channel_map`` overrides any of them."""
 
+CHECK_ONLY_ROLES = frozenset({"station"})
+"""Roles no model reads: they only cross-check others, so NaN in them does not reject a run."""
+
+STATION_TOLERANCE = 0.05
+"""Largest relative gap between the distance integrated from speed and the Station channel's."""
+
 MIN_SAMPLES = 10
 """Fewer samples than this cannot support a fit of six coefficients with any confidence."""
 
@@ -326,13 +332,39 @@ def _channel_si(raw: RawRun, role: str, col: int) -> np.ndarray:
     unit = raw.units[col] or VEHICLESIM_DEFAULTS[quantity]
     values = to_si(raw.data[:, col], unit, quantity, source=raw.source, channel=raw.names[col])
     finite = np.isfinite(values)
-    if not np.all(finite):
+    # Station only cross-checks the integrated speed: a gap in it costs the check, not the run.
+    if not np.all(finite) and role not in CHECK_ONLY_ROLES:
         bad = int(np.flatnonzero(~finite)[0])
         raise RunFormatError(
             f"NaN or inf at t = {raw.time_s[bad]:g} s in a channel the model uses",
             source=raw.source, location=f"channel {raw.names[col]!r}, sample {bad}",
         )
     return values
+
+
+def _check_station(
+    displacement: np.ndarray, station: np.ndarray, used: Mapping[str, str], warnings: list[str]
+) -> None:
+    """Warn when the speed integrates to another distance than the Station channel advances.
+
+    A speed channel in the wrong units (m/s labelled km/h, say) passes every other check but would
+    scale the fitted A21 and A23 silently; the distance travelled exposes it.
+    """
+    if not np.all(np.isfinite(station)):
+        warnings.append(f"channel {used['station']!r} has NaN or inf; the distance cross-check "
+                        "against the integrated speed was skipped")
+        return
+    from_station = float(station[-1] - station[0])
+    from_speed = float(displacement[-1])
+    if max(abs(from_station), abs(from_speed)) < 1.0:
+        return  # at rest: nothing to compare
+    gap = abs(from_speed - from_station) / max(abs(from_station), abs(from_speed))
+    if gap > STATION_TOLERANCE:
+        warnings.append(
+            f"speed channel {used['speed']!r} integrates to {from_speed:.2f} m but "
+            f"{used['station']!r} advances {from_station:.2f} m ({gap:.0%} apart): check the "
+            "speed channel's units or the channel map"
+        )
 
 
 def _brake_onset(time_s: np.ndarray, brake: np.ndarray | None) -> float | None:
@@ -414,6 +446,10 @@ def build_run(
             accel = np.gradient(speed, t) if t.shape[0] > 1 else np.zeros_like(speed)
             accel_source = "differentiated speed"
         displacement = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+
+    station = si.get("station")
+    if displacement is not None and station is not None:
+        _check_station(displacement, station, used, warnings)
 
     brake = si.get("brake")
     onset = _brake_onset(t, brake)

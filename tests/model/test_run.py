@@ -346,3 +346,25 @@ def test_read_raw_keeps_aliases_for_lookup(tmp_path):
                  aliases=(("Speed",), (), (), ()))
     back = read_raw(write_run(raw, tmp_path / "al.vs", "vs32")[0])
     assert back.column("Speed") == 0
+
+
+def test_speed_that_disagrees_with_station_warns(tmp_path):
+    raw = braking()
+    col = raw.names.index("Vx")
+    raw.data[:, col] /= 3.6  # m/s values in a file that says km/h (the CSV default)
+    run = read_run(write_run(raw, tmp_path / "BR20080.csv", "csv-native")[0])
+    (warning,) = [w for w in run.metadata["warnings"] if "Station" in w]
+    assert "'Vx' integrates to" in warning and "check the speed channel's units" in warning
+
+
+def test_speed_and_station_agreeing_do_not_warn(tmp_path):
+    run = read_run(write_run(braking(), tmp_path / "BR20080.csv", "csv-native")[0])
+    assert not [w for w in run.metadata["warnings"] if "Station" in w]
+
+
+def test_nan_in_station_costs_only_the_cross_check(tmp_path):
+    raw = braking()
+    raw.data[5, raw.names.index("Station")] = np.nan
+    run = read_run(write_run(raw, tmp_path / "BR20080.csv", "csv-native")[0])
+    assert run.n_samples == raw.data.shape[0]
+    assert any("'Station' has NaN or inf" in w for w in run.metadata["warnings"])
