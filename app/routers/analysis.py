@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -29,6 +30,7 @@ from app.tables import RunRow
 from model.errors import RunFormatError
 
 router = APIRouter(prefix="/analysis", tags=["analysis"])
+log = logging.getLogger("hitchfit.app")
 
 _ID = re.compile(r"^[0-9a-f]{32}$")
 _PLOT_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,200}\.(png|svg)$")
@@ -80,17 +82,33 @@ def _plots(aid: str, out: FsPath) -> list[str]:
             if _PLOT_NAME.match(p.name)]
 
 
+class _Unreadable(Exception):
+    """An analysis directory whose files are gone or damaged (it is derived data)."""
+
+
 def _answer(aid: str, out: FsPath, fmt: str) -> Response:
-    if fmt == "md":
-        text = (out / "analysis.md").read_text(encoding="utf-8")
-        # Plot links in the file are relative to its directory; make them the API's URLs.
-        text = text.replace("](plots/", f"](/analysis/{aid}/plots/")
-        return Response(text, media_type="text/markdown; charset=utf-8")
-    run_ids = json.loads((out / "run_ids.json").read_text())
-    body = AnalysisOut(id=aid, run_ids=run_ids,
-                       analysis=json.loads((out / "analysis.json").read_text(encoding="utf-8")),
-                       plots=_plots(aid, out))
+    try:
+        if fmt == "md":
+            text = (out / "analysis.md").read_text(encoding="utf-8")
+            # Plot links in the file are relative to its directory; make them the API's URLs.
+            text = text.replace("](plots/", f"](/analysis/{aid}/plots/")
+            return Response(text, media_type="text/markdown; charset=utf-8")
+        run_ids = json.loads((out / "run_ids.json").read_text())
+        analysis = json.loads((out / "analysis.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise _Unreadable(str(exc)) from exc
+    body = AnalysisOut(id=aid, run_ids=run_ids, analysis=analysis, plots=_plots(aid, out))
     return JSONResponse(body.model_dump(mode="json"))
+
+
+def _served(aid: str, out: FsPath, fmt: str) -> Response:
+    try:
+        return _answer(aid, out, fmt)
+    except _Unreadable as exc:
+        log.error("analysis %s cannot be read back: %s", aid, exc)
+        raise ProblemError(404, f"analysis {aid}'s files are missing from or damaged in the "
+                           "server's data directory; POST /analysis with its run_ids computes it "
+                           "again", kind="not-found") from exc
 
 
 _FORMAT = Annotated[Literal["json", "md"], Query(alias="format", description="json (the "
@@ -113,9 +131,13 @@ def create_analysis(body: AnalysisRequest, services: ServicesDep, session: Sessi
     run_ids = list(dict.fromkeys(body.run_ids))
     aid = analysis_id(run_ids)
     out = _dir(settings, aid)
-    if not (out / "analysis.json").is_file():
-        _compute(services, session, run_ids, out)
-    return _answer(aid, out, fmt)
+    if (out / "analysis.json").is_file():
+        try:
+            return _answer(aid, out, fmt)
+        except _Unreadable:
+            shutil.rmtree(out, ignore_errors=True)  # derived data: compute it again
+    _compute(services, session, run_ids, out)
+    return _served(aid, out, fmt)
 
 
 def _existing(settings: Settings, aid: str) -> FsPath:
@@ -133,7 +155,7 @@ def _existing(settings: Settings, aid: str) -> FsPath:
     responses={**_OK, **problem_responses(401, 404, 422)},
 )
 def get_analysis(analysis_id: AnalysisId, settings: SettingsDep, fmt: _FORMAT = "json") -> Response:
-    return _answer(analysis_id, _existing(settings, analysis_id), fmt)
+    return _served(analysis_id, _existing(settings, analysis_id), fmt)
 
 
 @router.get(

@@ -44,3 +44,19 @@ def test_analysis_problems(client, run_files):
     aid = client.post("/analysis", json={"run_ids": ids}).json()["id"]
     r = client.get(f"/analysis/{aid}/plots/nothing.png")
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+
+
+def test_analysis_files_lost_from_the_data_dir_are_computed_again(client, run_files, data_dir):
+    ids = _runs(client, run_files)[:2]
+    body = client.post("/analysis", json={"run_ids": ids}).json()
+    out = data_dir / "analyses" / body["id"]
+    (out / "analysis.md").unlink()
+    (out / "run_ids.json").write_text("{damaged")
+    for params in ({}, {"format": "md"}):
+        r = client.get(f"/analysis/{body['id']}", params=params)
+        assert r.status_code == 404, r.text
+        assert r.headers["content-type"] == "application/problem+json"
+        assert "POST /analysis" in r.json()["detail"]
+    again = client.post("/analysis", json={"run_ids": ids}, params={"format": "md"})
+    assert again.status_code == 200 and "BR20060" in again.text
+    assert client.get(f"/analysis/{body['id']}").json() == body
