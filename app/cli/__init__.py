@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -42,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hitchfit: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `hitchfit inspect ... | head`: the reader left; say nothing more, and keep Python's
+        # exit-time flush of stdout from raising the same error again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
