@@ -146,11 +146,9 @@ class FitRequest(_Strict):
     @field_validator("run_ids")
     @classmethod
     def _unique(cls, v: list[str]) -> list[str]:
-        seen: list[str] = []
-        for x in v:
-            if x not in seen:
-                seen.append(x)
-        return seen
+        # Linear: the list is only bounded by the 1 MiB body limit (~100 000 ids), and this runs
+        # while the request is parsed, on the event loop.
+        return list(dict.fromkeys(v))
 
 
 class FitLinks(BaseModel):

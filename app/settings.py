@@ -56,7 +56,7 @@ class Settings(BaseSettings):
         description="Cap on particles x iterations x restarts x samples of one fit (the number of "
         "sample evaluations its swarms may do).",
     )
-    max_runs_per_fit: int = Field(200, ge=1, description="Most runs one fit may name.")
+    max_runs_per_fit: int = Field(200, ge=1, description="Most runs one fit (or analysis) may name.")
     max_particles: int = Field(1000, ge=1, description="Largest swarm one fit may ask for.")
     max_iterations: int = Field(10000, ge=1, description="Most PSO iterations per restart.")
     max_restarts: int = Field(20, ge=1, description="Most PSO restarts per swarm.")

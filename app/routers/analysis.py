@@ -23,6 +23,7 @@ from sqlalchemy import select
 
 from app.dependencies import ServicesDep, SessionDep, SettingsDep
 from app.problems import ProblemError, problem_responses, run_format_problem
+from app.routers.fits import check_run_count
 from app.run_store import rebuild_run
 from app.schemas import AnalysisOut, AnalysisRequest
 from app.settings import Settings
@@ -129,6 +130,7 @@ def create_analysis(body: AnalysisRequest, services: ServicesDep, session: Sessi
     axle load, their peaks and the peak |F_xh|; across runs, the peaks against initial speed per
     payload with a fitted linear trend. Plots are addressable at the URLs in `plots`."""
     run_ids = list(dict.fromkeys(body.run_ids))
+    check_run_count(run_ids, settings, "analysis")
     aid = analysis_id(run_ids)
     out = _dir(settings, aid)
     if (out / "analysis.json").is_file():

@@ -71,17 +71,23 @@ def _cap(status: int, detail: str, cap: str, limit: float, requested: float) -> 
                         limit=limit, requested=requested)
 
 
+def check_run_count(run_ids: list[str], settings: Settings, what: str = "fit") -> None:
+    """422 when a request names more runs than HITCHFIT_MAX_RUNS_PER_FIT (checked before the
+    runs are looked up, so a huge list costs no query)."""
+    if len(run_ids) > settings.max_runs_per_fit:
+        raise _cap(422, f"{len(run_ids)} runs in one {what}, over the cap of "
+                   f"{settings.max_runs_per_fit} (HITCHFIT_MAX_RUNS_PER_FIT); split the {what} "
+                   "by load case", "HITCHFIT_MAX_RUNS_PER_FIT", settings.max_runs_per_fit,
+                   len(run_ids))
+
+
 def validate_fit_request(body: FitRequest, rows: dict[str, RunRow], settings: Settings) -> None:
-    """Everything that can be checked before queueing: 422 naming what to change."""
+    """Everything that can be checked before queueing (after :func:`check_run_count`): 422
+    naming what to change."""
     missing = [i for i in body.run_ids if i not in rows]
     if missing:
         raise ProblemError(422, f"no run(s) {', '.join(missing)}; upload them first (POST /runs) "
                            "or pick ids from GET /runs", kind="unknown-run", run_ids=missing)
-    if len(body.run_ids) > settings.max_runs_per_fit:
-        raise _cap(422, f"{len(body.run_ids)} runs in one fit, over the cap of "
-                   f"{settings.max_runs_per_fit} (HITCHFIT_MAX_RUNS_PER_FIT); split the fit by "
-                   "load case", "HITCHFIT_MAX_RUNS_PER_FIT", settings.max_runs_per_fit,
-                   len(body.run_ids))
     runs = [rows[i] for i in body.run_ids]
 
     names: dict[str, str] = {}
@@ -214,6 +220,7 @@ def create_fit(
 ) -> JSONResponse:
     request = body.model_dump(mode="json")
     digest = hashlib.sha256(json.dumps(request, sort_keys=True).encode()).hexdigest()
+    check_run_count(body.run_ids, settings)
     with services.factory() as session:
         if idempotency_key:
             existing = session.scalar(select(FitRow).where(FitRow.idempotency_key ==

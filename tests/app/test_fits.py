@@ -111,6 +111,17 @@ def test_request_caps_are_422_naming_the_cap(make_client, run_files, settings, p
     assert problem["requested"] > problem["limit"]
 
 
+def test_a_huge_run_list_meets_the_cap_before_any_lookup(client):
+    # ~700 kB of ids: under the body limit, over PostgreSQL's 65535 bind parameters.
+    ids = [f"r{i}" for i in range(70000)]
+    for path in ("/fits", "/analysis"):
+        r = client.post(path, json={"run_ids": ids})
+        assert r.status_code == 422, r.text[:300]
+        problem = r.json()
+        assert problem["cap"] == "HITCHFIT_MAX_RUNS_PER_FIT" and problem["requested"] == 70000
+        assert "HITCHFIT_MAX_RUNS_PER_FIT" in problem["detail"]
+
+
 def test_oversize_json_body_is_a_413(client):
     r = client.post("/fits", content=b'{"run_ids": ["' + b"x" * (2 * 1024 * 1024) + b'"]}',
                     headers={"content-type": "application/json"})
