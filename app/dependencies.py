@@ -29,6 +29,7 @@ __all__ = [
     "SessionDep",
     "SettingsDep",
     "require_api_key",
+    "require_json",
 ]
 
 
@@ -88,3 +89,14 @@ def require_api_key(settings: SettingsDep,
                            kind="unauthorized")
     if not hmac.compare_digest(supplied.encode(), expected.encode()):
         raise ProblemError(401, "wrong API key in header X-API-Key", kind="unauthorized")
+
+
+def require_json(request: Request) -> None:
+    """415 for a JSON route sent without a JSON content type (FastAPI then reads the body as
+    bytes, and its answer would be a puzzling "Input should be a valid dictionary")."""
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media != "application/json" and not media.endswith("+json"):
+        raise ProblemError(415, f"send the request body as JSON with Content-Type: "
+                           f"application/json, not {media or 'no content type'}: e.g. curl -H "
+                           "'Content-Type: application/json' -d '{\"run_ids\": [...]}'",
+                           kind="unsupported-media-type")

@@ -22,6 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from model.errors import RunFormatError
 
 __all__ = [
+    "JSON_BODY_EXAMPLES",
     "PROBLEM_MEDIA_TYPE",
     "Problem",
     "ProblemError",
@@ -172,13 +173,14 @@ _DESCRIPTIONS = {
     401: "Missing or wrong API key (header `X-API-Key`), when the server has one configured.",
     404: "No such resource.",
     409: "Conflicts with the resource's current state.",
-    413: "The upload is larger than `HITCHFIT_MAX_UPLOAD_MB`.",
+    413: "The request body is over its limit: `HITCHFIT_MAX_UPLOAD_MB` for an upload, 1 MiB for "
+         "a JSON body.",
     415: "Wrong content type.",
     422: "The request cannot be used as sent; `detail` says what to change.",
     503: "A dependency (the database) is unavailable.",
 }
 
-_EXAMPLES = {
+_EXAMPLES: dict[int, dict[str, Any]] = {
     400: {"detail": "the request body could not be parsed: send multipart/form-data for uploads "
                     "and a JSON object (Content-Type: application/json) elsewhere"},
     401: {"detail": "this server needs an API key: send it in header X-API-Key"},
@@ -187,8 +189,9 @@ _EXAMPLES = {
           "detail": "run 4f1c... is used by fit 9a2b... which is running; cancel it "
                     "(DELETE /fits/9a2b...) or wait for it to finish"},
     413: {"type": f"{TYPE_PREFIX}too-large",
-          "detail": "the upload is 120.0 MB, larger than the limit of 100 MB "
-                    "(HITCHFIT_MAX_UPLOAD_MB); upload a smaller file or raise the limit",
+          "detail": "the request body is 120.0 MB, over the limit of 100 MB for one upload "
+                    "(HITCHFIT_MAX_UPLOAD_MB); upload a smaller file (fewer channels, a longer "
+                    "output interval) or raise the limit",
           "limit": "HITCHFIT_MAX_UPLOAD_MB"},
     415: {"type": f"{TYPE_PREFIX}unsupported-media-type",
           "detail": "send the run files as multipart/form-data (field 'files'), not application/json"},
@@ -198,14 +201,34 @@ _EXAMPLES = {
     503: {"detail": "the database is not reachable"},
 }
 
+JSON_BODY_EXAMPLES: dict[int, dict[str, Any]] = {
+    413: {"type": f"{TYPE_PREFIX}too-large", "instance": "/fits",
+          "detail": "the request body is 2.0 MB, over the limit of 1024 KiB for a JSON request "
+                    "body; send fewer items per request", "limit": "json-body"},
+    415: {"type": f"{TYPE_PREFIX}unsupported-media-type", "instance": "/fits",
+          "detail": "send the request body as JSON with Content-Type: application/json, not "
+                    "application/x-www-form-urlencoded"},
+    422: {"type": f"{TYPE_PREFIX}request-cap", "title": "Request over a cap", "instance": "/fits",
+          "detail": "250 runs in one fit, over the cap of 200 (HITCHFIT_MAX_RUNS_PER_FIT); split "
+                    "the fit by load case", "cap": "HITCHFIT_MAX_RUNS_PER_FIT", "limit": 200,
+          "requested": 250},
+}
+"""``examples=`` of :func:`problem_responses` for the routes whose body is JSON."""
 
-def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` entries for error statuses, documented as problem details."""
+
+def problem_responses(*statuses: int, examples: dict[int, dict[str, Any]] | None = None,
+                      ) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for error statuses, documented as problem details.
+
+    ``examples`` replaces the default example members of a status (for a route whose problem of
+    that status reads differently).
+    """
     out: dict[int | str, dict[str, Any]] = {}
     for status in statuses:
         example = {"type": "about:blank", "title": _phrase(status), "status": status,
                    "instance": "/runs"}
-        example.update(_EXAMPLES.get(status, {"detail": _phrase(status)}))
+        example.update((examples or {}).get(status)
+                       or _EXAMPLES.get(status, {"detail": _phrase(status)}))
         example["status"] = status
         out[status] = {
             "model": Problem,

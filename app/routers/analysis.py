@@ -17,12 +17,12 @@ import shutil
 from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Query, Response
+from fastapi import APIRouter, Depends, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
 from sqlalchemy import select
 
-from app.dependencies import ServicesDep, SessionDep, SettingsDep
-from app.problems import ProblemError, problem_responses, run_format_problem
+from app.dependencies import ServicesDep, SessionDep, SettingsDep, require_json
+from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses, run_format_problem
 from app.routers.fits import check_run_count
 from app.run_store import rebuild_run
 from app.schemas import AnalysisOut, AnalysisRequest
@@ -121,8 +121,10 @@ _OK = {200: {"description": "The analysis (JSON), or its Markdown summary with ?
 @router.post(
     "",
     summary="Load-transfer analysis of runs",
+    dependencies=[Depends(require_json)],
     response_model=AnalysisOut,
-    responses={**_OK, **problem_responses(400, 401, 409, 413, 422)},
+    responses={**_OK, **problem_responses(400, 401, 409, 413, 415, 422,
+                                               examples=JSON_BODY_EXAMPLES)},
 )
 def create_analysis(body: AnalysisRequest, services: ServicesDep, session: SessionDep,
                     settings: SettingsDep, fmt: _FORMAT = "json") -> Response:

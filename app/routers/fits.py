@@ -7,14 +7,14 @@ import json
 import re
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 
-from app.dependencies import RunnerDep, ServicesDep, SessionDep, SettingsDep
+from app.dependencies import RunnerDep, ServicesDep, SessionDep, SettingsDep, require_json
 from app.jobs import fit_option_defaults
-from app.problems import ProblemError, problem_responses
+from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
 from app.run_store import new_id
 from app.schemas import FIT_ID_EXAMPLE, FitOut, FitRequest
 from app.settings import Settings
@@ -200,13 +200,14 @@ Caps (422, naming the cap): particles x iterations x restarts x samples
 @router.post(
     "",
     status_code=202,
+    dependencies=[Depends(require_json)],
     response_model=FitOut,
     summary="Start a fit",
     description=_CREATE_DOC,
     responses={202: {"description": "Queued; `Location` is the fit.",
                      "headers": {"Location": {"description": "/fits/{id}",
                                               "schema": {"type": "string"}}}},
-               **problem_responses(400, 401, 413, 422)},
+               **problem_responses(400, 401, 413, 415, 422, examples=JSON_BODY_EXAMPLES)},
 )
 def create_fit(
     body: FitRequest,

@@ -129,6 +129,20 @@ def test_oversize_json_body_is_a_413(client):
     assert r.headers["content-type"] == "application/problem+json"
 
 
+@pytest.mark.parametrize("path", ["/fits", "/analysis"])
+def test_a_json_route_sent_another_content_type_is_a_415(client, path):
+    r = client.post(path, data={"run_ids": "abc"})  # a form, as curl -d sends by default
+    assert r.status_code == 415, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    assert "application/json" in r.json()["detail"]
+    assert "application/x-www-form-urlencoded" in r.json()["detail"]
+    r = client.post(path, content=b'{"run_ids": ["abc"]}')  # no content type at all
+    assert r.status_code == 415 and "no content type" in r.json()["detail"]
+    r = client.post(path, json={"run_ids": ["abc"]})
+    assert r.status_code == 422 and "abc" in r.json()["detail"]
+    assert client.get("/fits").json() == []
+
+
 def test_malformed_json_is_a_422_problem(client):
     r = client.post("/fits", content=b"{run_ids: [", headers={"content-type": "application/json"})
     assert r.status_code == 422
