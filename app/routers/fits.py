@@ -11,6 +11,7 @@ from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import defer
 
 from app.dependencies import RunnerDep, ServicesDep, SessionDep, SettingsDep, require_json
 from app.jobs import fit_option_defaults
@@ -34,7 +35,7 @@ REPORT_FILES = {
 _PLOT_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,200}\.(png|svg)$")
 
 
-def fit_out(row: FitRow) -> FitOut:
+def fit_out(row: FitRow, *, with_report: bool = True) -> FitOut:
     links = {"self": f"/fits/{row.id}", "report": {}, "plots": []}
     if row.status == "succeeded":
         names = set(row.artifacts or [])
@@ -45,7 +46,8 @@ def fit_out(row: FitRow) -> FitOut:
         id=row.id, status=row.status, progress=min(1.0, max(0.0, row.progress or 0.0)),
         best_cost_rms_N=row.best_cost_rms_N, error=row.error, created_at=row.created_at,
         started_at=row.started_at, finished_at=row.finished_at,
-        report=row.report if row.status == "succeeded" else None, run_ids=list(row.run_ids),
+        report=row.report if with_report and row.status == "succeeded" else None,
+        run_ids=list(row.run_ids),
         request=dict(row.request), cancel_requested=bool(row.cancel_requested),
         progress_detail=row.progress_detail, links=links,
     )
@@ -276,15 +278,13 @@ def list_fits(
     offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
 ) -> list[FitOut]:
     """Fits, newest first (reports left out: fetch one fit for its report)."""
-    stmt = select(FitRow).order_by(FitRow.created_at.desc(), FitRow.id)
+    # The reports (tens of kB of JSON each) are neither loaded nor parsed for a listing.
+    stmt = (select(FitRow).options(defer(FitRow.report))
+            .order_by(FitRow.created_at.desc(), FitRow.id))
     if status is not None:
         stmt = stmt.where(FitRow.status == status)
-    out = []
-    for row in session.scalars(stmt.offset(offset).limit(limit)):
-        item = fit_out(row)
-        item.report = None
-        out.append(item)
-    return out
+    return [fit_out(row, with_report=False)
+            for row in session.scalars(stmt.offset(offset).limit(limit))]
 
 
 @router.get(
