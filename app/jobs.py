@@ -272,8 +272,6 @@ def execute_fit(job_id: str, config: WorkerConfig) -> str:
 
 
 def _execute_fit(job_id: str, config: WorkerConfig) -> str:
-    import numpy as np
-
     from app.problems import ProblemError
     from app.run_store import rebuild_run
     from model.errors import RunFormatError
@@ -301,8 +299,6 @@ def _execute_fit(job_id: str, config: WorkerConfig) -> str:
         runs = [rebuild_run(run_rows[i], blobs) for i in run_ids]
         options = fit_options_from_request(request, {i: run_rows[i].name for i in run_ids},
                                            time_budget_s=config.fit_time_budget_s)
-        # pyswarms draws from the global np.random: seed it per fit, in the process that fits.
-        np.random.seed(int(options.seed) % 2**32)  # noqa: NPY002 - pyswarms reads the legacy global state
         report = fit_runs(runs, options, callback=writer)
         report_dict = report.to_dict()
         artifacts = _write_artifacts(report, runs, partial, out_root / job_id)
