@@ -8,8 +8,6 @@ the migrations inside this package, so an installed hitchfit migrates its own da
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 from alembic import command
@@ -27,7 +25,6 @@ __all__ = [
     "make_engine",
     "make_sessionmaker",
     "redacted_url",
-    "session_scope",
     "upgrade_database",
 ]
 
@@ -60,18 +57,6 @@ def make_engine(url: str) -> Engine:
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
-
-
-@contextmanager
-def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
-    """A session that commits on success and rolls back on error."""
-    with factory() as session:
-        try:
-            yield session
-            session.commit()
-        except BaseException:
-            session.rollback()
-            raise
 
 
 def alembic_config() -> Config:

@@ -21,10 +21,10 @@ from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.blobs import BlobStore, DamagedBlobError, sha256_hex
+from app.blobs import BlobStore, DamagedBlobError
 from app.cli.inspect import summarize as run_summary  # the same record as `hitchfit inspect --json`
 from app.problems import ProblemError, run_format_problem
-from app.tables import RunFileRow, RunRow, utcnow
+from app.tables import FitRunRow, RunFileRow, RunRow, utcnow
 from model.errors import RunFormatError
 from model.run import Run
 from model.units import SI_UNITS, si_factor
@@ -33,7 +33,10 @@ __all__ = [
     "CANONICAL_COLUMNS",
     "StoredUpload",
     "clean_file_name",
+    "delete_run",
     "delete_run_blobs",
+    "new_id",
+    "read_upload",
     "rebuild_run",
     "run_columns",
     "store_upload",
@@ -160,7 +163,7 @@ def store_upload(factory: sessionmaker[Session], blobs: BlobStore,
         for n in order:
             digests.append(blobs.put(named[n]))
         row = RunRow(
-            id=uuid.uuid4().hex,
+            id=new_id(),
             upload_key=upload_key,
             sha256=sha,
             name=run.name,
@@ -215,8 +218,6 @@ def delete_run_blobs(factory: sessionmaker[Session], blobs: BlobStore, digests: 
 
 def delete_run(session: Session, row: RunRow) -> list[str]:
     """Delete ``row`` and its file rows (the caller commits, then deletes unreferenced blobs)."""
-    from app.tables import FitRunRow
-
     digests = [f.sha256 for f in row.files]
     session.execute(delete(FitRunRow).where(FitRunRow.run_id == row.id))
     session.delete(row)
@@ -300,7 +301,5 @@ def run_columns(run: Run, names: Sequence[str] | None) -> list[tuple[str, str | 
 
 
 def new_id() -> str:
+    """A fresh run or fit id."""
     return uuid.uuid4().hex
-
-
-__all__ += ["delete_run", "new_id", "read_upload", "sha256_hex"]

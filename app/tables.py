@@ -25,12 +25,10 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-__all__ = ["Base", "FitRow", "FitRunRow", "RunFileRow", "RunRow", "utcnow", "FIT_STATUSES",
-           "ACTIVE_STATUSES", "TERMINAL_STATUSES"]
+__all__ = ["ACTIVE_STATUSES", "Base", "FitRow", "FitRunRow", "RunFileRow", "RunRow", "utcnow"]
 
-FIT_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+# Of the statuses a fit goes through (app.schemas.FitStatus), those in which it holds its runs.
 ACTIVE_STATUSES = ("queued", "running")
-TERMINAL_STATUSES = ("succeeded", "failed", "cancelled")
 
 
 def utcnow() -> datetime:

@@ -17,9 +17,9 @@ from app.dependencies import RunnerDep, ServicesDep, SessionDep, SettingsDep, re
 from app.jobs import fit_option_defaults
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
 from app.run_store import new_id
-from app.schemas import FIT_ID_EXAMPLE, FitOut, FitRequest
+from app.schemas import FitOut, FitRequest, FitStatus
 from app.settings import Settings
-from app.tables import FIT_STATUSES, FitRow, FitRunRow, RunRow, utcnow
+from app.tables import FitRow, FitRunRow, RunRow, utcnow
 from model.hitch import MODELS, get_model
 
 router = APIRouter(prefix="/fits", tags=["fits"])
@@ -272,8 +272,7 @@ def _replay(existing: FitRow, digest: str, key: str) -> JSONResponse:
 )
 def list_fits(
     session: SessionDep,
-    status: Annotated[Literal["queued", "running", "succeeded", "failed", "cancelled"] | None,
-                      Query(description="Only fits in this state.")] = None,
+    status: Annotated[FitStatus | None, Query(description="Only fits in this state.")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
 ) -> list[FitOut]:
@@ -407,5 +406,3 @@ def get_plot(
     media = "image/svg+xml" if name.endswith(".svg") else "image/png"
     return FileResponse(path, media_type=media)
 
-
-__all__ = ["FIT_ID_EXAMPLE", "FIT_STATUSES", "router"]
