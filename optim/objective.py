@@ -250,6 +250,26 @@ class LinearObjective(_Base):
         # standard errors work on k rows instead of every sample (J'J = R'R).
         Q, self._R = np.linalg.qr(A)
         self._qt = Q.T @ t
+        # What the residual's rounding scales with, besides the free terms |A| |theta|.
+        y_abs = np.abs(sim.y)
+        if fixed_cols:
+            y_abs = y_abs + np.abs(X[:, fixed_cols]) @ np.abs(layout.fixed_values[lin[fixed_cols]])
+        self._abs_rest = y_abs * self.sqrt_w
+        self._abs_design = np.abs(A)
+        self._n_terms = len(lin_list) + 1
+
+    def cost_rounding_N(self, theta_free: np.ndarray) -> float:
+        """Bound on the rounding error of :meth:`cost_full` at ``theta_free`` (N).
+
+        Each residual sample is a dot product of ``k + 1`` terms, so its computed value is off
+        by at most ``(k + 1) eps sum |terms|`` (Higham's bound); the cost, a 2-norm of those
+        samples, by at most the 2-norm of the bounds. Negligible for a well-posed fit, but with a
+        nearly collinear design the least-squares coefficients are huge and cancel, and two
+        costs closer than this are the same cost.
+        """
+        theta_free = np.abs(np.asarray(theta_free, dtype=np.float64))
+        bound = self._abs_design @ theta_free + self._abs_rest
+        return float((self._n_terms + 1) * np.finfo(np.float64).eps * np.sqrt(bound @ bound))
 
     @property
     def gram(self) -> np.ndarray:

@@ -4,6 +4,20 @@ Given recorded inputs, ``legacy``, ``velocity`` and ``two-mode`` with a fixed bl
 their coefficients, so weighted linear least squares gives the exact minimum of the load-case
 objective. It is reported beside the PSO result, and the gap between them shows whether the swarm
 found the optimum.
+
+The oracle must be the minimum, also when the design is nearly collinear (a quasi-static F_zh
+makes ``B24 F_zh`` almost the offset column; condition numbers of 1e13 happen). A plain
+``lstsq(..., rcond=None)`` drops every singular direction below ``eps max(n, k)`` of the largest:
+on a few thousand samples that is ~1e-12, so at a condition number of 1e13 a direction the data
+do determine (fitting it lowers the residual far more than rounding can explain) is thrown away,
+and the "optimum" ends up above what the polish reaches. Here the weighted design is decomposed
+once (SVD, columns scaled to unit norm); every truncation between that default rank and the
+count of singular values above ``eps`` of the largest is solved (with one step of iterative
+refinement), each candidate's cost is recomputed from the full residual, and the lowest wins.
+A larger rank is taken only when it lowers the cost by more than the typical rounding of that
+cost (the bound :meth:`optim.objective.LinearObjective.cost_rounding_N` over the square root of
+the number of samples), so a direction that is pure rounding noise (an exactly zero regressor) is
+still dropped and the minimum-norm solution kept.
 """
 
 from __future__ import annotations
@@ -30,10 +44,14 @@ class OracleResult:
     cost_rms_N
         The objective there, from the full residual.
     rank
-        Numerical rank of the (column-scaled) design; below the number of free parameters the
-        optimum is not unique and ``theta`` is the minimum-norm one in scaled coordinates.
+        Singular directions of the (column-scaled) design used; below the number of free
+        parameters the optimum is not unique and ``theta`` is the minimum-norm one in scaled
+        coordinates among those directions.
     singular_values
         Of the column-scaled weighted design, descending.
+    rounding_rms_N
+        Bound on the rounding error of ``cost_rms_N`` (large coefficients of a nearly collinear
+        design cancel in the residual): costs closer to it than this are equal.
     """
 
     theta_free: np.ndarray
@@ -41,6 +59,7 @@ class OracleResult:
     cost_rms_N: float
     rank: int
     singular_values: np.ndarray
+    rounding_rms_N: float = 0.0
 
     @property
     def condition_number(self) -> float:
@@ -49,7 +68,8 @@ class OracleResult:
 
 
 def least_squares_optimum(objective: LinearObjective) -> OracleResult:
-    """Solve the weighted linear least-squares problem of ``objective`` exactly (SVD).
+    """Solve the weighted linear least-squares problem of ``objective`` (SVD, see the module
+    docstring for the choice of rank).
 
     Columns are scaled to unit norm first, so the rank decision does not depend on units.
     """
@@ -57,14 +77,47 @@ def least_squares_optimum(objective: LinearObjective) -> OracleResult:
     t = objective.target_weighted
     norms = np.sqrt(np.sum(A * A, axis=0))
     norms = np.where(norms > 0, norms, 1.0)
-    z, _, rank, sv = np.linalg.lstsq(A / norms, t, rcond=None)
-    theta_free = z / norms
+    As = A / norms
+    U, s, Vt = np.linalg.svd(As, full_matrices=False)
+    eps = np.finfo(np.float64).eps
+    s_max = s[0] if s.size and s[0] > 0 else 0.0
+    lowest = int(np.count_nonzero(s > s_max * eps * max(As.shape)))
+    highest = int(np.count_nonzero(s > s_max * eps))
+
+    def solve(k: int) -> np.ndarray:
+        if k == 0:
+            return np.zeros(As.shape[1])
+        V, Uk, sk = Vt[:k].T, U[:, :k], s[:k]
+        z = V @ ((Uk.T @ t) / sk)
+        # One step of iterative refinement: the residual of the first solve carries what
+        # rounding left out along the kept directions.
+        z = z + V @ ((Uk.T @ (t - As @ z)) / sk)
+        return z
+
+    # The rounding bound is a worst case; the errors of the n residual samples are independent,
+    # so the cost (their 2-norm) is typically off by the bound over sqrt(n): a direction that
+    # lowers the cost by more than that is real.
+    typical = 1.0 / np.sqrt(max(As.shape[0], 1))
+    best = None
+    for k in range(lowest, highest + 1):
+        theta_free = solve(k) / norms
+        cost = objective.cost_full(theta_free)
+        rounding = objective.cost_rounding_N(theta_free)
+        if not np.isfinite(cost):
+            continue
+        if best is None or cost < best[1] - typical * (rounding + best[2]):
+            best = (theta_free, cost, rounding, k)
+    if best is None:  # every candidate non-finite: report the minimum-norm default
+        theta_free = solve(lowest) / norms
+        best = (theta_free, objective.cost_full(theta_free), float("inf"), lowest)
+    theta_free, cost, rounding, rank = best
     return OracleResult(
         theta_free=theta_free,
         theta=objective.layout.full(theta_free),
-        cost_rms_N=objective.cost_full(theta_free),
+        cost_rms_N=float(cost),
         rank=int(rank),
-        singular_values=sv,
+        singular_values=s,
+        rounding_rms_N=float(rounding),
     )
 
 
