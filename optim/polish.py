@@ -2,9 +2,10 @@
 
 :func:`polish` runs :func:`scipy.optimize.least_squares` on the weighted residual from the PSO
 best, in the swarm's scaled coordinates (each free parameter's search bounds mapped to
-``[-1, 1]``), so the trust region treats coefficients of very different magnitudes alike. Linear
-parameters are unbounded there (the swarm's box is a search aid, not a constraint); nonlinear ones
-keep their bounds (they carry physical limits, e.g. a positive natural frequency).
+``[-1, 1]``, by their logarithm for the parameters the swarm searched in log space), so the trust
+region treats coefficients of very different magnitudes alike. Linear parameters are unbounded
+there (the swarm's box is a search aid, not a constraint); nonlinear ones keep their bounds (they
+carry physical limits, e.g. a positive natural frequency).
 
 :func:`uncertainty` turns the Jacobian at the result into standard errors and a correlation
 matrix, ``cov = s^2 (J'J)^-1`` with the residual variance ``s^2 = SSE / (n - p)``. Residuals of a
@@ -18,7 +19,7 @@ told apart.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,6 +93,11 @@ class Uncertainty:
         Factor applied to the covariance, ``(1 + rho) / (1 - rho)`` for ``rho > 0``, else 1.
     dof
         ``n - p`` used for the residual variance.
+    pseudo_covariance
+        The covariance from the pseudo-inverse of ``J'J`` (equal to ``covariance`` when the
+        Jacobian is well conditioned; finite when it is singular): the variance ``g' C g`` of a
+        combination ``g`` the data do determine (orthogonal to the null directions) is still
+        right.
     """
 
     std_errors: np.ndarray
@@ -102,6 +108,7 @@ class Uncertainty:
     lag1_autocorrelation: float
     inflation: float
     dof: int
+    pseudo_covariance: np.ndarray | None = None
 
 
 def polish(
@@ -111,6 +118,7 @@ def polish(
     upper: np.ndarray,
     *,
     bounded: np.ndarray | None = None,
+    log: np.ndarray | None = None,
     max_nfev: int | None = None,
 ) -> PolishOutcome:
     """Refine ``theta0_free`` by least squares on ``objective.residual``.
@@ -125,39 +133,56 @@ def polish(
         The free parameters' search bounds (define the scaling; enforced where ``bounded``).
     bounded
         Boolean mask of the free parameters whose bounds are enforced (default none).
+    log
+        Boolean mask of the free parameters refined by their logarithm (positive bounds, e.g.
+        the ones :func:`optim.pso.log_scaled` picks for the swarm); they must be ``bounded``.
     max_nfev
         Evaluation budget (scipy's default when ``None``).
     """
     theta0 = np.asarray(theta0_free, dtype=np.float64)
     lower = np.asarray(lower, dtype=np.float64)
     upper = np.asarray(upper, dtype=np.float64)
-    mid, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
     bounded = np.zeros(theta0.size, bool) if bounded is None else np.asarray(bounded, bool)
+    log = np.zeros(theta0.size, bool) if log is None else np.asarray(log, bool)
+    if np.any(log & ~(bounded & (lower > 0))):
+        raise ValueError("parameters refined by their logarithm need positive, enforced bounds")
+    lo_s = np.where(log, np.log(np.where(log, lower, 1.0)), lower)
+    hi_s = np.where(log, np.log(np.where(log, upper, 1.0)), upper)
+    mid, half = 0.5 * (hi_s + lo_s), 0.5 * (hi_s - lo_s)
     lb = np.where(bounded, -1.0, -np.inf)
     ub = np.where(bounded, 1.0, np.inf)
-    u0 = (theta0 - mid) / half
+
+    def to_theta(u: np.ndarray) -> np.ndarray:
+        s = mid + half * u
+        return np.where(log, np.exp(np.where(log, s, 0.0)), s)
+
+    def dtheta_du(u: np.ndarray) -> np.ndarray:
+        return np.where(log, to_theta(u) * half, half)
+
+    s0 = np.where(log, np.log(np.where(log, np.maximum(theta0, lower), 1.0)), theta0)
+    u0 = (s0 - mid) / half
     u0 = np.where(bounded, np.clip(u0, -1.0 + 1e-9, 1.0 - 1e-9), u0)
 
     def fun(u: np.ndarray) -> np.ndarray:
         with np.errstate(all="ignore"):
-            r = objective.polish_residual(mid + half * u)
+            r = objective.polish_residual(to_theta(u))
         return np.where(np.isfinite(r), r, 1e15)
 
     exact = objective.polish_jacobian(theta0)
-    jac = "2-point" if exact is None else (lambda u: exact * half)
+    jac = "2-point" if exact is None else (lambda u: exact * dtheta_du(u))
     cost_before = objective.cost_full(theta0)
     res = least_squares(fun, u0, jac=jac, bounds=(lb, ub), method="trf", x_scale=1.0,
                         max_nfev=max_nfev, ftol=1e-12, xtol=1e-12, gtol=1e-12)
-    theta = mid + half * res.x
+    theta = to_theta(res.x)
     cost_after = objective.cost_full(theta)
     accepted = bool(np.isfinite(cost_after) and cost_after <= cost_before)
     kept = theta if accepted else theta0
     if exact is not None:
         J = exact
     elif accepted:
-        J = np.asarray(res.jac) / half
+        J = np.asarray(res.jac) / dtheta_du(res.x)
     else:
-        J = _numerical_jacobian(objective, kept, half)
+        J = _numerical_jacobian(objective, kept, np.where(log, np.abs(kept) * half, half))
     return PolishOutcome(
         theta_free=kept,
         cost_rms_N=cost_after if accepted else cost_before,
@@ -170,11 +195,12 @@ def polish(
     )
 
 
-def _numerical_jacobian(objective, theta: np.ndarray, half: np.ndarray) -> np.ndarray:
+def _numerical_jacobian(objective, theta: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Forward differences of the residual, step ``1e-6 scale`` (native units)."""
     r0 = objective.residual(theta)
     J = np.empty((r0.size, theta.size))
     for j in range(theta.size):  # one column per parameter, not per particle
-        step = 1e-6 * half[j]
+        step = 1e-6 * scale[j]
         t = theta.copy()
         t[j] += step
         J[:, j] = (objective.residual(t) - r0) / step
@@ -215,6 +241,10 @@ def uncertainty(objective, theta_free: np.ndarray, jacobian: np.ndarray) -> Unce
     rho = _lag1(objective, theta_free)
     rho = min(rho, 1.0 - 1e-9)
     inflation = (1.0 + rho) / (1.0 - rho) if rho > 0 else 1.0
+    scale = (sse / dof) * inflation
+    keep = s > s[0] * 1e-12 if s.size and s[0] > 0 else np.zeros(s.size, bool)
+    pinv = (vt[keep].T / s[keep] ** 2) @ vt[keep]
+    pseudo = pinv / np.outer(safe, safe) * scale
     if np.isfinite(cond) and cond < 1e12:
         inv = (vt.T / s**2) @ vt
         cov = inv / np.outer(safe, safe) * (sse / dof) * inflation
@@ -239,18 +269,32 @@ def uncertainty(objective, theta_free: np.ndarray, jacobian: np.ndarray) -> Unce
         lag1_autocorrelation=float(rho),
         inflation=float(inflation),
         dof=dof,
+        pseudo_covariance=pseudo,
     )
 
 
-def identifiability_warnings(names: Sequence[str], unc: Uncertainty) -> list[str]:
-    """Plain-language warnings naming the coefficients the data cannot tell apart."""
+def identifiability_warnings(
+    names: Sequence[str],
+    unc: Uncertainty,
+    *,
+    pair_notes: Mapping[tuple[str, str], str] | None = None,
+) -> list[str]:
+    """Plain-language warnings naming the coefficients the data cannot tell apart.
+
+    ``pair_notes`` maps a pair of names (in ``names`` order) to the warning given instead of the
+    generic one when that pair is correlated (e.g. the lag's ``wn`` and ``zeta``, whose
+    identified combination the caller reports).
+    """
     out: list[str] = []
     corr = unc.correlation
+    notes = dict(pair_notes or {})
     p = len(names)
     for i in range(p):
         for j in range(i + 1, p):
             c = corr[i, j]
-            if np.isfinite(c) and abs(c) > CORRELATION_WARN:
+            if (names[i], names[j]) in notes and np.isfinite(c) and abs(c) > CORRELATION_WARN:
+                out.append(notes[(names[i], names[j])])
+            elif np.isfinite(c) and abs(c) > CORRELATION_WARN:
                 out.append(
                     f"{names[i]} and {names[j]} are {'' if c > 0 else 'anti-'}correlated "
                     f"({c:+.4f}): the data determine only a combination of the two, not each on "
@@ -262,10 +306,15 @@ def identifiability_warnings(names: Sequence[str], unc: Uncertainty) -> list[str
         weights = np.abs(v) / np.max(np.abs(v))
         involved = [names[k] for k in order if weights[k] > 0.2]
         cond = "infinite" if not np.isfinite(unc.condition_number) else f"{unc.condition_number:.3g}"
+        why = ""
+        if "B24" in involved:
+            why = (" (typical when F_zh is quasi-static, so B24 F_zh mimics the acceleration and "
+                   "offset terms)")
+        elif {"wn", "zeta"} & set(involved):
+            why = " (typical of a lag fast against the inputs: only its mean delay shows)"
         out.append(
             f"ill-conditioned fit (condition number {cond}): the combination of "
-            f"{', '.join(involved)} is barely constrained by these runs (typical when F_zh is "
-            "quasi-static, so B24 F_zh mimics the acceleration and offset terms); fix one of "
+            f"{', '.join(involved)} is barely constrained by these runs{why}; fix one of "
             "them or add runs that excite them differently"
         )
     return out

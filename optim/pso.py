@@ -29,7 +29,13 @@ pyswarms 1.3.0 has three habits a service cannot live with (DOMAIN.md section 5)
 
 The swarm searches a scaled space (:class:`SearchSpace`), never raw units: by default each
 dimension's bounds are mapped to ``[-1, 1]`` (:func:`box_space`), so coefficients that differ by
-six orders of magnitude move alike. For linear coefficients :func:`whitened_space` goes further
+six orders of magnitude move alike. A dimension whose bounds are both positive and more than a
+decade apart (:func:`log_scaled`: the lag's natural frequency, searched from a period of the run
+to four times the Nyquist frequency, ~0.5 to 503 rad/s at 40 Hz) is mapped by its logarithm: in
+linear coordinates nine tenths of the swarm would start above 50 rad/s and a slow lag would be
+found late if at all; in log coordinates every decade gets the same share, and the valley of
+equal delay ``2 zeta / wn`` along which a fast lag's two parameters trade off becomes a straight
+line. For linear coefficients :func:`whitened_space` goes further
 and rotates and scales them by the data (the eigenvectors of the weighted normal matrix), so that
 the cost's level sets become spheres: a swarm in box coordinates crawls along the narrow valleys
 that correlated regressors make (B24 against O_ff with a quasi-static F_zh), a swarm in whitened
@@ -59,11 +65,15 @@ __all__ = [
     "SearchSpace",
     "SwarmResult",
     "box_space",
+    "log_scaled",
     "minimize",
     "quiet_pyswarms",
     "restart_seeds",
     "whitened_space",
 ]
+
+LOG_SPAN = 10.0
+"""Positive bounds further apart than this ratio are searched in log coordinates."""
 
 CLERC = {"w": 0.7298, "c1": 1.49618, "c2": 1.49618}
 """Clerc and Kennedy's constriction constants, a sound default (DOMAIN.md section 5)."""
@@ -166,20 +176,32 @@ def restart_seeds(seed: int, restarts: int) -> list[int]:
     return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(int(restarts))]
 
 
+def log_scaled(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Boolean mask of the dimensions searched in log coordinates: both bounds positive and
+    ``upper / lower > LOG_SPAN`` (more than a decade)."""
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (lower > 0) & (upper > 0) & (upper > LOG_SPAN * lower)
+
+
 @dataclass(frozen=True)
 class SearchSpace:
-    """Coordinates the swarm moves in: ``x = origin + basis @ u`` with ``u`` in ``[lower, upper]``.
+    """Coordinates the swarm moves in: ``s = origin + basis @ u`` with ``u`` in ``[lower, upper]``,
+    and ``x = s`` (``x = exp(s)`` in the dimensions of ``log``).
 
     Attributes
     ----------
     origin
-        ``(n,)`` native point at ``u = 0``.
+        ``(n,)`` point at ``u = 0`` (native, or its log where ``log``).
     basis
-        ``(n, n)`` native displacement per unit of each ``u`` coordinate (columns).
+        ``(n, n)`` displacement per unit of each ``u`` coordinate (columns), in those units.
     lower, upper
         ``(n,)`` bounds of ``u``.
     kind
         ``"box"`` or ``"whitened"``, for reports.
+    log
+        ``(n,)`` boolean: dimensions searched by their logarithm (never whitened ones).
     """
 
     origin: np.ndarray
@@ -187,20 +209,47 @@ class SearchSpace:
     lower: np.ndarray
     upper: np.ndarray
     kind: str = "box"
+    log: np.ndarray | None = None
+
+    @property
+    def log_mask(self) -> np.ndarray:
+        return np.zeros(self.origin.size, bool) if self.log is None else np.asarray(self.log, bool)
 
     def to_native(self, u: np.ndarray) -> np.ndarray:
         """``(P, n)`` native positions of ``(P, n)`` swarm coordinates."""
-        return self.origin + u @ self.basis.T
+        x = self.origin + u @ self.basis.T
+        log = self.log_mask
+        if log.any():
+            x[..., log] = np.exp(x[..., log])
+        return x
 
 
-def box_space(lower: np.ndarray, upper: np.ndarray) -> SearchSpace:
-    """Each dimension's ``[lower, upper]`` mapped to ``[-1, 1]``."""
+def _box_scale(lower: np.ndarray, upper: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Middle and half-width of each dimension's bounds, in log units where ``log``."""
+    lo = np.where(log, np.log(np.where(log, lower, 1.0)), lower)
+    hi = np.where(log, np.log(np.where(log, upper, 1.0)), upper)
+    return 0.5 * (hi + lo), 0.5 * (hi - lo)
+
+
+def box_space(lower: np.ndarray, upper: np.ndarray, log: np.ndarray | None = None) -> SearchSpace:
+    """Each dimension's ``[lower, upper]`` mapped to ``[-1, 1]``, by its logarithm where ``log``
+    (default :func:`log_scaled`)."""
     lower = np.asarray(lower, dtype=np.float64).ravel()
     upper = np.asarray(upper, dtype=np.float64).ravel()
     _check_bounds(lower, upper)
     n = lower.size
-    return SearchSpace(0.5 * (upper + lower), np.diag(0.5 * (upper - lower)),
-                       -np.ones(n), np.ones(n), "box")
+    log = log_scaled(lower, upper) if log is None else _check_log(log, lower)
+    mid, half = _box_scale(lower, upper, log)
+    return SearchSpace(mid, np.diag(half), -np.ones(n), np.ones(n), "box", log)
+
+
+def _check_log(log, lower: np.ndarray) -> np.ndarray:
+    log = np.asarray(log, dtype=bool).ravel()
+    if log.shape != lower.shape:
+        raise ValueError(f"log mask has {log.size} entries for {lower.size} dimensions")
+    if np.any(log & ~(lower > 0)):
+        raise ValueError("a dimension searched in log coordinates needs a positive lower bound")
+    return log
 
 
 def whitened_space(
@@ -208,8 +257,10 @@ def whitened_space(
     upper: np.ndarray,
     gram: np.ndarray,
     index: np.ndarray | None = None,
+    log: np.ndarray | None = None,
 ) -> SearchSpace:
-    """Whiten the dimensions ``index`` by the normal matrix ``gram``; box-scale the others.
+    """Whiten the dimensions ``index`` by the normal matrix ``gram``; box-scale the others (by
+    their logarithm where ``log``, default :func:`log_scaled` of the others).
 
     With ``gram = G`` (``(k, k)``, ``k = len(index)``, of the weighted design in native units of
     those dimensions) the cost's quadratic part is ``d' G d``; with ``G = V L V'`` the coordinates
@@ -225,13 +276,19 @@ def whitened_space(
         ``(k, k)`` symmetric positive semi-definite.
     index
         Positions of the whitened dimensions (default all).
+    log
+        Boolean mask of the box-scaled dimensions searched by their logarithm; whitened ones
+        never are (their cost is quadratic in native units).
     """
     lower = np.asarray(lower, dtype=np.float64).ravel()
     upper = np.asarray(upper, dtype=np.float64).ravel()
     _check_bounds(lower, upper)
     n = lower.size
     index = np.arange(n) if index is None else np.asarray(index, dtype=int)
-    origin, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
+    whitened = np.zeros(n, bool)
+    whitened[index] = True
+    log = (log_scaled(lower, upper) if log is None else _check_log(log, lower)) & ~whitened
+    origin, half = _box_scale(lower, upper, log)
     basis = np.diag(half)
     lo, hi = -np.ones(n), np.ones(n)
     if index.size:
@@ -248,7 +305,7 @@ def whitened_space(
         B[np.ix_(index, index)] = block
         basis = B
         lo[index], hi[index] = -extent, extent
-    return SearchSpace(origin, basis, lo, hi, "whitened")
+    return SearchSpace(origin, basis, lo, hi, "whitened", log)
 
 
 def _check_bounds(lower: np.ndarray, upper: np.ndarray) -> None:
@@ -358,7 +415,9 @@ def minimize(
         A restart stops when its best cost improved by no more than ``ftol`` (relative) over the
         last ``stall_iterations`` iterations.
     time_budget_s
-        Wall-time budget of each restart, ``None`` for none.
+        Wall-time budget of the whole call, ``None`` for none. Shared out as the restarts go:
+        restart ``r`` may use what is left over the restarts still to run, so a restart that
+        stalls early leaves its time to the later ones; each runs at least one iteration.
     callback
         ``callback(restart, iteration, best_cost)`` after every iteration (``iteration`` counts
         from 1); returning ``True`` raises :class:`~optim.result.FitCancelled`.
@@ -391,6 +450,8 @@ def minimize(
     opt = None
     for r, rseed in enumerate(seeds):
         t_restart = time.perf_counter()
+        restart_budget_s = (None if time_budget_s is None else
+                            (time_budget_s - (t_restart - t_start)) / (restarts - r))
         rng = np.random.RandomState(rseed)
         position, velocity = _initial_swarm(rng, int(particles), unit[0], unit[1])
         with _global_random_preserved(), quiet_pyswarms():
@@ -424,7 +485,7 @@ def minimize(
                 if past - best <= ftol * abs(past):
                     reason = "stall"
                     break
-            if time_budget_s is not None and time.perf_counter() - t_restart >= time_budget_s:
+            if restart_budget_s is not None and time.perf_counter() - t_restart >= restart_budget_s:
                 reason = "time"
                 break
             if i + 1 == iterations:
@@ -454,5 +515,6 @@ def minimize(
             **opts, "bh_strategy": "intermediate", "ftol": ftol,
             "stall_iterations": stall_iterations, "max_iterations": int(iterations),
             "time_budget_s": time_budget_s, "space": space.kind,
+            "log_dims": [int(i) for i in np.flatnonzero(space.log_mask)],
         },
     )

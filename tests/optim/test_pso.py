@@ -122,6 +122,68 @@ def test_time_budget_stops_a_restart():
     assert r.stop_reasons == ["time"] and 1 <= r.iterations[0] < 10**6
 
 
+def test_time_budget_is_for_all_restarts_together(monkeypatch):
+    """A fake clock (one tick per reading) makes time a count of iterations: the budget is shared
+    by the restarts, and one that stops early leaves its time to the others."""
+    import time
+
+    class Clock:
+        now = 0.0
+
+        def __call__(self):
+            self.now += 1e-3
+            return self.now
+
+    monkeypatch.setattr(time, "perf_counter", Clock())
+    r = pso.minimize(sphere, -np.ones(2), np.ones(2), iterations=10**6, restarts=3,
+                     ftol=-np.inf, time_budget_s=0.3)
+    assert r.stop_reasons == ["time"] * 3
+    assert r.elapsed_s <= 0.3 + 0.01
+    assert max(r.iterations) - min(r.iterations) <= 2  # equal shares
+    calls = []
+
+    def flat_first(x):
+        # Restart 0 sees a flat cost and stalls at once; the others see one that always
+        # improves (so they never stall) and may use its time.
+        calls.append(1)
+        return np.full(x.shape[0], 1.0 if len(calls) <= 11 else 1.0 / len(calls))
+
+    r = pso.minimize(flat_first, -np.ones(2), np.ones(2), iterations=10**6, restarts=3,
+                     ftol=0.0, stall_iterations=10, time_budget_s=0.3)
+    assert r.stop_reasons[0] == "stall" and r.iterations[0] == 11
+    assert r.stop_reasons[1:] == ["time", "time"]
+    assert min(r.iterations[1:]) > 1.2 * r.iterations[0]
+    assert abs(r.iterations[1] - r.iterations[2]) <= 2
+
+
+def test_wide_positive_bounds_are_searched_by_their_logarithm():
+    lo, hi = np.array([0.5, 0.1, 0.0, -3.0, 2.0]), np.array([503.0, 2.0, 3.0, 3.0, 10.0])
+    np.testing.assert_array_equal(pso.log_scaled(lo, hi), [True, True, False, False, False])
+    space = pso.box_space(lo, hi)
+    np.testing.assert_allclose(space.to_native(np.array([space.lower, space.upper])), [lo, hi])
+    # The middle of the swarm's box is the geometric middle of a log-searched dimension.
+    np.testing.assert_allclose(space.to_native(np.zeros((1, 5)))[0, :2], np.sqrt(lo[:2] * hi[:2]))
+    assert space.to_native(np.zeros((1, 5)))[0, 2] == 1.5
+    # A swarm looking for a small positive value in [1e-3, 1e3] finds it in log coordinates, on a
+    # budget that leaves the linear-coordinate swarm far off (most of its box is above 1).
+    def cost(x):
+        return np.log(x[:, 0] / 0.01) ** 2
+
+    lo1, hi1 = np.array([1e-3]), np.array([1e3])
+    logged = pso.minimize(cost, lo1, hi1, particles=8, iterations=25, restarts=1, seed=0)
+    linear = pso.minimize(cost, lo1, hi1, particles=8, iterations=25, restarts=1, seed=0,
+                          space=pso.box_space(lo1, hi1, log=np.array([False])))
+    assert logged.options["log_dims"] == [0] and linear.options["log_dims"] == []
+    assert logged.x[0] == pytest.approx(0.01, rel=2e-3)
+    assert linear.cost > 100 * logged.cost
+    with pytest.raises(ValueError, match="positive lower bound"):
+        pso.box_space(np.array([-1.0]), np.array([1.0]), log=np.array([True]))
+    # Whitened dimensions never are: their cost is quadratic in native units.
+    white = pso.whitened_space(np.array([1.0, 1.0]), np.array([100.0, 100.0]), np.eye(1),
+                               np.array([0]))
+    np.testing.assert_array_equal(white.log_mask, [False, True])
+
+
 def test_callback_sees_every_iteration_and_can_cancel():
     seen = []
 
