@@ -15,7 +15,10 @@ at 1 kHz. Printed, in one run:
 3. The oracle gap per load case: PSO best (before polish) against the least-squares optimum, in
    the whitened search space (default) and in the plain box space.
 4. Nonlinear models (``lagged``; ``velocity`` with the load-transfer F_zh): the separable search
-   against the full search, same budget: cost reached, gap to the better of the two, time.
+   against the full search, same budget: cost reached, gap to the better of the two, time; then
+   ``lagged`` against ``velocity`` per load case (cost, the lag's parameters, its effective delay
+   ``2 zeta / wn`` when the two are not separately identified, which parameters were searched in
+   log space).
 5. A Table-3-style table of the reference fit over the 9 s after brake onset next to the thesis's
    numbers.
 
@@ -224,10 +227,13 @@ def main(argv=None) -> int:
     print(f"{'model':34} {'method':10} {'payload kg':>10} {'PSO N':>10} {'polished N':>11} "
           f"{'PSO gap %':>10} {'iters':>6} {'time s':>7}")
     winners = []
+    lagged_reports = {}
     for name, mopts in (("lagged", {}), ("velocity", {"fz_source": "load-transfer"}),
                         ("lagged", {"fz_source": "load-transfer"})):
         label = name + ("" if not mopts else " (F_zh load-transfer, K2)")
         results = {}
+        if name == "lagged" and not mopts:
+            lagged_reports = results
         for method in ("separable", "full"):
             options = FitOptions(model=name, model_options=mopts, method=method, compare=(),
                                  cross_validate=False)
@@ -246,6 +252,20 @@ def main(argv=None) -> int:
     print(f"lower PSO cost: separable {winners.count('separable')} of {len(winners)} load cases, "
           f"full {winners.count('full')}; default for nonlinear models: "
           f"{DEFAULT_NONLINEAR_METHOD}")
+
+    section("4b. lagged against velocity at 40 Hz (defaults; the lag searched in log space)")
+    velocity_rep = reports[("40 Hz", "default", "vectorised")]
+    lagged_rep = lagged_reports[DEFAULT_NONLINEAR_METHOD][0]
+    print(f"{'payload kg':>10} {'velocity N':>11} {'lagged N':>10} {'lag gain %':>10} "
+          f"{'wn rad/s':>9} {'zeta':>6} {'corr':>7} {'delay ms':>14} {'log-scaled':>11}")
+    for v, lg in zip(velocity_rep.load_cases, lagged_rep.load_cases, strict=True):
+        d = lg.derived.get("lag_delay_s")
+        delay = (f"{1e3 * d['value']:.3g} ± {1e3 * d['std_error']:.2g}"
+                 if d and d["std_error"] is not None else "-")
+        print(f"{v.payload_kg:10.0f} {v.cost_rms_N:11.2f} {lg.cost_rms_N:10.2f} "
+              f"{100 * (v.cost_rms_N - lg.cost_rms_N) / v.cost_rms_N:10.2f} "
+              f"{lg.parameters['wn']:9.4g} {lg.parameters['zeta']:6.3g} "
+              f"{lg.correlation['wn']['zeta']:7.4f} {delay:>14} {','.join(lg.pso.log_scaled):>11}")
 
     section("5. Table-3-style: velocity fit over the 9 s after brake onset (40 Hz) vs the thesis")
     rep = fit_runs(data["40 Hz"], FitOptions(window_s=(0.0, 9.0), compare=(), cross_validate=False))

@@ -179,9 +179,13 @@ class PSOInfo:
         ``"sufficient-statistics"`` (linear model: exact cost from X'WX, X'Wy, y'Wy),
         ``"simulator"`` (full residual through the load-case simulator) or ``"separable"``
         (PSO over the nonlinear parameters, least squares for the linear ones per particle).
+    log_scaled
+        Parameters the swarm searched by their logarithm (positive bounds more than a decade
+        apart, e.g. the lag's ``wn``); the polish refined them the same way.
     options
         The swarm's constants: ``w``, ``c1``, ``c2``, ``bh_strategy``, ``ftol``,
-        ``stall_iterations``, ``max_iterations``, ``time_budget_s``.
+        ``stall_iterations``, ``max_iterations``, ``time_budget_s`` (this swarm's share of the
+        job's budget, ``None`` without one), ``space``, ``log_dims``.
     elapsed_s
         Wall time of the swarm(s).
     objective_s
@@ -201,6 +205,7 @@ class PSOInfo:
     spread_cost_rms_N: float = 0.0
     n_dims: int = 0
     mode: str = ""
+    log_scaled: list[str] = field(default_factory=list)
     options: dict[str, Any] = field(default_factory=dict)
     elapsed_s: float = 0.0
     objective_s: float = 0.0
@@ -224,6 +229,7 @@ class PSOInfo:
             spread_cost_rms_N=_nan_if_none(d.get("spread_cost_rms_N", 0.0)),
             n_dims=int(d.get("n_dims", 0)),
             mode=str(d.get("mode", "")),
+            log_scaled=[str(n) for n in d.get("log_scaled", [])],
             options=dict(d.get("options", {})),
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             objective_s=float(d.get("objective_s", 0.0)),
@@ -351,6 +357,13 @@ class LoadCaseFit:
         The least-squares optimum for models linear in their coefficients, and
         ``(cost_rms_N - oracle_cost_rms_N) / oracle_cost_rms_N x 100``; ``None`` for nonlinear
         models.
+    oracle_rounding_rms_N
+        Bound on the rounding error of ``oracle_cost_rms_N`` (N): with a nearly collinear design
+        the optimum's coefficients are huge and cancel, and costs closer than this are equal.
+    derived
+        Identifiable combinations of parameters, name -> ``{value, std_error, unit,
+        description}``: ``lag_delay_s``, the lag's effective delay ``2 zeta / wn`` (delta-method
+        standard error), when ``wn`` and ``zeta`` are too correlated to be told apart.
     pso_cost_rms_N, pso_oracle_gap_pct
         The swarm's best before polishing (recomputed from the full residual), and its gap to the
         oracle in percent: the measure of whether the swarm itself found the optimum.
@@ -392,6 +405,8 @@ class LoadCaseFit:
     units: dict[str, str] = field(default_factory=dict)
     oracle_parameters: dict[str, float] | None = None
     oracle_gap_pct: float | None = None
+    oracle_rounding_rms_N: float | None = None
+    derived: dict[str, dict[str, Any]] = field(default_factory=dict)
     pso_cost_rms_N: float | None = None
     pso_oracle_gap_pct: float | None = None
     polish: PolishInfo | None = None
@@ -430,6 +445,13 @@ class LoadCaseFit:
                 else {k: _nan_if_none(v) for k, v in d["oracle_parameters"].items()}
             ),
             oracle_gap_pct=_float_or_none(d.get("oracle_gap_pct")),
+            oracle_rounding_rms_N=_float_or_none(d.get("oracle_rounding_rms_N")),
+            derived={
+                k: {"value": _nan_if_none(v.get("value")),
+                    "std_error": _float_or_none(v.get("std_error")),
+                    "unit": str(v.get("unit", "")), "description": str(v.get("description", ""))}
+                for k, v in d.get("derived", {}).items()
+            },
             pso_cost_rms_N=_float_or_none(d.get("pso_cost_rms_N")),
             pso_oracle_gap_pct=_float_or_none(d.get("pso_oracle_gap_pct")),
             polish=None if d.get("polish") is None else PolishInfo.from_dict(d["polish"]),
@@ -521,7 +543,8 @@ class FitReport:
     elapsed_s
         Wall time of the whole fit.
     warnings
-        Warnings about the whole job (e.g. a run's own warnings carried through).
+        Warnings about the whole job (e.g. a run's own warnings carried through, or the time
+        budget cutting swarms short).
     """
 
     model: str
@@ -581,8 +604,9 @@ class FitProgress:
     Attributes
     ----------
     fraction
-        Share of the whole job done, 0..1 (all load cases, restarts, compared models and
-        cross-validation folds, counted in PSO iterations of their budgets).
+        Share of the whole job done, 0..1, non-decreasing (all load cases, restarts, compared
+        models and cross-validation folds, counted in PSO iterations of their budgets: a restart
+        that stops early skips the rest of its share); exactly 1 in the final call.
     load_case, n_load_cases
         Index of the current load case (0-based) and how many there are.
     payload_kg
@@ -598,7 +622,8 @@ class FitProgress:
     elapsed_s
         Since the fit began.
     stage
-        ``"fit"``, ``"compare"`` or ``"cross-validation"``.
+        ``"fit"``, ``"compare"`` or ``"cross-validation"``; ``"done"`` in the one final call
+        after the whole job, whose ``fraction`` is exactly 1 (the fraction never decreases).
     """
 
     fraction: float

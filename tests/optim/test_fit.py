@@ -202,17 +202,65 @@ def test_time_budget_and_options_round_trip(load_case_runs):
         FitOptions.from_dict({"swarm_size": 3})
 
 
+class FakeClock:
+    """``time.perf_counter`` that advances one tick per reading: the swarms' time is their
+    iterations, whatever the machine's load."""
+
+    def __init__(self, tick_s: float):
+        self.now, self.tick_s = 0.0, tick_s
+
+    def __call__(self) -> float:
+        self.now += self.tick_s
+        return self.now
+
+
+def test_time_budget_covers_the_whole_job(nine_runs, monkeypatch):
+    """One budget for all load cases, restarts, compared models and cross-validation folds,
+    shared out so that the last load case is not starved, and the report says it cut the search
+    (each swarm alone would run for ever: no stall stop, a million iterations)."""
+    import time
+
+    clock = FakeClock(1e-3)
+    monkeypatch.setattr(time, "perf_counter", clock)
+    budget = 3.0
+    seen = []
+    rep = fit_runs(nine_runs, FitOptions(time_budget_s=budget, iterations=10**6, ftol=-1.0,
+                                         restarts=2, particles=10),
+                   callback=lambda p: seen.append(p.fraction))
+    assert rep.elapsed_s <= budget * 1.05
+    swarms = [lc.pso for lc in rep.load_cases]
+    assert all(r == "time" for p in swarms for r in p.stop_reasons)
+    # 3 load cases x (fit + legacy + 3 folds) x 2 restarts share it: each restart gets some.
+    first, last = swarms[0].iterations_per_restart, swarms[-1].iterations_per_restart
+    assert min(last) >= 5 and min(last) >= 0.3 * max(first)
+    assert any("time budget of 3 s for the whole job cut the search short" in w
+               and "15 swarms" in w for w in rep.warnings)
+    assert all(any("time budget cut 2 of 2 restarts" in w for w in lc.warnings)
+               for lc in rep.load_cases)
+    assert all(b >= a for a, b in zip(seen, seen[1:], strict=False)) and seen[-1] == 1.0
+    # Without a budget: no such warning.
+    monkeypatch.undo()
+    quick = fit_runs(nine_runs[:3], QUICK)
+    assert not any("time budget" in w for w in quick.warnings + quick.load_cases[0].warnings)
+
+
 def test_progress_and_cancellation(nine_runs):
     seen = []
 
     def record(p):
         seen.append(p)
 
-    fit_runs(nine_runs, FitOptions(restarts=2), callback=record)
+    rep = fit_runs(nine_runs, FitOptions(restarts=2), callback=record)
     fractions = [p.fraction for p in seen]
     assert all(b >= a for a, b in zip(fractions, fractions[1:], strict=False))
-    assert fractions[0] > 0 and fractions[-1] <= 1.0 and fractions[-1] > 0.5
-    assert {p.stage for p in seen} == {"fit", "compare", "cross-validation"}
+    assert fractions[0] > 0
+    # Linear swarms stall long before their iteration budget, so the iterations alone never
+    # reach the end; the final call does, exactly.
+    stalled = [r for lc in rep.load_cases for r in lc.pso.stop_reasons]
+    assert "stall" in stalled
+    assert fractions[-2] < 1.0 and fractions[-1] == 1.0
+    assert seen[-1].stage == "done" and [p.stage for p in seen].count("done") == 1
+    assert {p.stage for p in seen[:-1]} == {"fit", "compare", "cross-validation"}
     assert {p.load_case for p in seen} == {0, 1, 2} and seen[0].n_load_cases == 3
     assert {p.model for p in seen} == {"velocity", "legacy"}
     assert all(p.best_cost_rms_N > 0 and p.elapsed_s >= 0 for p in seen)
@@ -264,6 +312,64 @@ def test_lagged_model_recovers_known_coefficients(load_case_runs, made_by):
     _within_sigmas(lc, dict(zip(model.param_names, theta, strict=True)))
     assert lc.parameters["wn"] == pytest.approx(9.0, rel=0.05)
     assert lc.cost_rms_N == pytest.approx(300.0, rel=0.1)
+
+
+@pytest.mark.parametrize("wn,zeta", [(2.0, 0.7), (6.0, 0.5), (200.0, 0.7)],
+                         ids=["slow-2", "slow-6", "fast-200"])
+def test_lag_searched_in_log_space_recovers_slow_and_fast_lags(load_case_runs, made_by, wn, zeta):
+    """wn spans ~0.5 to 503 rad/s at 40 Hz (4x Nyquist): searched by its logarithm, a slow lag
+    is found by the swarm itself, not only by the polish, on a modest budget (in linear
+    coordinates nine tenths of the swarm starts above 50 rad/s; with seed 0 it stopped 23 %
+    above the optimum at wn = 2)."""
+    model = get_model("lagged")
+    lo, hi = model.nonlinear_bounds(load_case_runs)
+    assert hi[0] / lo[0] > 10 and hi[1] / lo[1] > 10
+    theta = [*VELOCITY_TRUE, wn, zeta]
+    runs = made_by(model, theta, load_case_runs, noise_N=300.0, seed=12)
+    lc = fit_runs(runs, FitOptions(model="lagged", compare=(), cross_validate=False, particles=20,
+                                   iterations=40, restarts=2, seed=0)).load_cases[0]
+    assert lc.pso.log_scaled == ["wn", "zeta"]
+    assert lc.pso.to_dict()["log_scaled"] == ["wn", "zeta"]
+    _within_sigmas(lc, dict(zip(model.param_names, theta, strict=True)))
+    assert lc.pso_cost_rms_N <= 1.01 * lc.cost_rms_N
+    assert lc.cost_rms_N == pytest.approx(300.0, rel=0.1)
+    # Nothing is log-scaled where the rule does not apply: K2 starts at 0, linear ones are signed.
+    k2 = fit_runs(runs, FitOptions(model="lagged", model_options={"fz_source": "load-transfer"},
+                                   compare=(), cross_validate=False, particles=10, iterations=5,
+                                   restarts=1)).load_cases[0]
+    assert k2.pso.log_scaled == ["wn", "zeta"] and "K2" in k2.bounds
+
+
+def test_a_fast_lag_reports_its_identifiable_delay(load_case_runs, made_by):
+    """A lag above the Nyquist frequency acts as a sub-sample delay: wn and zeta trade off along
+    2 zeta / wn, which the fit reports with its delta-method standard error."""
+    model = get_model("lagged")
+    wn, zeta = 200.0, 0.7
+    runs = made_by(model, [*VELOCITY_TRUE, wn, zeta], load_case_runs, noise_N=300.0, seed=12)
+    rep = fit_runs(runs, FitOptions(model="lagged", compare=(), cross_validate=False, particles=20,
+                                    iterations=40, restarts=2))
+    lc = rep.load_cases[0]
+    assert abs(lc.correlation["wn"]["zeta"]) > 0.99
+    delay = lc.derived["lag_delay_s"]
+    assert delay["unit"] == "s" and "2 zeta / wn" in delay["description"]
+    assert delay["value"] == pytest.approx(2 * lc.parameters["zeta"] / lc.parameters["wn"])
+    se = delay["std_error"]
+    assert 0 < se < 0.05 * delay["value"]
+    assert abs(delay["value"] - 2 * zeta / wn) < 3 * se
+    # Far better determined than wn and zeta: the delta method sees through their trade-off.
+    assert se / delay["value"] < 0.5 * lc.std_errors["wn"] / lc.parameters["wn"]
+    text = [w for w in lc.warnings if w.startswith("wn and zeta")]
+    assert len(text) == 1
+    assert "not determine" in text[0] and "delay 2 zeta / wn" in text[0] and "lag_delay_s" in text[0]
+    d = rep.to_dict()
+    assert set(d["load_cases"][0]) >= LOAD_CASE_KEYS | {"derived"}
+    back = FitReport.from_dict(json.loads(json.dumps(d, allow_nan=False)))
+    assert back.load_cases[0].derived == lc.derived
+    # A slow lag is identified on its own: no derived delay, no such warning.
+    slow = made_by(model, [*VELOCITY_TRUE, 6.0, 0.5], load_case_runs, noise_N=300.0, seed=12)
+    lc = fit_runs(slow, FitOptions(model="lagged", compare=(), cross_validate=False, particles=20,
+                                   iterations=40, restarts=2)).load_cases[0]
+    assert lc.derived == {} and not any(w.startswith("wn and zeta") for w in lc.warnings)
 
 
 def test_load_transfer_k2_is_reported_as_not_identifiable(load_case_runs, made_by):
