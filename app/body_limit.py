@@ -7,11 +7,9 @@ that streams past it (chunked) is cut off as soon as it does.
 
 from __future__ import annotations
 
-import json
-
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.problems import PROBLEM_MEDIA_TYPE, TYPE_PREFIX
+from app.problems import problem_response
 
 __all__ = ["BodySizeLimit"]
 
@@ -30,37 +28,31 @@ class BodySizeLimit:
         self.upload_limit_mb = upload_limit_mb
         self.json_limit = json_limit
 
-    def _limit(self, scope: Scope) -> tuple[int, str]:
+    def _limit(self, scope: Scope) -> tuple[int, str, str]:
+        """``(bytes, what the limit is, its name)`` for the request of ``scope``."""
         if scope.get("method") == "POST" and scope.get("path", "").rstrip("/") == "/runs":
             return self.upload_limit, (
                 f"the limit of {self.upload_limit_mb:g} MB for one upload (HITCHFIT_MAX_UPLOAD_MB);"
                 " upload a smaller file (fewer channels, a longer output interval) or raise "
-                "the limit")
+                "the limit"), "HITCHFIT_MAX_UPLOAD_MB"
         return self.json_limit, (f"the limit of {self.json_limit // 1024} KiB for a JSON request "
-                                 "body; send fewer items per request")
+                                 "body; send fewer items per request"), "json-body"
 
-    async def _send_413(self, scope: Scope, send: Send, size: int | None, what: str) -> None:
+    async def _send_413(self, scope: Scope, receive: Receive, send: Send, size: int | None,
+                        what: str, name: str) -> None:
         got = f"{size / 1048576:.1f} MB" if size is not None else "larger than allowed"
-        body = {
-            "type": f"{TYPE_PREFIX}too-large",
-            "title": "Content Too Large",
-            "status": 413,
-            "detail": f"the request body is {got}, over {what}",
-            "instance": scope.get("path"),
-            "limit": "HITCHFIT_MAX_UPLOAD_MB" if "UPLOAD" in what else "json-body",
-        }
-        data = json.dumps(body).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", PROBLEM_MEDIA_TYPE.encode()),
-                                (b"content-length", str(len(data)).encode()),
-                                (b"connection", b"close")]})
-        await send({"type": "http.response.body", "body": data})
+        response = problem_response(
+            413, f"the request body is {got}, over {what}", kind="too-large",
+            title="Content Too Large", instance=scope.get("path"),
+            headers={"connection": "close"},
+            limit=name)
+        await response(scope, receive, send)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        limit, what = self._limit(scope)
+        limit, what, name = self._limit(scope)
         declared = None
         for key, value in scope.get("headers", []):
             if key == b"content-length":
@@ -69,7 +61,7 @@ class BodySizeLimit:
                 except ValueError:
                     declared = None
         if declared is not None and declared > limit:
-            await self._send_413(scope, send, declared, what)
+            await self._send_413(scope, receive, send, declared, what, name)
             return
 
         seen = 0
@@ -92,7 +84,7 @@ class BodySizeLimit:
                 # Whatever the app made of the aborted body (a 400 or 500), the answer is 413.
                 if message["type"] == "http.response.start" and not started:
                     started = True
-                    await self._send_413(scope, send, None, what)
+                    await self._send_413(scope, receive, send, None, what, name)
                 return
             if message["type"] == "http.response.start":
                 started = True
@@ -103,9 +95,9 @@ class BodySizeLimit:
         except _TooLarge:
             if not started:
                 started = True
-                await self._send_413(scope, send, None, what)
+                await self._send_413(scope, receive, send, None, what, name)
         except Exception:
             if not exceeded:
                 raise
             if not started:
-                await self._send_413(scope, send, None, what)
+                await self._send_413(scope, receive, send, None, what, name)

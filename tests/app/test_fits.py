@@ -127,6 +127,7 @@ def test_oversize_json_body_is_a_413(client):
                     headers={"content-type": "application/json"})
     assert r.status_code == 413
     assert r.headers["content-type"] == "application/problem+json"
+    assert r.json()["limit"] == "json-body" and "KiB" in r.json()["detail"]
 
 
 @pytest.mark.parametrize("path", ["/fits", "/analysis"])

@@ -190,6 +190,7 @@ def test_oversize_upload_is_a_413_naming_the_limit(make_client, run_files, data_
     assert r.status_code == 413
     assert r.headers["content-type"] == "application/problem+json"
     assert "HITCHFIT_MAX_UPLOAD_MB" in r.json()["detail"]
+    assert r.json()["limit"] == "HITCHFIT_MAX_UPLOAD_MB" and r.json()["status"] == 413
     assert client.get("/runs").json() == []
     assert stray_files(data_dir) == []
 
