@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Request, Security
+from fastapi import Depends, Query, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -23,6 +23,8 @@ from app.settings import Settings, get_settings
 
 __all__ = [
     "BlobsDep",
+    "PageLimit",
+    "PageOffset",
     "RunnerDep",
     "Services",
     "ServicesDep",
@@ -70,6 +72,10 @@ def get_runner(services: ServicesDep) -> JobRunner:
 SessionDep = Annotated[Session, Depends(get_session)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 RunnerDep = Annotated[JobRunner, Depends(get_runner)]
+
+# Paging of the list routes (GET /runs, GET /fits).
+PageLimit = Annotated[int, Query(ge=1, le=1000, description="Most items to return.")]
+PageOffset = Annotated[int, Query(ge=0, le=10**9, description="Items to skip, for paging.")]
 
 api_key_header = APIKeyHeader(
     name="X-API-Key", auto_error=False,

@@ -13,7 +13,15 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import defer
 
-from app.dependencies import RunnerDep, ServicesDep, SessionDep, SettingsDep, require_json
+from app.dependencies import (
+    PageLimit,
+    PageOffset,
+    RunnerDep,
+    ServicesDep,
+    SessionDep,
+    SettingsDep,
+    require_json,
+)
 from app.jobs import fit_option_defaults
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
 from app.run_store import new_id
@@ -273,8 +281,8 @@ def _replay(existing: FitRow, digest: str, key: str) -> JSONResponse:
 def list_fits(
     session: SessionDep,
     status: Annotated[FitStatus | None, Query(description="Only fits in this state.")] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    limit: PageLimit = 100,
+    offset: PageOffset = 0,
 ) -> list[FitOut]:
     """Fits, newest first (reports left out: fetch one fit for its report)."""
     # The reports (tens of kB of JSON each) are neither loaded nor parsed for a listing.

@@ -13,7 +13,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
-from app.dependencies import ServicesDep, SessionDep
+from app.dependencies import PageLimit, PageOffset, ServicesDep, SessionDep
 from app.problems import ProblemError, problem_responses
 from app.run_store import (
     CANONICAL_COLUMNS,
@@ -157,8 +157,8 @@ def list_runs(
     session: SessionDep,
     payload_kg: Annotated[float | None, Query(ge=0, le=1e6, description="Only runs of this "
                                               "payload (kg).")] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    limit: PageLimit = 100,
+    offset: PageOffset = 0,
 ) -> list[RunOut]:
     """Runs in upload order, optionally those of one load case."""
     stmt = select(RunRow).order_by(RunRow.created_at, RunRow.id)
