@@ -199,6 +199,16 @@ class AnalysisRequest(_Strict):
 
 
 class AnalysisOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": "a518a3ece157129b287deaa4326f17f3", "run_ids": [RUN_ID_EXAMPLE],
+        "analysis": {"tare_kg": 8730.0, "grade_deg": 0.0, "runs": [{
+            "name": "BR20080", "payload_kg": 20000.0, "speed_kmh": 80.0,
+            "semitrailer_mass_kg": 28730.0, "peak_abs_hitch_fx_N": 74700.0,
+            "peak_abs_load_transfer_N": 13300.0, "static_hitch_fz_N": 147100.0}],
+            "trends": [], "warnings": []},
+        "plots": ["/analysis/a518a3ece157129b287deaa4326f17f3/plots/peaks_vs_speed.png"],
+    }]})
+
     id: str = Field(..., description="Addresses this analysis's plots: "
                     "/analysis/{id}/plots/{name}.png")
     run_ids: list[str]

@@ -115,7 +115,9 @@ def _served(aid: str, out: FsPath, fmt: str) -> Response:
 _FORMAT = Annotated[Literal["json", "md"], Query(alias="format", description="json (the "
                                                  "analysis object) or md (Markdown summary).")]
 _OK = {200: {"description": "The analysis (JSON), or its Markdown summary with ?format=md.",
-             "content": {"text/markdown": {"schema": {"type": "string"}}}}}
+             "content": {"text/markdown": {"schema": {"type": "string"}, "example":
+                                           "# Load-transfer analysis\n\n## Per run\n\n| run | "
+                                           "payload (t) | speed (km/h) | ...\n"}}}}
 
 
 @router.post(
@@ -171,7 +173,8 @@ def get_analysis(analysis_id: AnalysisId, settings: SettingsDep, fmt: _FORMAT = 
 )
 def get_analysis_plot(analysis_id: AnalysisId, settings: SettingsDep,
                       name: Annotated[str, Path(max_length=200, description="File name from "
-                                                "the analysis's `plots`.")]) -> Response:
+                                                "the analysis's `plots`.",
+                                                examples=["peaks_vs_speed.png"])]) -> Response:
     out = _existing(settings, analysis_id)
     path = out / "plots" / name
     if not _PLOT_NAME.match(name) or not path.is_file():

@@ -365,10 +365,20 @@ def _artifact_path(settings: Settings, row: FitRow, relative: str):
     response_class=Response,
     responses={200: {"description": "report.json, report.md, report.html (its plots link to "
                                     "/fits/{id}/plots/...) or runs.csv (the per-run table).",
-                     "content": {"application/json": {"schema": {"type": "object"}},
-                                 "text/markdown": {"schema": {"type": "string"}},
-                                 "text/html": {"schema": {"type": "string"}},
-                                 "text/csv": {"schema": {"type": "string"}}}},
+                     "content": {
+                         "application/json": {"schema": {"type": "object"}, "example": {
+                             "model": "velocity", "load_cases": [{
+                                 "payload_kg": 20000.0, "runs": ["BR20060", "BR20080", "BR20100"],
+                                 "parameters": {"A21": 180.0, "A22": 22000.0, "A23": 2.5,
+                                                "B24": 0.08, "C25": 2500.0, "O_ff": 400.0},
+                                 "cost_rms_N": 1530.2, "n_samples": 1443}]}},
+                         "text/markdown": {"schema": {"type": "string"},
+                                           "example": "# hitchfit report: velocity\n..."},
+                         "text/html": {"schema": {"type": "string"},
+                                       "example": "<!DOCTYPE html>\n<html lang=\"en\">..."},
+                         "text/csv": {"schema": {"type": "string"}, "example":
+                                      "payload_kg,run,speed_kmh,model,rms_model_N,...\n"
+                                      "20000.0,BR20080,80.0,velocity,41234.5,...\n"}}},
                **problem_responses(401, 404, 409, 422)},
 )
 def get_report(

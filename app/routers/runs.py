@@ -112,6 +112,9 @@ record or channel; nothing is stored then.
     summary="Upload a run",
     description=_UPLOAD_DOC,
     dependencies=[Depends(require_multipart)],
+    openapi_extra={"requestBody": {"content": {"multipart/form-data": {"example": {
+        "files": ["(the bytes of BR20080.erd)", "(the bytes of BR20080.bin)"],
+        "payload_kg": 20000, "speed_kmh": 80, "channel_map": '{"brake": "PbkCh_L1"}'}}}}},
     responses={
         200: {"model": RunOut, "description": "The same upload was stored before: that run."},
         201: {"description": "Stored; `Location` is the new run.",
@@ -125,15 +128,16 @@ async def upload_run(
     services: ServicesDep,
     files: Annotated[list[UploadFile], File(
         description="The run's file(s): one .csv/.mat, or .erd + .bin, or .vs + .vsb.")],
-    payload_kg: Annotated[float | None, Form(ge=0, le=1e6, description="Cargo mass (kg).")] = None,
-    speed_kmh: Annotated[float | None, Form(gt=0, le=1000, description="Initial speed (km/h).")]
-    = None,
+    payload_kg: Annotated[float | None, Form(ge=0, le=1e6, description="Cargo mass (kg).",
+                                             examples=[20000])] = None,
+    speed_kmh: Annotated[float | None, Form(gt=0, le=1000, description="Initial speed (km/h).",
+                                            examples=[80])] = None,
     name: Annotated[str | None, Form(max_length=255, description="Run name (default: the file "
-                                     "name's stem).")] = None,
+                                     "name's stem).", examples=["BR20080"])] = None,
     channel_map: Annotated[str | None, Form(
         max_length=10_000, description='JSON object role -> channel, e.g. {"brake": "PbkCh_L1"}; '
-        'roles: speed, accel, hitch_fx, hitch_fz, brake, station, trailer_speed, trailer_accel.')]
-    = None,
+        'roles: speed, accel, hitch_fx, hitch_fz, brake, station, trailer_speed, trailer_accel.',
+        examples=['{"brake": "PbkCh_L1"}'])] = None,
 ) -> RunOut:
     cmap = _channel_map(channel_map)
     uploads = []
@@ -156,7 +160,7 @@ async def upload_run(
 def list_runs(
     session: SessionDep,
     payload_kg: Annotated[float | None, Query(ge=0, le=1e6, description="Only runs of this "
-                                              "payload (kg).")] = None,
+                                              "payload (kg).", examples=[20000])] = None,
     limit: PageLimit = 100,
     offset: PageOffset = 0,
 ) -> list[RunOut]:
@@ -209,7 +213,7 @@ def get_run_data(
         description="Channels to return (repeat or comma-separate). Canonical SI channels: "
         + ", ".join(CANONICAL_COLUMNS) + "; any other name is a channel of the file, converted "
         "to SI where the file states its unit. Default: all canonical channels the run has.",
-        max_length=2000)] = None,
+        max_length=2000, examples=[["hitch_fx_N,speed_mps"]])] = None,
     fmt: Annotated[Literal["json", "csv"], Query(alias="format")] = "json",
 ) -> Response:
     row = get_run_row(session, run_id)

@@ -84,5 +84,40 @@ def test_every_route_documents_its_errors_as_problem_details(openapi):
 
 def test_request_and_response_bodies_have_examples(openapi):
     schemas = openapi["components"]["schemas"]
-    for name in ("FitRequest", "FitOut", "RunOut", "ModelInfo", "Health", "AnalysisRequest"):
+    for name in ("FitRequest", "FitOut", "RunOut", "ModelInfo", "Health", "AnalysisRequest",
+                 "AnalysisOut"):
         assert schemas[name].get("examples"), name
+
+
+def test_every_operation_shows_an_example_of_its_body_and_answers(openapi):
+    schemas = openapi["components"]["schemas"]
+
+    def has_example(content: dict) -> bool:
+        if "example" in content or "examples" in content:
+            return True
+        schema = content.get("schema", {})
+        schema = schema.get("items", schema)
+        ref = schema.get("$ref", "")
+        return bool(ref) and bool(schemas[ref.rsplit("/", 1)[-1]].get("examples"))
+
+    for path, item in openapi["paths"].items():
+        for method, op in item.items():
+            for media, content in op.get("requestBody", {}).get("content", {}).items():
+                assert has_example(content), f"{method} {path} request {media}"
+            for status, response in op["responses"].items():
+                for media, content in response.get("content", {}).items():
+                    if not media.startswith("image/"):  # a plot's bytes have no useful example
+                        assert has_example(content), f"{method} {path} {status} {media}"
+
+
+def test_the_api_key_guards_every_documented_route_but_health(make_client, openapi):
+    client = make_client(api_key="s3cret")
+    for path, item in openapi["paths"].items():
+        url = path.format(run_id="x", fit_id="x", analysis_id="x", name="a.png")
+        for method in item:
+            r = client.request(method.upper(), url)
+            if path == "/health":
+                assert r.status_code == 200
+            else:
+                assert r.status_code == 401, f"{method} {path}: {r.status_code}"
+                assert r.headers["content-type"] == "application/problem+json"
