@@ -2,8 +2,8 @@
 
 The lifespan owns everything with a life longer than a request: it creates or migrates the
 database (Alembic ``upgrade head``), recovers from a crash (fits left ``running`` become
-``failed``, see :mod:`app.jobs`; stray temporary files and unreferenced blobs are swept), and
-starts and stops the worker process pool that runs the fits.
+``failed``, see :mod:`app.jobs`; stray temporary files, unreferenced blobs and half-written
+analyses are swept), and starts and stops the worker process pool that runs the fits.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ def _prepare(settings: Settings) -> Services:
     if recovered["failed"]:
         log.warning("%d fit(s) were running when the server stopped; marked failed",
                     recovered["failed"])
+    analysis.sweep_partial_analyses(settings.analyses_dir)
     with factory() as session:
         referenced = set(session.scalars(select(RunFileRow.sha256)))
     swept = blobs.sweep(referenced)

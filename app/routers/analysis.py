@@ -47,6 +47,14 @@ def _dir(settings: Settings, aid: str) -> FsPath:
     return settings.analyses_dir / aid
 
 
+def sweep_partial_analyses(analyses_dir: FsPath) -> int:
+    """Remove the half-written analyses a crash left (start-up only); returns how many."""
+    partials = list(analyses_dir.glob("*.partial-*")) if analyses_dir.is_dir() else []
+    for d in partials:
+        shutil.rmtree(d, ignore_errors=True)
+    return len(partials)
+
+
 def _compute(services, session, run_ids: list[str], out: FsPath) -> None:
     from optim.analysis import analyze_runs, write_analysis
 

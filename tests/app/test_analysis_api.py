@@ -60,3 +60,11 @@ def test_analysis_files_lost_from_the_data_dir_are_computed_again(client, run_fi
     again = client.post("/analysis", json={"run_ids": ids}, params={"format": "md"})
     assert again.status_code == 200 and "BR20060" in again.text
     assert client.get(f"/analysis/{body['id']}").json() == body
+
+
+def test_a_half_written_analysis_is_swept_at_start_up(make_client, data_dir):
+    partial = data_dir / "analyses" / ("0" * 32 + ".partial-123-456")
+    (partial / "plots").mkdir(parents=True)
+    (partial / "analysis.json").write_text("{")
+    make_client()
+    assert not partial.exists()
