@@ -126,9 +126,7 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RunFormatError)
     async def _run_format(request: Request, exc: RunFormatError) -> JSONResponse:
-        p = run_format_problem(exc)
-        return problem_response(p.status, p.detail, kind=p.kind, title=p.title,
-                                instance=request.url.path, **p.extensions)
+        return await _problem(request, run_format_problem(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
