@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from service_helpers import write_synthetic
+from service_helpers import run_files_in
 from sqlalchemy import create_engine, make_url, text
 
 from app.main import create_app
@@ -115,11 +115,4 @@ def client(make_client) -> TestClient:
 @pytest.fixture
 def run_files(tmp_path: Path):
     """``run_files(name, payload_kg, speed_kmh, fmt)`` -> list of (filename, bytes)."""
-
-    def make(name: str = "BR10060", payload_kg: float = 10000, speed_kmh: float = 60,
-             fmt: str = "csv-native", **kwargs) -> list[tuple[str, bytes]]:
-        paths = write_synthetic(tmp_path / "runs" / uuid.uuid4().hex[:8], name, payload_kg,
-                                speed_kmh, fmt, **kwargs)
-        return [(p.name, p.read_bytes()) for p in paths]
-
-    return make
+    return run_files_in(tmp_path / "runs")

@@ -6,9 +6,12 @@ another directory's ``conftest``).
 
 from __future__ import annotations
 
+import time
+import uuid
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from model.formats import write_run
 from model.run import RawRun, run_from_arrays
@@ -51,10 +54,47 @@ def write_synthetic(directory: Path, name: str, payload_kg: float, speed_kmh: fl
     return write_run(run.raw, directory / f"{name}{suffix}", fmt)
 
 
+def run_files_in(root: Path):
+    """``make(name, payload_kg, speed_kmh, fmt, **kwargs)`` -> list of (filename, bytes): a
+    synthetic run written in ``fmt`` under a fresh directory of ``root``."""
+
+    def make(name: str = "BR10060", payload_kg: float = 10000, speed_kmh: float = 60,
+             fmt: str = "csv-native", **kwargs) -> list[tuple[str, bytes]]:
+        paths = write_synthetic(root / uuid.uuid4().hex[:8], name, payload_kg, speed_kmh, fmt,
+                                **kwargs)
+        return [(p.name, p.read_bytes()) for p in paths]
+
+    return make
+
+
 def upload(client, files: list[tuple[str, bytes]], **form):
     """POST /runs with ``files`` as multipart field ``files``."""
     parts = [("files", (name, data, "application/octet-stream")) for name, data in files]
     return client.post("/runs", files=parts, data={k: str(v) for k, v in form.items()})
+
+
+# -- fits ------------------------------------------------------------------------------------
+
+LONG_FIT = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "restarts": 1,
+                                       "ftol": 0, "stall_iterations": 10000},
+            "cross_validate": False, "compare": []}
+"""A fit long enough to be caught running, and never stopping early by itself (the tests that
+start it cancel it, shut its server down or kill it)."""
+
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def wait_for_fit(client, fit_id: str, statuses=FINISHED, timeout_s: float = 120.0,
+                 poll_s: float = 0.1) -> dict:
+    """Poll ``GET /fits/{id}`` (TestClient or httpx) until its status is one of ``statuses``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        body = client.get(f"/fits/{fit_id}").json()
+        if body["status"] in statuses:
+            return body
+        if time.monotonic() > deadline:
+            pytest.fail(f"fit {fit_id} still {body['status']} after {timeout_s} s: {body}")
+        time.sleep(poll_s)
 
 
 def stray_files(data_dir: Path) -> list[str]:

@@ -8,14 +8,10 @@ import time
 from urllib.parse import urljoin
 
 import pytest
-from service_helpers import upload
+from service_helpers import LONG_FIT, upload, wait_for_fit
 
 QUICK = {"pso": {"particles": 12, "iterations": 30, "restarts": 1, "seed": 3},
          "cross_validate": False, "compare": []}
-# Long enough to be caught running, and never stopping early by itself.
-LONG = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "restarts": 1,
-                                   "ftol": 0, "stall_iterations": 10000},
-        "cross_validate": False, "compare": []}
 
 
 def load_case(client, run_files, payload_kg=10000, speeds=(60, 80, 100)) -> list[str]:
@@ -26,18 +22,6 @@ def load_case(client, run_files, payload_kg=10000, speeds=(60, 80, 100)) -> list
         assert r.status_code in (200, 201), r.text
         ids.append(r.json()["id"])
     return ids
-
-
-def wait_for(client, fit_id: str, statuses=("succeeded", "failed", "cancelled"),
-             timeout_s: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = client.get(f"/fits/{fit_id}").json()
-        if body["status"] in statuses:
-            return body
-        if time.monotonic() > deadline:
-            pytest.fail(f"fit {fit_id} still {body['status']} after {timeout_s} s: {body}")
-        time.sleep(0.1)
 
 
 # -- validation: 422 naming what to change, nothing queued -------------------------------------
@@ -179,7 +163,7 @@ def test_fit_runs_in_a_worker_and_reports(client, run_files):
     assert r.status_code == 202
     assert r.headers["location"] == f"/fits/{r.json()['id']}"
     assert r.json()["status"] in ("queued", "running")
-    fit = wait_for(client, r.json()["id"])
+    fit = wait_for_fit(client, r.json()["id"])
     assert fit["status"] == "succeeded", fit["error"]
     assert fit["progress"] == 1.0 and fit["error"] is None
     assert fit["started_at"] and fit["finished_at"] >= fit["started_at"]
@@ -234,7 +218,7 @@ def test_same_seed_same_result(client, run_files):
     ids = load_case(client, run_files, speeds=(60, 100))
     a = client.post("/fits", json={"run_ids": ids, **QUICK}).json()["id"]
     b = client.post("/fits", json={"run_ids": ids, **QUICK}).json()["id"]
-    fa, fb = wait_for(client, a), wait_for(client, b)
+    fa, fb = wait_for_fit(client, a), wait_for_fit(client, b)
     assert fa["status"] == fb["status"] == "succeeded"
     la, lb = fa["report"]["load_cases"][0], fb["report"]["load_cases"][0]
     assert la["cost_rms_N"] == lb["cost_rms_N"]
@@ -244,9 +228,9 @@ def test_same_seed_same_result(client, run_files):
 
 def test_cancel_a_running_and_a_queued_fit(client, run_files):
     ids = load_case(client, run_files)
-    running = client.post("/fits", json={"run_ids": ids, **LONG}).json()["id"]
+    running = client.post("/fits", json={"run_ids": ids, **LONG_FIT}).json()["id"]
     queued = client.post("/fits", json={"run_ids": ids, **QUICK}).json()["id"]
-    body = wait_for(client, running, statuses=("running",))
+    body = wait_for_fit(client, running, statuses=("running",))
     # Progress reaches the row while the swarm works.
     deadline = time.monotonic() + 60
     while body["progress_detail"] is None and time.monotonic() < deadline:
@@ -266,7 +250,7 @@ def test_cancel_a_running_and_a_queued_fit(client, run_files):
     r = client.delete(f"/fits/{running}")
     assert r.status_code == 202 and r.json()["cancel_requested"] is True
     t0 = time.monotonic()
-    done = wait_for(client, running, timeout_s=30)
+    done = wait_for_fit(client, running, timeout_s=30)
     assert done["status"] == "cancelled", done
     assert time.monotonic() - t0 < 15
     assert client.get(f"/fits/{queued}").json()["status"] == "cancelled"

@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 import pytest
-from service_helpers import upload
+from service_helpers import LONG_FIT, upload, wait_for_fit
 
 from app.db import make_engine, make_sessionmaker
 from app.jobs import (
@@ -75,11 +75,7 @@ def test_a_restarted_app_recovers_and_runs_what_was_queued(make_client, run_file
         engine.dispose()
     second = make_client()
     assert second.get(f"/fits/{'b' * 32}").json()["status"] == "failed"
-    deadline = time.monotonic() + 120
-    while second.get(f"/fits/{'c' * 32}").json()["status"] in ("queued", "running"):
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
-    assert second.get(f"/fits/{'c' * 32}").json()["status"] == "succeeded"
+    assert wait_for_fit(second, "c" * 32)["status"] == "succeeded"
     assert len(second.get("/runs").json()) == 3
 
 
@@ -179,11 +175,6 @@ def test_pooled_cost_weights_load_cases_by_samples():
     assert pooled_cost_rms_N({"load_cases": []}) is None
 
 
-LONG_REQUEST = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "restarts": 1,
-                                           "ftol": 0, "stall_iterations": 10000},
-                "cross_validate": False, "compare": []}
-
-
 def _wait_running_with_worker(client, fit_id: str) -> dict:
     deadline = time.monotonic() + 120
     while True:
@@ -196,19 +187,11 @@ def _wait_running_with_worker(client, fit_id: str) -> dict:
         time.sleep(0.1)
 
 
-def _wait_done(client, fit_id: str) -> dict:
-    deadline = time.monotonic() + 120
-    while (body := client.get(f"/fits/{fit_id}").json())["status"] in ("queued", "running"):
-        assert time.monotonic() < deadline, body
-        time.sleep(0.1)
-    return body
-
-
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 def test_graceful_shutdown_interrupts_a_running_fit(make_client, run_files):
     client = make_client()
     ids = _three_runs(client, run_files)
-    fit_id = client.post("/fits", json={"run_ids": ids, **LONG_REQUEST}).json()["id"]
+    fit_id = client.post("/fits", json={"run_ids": ids, **LONG_FIT}).json()["id"]
     _wait_running_with_worker(client, fit_id)
     t0 = time.monotonic()
     make_client.close(client)  # lifespan shutdown, as on SIGTERM
@@ -225,11 +208,11 @@ def test_a_worker_that_dies_fails_its_fit_and_the_pool_recovers(client, run_file
     import signal
 
     ids = _three_runs(client, run_files)
-    fit_id = client.post("/fits", json={"run_ids": ids, **LONG_REQUEST}).json()["id"]
+    fit_id = client.post("/fits", json={"run_ids": ids, **LONG_FIT}).json()["id"]
     running = _wait_running_with_worker(client, fit_id)
     os.kill(running["worker_pid"], signal.SIGKILL)  # the worker this test's app started
-    body = _wait_done(client, fit_id)
+    body = wait_for_fit(client, fit_id)
     assert body["status"] == "failed" and "worker process died" in body["error"]
     quick = client.post("/fits", json={"run_ids": ids, **QUICK_REQUEST}).json()["id"]
-    assert _wait_done(client, quick)["status"] == "succeeded"
+    assert wait_for_fit(client, quick)["status"] == "succeeded"
     assert client.get("/health").json()["workers"]["pool"] == "ok"

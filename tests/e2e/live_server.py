@@ -138,15 +138,3 @@ def server_env(data_dir: Path, **extra: str) -> dict[str, str]:
                HITCHFIT_LOG_LEVEL="warning")
     env.update(extra)
     return env
-
-
-def wait_for_fit(client: httpx.Client, fit_id: str, statuses=("succeeded", "failed", "cancelled"),
-                 timeout_s: float = 300.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body = client.get(f"/fits/{fit_id}").json()
-        if body["status"] in statuses:
-            return body
-        if time.monotonic() > deadline:
-            pytest.fail(f"fit {fit_id} still {body['status']} after {timeout_s} s")
-        time.sleep(0.2)

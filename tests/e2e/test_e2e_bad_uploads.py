@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
-import uuid
-
 import httpx
 import pytest
-from service_helpers import CASE_NAMES, bad_cases, stray_files, upload, write_synthetic
+from service_helpers import (
+    CASE_NAMES,
+    bad_cases,
+    run_files_in,
+    stray_files,
+    upload,
+    write_synthetic,
+)
 
 pytestmark = pytest.mark.e2e
 
 
 @pytest.fixture
 def run_files(tmp_path):
-    def make(name="BR10060", payload_kg=10000, speed_kmh=60, fmt="csv-native", **kwargs):
-        paths = write_synthetic(tmp_path / uuid.uuid4().hex[:8], name, payload_kg, speed_kmh,
-                                fmt, **kwargs)
-        return [(p.name, p.read_bytes()) for p in paths]
-
-    return make
+    return run_files_in(tmp_path)
 
 
 def _nothing_stored(http: httpx.Client, server) -> None:

@@ -5,14 +5,11 @@ from __future__ import annotations
 import time
 
 import pytest
-from live_server import alive, wait_for_fit
-from service_helpers import upload, write_synthetic
+from live_server import alive
+from service_helpers import LONG_FIT, upload, wait_for_fit, write_synthetic
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-LONG = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "restarts": 1,
-                                   "ftol": 0, "stall_iterations": 10000},
-        "cross_validate": False, "compare": []}
 QUICK = {"pso": {"particles": 12, "iterations": 30, "restarts": 1}, "cross_validate": False,
          "compare": []}
 
@@ -24,7 +21,7 @@ def test_sigkill_during_a_fit_then_restart(start_server, tmp_path):
         for speed in (60, 80, 100):
             paths = write_synthetic(tmp_path / "runs", f"BR10{speed:03d}", 10000, speed)
             ids.append(upload(http, [(p.name, p.read_bytes()) for p in paths]).json()["id"])
-        fit_id = http.post("/fits", json={"run_ids": ids, **LONG}).json()["id"]
+        fit_id = http.post("/fits", json={"run_ids": ids, **LONG_FIT}).json()["id"]
         running = wait_for_fit(http, fit_id, statuses=("running",), timeout_s=120)
         deadline = time.monotonic() + 60
         while running["progress_detail"] is None and time.monotonic() < deadline:
@@ -49,7 +46,7 @@ def test_sigkill_during_a_fit_then_restart(start_server, tmp_path):
         assert old["finished_at"] is not None
         new = http.post("/fits", json={"run_ids": ids, **QUICK})
         assert new.status_code == 202
-        done = wait_for_fit(http, new.json()["id"])
+        done = wait_for_fit(http, new.json()["id"], timeout_s=300)
         assert done["status"] == "succeeded", done["error"]
         assert http.get(f"/fits/{done['id']}/report", params={"format": "md"}).status_code == 200
         assert http.get("/health").json()["workers"]["running"] == 0

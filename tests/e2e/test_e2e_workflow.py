@@ -7,7 +7,8 @@ import json
 import subprocess
 
 import pytest
-from live_server import hitchfit_exe, wait_for_fit
+from live_server import hitchfit_exe
+from service_helpers import wait_for_fit
 
 from model.formats import read_run, write_run
 
@@ -49,7 +50,7 @@ def test_upload_fit_report_plot_and_match_the_cli(start_server, runs_in_every_fo
 
         r = http.post("/fits", json={"run_ids": ids, "pso": PSO})
         assert r.status_code == 202 and r.headers["location"].startswith("/fits/")
-        fit = wait_for_fit(http, r.json()["id"])
+        fit = wait_for_fit(http, r.json()["id"], timeout_s=300)
         assert fit["status"] == "succeeded", fit["error"]
         served = http.get(f"/fits/{fit['id']}/report").json()
         md = http.get(f"/fits/{fit['id']}/report", params={"format": "md"})
