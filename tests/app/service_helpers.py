@@ -1,4 +1,5 @@
-"""Helpers of the service tests: runs in real TruckSim formats, uploads, the blob store.
+"""Helpers of the service tests: runs in real TruckSim formats, uploads, the blob store, the
+console script.
 
 Imported by ``tests/app`` and ``tests/e2e`` (a module name of its own, so it never collides with
 another directory's ``conftest``).
@@ -6,6 +7,8 @@ another directory's ``conftest``).
 
 from __future__ import annotations
 
+import shutil
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -15,6 +18,15 @@ import pytest
 
 from model.formats import write_run
 from model.run import RawRun, run_from_arrays
+
+
+def hitchfit_exe() -> str:
+    """The installed ``hitchfit`` console script (beside this interpreter, else on PATH)."""
+    beside = Path(sys.executable).with_name("hitchfit")
+    found = str(beside) if beside.exists() else shutil.which("hitchfit")
+    if not found:
+        pytest.fail("the hitchfit console script is not installed (pip install -e .)")
+    return found
 
 
 def synthetic_run(name: str, payload_kg: float, speed_kmh: float, *, dt: float = 0.05,

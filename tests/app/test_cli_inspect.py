@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from service_helpers import hitchfit_exe
 
 from model.formats import write_run
 from model.run import G0, RawRun
@@ -18,16 +17,8 @@ KEYS = ["name", "format", "n_samples", "duration_s", "sample_interval_s", "chann
         "speed_kmh", "brake_onset_s", "peak_decel_g", "hitch_fx_min_N", "hitch_fz_static_N"]
 
 
-def _hitchfit() -> str:
-    beside = Path(sys.executable).with_name("hitchfit")
-    found = str(beside) if beside.exists() else shutil.which("hitchfit")
-    if not found:
-        pytest.fail("the hitchfit console script is not installed (pip install -e .)")
-    return found
-
-
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([_hitchfit(), "inspect", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([hitchfit_exe(), "inspect", *map(str, args)], capture_output=True, text=True,
                           timeout=120, check=False)
 
 

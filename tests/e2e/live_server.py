@@ -9,25 +9,16 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 import pytest
-
-
-def hitchfit_exe() -> str:
-    beside = Path(sys.executable).with_name("hitchfit")
-    found = str(beside) if beside.exists() else shutil.which("hitchfit")
-    if not found:
-        pytest.fail("the hitchfit console script is not installed (pip install -e .)")
-    return found
+from service_helpers import hitchfit_exe
 
 
 def free_port() -> int:
