@@ -49,6 +49,7 @@ def test_a_bad_port_variable_only_concerns_serve(monkeypatch, capsys):
 def test_invalid_settings_are_a_clean_error_naming_the_variable(monkeypatch, capsys):
     monkeypatch.setenv("HITCHFIT_WORKERS", "0")
     monkeypatch.setenv("HITCHFIT_MAX_UPLOAD_MB", "lots")
+    monkeypatch.setenv("HITCHFIT_LOG_LEVEL", "loud")
     try:
         assert main(["serve", "--port", "8999"]) == 2
     finally:
@@ -56,3 +57,4 @@ def test_invalid_settings_are_a_clean_error_naming_the_variable(monkeypatch, cap
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert "HITCHFIT_WORKERS='0'" in err and "HITCHFIT_MAX_UPLOAD_MB='lots'" in err
+    assert "HITCHFIT_LOG_LEVEL='loud'" in err
