@@ -217,7 +217,8 @@ Caps (422, naming the cap): particles x iterations x restarts x samples
     responses={202: {"description": "Queued; `Location` is the fit.",
                      "headers": {"Location": {"description": "/fits/{id}",
                                               "schema": {"type": "string"}}}},
-               **problem_responses(400, 401, 413, 415, 422, examples=JSON_BODY_EXAMPLES)},
+               **problem_responses(400, 401, 409, 413, 415, 422,
+                                 examples=JSON_BODY_EXAMPLES)},
 )
 def create_fit(
     body: FitRequest,
