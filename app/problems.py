@@ -23,6 +23,7 @@ from model.errors import RunFormatError
 
 __all__ = [
     "JSON_BODY_EXAMPLES",
+    "RUN_BYTES_LOST_EXAMPLE",
     "PROBLEM_MEDIA_TYPE",
     "Problem",
     "ProblemError",
@@ -212,6 +213,15 @@ JSON_BODY_EXAMPLES: dict[int, dict[str, Any]] = {
           "requested": 250},
 }
 """``examples=`` of :func:`problem_responses` for the routes whose body is JSON."""
+
+RUN_BYTES_LOST_EXAMPLE: dict[int, dict[str, Any]] = {
+    409: {"type": f"{TYPE_PREFIX}run-bytes-lost", "title": "Stored run bytes lost",
+          "detail": "the stored bytes of run 4f1c... (BR20080) are missing from the server's data "
+                    "directory (file BR20080.csv); upload BR20080.csv again to restore them, or "
+                    "delete the run (DELETE /runs/4f1c...)",
+          "run_id": "4f1c0b2a9d7e4e35a1f6c3b8d2e0a9f1", "file": "BR20080.csv"},
+}
+"""``examples=`` for the routes that read runs back from their stored bytes."""
 
 
 def problem_responses(*statuses: int, examples: dict[int, dict[str, Any]] | None = None,

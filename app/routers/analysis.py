@@ -22,7 +22,13 @@ from fastapi.responses import FileResponse, JSONResponse
 from sqlalchemy import select
 
 from app.dependencies import ServicesDep, SessionDep, SettingsDep, require_json
-from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses, run_format_problem
+from app.problems import (
+    JSON_BODY_EXAMPLES,
+    RUN_BYTES_LOST_EXAMPLE,
+    ProblemError,
+    problem_responses,
+    run_format_problem,
+)
 from app.routers.fits import check_run_count
 from app.run_store import rebuild_run
 from app.schemas import AnalysisOut, AnalysisRequest
@@ -134,7 +140,8 @@ _OK = {200: {"description": "The analysis (JSON), or its Markdown summary with ?
     dependencies=[Depends(require_json)],
     response_model=AnalysisOut,
     responses={**_OK, **problem_responses(400, 401, 409, 413, 415, 422,
-                                               examples=JSON_BODY_EXAMPLES)},
+                                          examples={**JSON_BODY_EXAMPLES,
+                                                    **RUN_BYTES_LOST_EXAMPLE})},
 )
 def create_analysis(body: AnalysisRequest, services: ServicesDep, session: SessionDep,
                     settings: SettingsDep, fmt: _FORMAT = "json") -> Response:

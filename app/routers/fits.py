@@ -217,8 +217,10 @@ Caps (422, naming the cap): particles x iterations x restarts x samples
     responses={202: {"description": "Queued; `Location` is the fit.",
                      "headers": {"Location": {"description": "/fits/{id}",
                                               "schema": {"type": "string"}}}},
-               **problem_responses(400, 401, 409, 413, 415, 422,
-                                 examples=JSON_BODY_EXAMPLES)},
+               **problem_responses(400, 401, 409, 413, 415, 422, examples={
+                   **JSON_BODY_EXAMPLES,
+                   409: {"type": "urn:hitchfit:problem:conflict", "detail": "a run of this fit was "
+                         "deleted while the fit was being created; upload it again"}})},
 )
 def create_fit(
     body: FitRequest,

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 
 from app.dependencies import BlobsDep, SessionDep
-from app.problems import ProblemError, problem_responses
+from app.problems import RUN_BYTES_LOST_EXAMPLE, ProblemError, problem_responses
 from app.run_store import rebuild_run
 from app.schemas import ModelInfo, ModelParameter
 from app.tables import RunRow
@@ -53,7 +53,7 @@ def catalogue(runs=None) -> list[ModelInfo]:
     "/models",
     response_model=list[ModelInfo],
     summary="The hitch-model catalogue",
-    responses=problem_responses(401, 409, 422),
+    responses=problem_responses(401, 409, 422, examples=RUN_BYTES_LOST_EXAMPLE),
 )
 def list_models(
     session: SessionDep,

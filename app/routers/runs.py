@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
 from app.dependencies import PageLimit, PageOffset, ServicesDep, SessionDep
-from app.problems import ProblemError, problem_responses
+from app.problems import RUN_BYTES_LOST_EXAMPLE, ProblemError, problem_responses
 from app.run_store import (
     CANONICAL_COLUMNS,
     delete_run,
@@ -202,7 +202,7 @@ def _fmt(x: float) -> str:
                                "hitch_fx_N": [-512.0, -515.2, -519.8]}}},
                   "text/csv": {"schema": {"type": "string"},
                                "example": "time_s,hitch_fx_N\n0.0,-512.0\n0.025,-515.2\n"}}},
-        **problem_responses(401, 404, 409, 422),
+        **problem_responses(401, 404, 409, 422, examples=RUN_BYTES_LOST_EXAMPLE),
     },
 )
 def get_run_data(
