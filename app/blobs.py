@@ -52,6 +52,7 @@ class BlobStore:
         if self._intact(final, digest):
             return digest
         final.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp.mkdir(exist_ok=True)  # the store may have been removed under a running server
         fd, tmp_name = tempfile.mkstemp(dir=self._tmp, prefix="put-")
         try:
             with os.fdopen(fd, "wb") as fh:

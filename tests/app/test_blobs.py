@@ -56,3 +56,12 @@ def test_a_damaged_blob_is_refused_on_read_and_repaired_by_a_put(tmp_path):
         store.get(d)
     assert store.put(b"the uploaded bytes") == d
     assert store.get(d) == b"the uploaded bytes"
+
+
+def test_put_recreates_a_store_removed_under_it(tmp_path):
+    import shutil
+
+    store = BlobStore(tmp_path / "blobs")
+    shutil.rmtree(tmp_path / "blobs")
+    d = store.put(b"bytes")
+    assert store.get(d) == b"bytes"

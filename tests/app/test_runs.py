@@ -307,3 +307,14 @@ def test_lost_stored_bytes_are_a_409_and_uploading_again_restores_them(client, r
     again = upload(client, files)
     assert again.status_code == 200 and again.json()["id"] == run["id"]
     assert client.get(f"/runs/{run['id']}/data").status_code == 200
+
+
+def test_uploads_work_after_the_blob_store_was_removed(client, run_files, data_dir):
+    import shutil
+
+    first = upload(client, run_files())
+    shutil.rmtree(data_dir / "blobs")
+    assert upload(client, run_files("BR10080", 10000, 80)).status_code == 201
+    again = upload(client, run_files())
+    assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
+    assert client.get(f"/runs/{first.json()['id']}/data").status_code == 200
