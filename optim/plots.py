@@ -22,19 +22,33 @@ deterministic, so a service can serve ``plots/{name}.png``:
 ``<run>`` is the run name with every character outside ``A-Z a-z 0-9 . _ -`` replaced by ``_``
 (see :func:`safe_name`); ``<payload>`` the payload in kg as an integer when it is one
 (``20000``), else with ``.`` replaced by ``p``.
+
+Speed (a fit report has some two dozen plots, and they used to take most of a fit job's time;
+``bench/bench_report.py`` measures them): figures have fixed margins in inches instead of a
+layout engine, which re-measured every text on each save; titles and the axis labels of the
+figures drawn once per run sit at fixed places instead of being re-placed from the tick labels
+at every draw; a writer keeps one figure per kind and only swaps the data
+(``reuse=``), since axes and ticks cost more to build than to draw; the two files of a figure
+share its tick positions and labels, computed once; long lines are decimated to what the
+pixel columns can show (:class:`PixelColumns`, exact envelope); PNGs are encoded from the
+Agg buffer by :func:`png_bytes`.
 """
 
 from __future__ import annotations
 
 import math
 import re
+import struct
+import zlib
 from collections.abc import Iterable, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import FixedFormatter, FixedLocator, NullLocator
 
 from model.hitch import get_model
 from model.run import Run
@@ -42,6 +56,7 @@ from model.run import Run
 __all__ = [
     "COEFFICIENTS",
     "PEAKS_VS_SPEED",
+    "PixelColumns",
     "coefficients_figure",
     "convergence_figure",
     "convergence_plot_name",
@@ -50,6 +65,7 @@ __all__ = [
     "load_transfer_figure",
     "load_transfer_plot_name",
     "peaks_vs_speed_figure",
+    "png_bytes",
     "safe_name",
     "save_figure",
     "write_analysis_plots",
@@ -94,21 +110,238 @@ def load_transfer_plot_name(run_name: str) -> str:
 
 
 def _new_figure(width_in: float, height_in: float) -> Figure:
-    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+    # No layout engine: constrained layout re-measured every text of the figure on each save
+    # (half the time of a plot); the frames below put fixed margins, in inches, where the
+    # labels go instead.
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
 
 
+def _grid(fig: Figure, nrows: int = 1, ncols: int = 1, *, left_in: float = 0.85,
+          right_in: float = 0.2, bottom_in: float = 0.55, top_in: float = 0.4,
+          hgap_in: float = 0.0, wgap_in: float = 0.0, **kwargs):
+    """``fig.subplots`` with margins and gaps given in inches (room for tick labels, axis
+    labels and titles at the default 10 pt fonts)."""
+    width_in, height_in = fig.get_size_inches()
+    inner_w = width_in - left_in - right_in
+    inner_h = height_in - bottom_in - top_in
+    # subplots_adjust's spaces are fractions of the average axes width / height.
+    axes_w = (inner_w - (ncols - 1) * wgap_in) / ncols
+    axes_h = (inner_h - (nrows - 1) * hgap_in) / nrows
+    gridspec_kw = {
+        "left": left_in / width_in, "right": 1.0 - right_in / width_in,
+        "bottom": bottom_in / height_in, "top": 1.0 - top_in / height_in,
+        "wspace": wgap_in / axes_w if ncols > 1 else 0.0,
+        "hspace": hgap_in / axes_h if nrows > 1 else 0.0,
+    }
+    height_ratios = kwargs.pop("height_ratios", None)
+    if height_ratios is not None:
+        gridspec_kw["height_ratios"] = height_ratios
+    return fig.subplots(nrows, ncols, gridspec_kw=gridspec_kw, **kwargs)
+
+
+YLABEL_FROM_LEFT_IN = 0.32
+"""Where the (rotated) y labels of single-column figures end, from the figure's left edge."""
+XLABEL_FROM_BOTTOM_IN = 0.24
+"""Where the x labels of those figures begin, from the figure's bottom edge."""
+
+
+def _pin_axis_labels(fig: Figure, axes) -> None:
+    """Axis labels at fixed distances from the figure's edges, within its margins.
+
+    Matplotlib otherwise places each label from the extents of its tick labels, measured again
+    on every draw (a tenth of a plot's time); pinned, the y labels of stacked panels also line
+    up. The margins of :func:`_grid` leave 0.5 in for y tick labels (six characters of "-1000"
+    width at 10 pt), so the labels never meet them.
+    """
+    width_in, height_in = fig.get_size_inches()
+    for ax in axes:
+        pos = ax.get_position()
+        ax.yaxis.set_label_coords((YLABEL_FROM_LEFT_IN / width_in - pos.x0) / pos.width, 0.5)
+        ax.xaxis.set_label_coords(0.5, (XLABEL_FROM_BOTTOM_IN / height_in - pos.y0) / pos.height)
+
+
+# -- drawing many samples -----------------------------------------------------------------------
+
+class PixelColumns:
+    """Envelope-preserving decimation of lines drawn over one x axis (min/max per column).
+
+    The x range is cut into ``n_columns`` equal columns; a line keeps, in each column, its
+    first and last samples and those where it is smallest and largest (the M4 scheme). The
+    drawn line then covers, in every column, exactly the vertical span of the full line and
+    joins its neighbours at the same points, so at ``n_columns`` or fewer pixels across
+    nothing visible changes; peaks and spikes are never lost. At most four samples per column
+    remain: the 1 kHz reference runs (12 001 samples) keep about 1 550 in a fit plot.
+
+    Lines with fewer than ``4 * n_columns`` samples, non-finite values, or x not sorted are
+    drawn in full.
+
+    Parameters
+    ----------
+    x
+        Sample positions along the x axis (time), shared by every line reduced.
+    n_columns
+        Columns across the plotted x range: the axes' width in pixels or more.
+    """
+
+    def __init__(self, x: np.ndarray, n_columns: int) -> None:
+        self.x = np.asarray(x, dtype=float)
+        n = self.x.shape[0]
+        self.active = False
+        if n_columns < 1 or n <= 4 * n_columns or self.x.ndim != 1:
+            return
+        x0, x1 = self.x[0], self.x[-1]
+        if not (np.isfinite(x0) and np.isfinite(x1) and x1 > x0) or np.any(np.diff(self.x) < 0):
+            return
+        edges = x0 + (x1 - x0) * np.arange(n_columns) / n_columns
+        starts = np.unique(np.searchsorted(self.x, edges, side="left"))
+        self.starts = starts[starts < n]
+        lengths = np.diff(np.append(self.starts, n))
+        self.column = np.repeat(np.arange(self.starts.size), lengths)
+        self.lasts = self.starts + lengths - 1
+        self.active = True
+
+    def _first_where(self, hit: np.ndarray) -> np.ndarray:
+        idx = np.flatnonzero(hit)
+        _, first = np.unique(self.column[idx], return_index=True)
+        return idx[first]
+
+    def reduce(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(x, y)`` of the samples to draw for the line ``y`` (same length as ``x``)."""
+        y = np.asarray(y, dtype=float)
+        if not self.active or y.shape != self.x.shape or not np.all(np.isfinite(y)):
+            return self.x, y
+        lo = np.minimum.reduceat(y, self.starts)
+        hi = np.maximum.reduceat(y, self.starts)
+        keep = np.unique(np.concatenate([
+            self.starts, self.lasts,
+            self._first_where(y == lo[self.column]), self._first_where(y == hi[self.column])]))
+        return self.x[keep], y[keep]
+
+
+def _columns(fig: Figure, ax, x: np.ndarray) -> PixelColumns:
+    """Decimation for lines over ``x`` drawn in ``ax``: one column per pixel of its width."""
+    width_px = ax.get_position().width * fig.get_figwidth() * DPI
+    return PixelColumns(x, math.ceil(width_px))
+
+
+PNG_ZLIB_LEVEL = 1
+"""zlib level of the PNGs: with the "up" filter, level 1 is a fifth of Pillow's time for
+files about a tenth larger than its default (plots are mostly flat colour)."""
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return (struct.pack(">I", len(data)) + kind + data
+            + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)) & 0xFFFFFFFF))
+
+
+def png_bytes(rgba: np.ndarray, dpi: float = DPI) -> bytes:
+    """A PNG of an ``(height, width, 4)`` uint8 image: RGB when fully opaque, else RGBA.
+
+    Every row uses PNG's "up" filter (difference to the row above; computed in one numpy
+    operation rather than Pillow's per-row adaptive choice, which took most of a plot's
+    encoding time). The pixel density is recorded (pHYs), no text chunks: same pixels, same
+    bytes.
+    """
+    img = np.ascontiguousarray(rgba, dtype=np.uint8)
+    if img.ndim != 3 or img.shape[2] != 4:
+        raise ValueError(f"expected an (height, width, 4) RGBA image, got shape {img.shape}")
+    height, width = img.shape[:2]
+    if np.all(img[:, :, 3] == 255):
+        img, color_type = img[:, :, :3], 2
+    else:
+        color_type = 6
+    rows = img.reshape(height, -1)
+    filtered = np.empty((height, rows.shape[1] + 1), dtype=np.uint8)
+    filtered[:, 0] = 2  # filter type "up"
+    filtered[0, 1:] = rows[0]
+    np.subtract(rows[1:], rows[:-1], out=filtered[1:, 1:])  # wraps modulo 256, as PNG wants
+    per_metre = round(dpi / 0.0254)
+    return (b"\x89PNG\r\n\x1a\n"
+            + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, color_type, 0, 0, 0))
+            + _png_chunk(b"pHYs", struct.pack(">IIB", per_metre, per_metre, 1))
+            + _png_chunk(b"IDAT", zlib.compress(filtered.tobytes(), PNG_ZLIB_LEVEL))
+            + _png_chunk(b"IEND", b""))
+
+
+_REUSE_ATTR = "_hitchfit_reuse"
+
+
+def _reused(reuse: Figure | None, kind: str):
+    """The axes of ``reuse`` with its data artists removed, if it is a ``kind`` figure of this
+    module; else ``None``.
+
+    Axes, ticks, labels and grid cost most of a figure's time (matplotlib builds every tick
+    from scratch, and a new renderer measures every string again): a run of figures of one kind
+    keeps them and only swaps the data. The data limits are reset, so the figure draws exactly
+    as a new one would.
+    """
+    if reuse is None or getattr(reuse, _REUSE_ATTR, (None,))[0] != kind:
+        return None
+    axes = getattr(reuse, _REUSE_ATTR)[1]
+    for ax in axes:
+        for artist in [*ax.lines, *ax.patches, *ax.collections, *ax.texts]:
+            artist.remove()
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
+        ax.relim()
+    return axes
+
+
+def _mark_reusable(fig: Figure, kind: str, axes) -> None:
+    setattr(fig, _REUSE_ATTR, (kind, tuple(axes)))
+
+
+@contextmanager
+def _ticks_fixed(fig: Figure):
+    """Every axis's tick positions and labels computed once, for both files of a figure.
+
+    Matplotlib recomputes them (locator, then formatter) several times per draw; here they are
+    computed from the final view limits and held in fixed locators and formatters (the offset
+    text included) until the block ends, when the automatic ones come back. Same ticks, same
+    labels, same bytes.
+    """
+    saved: dict[int, tuple] = {}
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        ax.get_xlim(), ax.get_ylim()  # autoscale now, as the draw would
+        for axis in (ax.xaxis, ax.yaxis):
+            # The minor positions leave out those on major ticks, as the draw does.
+            for tick_kind, locs_of in ((axis.major, axis.get_majorticklocs),
+                                       (axis.minor, axis.get_minorticklocs)):
+                if id(tick_kind) in saved or isinstance(tick_kind.locator, NullLocator):
+                    continue  # shared axes share their ticker
+                locs = np.asarray(locs_of())
+                formatter = FixedFormatter(tick_kind.formatter.format_ticks(locs))
+                formatter.set_offset_string(tick_kind.formatter.get_offset())
+                saved[id(tick_kind)] = (tick_kind, tick_kind.locator, tick_kind.formatter)
+                tick_kind.locator, tick_kind.formatter = FixedLocator(locs), formatter
+    try:
+        yield
+    finally:
+        for tick_kind, locator, formatter in saved.values():
+            tick_kind.locator, tick_kind.formatter = locator, formatter
+
+
 def save_figure(fig: Figure, out_dir: str | Path, name: str) -> tuple[Path, Path]:
-    """Write ``fig`` as ``<out_dir>/<name>.png`` and ``.svg``; returns both paths."""
+    """Write ``fig`` as ``<out_dir>/<name>.png`` and ``.svg``; returns both paths.
+
+    One Agg draw gives the PNG (encoded by :func:`png_bytes`), one SVG draw the SVG; the tick
+    positions and labels and the decimated data are shared by the two.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     png, svg = out / f"{name}.png", out / f"{name}.svg"
-    fig.savefig(png, format="png", dpi=DPI)
-    # The layout is dpi-independent and now done: freeze it rather than solve it again.
-    fig.set_layout_engine("none")
-    with matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
-        fig.savefig(svg, format="svg", metadata={"Date": None})
+    if not isinstance(fig.canvas, FigureCanvasAgg):
+        FigureCanvasAgg(fig)
+    fig.set_dpi(DPI)
+    with _ticks_fixed(fig):
+        fig.canvas.draw()
+        png.write_bytes(png_bytes(np.asarray(fig.canvas.buffer_rgba()), DPI))
+        with matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
+            fig.savefig(svg, format="svg", metadata={"Date": None})
     return png, svg
 
 
@@ -128,6 +361,7 @@ def fit_figure(
     others: Mapping[str, np.ndarray] | None = None,
     window: np.ndarray | None = None,
     onset_s: float | None = None,
+    reuse: Figure | None = None,
 ) -> Figure:
     """Measured and fitted F_xh over time, the residual (fitted - measured) beneath.
 
@@ -139,27 +373,43 @@ def fit_figure(
         Boolean mask of the samples fitted; the rest is shaded grey.
     onset_s
         Brake onset, marked with a vertical line.
+    reuse
+        A figure an earlier call returned and that is no longer needed (saved): it is redrawn
+        with these data and returned, which is faster than a new figure and gives the same
+        files. Anything else is ignored.
     """
-    fig = _new_figure(8.0, 5.5)
-    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1.4])
-    top.plot(time_s, measured_N / 1e3, color="black", lw=1.6, label="measured")
-    top.plot(time_s, fitted_N / 1e3, color="tab:red", lw=1.2, label=f"{model} (fitted)")
+    axes = _reused(reuse, "fit")
+    if axes is None:
+        fig = _new_figure(8.0, 5.5)
+        axes = _grid(fig, 2, 1, left_in=0.95, top_in=0.35, hgap_in=0.15, sharex=True,
+                     height_ratios=[3, 1.4])
+        _pin_axis_labels(fig, axes)
+        _mark_reusable(fig, "fit", axes)
+        top, bottom = axes
+        for ax in axes:
+            ax.grid(True, lw=0.3)
+        top.set_ylabel("F_xh (kN)")
+        bottom.set_ylabel("residual (kN)")
+        bottom.set_xlabel("time (s)")
+    else:
+        fig = reuse
+    top, bottom = axes
+    cols = _columns(fig, top, time_s)
+    top.plot(*cols.reduce(measured_N / 1e3), color="black", lw=1.6, label="measured")
+    top.plot(*cols.reduce(fitted_N / 1e3), color="tab:red", lw=1.2, label=f"{model} (fitted)")
     for i, (name, pred) in enumerate((others or {}).items()):
-        top.plot(time_s, pred / 1e3, lw=1.0, ls="--", color=f"C{i % 10}", label=f"{name} (fitted)")
-        bottom.plot(time_s, (pred - measured_N) / 1e3, lw=0.8, ls="--", color=f"C{i % 10}")
-    bottom.plot(time_s, (fitted_N - measured_N) / 1e3, color="tab:red", lw=1.0)
+        top.plot(*cols.reduce(pred / 1e3), lw=1.0, ls="--", color=f"C{i % 10}",
+                 label=f"{name} (fitted)")
+        bottom.plot(*cols.reduce((pred - measured_N) / 1e3), lw=0.8, ls="--", color=f"C{i % 10}")
+    bottom.plot(*cols.reduce((fitted_N - measured_N) / 1e3), color="tab:red", lw=1.0)
     bottom.axhline(0.0, color="black", lw=0.6)
     for ax in (top, bottom):
         if window is not None and not np.all(window):
             _shade_outside(ax, time_s, window)
         if onset_s is not None:
             ax.axvline(onset_s, color="grey", lw=0.8, ls=":")
-        ax.grid(True, lw=0.3)
-    top.set_ylabel("F_xh (kN)")
     top.legend(loc="best", fontsize="small")
-    top.set_title(title)
-    bottom.set_ylabel("residual (kN)")
-    bottom.set_xlabel("time (s)")
+    top.set_title(title, y=1.0)  # an explicit y skips re-measuring the axes for it
     return fig
 
 
@@ -175,24 +425,36 @@ def _shade_outside(ax, t: np.ndarray, window: np.ndarray) -> None:
 
 
 def convergence_figure(history: Sequence[Sequence[float]], *, title: str = "",
-                       best_restart: int | None = None, oracle_cost_N: float | None = None) -> Figure:
-    """Best cost per iteration of each restart, log scale; the oracle's cost as a line."""
-    fig = _new_figure(7.0, 4.2)
-    ax = fig.subplots()
+                       best_restart: int | None = None, oracle_cost_N: float | None = None,
+                       reuse: Figure | None = None) -> Figure:
+    """Best cost per iteration of each restart, log scale; the oracle's cost as a line.
+
+    ``reuse``: as for :func:`fit_figure`, an earlier convergence figure to redraw.
+    """
+    axes = _reused(reuse, "convergence")
+    if axes is None:
+        fig = _new_figure(7.0, 4.2)
+        ax = _grid(fig, left_in=0.95, top_in=0.35)
+        _pin_axis_labels(fig, [ax])
+        _mark_reusable(fig, "convergence", [ax])
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("best cost: RMS residual (N)")
+        ax.grid(True, which="both", lw=0.3)
+    else:
+        fig, (ax,) = reuse, axes
+        ax.set_prop_cycle(None)  # restart 0 takes the first colour again
     for r, h in enumerate(history):
         h = np.asarray(h, dtype=float)
         if h.size == 0:
             continue
         lw = 1.8 if r == best_restart else 1.0
         label = f"restart {r}" + (" (kept)" if r == best_restart else "")
-        ax.plot(np.arange(1, h.size + 1), np.where(h > 0, h, np.nan), lw=lw, label=label)
+        cols = _columns(fig, ax, np.arange(1, h.size + 1))
+        ax.plot(*cols.reduce(np.where(h > 0, h, np.nan)), lw=lw, label=label)
     if oracle_cost_N is not None and math.isfinite(oracle_cost_N) and oracle_cost_N > 0:
         ax.axhline(oracle_cost_N, color="black", ls="--", lw=0.9, label="least-squares optimum")
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("best cost: RMS residual (N)")
-    ax.set_title(title)
-    ax.grid(True, which="both", lw=0.3)
+    ax.set_title(title, y=1.0)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize="small")
     return fig
@@ -210,8 +472,11 @@ def coefficients_figure(load_cases: Sequence, *, title: str = "") -> Figure:
     n = max(len(names), 1)
     cols = min(3, n)
     rows = math.ceil(n / cols)
-    fig = _new_figure(3.3 * cols, 2.6 * rows + 0.5)
-    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    legend_in = 0.35 if names else 0.0
+    fig = _new_figure(3.5 * cols, 2.6 * rows + 0.5)
+    axes = np.atleast_1d(_grid(fig, rows, cols, squeeze=False, left_in=0.95, right_in=0.15,
+                               top_in=0.65 if title else 0.35, bottom_in=0.5 + legend_in,
+                               hgap_in=0.8, wgap_in=1.05)).ravel()
     x = np.array([np.nan if lc.payload_kg is None else lc.payload_kg / 1e3 for lc in load_cases])
     if np.all(np.isnan(x)):
         x = np.arange(len(load_cases), dtype=float)
@@ -228,7 +493,7 @@ def coefficients_figure(load_cases: Sequence, *, title: str = "") -> Figure:
         if np.isfinite(oracle).any():
             ax.plot(x, oracle, "x", color="black", ms=7, label="least squares")
         unit = next((lc.units.get(name) for lc in load_cases if lc.units.get(name)), "")
-        ax.set_title(name)
+        ax.set_title(name, y=1.0)
         ax.set_ylabel(unit)
         ax.set_xlabel("payload (t)")
         ax.grid(True, lw=0.3)
@@ -237,7 +502,8 @@ def coefficients_figure(load_cases: Sequence, *, title: str = "") -> Figure:
         ax.set_visible(False)
     if names:
         handles, labels = axes[0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="outside lower center", ncols=len(labels), fontsize="small")
+        fig.legend(handles, labels, loc="lower center", ncols=len(labels), fontsize="small",
+                   bbox_to_anchor=(0.5, 0.0), borderaxespad=0.3)
     if title:
         fig.suptitle(title)
     return fig
@@ -319,6 +585,7 @@ def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path,
     by_name = {r.name: r for r in runs}
     predictions = predictions if predictions is not None else fit_predictions(report, runs)
     used: set[str] = set()
+    fit_fig = conv_fig = None  # one figure of each kind, redrawn for every plot of that kind
     for lc in report.load_cases:
         for name in lc.runs:
             run, preds = by_name.get(name), predictions.get(name)
@@ -331,19 +598,21 @@ def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path,
             if metrics is not None:
                 subtitle = (f": NRMSE {metrics.nrmse_pct:.2f} %, R² {metrics.r2:.4f}, "
                             f"thesis metric {metrics.rms_error_pct:.3g} %")
-            fig = fit_figure(run.time_s, run.hitch_fx_N, model_pred,
-                             title=f"{name} ({_payload_label(lc.payload_kg)}){subtitle}",
-                             model=lc.model, others=others,
-                             window=_window_mask(run, report.settings), onset_s=run.brake_onset_s)
+            fit_fig = fit_figure(run.time_s, run.hitch_fx_N, model_pred,
+                                 title=f"{name} ({_payload_label(lc.payload_kg)}){subtitle}",
+                                 model=lc.model, others=others,
+                                 window=_window_mask(run, report.settings),
+                                 onset_s=run.brake_onset_s, reuse=fit_fig)
             plot = _unique(fit_plot_name(name), used)
-            written[plot] = save_figure(fig, out_dir, plot)
+            written[plot] = save_figure(fit_fig, out_dir, plot)
         if lc.pso.history:
-            fig = convergence_figure(
+            conv_fig = convergence_figure(
                 lc.pso.history, best_restart=lc.pso.best_restart,
                 oracle_cost_N=lc.oracle_cost_rms_N,
-                title=f"PSO convergence, {lc.model}, {_payload_label(lc.payload_kg)}")
+                title=f"PSO convergence, {lc.model}, {_payload_label(lc.payload_kg)}",
+                reuse=conv_fig)
             plot = _unique(convergence_plot_name(lc.payload_kg), used)
-            written[plot] = save_figure(fig, out_dir, plot)
+            written[plot] = save_figure(conv_fig, out_dir, plot)
     if report.load_cases:
         fig = coefficients_figure(report.load_cases, title=f"{report.model}: fitted coefficients")
         written[COEFFICIENTS] = save_figure(fig, out_dir, COEFFICIENTS)
@@ -365,7 +634,7 @@ def peaks_vs_speed_figure(analysis, *, title: str = "") -> Figure:
     """Peak |F_xh|, RMS F_xh (thesis Table 3's measure) and peak |dW_T2| against initial speed,
     per payload, with trend lines."""
     fig = _new_figure(14.0, 4.4)
-    axes = fig.subplots(1, 3)
+    axes = _grid(fig, 1, 3, left_in=1.0, right_in=0.15, top_in=0.4, wgap_in=1.1)
     quantities = (("peak_abs_hitch_fx_N", "peak |F_xh| (kN)"),
                   ("rms_hitch_fx_N", "RMS F_xh, 9 s after brake onset (kN)"),
                   ("peak_abs_load_transfer_N", "peak |load transfer| (kN)"))
@@ -395,33 +664,44 @@ def peaks_vs_speed_figure(analysis, *, title: str = "") -> Figure:
     return fig
 
 
-def load_transfer_figure(run_lt, *, title: str = "") -> Figure:
+def load_transfer_figure(run_lt, *, title: str = "", reuse: Figure | None = None) -> Figure:
     """F_zh and trailer axle load (equations and measured) and dW_T2 of one run over time.
 
-    ``run_lt`` is an :class:`optim.analysis.RunLoadTransfer`.
+    ``run_lt`` is an :class:`optim.analysis.RunLoadTransfer`; ``reuse``: as for
+    :func:`fit_figure`, an earlier load-transfer figure to redraw.
     """
-    fig = _new_figure(8.0, 7.0)
-    a, b, c = fig.subplots(3, 1, sharex=True)
-    t = run_lt.time_s
+    axes = _reused(reuse, "load_transfer")
+    if axes is None:
+        fig = _new_figure(8.0, 7.0)
+        axes = _grid(fig, 3, 1, left_in=0.95, top_in=0.35, hgap_in=0.15, sharex=True)
+        _pin_axis_labels(fig, axes)
+        _mark_reusable(fig, "load_transfer", axes)
+        a, b, c = axes
+        a.set_ylabel("F_zh (kN)")
+        b.set_ylabel("trailer axle load (kN)")
+        c.set_ylabel("load transfer (kN)")
+        c.set_xlabel("time (s)")
+        for ax in axes:
+            ax.grid(True, lw=0.3)
+    else:
+        fig = reuse
+    a, b, c = axes
+    cols = _columns(fig, a, run_lt.time_s)
     if run_lt.hitch_fz_measured_N is not None:
-        a.plot(t, run_lt.hitch_fz_measured_N / 1e3, color="black", lw=1.4, label="measured (Fz_H)")
-    a.plot(t, run_lt.hitch_fz_model_N / 1e3, color="tab:red", lw=1.1, label="Eq. 2")
-    a.set_ylabel("F_zh (kN)")
+        a.plot(*cols.reduce(run_lt.hitch_fz_measured_N / 1e3), color="black", lw=1.4,
+               label="measured (Fz_H)")
+    a.plot(*cols.reduce(run_lt.hitch_fz_model_N / 1e3), color="tab:red", lw=1.1, label="Eq. 2")
     if run_lt.axle_load_measured_N is not None:
-        b.plot(t, run_lt.axle_load_measured_N / 1e3, color="black", lw=1.4,
+        b.plot(*cols.reduce(run_lt.axle_load_measured_N / 1e3), color="black", lw=1.4,
                label=f"measured ({run_lt.axle_load_channel})")
-    b.plot(t, run_lt.axle_load_model_N / 1e3, color="tab:red", lw=1.1, label="Eq. 3")
-    b.set_ylabel("trailer axle load (kN)")
-    c.plot(t, run_lt.load_transfer_N / 1e3, color="tab:blue", lw=1.1,
+    b.plot(*cols.reduce(run_lt.axle_load_model_N / 1e3), color="tab:red", lw=1.1, label="Eq. 3")
+    c.plot(*cols.reduce(run_lt.load_transfer_N / 1e3), color="tab:blue", lw=1.1,
            label=f"dW_T2 (a_x2 from {run_lt.accel_source})")
-    c.set_ylabel("load transfer (kN)")
-    c.set_xlabel("time (s)")
-    for ax in (a, b, c):
-        ax.grid(True, lw=0.3)
+    for ax in axes:
         ax.legend(loc="best", fontsize="small")
     payload = "" if run_lt.payload_kg is None else f", {run_lt.payload_kg / 1e3:g} t"
     speed = "" if run_lt.speed_kmh is None else f", {run_lt.speed_kmh:g} km/h"
-    a.set_title(title or f"Load transfer, {run_lt.name}{payload}{speed}")
+    a.set_title(title or f"Load transfer, {run_lt.name}{payload}{speed}", y=1.0)
     return fig
 
 
@@ -434,9 +714,11 @@ def write_analysis_plots(analysis, out_dir: str | Path,
         used.add(PEAKS_VS_SPEED)
         written[PEAKS_VS_SPEED] = save_figure(peaks_vs_speed_figure(analysis), out_dir, PEAKS_VS_SPEED)
     wanted = None if run_names is None else set(run_names)
+    fig = None
     for r in analysis.runs:
         if wanted is not None and r.name not in wanted:
             continue
         plot = _unique(load_transfer_plot_name(r.name), used)
-        written[plot] = save_figure(load_transfer_figure(r), out_dir, plot)
+        fig = load_transfer_figure(r, reuse=fig)
+        written[plot] = save_figure(fig, out_dir, plot)
     return written

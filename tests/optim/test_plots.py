@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -162,3 +163,174 @@ plots.save_figure(plots.convergence_figure([[3.0, 2.0]]), {str(tmp_path)!r}, "b"
 assert "matplotlib.pyplot" not in sys.modules, "pyplot imported"
 """
     subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
+
+
+# -- speed measures: each must leave the picture as it was ----------------------------------------
+
+def spiky_signal(n, seed=0):
+    rng = np.random.default_rng(seed)
+    y = np.cumsum(rng.standard_normal(n))
+    y[n // 3] += 500.0  # one-sample spikes a decimation must not lose
+    y[2 * n // 3] -= 500.0
+    return y
+
+
+def test_pixel_columns_keep_each_columns_extremes_and_the_ends():
+    n, cols = 12_001, 500
+    x = np.linspace(0.0, 12.0, n)
+    y = spiky_signal(n)
+    xs, ys = plots.PixelColumns(x, cols).reduce(y)
+    assert 2 * cols <= xs.size <= 4 * cols
+    assert np.all(np.diff(xs) > 0)  # still a line in time order, through original samples
+    np.testing.assert_array_equal(ys, np.interp(xs, x, y))
+    assert (xs[0], xs[-1]) == (x[0], x[-1])
+    full_col = np.minimum((x - x[0]) / (x[-1] - x[0]) * cols, cols - 1).astype(int)
+    kept_col = np.minimum((xs - x[0]) / (x[-1] - x[0]) * cols, cols - 1).astype(int)
+    for c in (0, 1, cols // 3, cols // 2, 2 * cols // 3, cols - 1):
+        assert ys[kept_col == c].max() == y[full_col == c].max()
+        assert ys[kept_col == c].min() == y[full_col == c].min()
+    assert ys.max() == y.max() and ys.min() == y.min()  # the spikes
+
+
+def test_pixel_columns_leave_short_unsorted_or_non_finite_lines_whole():
+    x = np.linspace(0.0, 1.0, 1000)
+    y = spiky_signal(1000)
+    for xx, yy, cols in ((x, y, 400), (x[::-1], y, 100)):  # too few samples; x not sorted
+        xs, ys = plots.PixelColumns(xx, cols).reduce(yy)
+        np.testing.assert_array_equal(xs, xx)
+        np.testing.assert_array_equal(ys, yy)
+    with_nan = y.copy()
+    with_nan[10] = np.nan
+    xs, ys = plots.PixelColumns(x, 100).reduce(with_nan)
+    assert xs.size == 1000 and np.isnan(ys[10])
+
+
+def test_fit_figure_at_1khz_draws_fewer_points_with_the_full_envelope():
+    t = np.arange(0.0, 12.0 + 5e-4, 1e-3)
+    measured = spiky_signal(t.size) * 100.0
+    fitted = measured + 2e3 * np.sin(7 * t)
+    fig = plots.fit_figure(t, measured, fitted)
+    top, bottom = fig.axes
+    drawn = top.get_lines()[0]
+    assert drawn.get_label() == "measured"
+    assert len(drawn.get_xdata()) < t.size / 3
+    assert drawn.get_ydata().max() == measured.max() / 1e3
+    assert drawn.get_ydata().min() == measured.min() / 1e3
+    residual = bottom.get_lines()[0].get_ydata()
+    np.testing.assert_allclose([residual.min(), residual.max()],
+                               [np.min(fitted - measured) / 1e3, np.max(fitted - measured) / 1e3])
+
+
+def _svg_and_png(fig, tmp_path, name):
+    png, svg = plots.save_figure(fig, tmp_path, name)
+    return png.read_bytes(), svg.read_bytes()
+
+
+def test_a_reused_figure_writes_the_same_files_as_a_new_one(tmp_path):
+    t = np.linspace(0, 8, 321)
+    a = dict(time_s=t, measured_N=-3e4 * np.sin(t), fitted_N=-2.9e4 * np.sin(t), title="first",
+             others={"legacy": -2.5e4 * np.sin(t)}, window=t < 6, onset_s=1.0)
+    b = dict(time_s=t[:200] * 1.5, measured_N=5e4 * np.cos(t[:200]), fitted_N=4.8e4 * np.cos(t[:200]),
+             title="second", model="velocity")
+    first = plots.fit_figure(**a)
+    _svg_and_png(first, tmp_path / "old", "a")
+    reused = plots.fit_figure(**b, reuse=first)
+    assert reused is first
+    assert [line.get_label() for line in reused.axes[0].get_lines()] == ["measured",
+                                                                         "velocity (fitted)"]
+    assert _svg_and_png(reused, tmp_path / "reused", "b") == _svg_and_png(
+        plots.fit_figure(**b), tmp_path / "new", "b")
+
+    conv = plots.convergence_figure([[9.0, 5.0, 4.0], [8.0, 3.0]], best_restart=1, oracle_cost_N=2.0)
+    _svg_and_png(conv, tmp_path / "old", "c")
+    again = plots.convergence_figure([[7.0, 6.0, 1.0]], best_restart=0, reuse=conv)
+    assert again is conv and len(again.axes[0].get_lines()) == 1
+    assert again.axes[0].get_lines()[0].get_color() == plots.convergence_figure(
+        [[1.0]]).axes[0].get_lines()[0].get_color()  # the colour cycle starts over
+    assert _svg_and_png(again, tmp_path / "reused", "c") == _svg_and_png(
+        plots.convergence_figure([[7.0, 6.0, 1.0]], best_restart=0), tmp_path / "new", "c")
+
+    theta = list(THETA.values())
+    analysis = analyze_runs([velocity_run("BR10060", 10000, 60, theta),
+                             velocity_run("BR30100", 30000, 100, theta, dt=0.02)])
+    lt = plots.load_transfer_figure(analysis.runs[0])
+    _svg_and_png(lt, tmp_path / "old", "l")
+    lt = plots.load_transfer_figure(analysis.runs[1], reuse=lt)
+    assert _svg_and_png(lt, tmp_path / "reused", "l") == _svg_and_png(
+        plots.load_transfer_figure(analysis.runs[1]), tmp_path / "new", "l")
+    # Another kind of figure is not reused.
+    assert plots.fit_figure(**b, reuse=lt) is not lt
+
+
+def test_save_figure_leaves_the_ticks_automatic(tmp_path):
+    fig = plots.fit_figure(np.linspace(0, 5, 100), np.arange(100.0), np.arange(100.0))
+    before = [type(ax.yaxis.get_major_locator()) for ax in fig.axes]
+    plots.save_figure(fig, tmp_path, "a")
+    assert [type(ax.yaxis.get_major_locator()) for ax in fig.axes] == before
+    assert not any(isinstance(ax.yaxis.get_major_formatter(), plots.FixedFormatter)
+                   for ax in fig.axes)
+
+
+def test_png_bytes_decode_to_the_pixels_given():
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    opaque = rng.integers(0, 256, (37, 53, 4), dtype=np.uint8)
+    opaque[:, :, 3] = 255
+    clear = opaque.copy()
+    clear[5:9, 7:20, 3] = 40
+    for rgba, mode in ((opaque, "RGB"), (clear, "RGBA")):
+        data = plots.png_bytes(rgba, dpi=110)
+        assert data.startswith(PNG_MAGIC) and data == plots.png_bytes(rgba.copy(), dpi=110)
+        with Image.open(io.BytesIO(data)) as img:
+            assert img.mode == mode and img.size == (53, 37)
+            assert round(img.info["dpi"][0]) == 110
+            np.testing.assert_array_equal(np.asarray(img.convert("RGBA")), rgba)
+
+
+def _text_boxes(fig):
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = []
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        (x0, x1), (y0, y1) = sorted(ax.get_xlim()), sorted(ax.get_ylim())
+        labels = [t for t in ax.get_xticklabels() if x0 <= t.get_position()[0] <= x1]
+        labels += [t for t in ax.get_yticklabels() if y0 <= t.get_position()[1] <= y1]
+        texts = [ax.title, ax.xaxis.label, ax.yaxis.label, ax.xaxis.get_offset_text(),
+                 ax.yaxis.get_offset_text(), *labels]
+        boxes += [(ax, t, t.get_window_extent(renderer)) for t in texts
+                  if t.get_visible() and t.get_text()]
+    return boxes
+
+
+def test_fixed_margins_keep_every_label_inside_the_figure_and_clear_of_the_tick_labels():
+    theta = list(THETA.values())
+    runs = [velocity_run(f"BR{p:02d}{s:03d}", p * 1000, s, theta) for p in (10, 30) for s in (60, 100)]
+    analysis = analyze_runs(runs)
+    wide = np.linspace(-1500e3, 1200e3, 161)  # five-character tick labels in kN
+    figures = [
+        plots.fit_figure(runs[0].time_s, runs[0].hitch_fx_N, runs[0].hitch_fx_N * 1.01,
+                         title="BR10060 (10 t): NRMSE 1.00 %, R² 0.9999, thesis metric 0.01 %",
+                         others={"legacy": runs[0].hitch_fx_N * 0.9}),
+        plots.fit_figure(np.linspace(0, 8, 161), wide, wide + 5e4, title="wide"),
+        plots.convergence_figure([[3e5, 2e4, 9e3], [4e5, 1e4]], best_restart=0, oracle_cost_N=8e3,
+                                 title="PSO convergence, velocity, 10 t"),
+        plots.coefficients_figure([load_case(p * 1e3, runs, scale=p / 10) for p in (10, 20, 30)],
+                                  title="velocity: fitted coefficients"),
+        plots.peaks_vs_speed_figure(analysis),
+        plots.load_transfer_figure(analysis.runs[0]),
+    ]
+    for i, fig in enumerate(figures):
+        frame = fig.bbox
+        boxes = _text_boxes(fig)
+        for _, text, box in boxes:
+            assert frame.x0 <= box.x0 and box.x1 <= frame.x1, (i, text.get_text())
+            assert frame.y0 <= box.y0 and box.y1 <= frame.y1, (i, text.get_text())
+        for ax, text, box in boxes:
+            if text not in (ax.xaxis.label, ax.yaxis.label):
+                continue
+            ticks = [b for a, t, b in boxes if a is ax and t in
+                     (*ax.get_xticklabels(), *ax.get_yticklabels())]
+            assert ticks and not any(box.overlaps(b) for b in ticks), (i, text.get_text())
