@@ -214,6 +214,15 @@ def _pair(files: Mapping[str, bytes]) -> tuple[str, str, str | None]:
             f"(1, 0, 0, 0, 4 or 8, n_channels) ({looks}); a VS header needs its .vsb",
             source=_name(primary),
         )
+    # TruckSim writes a header and its data under one name; BR10060.erd with BR10080.bin would
+    # otherwise read as one run whenever the two have the same channel count.
+    want = PurePath(_name(primary)).with_suffix(_SIBLING[kind]).name
+    if _name(sibling).lower() != want.lower():
+        raise RunFormatError(
+            f"mismatched pair: {_name(sibling)} is not {want}; {_WHAT[kind]} and its data file "
+            "carry the same name (rename them back to the names the solver wrote)",
+            source=_name(primary),
+        )
     return kind, primary, sibling
 
 

@@ -368,3 +368,15 @@ def test_nan_in_station_costs_only_the_cross_check(tmp_path):
     run = read_run(write_run(raw, tmp_path / "BR20080.csv", "csv-native")[0])
     assert run.n_samples == raw.data.shape[0]
     assert any("'Station' has NaN or inf" in w for w in run.metadata["warnings"])
+
+
+@pytest.mark.parametrize("fmt,data_suffix", [("erd", ".bin"), ("vs64", ".vsb")])
+def test_upload_pair_under_two_names_is_a_mismatch(tmp_path, fmt, data_suffix):
+    header, data = write_run(braking(), tmp_path / f"BR10060{'.erd' if fmt == 'erd' else '.vs'}", fmt)
+    files = {header.name: header.read_bytes(), f"BR10080{data_suffix}": data.read_bytes()}
+    with pytest.raises(RunFormatError, match=rf"BR10060\.\w+: mismatched pair: BR10080\{data_suffix} "
+                                             rf"is not BR10060\{data_suffix}"):
+        read_raw_files(files)
+    # the same bytes under the solver's names are one run, whatever the case of the names
+    files = {header.name: header.read_bytes(), f"br10060{data_suffix.upper()}": data.read_bytes()}
+    assert read_raw_files(files).names == braking().names
