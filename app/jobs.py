@@ -98,7 +98,7 @@ def fit_options_from_request(request: dict[str, Any], run_names: dict[str, str],
     run_names
         Run id -> run name (weights are given by id over HTTP, by name to the engine).
     time_budget_s
-        The server's per-swarm budget, if any.
+        The server's wall-time budget of the whole job, if any.
     """
     from optim.fit import FitOptions
 

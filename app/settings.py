@@ -61,7 +61,7 @@ class Settings(BaseSettings):
     max_iterations: int = Field(10000, ge=1, description="Most PSO iterations per restart.")
     max_restarts: int = Field(20, ge=1, description="Most PSO restarts per swarm.")
     fit_time_budget_s: float | None = Field(
-        None, gt=0, description="Wall-time budget of each swarm of a fit (unset: iterations only)."
+        None, gt=0, description="Wall-time budget of a whole fit job: every load case, restart, compared model and cross-validation fold (unset: iterations only)."
     )
     progress_interval_s: float = Field(
         0.25, gt=0, description="Fit progress is written to (and the cancel flag read from) the "

@@ -183,7 +183,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-cross-validation", action="store_true",
                         help="skip leave-one-speed-out cross-validation")
     parser.add_argument("--time-budget", type=float_arg, metavar="S",
-                        help="wall-time budget of each swarm (s)")
+                        help="wall-time budget of the whole job: load cases, restarts, compared models, cross-validation (s)")
     parser.add_argument("--embed-plots", action="store_true",
                         help="embed the PNGs into report.html instead of linking plots/")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
