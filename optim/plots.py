@@ -49,6 +49,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FixedFormatter, FixedLocator, NullLocator
+from matplotlib.transforms import blended_transform_factory
 
 from model.hitch import get_model
 from model.run import Run
@@ -152,14 +153,79 @@ def _pin_axis_labels(fig: Figure, axes) -> None:
 
     Matplotlib otherwise places each label from the extents of its tick labels, measured again
     on every draw (a tenth of a plot's time); pinned, the y labels of stacked panels also line
-    up. The margins of :func:`_grid` leave 0.5 in for y tick labels (six characters of "-1000"
-    width at 10 pt), so the labels never meet them.
+    up. The labels are pinned in inches from the figure's edges, so when
+    :func:`_room_for_tick_labels` widens a margin they stay put and the tick labels move away
+    from them.
     """
-    width_in, height_in = fig.get_size_inches()
     for ax in axes:
-        pos = ax.get_position()
-        ax.yaxis.set_label_coords((YLABEL_FROM_LEFT_IN / width_in - pos.x0) / pos.width, 0.5)
-        ax.xaxis.set_label_coords(0.5, (XLABEL_FROM_BOTTOM_IN / height_in - pos.y0) / pos.height)
+        ax.yaxis.set_label_coords(YLABEL_FROM_LEFT_IN, 0.5, transform=blended_transform_factory(
+            fig.dpi_scale_trans, ax.transAxes))
+        ax.xaxis.set_label_coords(0.5, XLABEL_FROM_BOTTOM_IN, transform=blended_transform_factory(
+            ax.transAxes, fig.dpi_scale_trans))
+
+
+Y_TICK_LABEL_ROOM_IN = 0.48
+"""Room the margins of :func:`_grid` (as used here) leave for y tick labels: "-1000" or
+"79.25" at 10 pt. Wider labels make :func:`_room_for_tick_labels` widen the margin."""
+
+
+def _widest_in(renderer, axis, labels: Sequence[str]) -> float:
+    """Width (in) of the widest of ``labels`` in ``axis``'s tick label font (the two longest
+    strings are measured: digits are of one width)."""
+    ticks = axis.get_major_ticks(1)
+    if not labels or not ticks:
+        return 0.0
+    prop = ticks[0].label1.get_fontproperties()
+    widths = [renderer.get_text_width_height_descent(text, prop, ismath="$" in text)[0]
+              for text in sorted(labels, key=len)[-2:]]
+    return max(widths) / renderer.dpi
+
+
+@contextmanager
+def _room_for_tick_labels(fig: Figure, labels_of):
+    """Widen the left margin and column gaps while y tick labels are wider than the room the
+    fixed margins leave (:data:`Y_TICK_LABEL_ROOM_IN`); the usual figure is left as it is.
+
+    ``labels_of(axis)`` gives the tick labels an axis will draw. Constrained layout did this
+    for every figure at a high price; here it costs measuring the two longest labels.
+    """
+    if fig.get_layout_engine() is not None:  # the engine makes room itself
+        yield
+        return
+    renderer = fig.canvas.get_renderer()
+    width_in = fig.get_figwidth()
+    grids: dict[int, list] = {}
+    for ax in fig.axes:
+        spec = ax.get_subplotspec() if ax.get_visible() else None
+        if spec is None:
+            continue
+        excess = _widest_in(renderer, ax.yaxis, labels_of(ax.yaxis)) - Y_TICK_LABEL_ROOM_IN
+        entry = grids.setdefault(id(spec.get_gridspec()), [spec.get_gridspec(), 0.0, 0.0, []])
+        side = 1 if spec.colspan.start == 0 else 2  # the left margin, or a gap between columns
+        entry[side] = max(entry[side], excess)
+        entry[3].append(ax)
+    saved = []
+    for grid, left_excess, gap_excess, axes in grids.values():
+        if left_excess <= 0 and gap_excess <= 0:
+            continue
+        params, ncols = grid.get_subplot_params(fig), grid.ncols
+        axes_in = (params.right - params.left) * width_in / (ncols + params.wspace * (ncols - 1))
+        left_in = params.left * width_in + max(left_excess, 0.0)
+        gap_in = params.wspace * axes_in + max(gap_excess, 0.0)
+        axes_in = (params.right * width_in - left_in - (ncols - 1) * gap_in) / ncols
+        saved.append((grid, params.left, params.wspace,
+                      [(ax, ax.get_position(original=True), ax.get_in_layout()) for ax in axes]))
+        grid.update(left=left_in / width_in, wspace=gap_in / axes_in if ncols > 1 else 0.0)
+        for ax in axes:  # GridSpec.update moves the axes of pyplot's figures only
+            ax.set_position(ax.get_subplotspec().get_position(fig))
+    try:
+        yield
+    finally:
+        for grid, left, wspace, axes in saved:
+            grid.update(left=left, wspace=wspace)
+            for ax, position, in_layout in axes:
+                ax.set_position(position)
+                ax.set_in_layout(in_layout)
 
 
 # -- drawing many samples -----------------------------------------------------------------------
@@ -261,7 +327,7 @@ def png_bytes(rgba: np.ndarray, dpi: float = DPI) -> bytes:
     return (b"\x89PNG\r\n\x1a\n"
             + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, color_type, 0, 0, 0))
             + _png_chunk(b"pHYs", struct.pack(">IIB", per_metre, per_metre, 1))
-            + _png_chunk(b"IDAT", zlib.compress(filtered.tobytes(), PNG_ZLIB_LEVEL))
+            + _png_chunk(b"IDAT", zlib.compress(filtered, PNG_ZLIB_LEVEL))
             + _png_chunk(b"IEND", b""))
 
 
@@ -303,6 +369,7 @@ def _ticks_fixed(fig: Figure):
     labels, same bytes.
     """
     saved: dict[int, tuple] = {}
+    drawn: dict[int, list[str]] = {}  # id(axis) -> labels of its major ticks in view
     for ax in fig.axes:
         if not ax.get_visible():
             continue
@@ -311,18 +378,33 @@ def _ticks_fixed(fig: Figure):
             # The minor positions leave out those on major ticks, as the draw does.
             for tick_kind, locs_of in ((axis.major, axis.get_majorticklocs),
                                        (axis.minor, axis.get_minorticklocs)):
-                if id(tick_kind) in saved or isinstance(tick_kind.locator, NullLocator):
-                    continue  # shared axes share their ticker
-                locs = np.asarray(locs_of())
-                formatter = FixedFormatter(tick_kind.formatter.format_ticks(locs))
-                formatter.set_offset_string(tick_kind.formatter.get_offset())
-                saved[id(tick_kind)] = (tick_kind, tick_kind.locator, tick_kind.formatter)
-                tick_kind.locator, tick_kind.formatter = FixedLocator(locs), formatter
+                if isinstance(tick_kind.locator, NullLocator):
+                    continue
+                if id(tick_kind) not in saved:  # shared axes share their ticker
+                    locs = np.asarray(locs_of())
+                    formatter = FixedFormatter(tick_kind.formatter.format_ticks(locs))
+                    formatter.set_offset_string(tick_kind.formatter.get_offset())
+                    saved[id(tick_kind)] = (tick_kind, tick_kind.locator, tick_kind.formatter)
+                    tick_kind.locator, tick_kind.formatter = FixedLocator(locs), formatter
+                if tick_kind is axis.major:
+                    lo, hi = sorted(axis.get_view_interval())
+                    tol = (hi - lo) * 1e-10
+                    drawn[id(axis)] = [
+                        text for loc, text in zip(tick_kind.locator(), tick_kind.formatter.seq,
+                                                  strict=True)
+                        if lo - tol <= loc <= hi + tol]
     try:
-        yield
+        yield lambda axis: drawn.get(id(axis), [])
     finally:
         for tick_kind, locator, formatter in saved.values():
             tick_kind.locator, tick_kind.formatter = locator, formatter
+
+
+@contextmanager
+def _ready_to_save(fig: Figure):
+    """Ticks fixed and room made for their labels, as both files of ``fig`` are drawn."""
+    with _ticks_fixed(fig) as labels_of, _room_for_tick_labels(fig, labels_of):
+        yield
 
 
 def save_figure(fig: Figure, out_dir: str | Path, name: str) -> tuple[Path, Path]:
@@ -337,7 +419,7 @@ def save_figure(fig: Figure, out_dir: str | Path, name: str) -> tuple[Path, Path
     if not isinstance(fig.canvas, FigureCanvasAgg):
         FigureCanvasAgg(fig)
     fig.set_dpi(DPI)
-    with _ticks_fixed(fig):
+    with _ready_to_save(fig):
         fig.canvas.draw()
         png.write_bytes(png_bytes(np.asarray(fig.canvas.buffer_rgba()), DPI))
         with matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):

@@ -289,7 +289,6 @@ def test_png_bytes_decode_to_the_pixels_given():
 
 
 def _text_boxes(fig):
-    fig.canvas.draw()
     renderer = fig.canvas.get_renderer()
     boxes = []
     for ax in fig.axes:
@@ -305,32 +304,55 @@ def _text_boxes(fig):
     return boxes
 
 
-def test_fixed_margins_keep_every_label_inside_the_figure_and_clear_of_the_tick_labels():
-    theta = list(THETA.values())
-    runs = [velocity_run(f"BR{p:02d}{s:03d}", p * 1000, s, theta) for p in (10, 30) for s in (60, 100)]
-    analysis = analyze_runs(runs)
-    wide = np.linspace(-1500e3, 1200e3, 161)  # five-character tick labels in kN
-    figures = [
-        plots.fit_figure(runs[0].time_s, runs[0].hitch_fx_N, runs[0].hitch_fx_N * 1.01,
-                         title="BR10060 (10 t): NRMSE 1.00 %, R² 0.9999, thesis metric 0.01 %",
-                         others={"legacy": runs[0].hitch_fx_N * 0.9}),
-        plots.fit_figure(np.linspace(0, 8, 161), wide, wide + 5e4, title="wide"),
-        plots.convergence_figure([[3e5, 2e4, 9e3], [4e5, 1e4]], best_restart=0, oracle_cost_N=8e3,
-                                 title="PSO convergence, velocity, 10 t"),
-        plots.coefficients_figure([load_case(p * 1e3, runs, scale=p / 10) for p in (10, 20, 30)],
-                                  title="velocity: fitted coefficients"),
-        plots.peaks_vs_speed_figure(analysis),
-        plots.load_transfer_figure(analysis.runs[0]),
-    ]
-    for i, fig in enumerate(figures):
+def assert_labels_readable(fig, name):
+    """Every text inside the figure, no axis label on a tick label, as the files are drawn."""
+    with plots._ready_to_save(fig):
+        fig.canvas.draw()
         frame = fig.bbox
         boxes = _text_boxes(fig)
         for _, text, box in boxes:
-            assert frame.x0 <= box.x0 and box.x1 <= frame.x1, (i, text.get_text())
-            assert frame.y0 <= box.y0 and box.y1 <= frame.y1, (i, text.get_text())
+            assert frame.x0 <= box.x0 and box.x1 <= frame.x1, (name, text.get_text())
+            assert frame.y0 <= box.y0 and box.y1 <= frame.y1, (name, text.get_text())
         for ax, text, box in boxes:
             if text not in (ax.xaxis.label, ax.yaxis.label):
                 continue
             ticks = [b for a, t, b in boxes if a is ax and t in
                      (*ax.get_xticklabels(), *ax.get_yticklabels())]
-            assert ticks and not any(box.overlaps(b) for b in ticks), (i, text.get_text())
+            assert ticks and not any(box.overlaps(b) for b in ticks), (name, text.get_text())
+        return [ax.get_position().x0 for ax in fig.axes]
+
+
+def test_fixed_margins_keep_every_label_inside_the_figure_and_clear_of_the_tick_labels():
+    theta = list(THETA.values())
+    runs = [velocity_run(f"BR{p:02d}{s:03d}", p * 1000, s, theta) for p in (10, 30) for s in (60, 100)]
+    analysis = analyze_runs(runs)
+    figures = {
+        "fit": plots.fit_figure(runs[0].time_s, runs[0].hitch_fx_N, runs[0].hitch_fx_N * 1.01,
+                                title="BR10060 (10 t): NRMSE 1.00 %, R² 0.9999, thesis metric 0.01 %",
+                                others={"legacy": runs[0].hitch_fx_N * 0.9}),
+        "convergence": plots.convergence_figure([[3e5, 2e4, 9e3], [4e5, 1e4]], best_restart=0,
+                                                oracle_cost_N=8e3, title="PSO convergence, 10 t"),
+        "coefficients": plots.coefficients_figure(
+            [load_case(p * 1e3, runs, scale=p / 10) for p in (10, 20, 30)], title="coefficients"),
+        "peaks": plots.peaks_vs_speed_figure(analysis),
+        "load transfer": plots.load_transfer_figure(analysis.runs[0]),
+    }
+    for name, fig in figures.items():
+        assert_labels_readable(fig, name)
+
+
+def test_margins_grow_for_wide_tick_labels_and_only_then():
+    t = np.linspace(0, 8, 161)
+    usual = plots.fit_figure(t, -8e4 * np.sin(t), -7.9e4 * np.sin(t))
+    left_usual = assert_labels_readable(usual, "usual")
+    assert left_usual == [ax.get_position().x0 for ax in usual.axes]  # nothing moved
+    for name, y in (("five digits", np.linspace(-15e6, 12e6, 161)),  # -15000 kN
+                    ("decimals", -79.3e3 + 60.0 * np.sin(t))):  # -79.32 ... -79.24 kN
+        fig = plots.fit_figure(t, y, y * 1.0001, title=name)
+        left = assert_labels_readable(fig, name)
+        assert left[0] > left_usual[0], name  # made room while drawing...
+        assert fig.axes[0].get_position().x0 == left_usual[0]  # ...and gave it back
+    cases = [load_case(p * 1e3, [], scale=s) for p, s in ((10, 1.0), (20, -3.0), (30, 2.0))]
+    for lc in cases:
+        lc.parameters["A23"] = -123456.7 * lc.parameters["A23"]  # "-600000"-wide labels
+    assert_labels_readable(plots.coefficients_figure(cases), "coefficients")
