@@ -33,6 +33,8 @@ from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import matplotlib  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 import optim  # noqa: E402
 import optim.plots as new_plots  # noqa: E402
@@ -112,6 +114,31 @@ def time_report(module, report, runs, repeat: int, scratch: Path) -> tuple:
     return (*best, sizes(written))
 
 
+@contextmanager
+def phase_clock(phases: dict[str, float]) -> Iterator[None]:
+    """Add the time spent in Agg draws, PNG encoding and SVG saves into ``phases``."""
+    targets = [(FigureCanvasAgg, "draw", "Agg draw"), (new_plots, "png_bytes", "PNG encode"),
+               (Figure, "savefig", "SVG save")]
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in targets]
+
+    def timed(fn, phase):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                phases[phase] = phases.get(phase, 0.0) + time.perf_counter() - t0
+        return wrapper
+
+    for (owner, name, phase), (_, _, fn) in zip(targets, originals, strict=True):
+        setattr(owner, name, timed(fn, phase))
+    try:
+        yield
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+
+
 def sizes(written: dict) -> tuple[int, int, int]:
     """Number of plots, bytes of their PNGs, bytes of their SVGs."""
     pngs = [p for k, p in written.items() if k.endswith(".png")]
@@ -139,10 +166,16 @@ def main(argv: list[str] | None = None) -> int:
             new = time_report(new_plots, report, runs, args.repeat, scratch / label / "new")
             before = (time_report(old, report, runs, args.repeat, scratch / label / "old") if old
                       else (*QUOTED_BEFORE_S[label], None))
+            phases: dict[str, float] = {}
+            clock = [0.0]
+            with plots_as(new_plots, clock), phase_clock(phases):
+                write_report(report, runs, scratch / label / "phases")
+            phases["figures, data, files"] = clock[0] - sum(phases.values())
             lines = [line for line in
                      new_plots.fit_figure(runs[0].time_s, runs[0].hitch_fx_N, runs[0].hitch_fx_N)
                      .axes[0].get_lines()]
-            results.append((label, runs[0].n_samples, before, new, len(lines[0].get_xdata())))
+            results.append((label, runs[0].n_samples, before, new, len(lines[0].get_xdata()),
+                            phases))
 
     source = (f"optim/plots.py at {OLD_PLOTS_COMMIT[:7]} (from git)" if old
               else "quoted: measured when the speed-up was made (git not available)")
@@ -153,17 +186,20 @@ def main(argv: list[str] | None = None) -> int:
             f"{'new total':>9s} {'plots':>6s} {'rest':>6s} | {'new/old total':>13s} {'plots':>6s}")
     print(head)
     print("-" * len(head))
-    for label, n, (ot, op, orest, _), (nt, np_, nrest, _), _ in results:
+    for label, n, (ot, op, orest, _), (nt, np_, nrest, _), _, _ in results:
         print(f"{label:6s} {n:7d} | {ot:8.2f}s {op:5.2f}s {orest:5.2f}s | {nt:8.2f}s {np_:5.2f}s "
               f"{nrest:5.2f}s | {nt / ot:13.2f} {np_ / op:6.2f}")
     print()
-    for label, n, before, new, kept in results:
+    for label, n, before, new, kept, _ in results:
         count, png_new, svg_new = new[3]
         text = f"{label}: {count} plots, new PNG {png_new / 1e6:.2f} MB + SVG {svg_new / 1e6:.2f} MB"
         if before[3] is not None:
             _, png_old, svg_old = before[3]
             text += f" (old {png_old / 1e6:.2f} + {svg_old / 1e6:.2f} MB)"
         print(text + f"; a run's measured F_xh line draws {kept} of {n} samples")
+    print("\nwhere the new plots' time goes (one more round, s):")
+    for label, *_, phases in results:
+        print(f"  {label:6s} " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items()))
     return 0
 
 
