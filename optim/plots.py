@@ -20,8 +20,12 @@ deterministic, so a service can serve ``plots/{name}.png``:
 ============================  =================================================================
 
 ``<run>`` is the run name with every character outside ``A-Z a-z 0-9 . _ -`` replaced by ``_``
-(see :func:`safe_name`); ``<payload>`` the payload in kg as an integer when it is one
-(``20000``), else with ``.`` replaced by ``p``.
+(see :func:`safe_name`); a name longer than :data:`SAFE_NAME_MAX` characters is cut and ends
+in ``_`` and ten hex digits of the full name's SHA-256, so file names stay well below the
+255 bytes file systems allow and two long names sharing a prefix stay apart. A plot whose
+name another plot of the same report already took gets ``-2``, ``-3`` and so on.
+``<payload>`` is the payload in kg as an integer when it is one (``20000``), else with ``.``
+replaced by ``p``.
 
 Speed (a fit report has some two dozen plots, and they used to take most of a fit job's time;
 ``bench/bench_report.py`` measures them): figures have fixed margins in inches instead of a
@@ -36,6 +40,7 @@ Agg buffer by :func:`png_bytes`.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 import struct
@@ -82,10 +87,25 @@ SVG_HASH_SALT = "hitchfit"
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
 
+SAFE_NAME_MAX = 100
+"""Longest :func:`safe_name` (characters, all ASCII): with the longest prefix
+(``load_transfer_``), a ``-<n>`` for a taken name and the extension, a plot's file name stays
+near 120 bytes, and within the 200 characters the service accepts for a plot name."""
+
+_HASH_DIGITS = 10
+
 
 def safe_name(text: str) -> str:
-    """``text`` as a file-name fragment: characters outside ``[A-Za-z0-9._-]`` become ``_``."""
+    """``text`` as a file-name fragment: characters outside ``[A-Za-z0-9._-]`` become ``_``.
+
+    Fragments longer than :data:`SAFE_NAME_MAX` keep their first characters and end in ``_``
+    and the first ten hex digits of the SHA-256 of ``text`` (the full name, so two long names
+    that differ only after the cut still get different fragments); shorter ones are unchanged.
+    """
     out = _UNSAFE.sub("_", str(text)).strip(".")
+    if len(out) > SAFE_NAME_MAX:
+        digest = hashlib.sha256(str(text).encode("utf-8", "surrogatepass")).hexdigest()
+        out = out[:SAFE_NAME_MAX - _HASH_DIGITS - 1] + "_" + digest[:_HASH_DIGITS]
     return out or "run"
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -135,6 +136,35 @@ def test_colliding_run_names_get_distinct_files(tmp_path):
     runs = [velocity_run("run a", 20000, 60, theta), velocity_run("run_a", 20000, 80, theta)]
     written = plots.write_analysis_plots(analyze_runs(runs), tmp_path)
     assert {"load_transfer_run_a", "load_transfer_run_a-2"} <= set(written)
+
+
+def test_long_run_names_give_short_distinct_stable_file_names(tmp_path):
+    """250 characters would make ``fit_<name>.png`` longer than the 255 bytes file systems
+    allow: the fragment is cut and ends in a hash of the full name."""
+    long = "BR20060_" + "x" * 242
+    assert len(long) == 250
+    shared = "y" * 150
+    a, b = shared + "_first_condition", shared + "_second_condition"
+    names = [plots.safe_name(n) for n in (long, a, b)]
+    assert len(set(names)) == 3
+    assert all(len(n) <= plots.SAFE_NAME_MAX for n in names)
+    assert names[0].startswith("BR20060_xxx") and names[1].startswith("y" * 80)
+    assert all(re.fullmatch(r"[A-Za-z0-9._-]+", n) for n in names)
+    assert plots.safe_name(long) == names[0]  # stable: the service serves plots by these names
+    # Exactly SAFE_NAME_MAX characters are kept as they are.
+    assert plots.safe_name("z" * plots.SAFE_NAME_MAX) == "z" * plots.SAFE_NAME_MAX
+    for plot in (plots.fit_plot_name(long), plots.load_transfer_plot_name(long)):
+        assert len(plot) <= 120
+    theta = list(THETA.values())
+    runs = [velocity_run(n, 20000, s, theta) for n, s in ((a, 60), (b, 80), (long, 100))]
+    written = plots.write_analysis_plots(analyze_runs(runs), tmp_path)
+    report = FitReport(model="velocity", settings={}, load_cases=[load_case(20000.0, runs)])
+    written.update(plots.write_fit_plots(report, runs, tmp_path))
+    expected = {p(n) for n in (a, b, long)
+                for p in (plots.fit_plot_name, plots.load_transfer_plot_name)}
+    assert expected <= set(written)
+    for png, svg in written.values():
+        assert png.is_file() and svg.is_file() and len(png.name.encode()) <= 124
 
 
 def test_analysis_plots(tmp_path):
