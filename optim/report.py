@@ -1,8 +1,10 @@
 """The fit report as files: ``report.json``, ``report.md``, ``report.html``, ``runs.csv``, plots.
 
 What a reader needs to judge a fit, in the spirit of lmfit's ``fit_report``: per load case the
-fit statistics (cost, the least-squares oracle and the gap to it, PSO restarts and their
-spread, condition number), the coefficients with standard errors and units, the correlations
+fit statistics (cost, the least-squares oracle and the gap to it with the bound on the
+oracle's rounding, PSO restarts and their spread, the parameters searched by their logarithm,
+condition number), the coefficients with standard errors and units, the derived quantities the
+runs identify where coefficients are not (the lag's delay ``2 zeta / wn``), the correlations
 worth a look and plain-language identifiability warnings, leave-one-speed-out cross-validation
 and the comparison with the other models; across load cases a Table-3-style table with the
 thesis's columns (RMS model, RMS reference, the "percentage error") next to the honest waveform
@@ -357,7 +359,7 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
     rows = [("cost: RMS residual at the reported coefficients", f"{_sci(lc.cost_rms_N, 7)} N")]
     if lc.oracle_cost_rms_N is not None:
         rows.append(("least-squares optimum (oracle)", f"{_sci(lc.oracle_cost_rms_N, 7)} N"))
-        rows.append(("reported cost above the oracle", f"{_g(lc.oracle_gap_pct, 3)} %"))
+        rows.append(("reported cost above the oracle", _oracle_gap_text(lc)))
         if _finite(lc.pso_cost_rms_N) and _finite(lc.oracle_cost_rms_N) and lc.oracle_cost_rms_N > 0:
             gap = (lc.pso_cost_rms_N - lc.oracle_cost_rms_N) / lc.oracle_cost_rms_N * 100
             rows.append(("PSO alone (before polish) above the oracle", f"{_g(gap, 3)} %"))
@@ -373,7 +375,9 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
                      f"{_sci(p.cost_before_rms_N, 7)} -> {_sci(p.cost_after_rms_N, 7)} N"))
     rows.append(("PSO", f"{pso.particles} particles, {pso.restarts} restarts, "
                  f"{pso.iterations_run} iterations in all, seed {pso.seed}"
-                 + (f", {pso.mode}" if pso.mode else "")))
+                 + (f", {pso.mode}" if pso.mode else "")
+                 + (f"; searched by their logarithm: {', '.join(pso.log_scaled)}"
+                    if pso.log_scaled else "")))
     if pso.best_costs:
         rows.append(("best cost per restart",
                      ", ".join(_sci(c) for c in pso.best_costs) + " N"
@@ -386,6 +390,35 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
     rows.append(("samples fitted", str(lc.n_samples)))
     rows.append(("time", f"{lc.elapsed_s:.2f} s"))
     return Table(("statistic", "value"), tuple(rows), "ll")
+
+
+def _oracle_gap_text(lc: LoadCaseFit) -> str:
+    """The gap to the oracle, with the bound on the rounding of the oracle's cost next to it
+    (a gap inside that bound is no gap: the two costs are equal to working precision)."""
+    text = f"{_g(lc.oracle_gap_pct, 3)} %"
+    rounding, oracle = lc.oracle_rounding_rms_N, lc.oracle_cost_rms_N
+    if not _finite(rounding):
+        return text
+    text += f" (the oracle's cost is exact to ± {_sci(rounding, 3)} N"
+    if _finite(oracle) and oracle > 0:
+        rounding_pct = rounding / oracle * 100
+        text += f" = {_g(rounding_pct, 3)} %"
+        if _finite(lc.oracle_gap_pct) and abs(lc.oracle_gap_pct) <= rounding_pct:
+            text += "; the gap is within it, the costs are equal"
+    return text + ")"
+
+
+def _derived(lc: LoadCaseFit) -> Table:
+    """Identifiable combinations of parameters (e.g. the lag's delay ``2 zeta / wn``)."""
+    rows = []
+    for name, d in lc.derived.items():
+        value, se = d.get("value"), d.get("std_error")
+        rel = (f"{abs(se / value) * 100:.3g} %" if _finite(se) and _finite(value) and value != 0
+               else "n/a")
+        rows.append((name, f"{_g(value, 6)} ± {_g(se, 3)}", rel, str(d.get("unit", "")),
+                     str(d.get("description", ""))))
+    return Table(("quantity", "value ± std. error", "rel. error", "unit", "meaning"),
+                 tuple(rows), "lrrll")
 
 
 def _coefficients(lc: LoadCaseFit) -> Table:
@@ -583,6 +616,12 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
             blocks.append(Bullets(tuple(lc.warnings), kind="warning"))
         blocks += [Heading(3, "Fit statistics"), _fit_statistics(lc),
                    Heading(3, "Coefficients"), _coefficients(lc)]
+        if lc.derived:
+            blocks += [Heading(3, "Derived quantities"),
+                       Paragraph("Combinations of the coefficients that the runs determine even "
+                                 "where the coefficients themselves are not separately "
+                                 "identifiable (standard errors by the delta method)."),
+                       _derived(lc)]
         pairs = _correlations(lc)
         blocks.append(Heading(3, "Correlations"))
         if pairs:

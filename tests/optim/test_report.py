@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import re
@@ -13,7 +14,9 @@ import pytest
 
 from model.hitch import get_model
 from model.run import run_from_arrays
+from optim import plots as plotting
 from optim.analysis import analyze_runs
+from optim.fit import FitOptions, fit_runs
 from optim.report import (
     per_run_csv,
     render_html,
@@ -35,8 +38,10 @@ from optim.result import (
 THETA = np.array([180.0, 2.2e4, 2.5, 0.08, 2.5e3, 400.0])  # A21 A22 A23 B24 C25 O_ff
 
 
-def braking_run(name, payload_kg, speed_kmh, *, seed, dt=0.05, noise_N=800.0):
-    """A stop whose F_xh is the velocity model with ``THETA`` (scaled by payload) plus noise."""
+def braking_run(name, payload_kg, speed_kmh, *, seed, dt=0.05, noise_N=800.0, label=False):
+    """A stop whose F_xh is the velocity model with ``THETA`` (scaled by payload) plus noise;
+    ``label``: give the run its payload and speed (else they come from a thesis-style name)."""
+    build = {"payload_kg": float(payload_kg), "speed_kmh": float(speed_kmh)} if label else {}
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, 9.0 + dt / 2, dt)
     ramp = np.clip((t - 1.0) / 0.6, 0.0, 1.0)
@@ -46,11 +51,11 @@ def braking_run(name, payload_kg, speed_kmh, *, seed, dt=0.05, noise_N=800.0):
     ch = {"Vx": v * 3.6, "Ax": ax_g, "Ax_2": ax_g * 1.01,
           "Fz_H": payload_kg * 5.0 + 9e4 - 1.5e4 * ax_g + 300 * np.cos(2 * t),
           "Pbk_Con": 7.5 * ramp * moving, "Fx_H": np.zeros_like(t)}
-    probe = run_from_arrays(name, t, ch)
+    probe = run_from_arrays(name, t, ch, **build)
     scale = np.array([1.0, payload_kg / 2e4, 1.0, 1.0, 1.0, 1.0])
     clean = get_model("velocity").predict((THETA * scale)[None], probe)[0]
     ch["Fx_H"] = clean + noise_N * rng.standard_normal(t.size)
-    return run_from_arrays(name, t, ch)
+    return run_from_arrays(name, t, ch, **build)
 
 
 def _metrics(name, speed, pred, y):
@@ -322,3 +327,92 @@ def test_write_report_embeds_plots_and_can_skip_them(tmp_path, report, runs):
     bare = write_report(report, runs, tmp_path / "bare", plots=False)
     assert sorted(bare) == ["report.html", "report.json", "report.md", "runs.csv"]
     assert "](plots/" not in bare["report.md"].read_text()
+
+
+SMALL_FIT = {"compare": (), "cross_validate": False, "particles": 10, "iterations": 5, "restarts": 1}
+
+
+def _table_rows(md: str, header_start: str) -> list[list[str]]:
+    """Cells of the rows of the first Markdown table whose header starts with ``header_start``."""
+    lines = md.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {header_start}"))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split(" | ")])
+    return rows
+
+
+def test_write_report_for_runs_with_very_long_names(tmp_path):
+    """250 characters (and two names alike in their first 150) used to make plot file names too
+    long for the file system: the fit job failed while writing its report."""
+    shared = "S" * 150
+    names = ["L" * 250, shared + "_sixty", shared + "_eighty"]
+    runs = [braking_run(n, 20000, v, seed=k, label=True)
+            for k, (n, v) in enumerate(zip(names, (100, 60, 80), strict=True))]
+    report = fit_runs(runs, FitOptions(**SMALL_FIT))
+    written = write_report(report, runs, tmp_path)
+    md = written["report.md"].read_text()
+    linked = set(re.findall(r"\]\((plots/[^)]+)\)", md))
+    fit_plots = {f"plots/{plotting.fit_plot_name(n)}.png" for n in names}
+    lt_plots = {f"plots/{plotting.load_transfer_plot_name(n)}.png" for n in names}
+    assert len(fit_plots) == 3 and len(lt_plots) == 3
+    assert fit_plots | lt_plots <= linked
+    for rel in linked:
+        assert (tmp_path / rel).is_file() and len(rel.removeprefix("plots/")) <= 124
+    assert all(n in md for n in names)  # the full names are still in the text
+
+
+def test_fit_statistics_show_the_oracle_rounding_next_to_the_gap(runs, report):
+    fitted = fit_runs(runs[:3], FitOptions(**SMALL_FIT)).load_cases[0]
+    assert fitted.oracle_rounding_rms_N is not None and fitted.oracle_rounding_rms_N > 0
+    stats = dict(_table_rows(render_markdown(FitReport(model="velocity", settings={},
+                                                       load_cases=[fitted])), "statistic"))
+    gap = stats["reported cost above the oracle"]
+    assert gap.startswith(f"{fitted.oracle_gap_pct:.3g} %")
+    mantissa = f"{fitted.oracle_rounding_rms_N:.2e}".split("e")[0]
+    assert f"exact to ± {mantissa}" in gap
+    # A gap inside the rounding bound says the two costs are equal; one outside does not.
+    lc = report.load_cases[0]
+    inside = dataclasses.replace(lc, oracle_gap_pct=1e-9,
+                                 oracle_rounding_rms_N=1e-6 * lc.oracle_cost_rms_N)
+    outside = dataclasses.replace(inside, oracle_gap_pct=1.0)
+    for case, equal in ((inside, True), (outside, False)):
+        rep = dataclasses.replace(report, load_cases=[case], comparison=[])
+        row = dict(_table_rows(render_markdown(rep), "statistic"))["reported cost above the oracle"]
+        assert "0.0001 %" in row and ("the costs are equal" in row) is equal
+        assert "exact to ± " in render_html(rep)
+
+
+def test_a_fast_lag_shows_its_delay_after_the_coefficients_and_the_log_scaled_parameters(
+        load_case_runs, made_by):
+    """A lag far faster than the sampling acts as a delay: the report gives 2 zeta / wn with its
+    error right after the coefficients, and names the parameters the swarm searched by their
+    logarithm."""
+    model = get_model("lagged")
+    theta = [150.0, 21000.0, 0.2, 0.3, 8000.0, -40000.0, 200.0, 0.7]
+    fast = made_by(model, theta, load_case_runs, noise_N=300.0, seed=12)
+    rep = fit_runs(fast, FitOptions(model="lagged", compare=(), cross_validate=False,
+                                    particles=20, iterations=40, restarts=2))
+    lc = rep.load_cases[0]
+    delay = lc.derived["lag_delay_s"]
+    assert lc.pso.log_scaled
+    for text in (render_markdown(rep), render_markdown(FitReport.from_dict(rep.to_dict()))):
+        coefficients = text.index("### Coefficients")
+        derived = text.index("### Derived quantities")
+        assert coefficients < derived < text.index("### Correlations")
+        ((name, value, rel, unit, meaning),) = _table_rows(text, "quantity")
+        assert name == "lag_delay_s" and unit == "s" and meaning == delay["description"]
+        assert value == f"{delay['value']:.6g} ± {delay['std_error']:.3g}"
+        assert rel == f"{delay['std_error'] / delay['value'] * 100:.3g} %"
+        pso = dict(_table_rows(text, "statistic"))["PSO"]
+        assert pso.endswith(f"searched by their logarithm: {', '.join(lc.pso.log_scaled)}")
+    page = render_html(rep)
+    assert "<h3>Derived quantities</h3>" in page
+    assert f"{delay['value']:.6g} ± {delay['std_error']:.3g}" in page
+    assert "searched by their logarithm: wn" in page
+    # Nothing derived, nothing log-scaled: neither is mentioned.
+    md = render_markdown(lsq_report([braking_run("BR20060", 20000, 60, seed=1),
+                                     braking_run("BR20080", 20000, 80, seed=2)]))
+    assert "Derived quantities" not in md and "logarithm" not in md
