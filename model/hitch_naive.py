@@ -2,10 +2,12 @@
 
 Everything here is written the slow, obvious way, independently of :mod:`model.hitch`'s design
 matrices, FFT convolutions and closed-form step responses: a Python loop over particles, each
-particle's F_xh written out term by term from thesis Eq. 5, F_zh from
+particle's F_xh written out term by term by the model's own plain reference
+(:meth:`~model.hitch.HitchModel.naive_static`: thesis Eq. 5 for the built-in models), F_zh from
 :func:`model.load_transfer.hitch_fz_N` per particle, and for ``lagged`` a loop over samples that
-steps the first-order-hold discretisation of the lag ODE (state matrices from a matrix
-exponential). Never use it for fitting.
+steps the first-order-hold discretisation of the lag ODE (:func:`model.hitch.lag.naive_lag`,
+state matrices from a matrix exponential). Nothing here names a model. Never use it for
+fitting.
 
 :func:`synthetic_braking_run` makes braking-like runs in memory (speed ramping down from the
 initial speed, TruckSim channel names and units) for the tests and benchmarks.
@@ -17,9 +19,9 @@ import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-import scipy.linalg
 
 from model.hitch import HitchModel
+from model.hitch.lag import naive_lag
 from model.load_transfer import hitch_fz_N
 from model.run import Run, run_from_arrays
 from model.units import G0
@@ -34,75 +36,24 @@ __all__ = [
 ]
 
 
-def _base_name(model: HitchModel) -> str:
-    return model.base.name if model.name == "lagged" else model.name
-
-
-def _blend_width(model: HitchModel) -> float:
-    return model.options()["blend_width_mps2"]
-
-
-def _eq5(p: Mapping[str, float], suffix: str, v, a, x, fz, s):
-    """Thesis Eq. 5 term by term for one coefficient set (``suffix`` ``""``, ``"_brake"``, ...)."""
-    a21 = p.get("A21" + suffix, 0.0)
-    return (-a21 * v - p["A22" + suffix] * a + p["A23" + suffix] * x - p["B24" + suffix] * fz
-            - p["C25" + suffix] * s - p["O_ff" + suffix])
-
-
-def naive_lag(u: np.ndarray, wn: float, zeta: float, dt_s: float) -> np.ndarray:
-    """``u`` through ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``, one sample at a time.
-
-    First-order-hold discretisation: the input is taken linear between samples, and the exact
-    state transition over one interval is read off the matrix exponential of the system
-    augmented with the input and its slope (Van Loan)::
-
-        expm(dt [[A, B, 0], [0, 0, 1], [0, 0, 0]]) = [[Ad, G0, G1], [0, 1, dt], [0, 0, 1]]
-        x[k+1] = Ad x[k] + G0 u[k] + G1 (u[k+1] - u[k]) / dt
-
-    started at rest in steady state with ``u[0]``; the output is the first state.
-    """
-    A = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
-    B = np.array([0.0, wn * wn])
-    M = np.zeros((4, 4))
-    M[:2, :2] = A
-    M[:2, 2] = B
-    M[2, 3] = 1.0
-    E = scipy.linalg.expm(M * dt_s)
-    a11, a12, a21, a22 = (float(E[0, 0]), float(E[0, 1]), float(E[1, 0]), float(E[1, 1]))
-    g01, g02 = float(E[0, 2]), float(E[1, 2])
-    g11, g12 = float(E[0, 3]) / dt_s, float(E[1, 3]) / dt_s
-    values = [float(v) for v in u]
-    y = [0.0] * len(values)
-    x1, x2 = values[0], 0.0
-    for k, uk in enumerate(values):
-        y[k] = x1
-        slope = (values[k + 1] - uk) if k + 1 < len(values) else 0.0
-        x1, x2 = (a11 * x1 + a12 * x2 + g01 * uk + g11 * slope,
-                  a21 * x1 + a22 * x2 + g02 * uk + g12 * slope)
-    return np.array(y)
-
-
 def naive_predict_one(model: HitchModel, theta_row: Sequence[float], run: Run) -> np.ndarray:
-    """Predicted F_xh (N) of one particle over one run, ``(n_samples,)``."""
+    """Predicted F_xh (N) of one particle over one run, ``(n_samples,)``.
+
+    F_zh is computed here (measured, or :func:`model.load_transfer.hitch_fz_N` with the
+    particle's K2); the terms and the dynamics are the model's own plain reference
+    (:meth:`~model.hitch.HitchModel.naive_static`, :meth:`~model.hitch.HitchModel.naive_output`).
+    """
     p = dict(zip(model.param_names, (float(t) for t in theta_row), strict=True))
-    v, a, x, s = run.speed_mps, run.accel_mps2, run.displacement_m, run.brake_MPa
+    signals = {role: run.signal(role) for role in model._column_roles()}
     if model.fz_source == "measured":
         fz = run.hitch_fz_N
     else:
         vehicle = model.vehicle.with_semitrailer_mass(
             semitrailer_mass_kg(run.payload_kg, model.trailer_tare_kg))
-        a_x2 = run.trailer_accel_mps2 if run.trailer_accel_mps2 is not None else a
+        a_x2 = run.trailer_accel_mps2 if run.trailer_accel_mps2 is not None else run.accel_mps2
         fz = hitch_fz_N(vehicle, a_x2, math.radians(model.grade_deg), K2=p["K2"])
-    base = _base_name(model)
-    if base in ("velocity", "legacy"):
-        u = _eq5(p, "", v, a, x, fz, s)
-    elif base == "two-mode":
-        w_brake = np.exp(-np.logaddexp(0.0, a / _blend_width(model)))
-        u = w_brake * _eq5(p, "_brake", v, a, x, fz, s) + (1.0 - w_brake) * _eq5(p, "_tow", v, a, x, fz, s)
-    else:
-        raise ValueError(f"no naive reference for base model {base!r}")
-    if model.name == "lagged":
-        u = naive_lag(u, p["wn"], p["zeta"], run.dt_s)
+    u = model.naive_static(p, signals, fz)
+    u = model.naive_output(u, p, run.dt_s)
     return np.asarray(u, dtype=np.float64)
 
 

@@ -16,9 +16,8 @@ For each load case (the runs of one payload, all speeds together):
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
@@ -29,14 +28,9 @@ from model.hitch import HitchModel, get_model
 from model.run import Run
 from optim import metrics, oracle, pso
 from optim import polish as polish_mod
-from optim.objective import (
-    LinearObjective,
-    ParameterLayout,
-    SeparableObjective,
-    SimulatorObjective,
-    build_simulator,
-    make_objective,
-)
+from optim.budget import PRIMARY_BUDGET_WEIGHT, ProgressCallback
+from optim.budget import Job as _Job
+from optim.objective import build_simulator
 from optim.result import (
     CrossValidationFold,
     FitCancelled,
@@ -46,8 +40,8 @@ from optim.result import (
     LoadCaseFit,
     ModelComparison,
     PolishInfo,
-    PSOInfo,
 )
+from optim.solve import bound_warnings, pso_info, solve, speed_groups
 
 __all__ = [
     "FitCancelled",
@@ -60,18 +54,12 @@ __all__ = [
     "group_by_payload",
 ]
 
-ProgressCallback = Callable[[FitProgress], "bool | None"]
-
 ORACLE_GAP_WARN_PCT = 0.1
 """A swarm further than this above the least-squares optimum gets a warning."""
 
 ORACLE_BELOW_NOTE_PCT = 1e-6
 """A fitted cost further below the least-squares optimum than this (a nearly collinear design's
 rounding) gets a warning explaining it."""
-
-PRIMARY_BUDGET_WEIGHT = 2.0
-"""Share of the time budget of a load case's primary fit (the one reported) against a compared
-model's or a cross-validation fold's (1)."""
 
 RESTART_SPREAD_WARN = 0.01
 """Restarts whose best costs differ by more than this fraction disagree (warning)."""
@@ -311,378 +299,44 @@ def group_by_payload(runs: Sequence[Run], *, single_group: bool = False) -> list
     return [(k, groups[k]) for k in sorted(groups)]
 
 
-# -- progress and the time budget ----------------------------------------------------------
+def _identified_combinations(model: HitchModel, free_names: Sequence[str], theta_free: np.ndarray,
+                             unc: polish_mod.Uncertainty,
+                             ) -> tuple[dict[str, dict[str, Any]], dict[tuple[str, str], str]]:
+    """What the data determine of the model's pairs that are not separately identified.
 
-
-@dataclass
-class _Slot:
-    """One swarm's share of the job: its progress callback, its time budget, and its record."""
-
-    job: _Job
-    stage: str
-    load_case: int
-    payload_kg: float | None
-    model: str
-    base: int
-    started: float = 0.0
-
-    @property
-    def weight(self) -> float:
-        return PRIMARY_BUDGET_WEIGHT if self.stage == "fit" else 1.0
-
-    def begin(self) -> float | None:
-        """The swarm starts now: its time budget (s, ``None`` without a job budget)."""
-        self.started = time.perf_counter()
-        return self.job.share(self.started, self.weight)
-
-    def on_iteration(self, restart: int, iteration: int, best: float) -> bool | None:
-        job = self.job
-        job.done = max(job.done, self.base + restart * job.iterations + iteration)
-        if job.callback is None:
-            return None
-        job.last = FitProgress(
-            fraction=min(1.0, job.done / job.total),
-            load_case=self.load_case,
-            n_load_cases=job.n_load_cases,
-            payload_kg=self.payload_kg,
-            model=self.model,
-            restart=restart,
-            iteration=iteration,
-            best_cost_rms_N=float(best),
-            elapsed_s=time.perf_counter() - job.t0,
-            n_restarts=job.restarts,
-            max_iterations=job.iterations,
-            stage=self.stage,
-        )
-        return job.callback(job.last)
-
-    def finish(self, swarm: pso.SwarmResult) -> None:
-        job = self.job
-        job.done = max(job.done, self.base + job.per_swarm)
-        job.swarms_left -= 1
-        job.weight_left -= self.weight
-        job.swarm_s += time.perf_counter() - self.started
-        cut = sum(r == "time" for r in swarm.stop_reasons)
-        if cut:
-            job.cut.append((self.stage, self.payload_kg, self.model, cut, len(swarm.stop_reasons)))
-
-
-class _Job:
-    """Progress over the whole job (in PSO iterations of the budgets) and the wall-time budget.
-
-    The budget (``FitOptions.time_budget_s``) covers everything: every load case, restart,
-    compared model and cross-validation fold, and the work between swarms (simulators, polish,
-    oracle, metrics). Each swarm gets, when it starts, the time left after reserving for the
-    work between the swarms still to come (estimated from the swarms so far), in proportion to
-    its weight among the swarms still to run (:data:`PRIMARY_BUDGET_WEIGHT` for a load case's
-    primary fit, the one reported, 1 for a compared model or a cross-validation fold); inside
-    it, :func:`optim.pso.minimize` shares that out among its restarts the same way. Time a
-    stalled swarm does not use is left to the later ones, so the first load case cannot eat the
-    last one's share.
-    """
-
-    def __init__(self, callback: ProgressCallback | None, total_swarms: int, options: FitOptions,
-                 n_load_cases: int, t0: float, *, total_weight: float | None = None):
-        self.callback = callback
-        self.restarts = options.restarts
-        self.iterations = options.iterations
-        self.per_swarm = options.restarts * options.iterations
-        self.total = max(1, total_swarms * self.per_swarm)
-        self.done = 0
-        self.n_load_cases = n_load_cases
-        self.t0 = t0
-        self.budget_s = options.time_budget_s
-        self.swarms_total = self.swarms_left = total_swarms
-        self.weight_left = float(total_swarms if total_weight is None else total_weight)
-        self.swarm_s = 0.0
-        self.cut: list[tuple[str, float | None, str, int, int]] = []
-        self.last: FitProgress | None = None
-
-    def swarm(self, *, stage: str, load_case: int, payload_kg: float | None, model: str) -> _Slot:
-        """A slot for the next swarm (``_solve`` calls its ``begin``, ``on_iteration``, ``finish``)."""
-        return _Slot(self, stage, load_case, payload_kg, model, self.done)
-
-    def share(self, now: float, weight: float = 1.0) -> float | None:
-        """Time budget of a swarm of ``weight`` starting at ``now``."""
-        if self.budget_s is None:
-            return None
-        left = self.t0 + self.budget_s - now
-        done = self.swarms_total - self.swarms_left
-        # The work outside the swarms so far, per swarm done (or started), is held back for
-        # each swarm still to run: its simulator, polish, oracle and metrics.
-        between = (now - self.t0 - self.swarm_s) / (done + 1)
-        left -= between * self.swarms_left
-        return max(left, 0.0) * min(weight / max(self.weight_left, 1e-12), 1.0)
-
-    def complete(self, report_cost_rms_N: float | None) -> None:
-        """The final callback: the whole job is done, ``fraction`` exactly 1. What it returns is
-        ignored (there is nothing left to cancel)."""
-        self.done = self.total
-        if self.callback is None:
-            return
-        elapsed = time.perf_counter() - self.t0
-        if self.last is None:
-            final = FitProgress(fraction=1.0, load_case=max(self.n_load_cases - 1, 0),
-                                n_load_cases=self.n_load_cases, payload_kg=None, model="",
-                                restart=self.restarts - 1, iteration=0,
-                                best_cost_rms_N=float("nan") if report_cost_rms_N is None
-                                else float(report_cost_rms_N),
-                                elapsed_s=elapsed, n_restarts=self.restarts,
-                                max_iterations=self.iterations, stage="done")
-        else:
-            final = dataclasses.replace(self.last, fraction=1.0, elapsed_s=elapsed, stage="done")
-        self.last = final
-        self.callback(final)
-
-    def budget_warning(self, elapsed_s: float) -> str | None:
-        """The report's warning when the budget cut swarms short (``None`` when it did not)."""
-        if self.budget_s is None or not self.cut:
-            return None
-        stages: dict[str, int] = {}
-        for stage, _, _, _, _ in self.cut:
-            stages[stage] = stages.get(stage, 0) + 1
-        what = ", ".join(f"{n} {_STAGE_WORDS.get(stage, stage)}" for stage, n in stages.items())
-        restarts = sum(c for *_, c, _ in self.cut)
-        over = ""
-        if elapsed_s > 1.05 * self.budget_s:
-            over = (f", {elapsed_s - self.swarm_s:.3g} s of it outside the swarms (simulators, "
-                    "polish, oracle, metrics), which the budget cannot cut")
-        return (
-            f"the time budget of {self.budget_s:g} s for the whole job cut the search short: "
-            f"{restarts} restart(s) in {len(self.cut)} of {self.swarms_total} swarms stopped on "
-            f"time ({what}); the job took {elapsed_s:.3g} s{over}. Their results may be above "
-            "the optimum: allow more time, or fewer particles, restarts or compared models"
-        )
-
-
-_STAGE_WORDS = {"fit": "primary fit(s)", "compare": "compared-model fit(s)",
-                "cross-validation": "cross-validation fold(s)"}
-
-
-# -- one fit --------------------------------------------------------------------------------
-
-
-@dataclass
-class _Solved:
-    """Internal outcome of one fit of one model to one set of runs."""
-
-    model: HitchModel
-    layout: ParameterLayout
-    sim: Any
-    objective: Any
-    evaluator: Any
-    theta: np.ndarray
-    theta_free: np.ndarray
-    cost_rms_N: float
-    pso_cost_rms_N: float
-    swarm: pso.SwarmResult
-    lower: np.ndarray
-    upper: np.ndarray
-    polish: polish_mod.PolishOutcome | None
-    oracle: oracle.OracleResult | None
-    search: np.ndarray
-    log_searched: np.ndarray
-
-
-def _bounds(model: HitchModel, runs: Sequence[Run], overrides: Mapping[str, tuple[float, float]]):
-    lo, hi = model.default_bounds(runs)
-    lo, hi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
-    for k, (a, b) in overrides.items():
-        i = model.param_names.index(k)
-        lo[i], hi[i] = float(a), float(b)
-    # A regressor that is zero throughout gives a zero-width box; any value explains it equally.
-    zero = ~(hi > lo)
-    lo[zero], hi[zero] = lo[zero] - 1.0, hi[zero] + 1.0
-    return lo, hi
-
-
-def _search_space(objective, lo: np.ndarray, hi: np.ndarray, search: np.ndarray, kind: str):
-    """The swarm's coordinates. Box-scaled dimensions with positive bounds more than a decade
-    apart are searched by their logarithm (:func:`optim.pso.log_scaled`); whitened ones never."""
-    lo_s, hi_s = lo[search], hi[search]
-    if kind == "box" or isinstance(objective, SeparableObjective):
-        return pso.box_space(lo_s, hi_s)
-    if isinstance(objective, LinearObjective):
-        return pso.whitened_space(lo_s, hi_s, objective.gram)
-    # Full search of a nonlinear model: whiten the linear block by its normal matrix at the
-    # middle of the nonlinear bounds (the geometric middle of log-searched ones); the nonlinear
-    # parameters stay box-scaled.
-    nl = objective.model.nonlinear_index
-    log_nl = pso.log_scaled(lo[nl], hi[nl])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        middle = np.where(log_nl, np.sqrt(np.abs(lo[nl] * hi[nl])), 0.5 * (lo[nl] + hi[nl]))
-    mid_nl = np.where(np.isin(nl, search), middle, objective.layout.fixed_values[nl])
-    pos, G = objective.linear_gram(mid_nl)
-    return pso.whitened_space(lo_s, hi_s, G, pos) if pos.size else pso.box_space(lo_s, hi_s)
-
-
-def _solve(
-    model: HitchModel,
-    runs: Sequence[Run],
-    options: FitOptions,
-    slot: _Slot,
-    *,
-    polish: bool,
-) -> _Solved:
-    try:
-        sim = build_simulator(model, runs, window_s=options.window_s, weights=options.weights)
-    except ValueError as exc:
-        raise FitInputError(str(exc)) from None
-    layout = ParameterLayout.build(model, options.fixed)
-    lo, hi = _bounds(model, runs, options.bounds)
-    objective = make_objective(model, sim, layout, options.method)
-    if isinstance(objective, SeparableObjective):
-        search = objective.search_index
-        evaluator = SimulatorObjective(model, sim, layout)
-    else:
-        search = layout.free
-        evaluator = objective
-    space = _search_space(objective, lo, hi, search, options.search_space)
-    swarm = pso.minimize(
-        objective, lo[search], hi[search], space=space,
-        particles=options.particles, iterations=options.iterations, restarts=options.restarts,
-        seed=options.seed, ftol=options.ftol, stall_iterations=options.stall_iterations,
-        time_budget_s=slot.begin(), callback=slot.on_iteration,
-    )
-    slot.finish(swarm)
-    if isinstance(objective, SeparableObjective):
-        theta_free = objective.assemble(swarm.x[None, :])[0]
-    else:
-        theta_free = swarm.x
-    log_searched = search[space.log_mask]
-    polished = None
-    if polish:
-        bounded = np.isin(layout.free, model.nonlinear_index)
-        # The polish refines by the logarithm what the swarm searched by it (bounded ones only:
-        # a linear coefficient's box is no constraint, so its sign must stay free).
-        log = bounded & np.isin(layout.free, log_searched)
-        polished = polish_mod.polish(evaluator, theta_free, lo[layout.free], hi[layout.free],
-                                     bounded=bounded, log=log)
-        pso_cost, cost = polished.cost_before_rms_N, polished.cost_rms_N
-        theta_free = polished.theta_free
-    else:
-        pso_cost = cost = evaluator.cost_full(theta_free)
-    orc = oracle.least_squares_optimum(objective) if isinstance(objective, LinearObjective) else None
-    return _Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
-                   cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched)
-
-
-def _speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:
-    groups: dict[Any, list[Run]] = {}
-    for r in runs:
-        key = round(r.speed_kmh, 6) if r.speed_kmh is not None else ("run", r.name)
-        groups.setdefault(key, []).append(r)
-    out = []
-    for key, members in groups.items():
-        speed = None if isinstance(key, tuple) else float(key)
-        out.append(("+".join(m.name for m in members), speed, members))
-    return sorted(out, key=lambda g: (g[1] is None, g[1] or 0.0, g[0]))
-
-
-def _pso_info(s: _Solved, options: FitOptions) -> PSOInfo:
-    sw = s.swarm
-    return PSOInfo(
-        particles=options.particles,
-        iterations_run=int(sum(sw.iterations)),
-        restarts=options.restarts,
-        seed=options.seed,
-        best_costs=[float(c) for c in sw.restart_costs],
-        history=[[float(c) for c in h] for h in sw.history],
-        iterations_per_restart=list(sw.iterations),
-        stop_reasons=list(sw.stop_reasons),
-        restart_seeds=list(sw.seeds),
-        best_restart=sw.best_restart,
-        spread_cost_rms_N=sw.spread,
-        n_dims=int(sw.x.size),
-        mode=s.objective.mode,
-        log_scaled=[s.model.param_names[i] for i in s.log_searched],
-        options=dict(sw.options),
-        elapsed_s=sw.elapsed_s,
-        objective_s=sw.objective_s,
-    )
-
-
-def _bound_warnings(s: _Solved) -> list[str]:
-    out = []
-    names = s.model.param_names
-    free = s.layout.free
-    for j, i in enumerate(free):
-        v = s.theta_free[j]
-        if v < s.lower[i] or v > s.upper[i]:
-            out.append(
-                f"{names[i]} = {v:.6g} lies outside the search bounds [{s.lower[i]:.4g}, "
-                f"{s.upper[i]:.4g}] (the polish went there); widen them with bounds if the swarm "
-                "should search that far"
-            )
-    search = s.search
-    log = set(s.log_searched.tolist())
-    for j, i in enumerate(search):
-        x, lo, hi = s.swarm.x[j], s.lower[i], s.upper[i]
-        # Near a bound in the coordinates the swarm moved in.
-        a, b, c = (np.log([x, lo, hi]) if i in log else (x, lo, hi))
-        if min(a - b, c - a) < 1e-3 * (c - b):
-            nonlinear = i in set(s.model.nonlinear_index.tolist())
-            out.append(
-                f"the swarm's best {names[i]} = {x:.6g} is at its search bound [{lo:.4g}, {hi:.4g}]"
-                + ("; the data may want a value beyond the model's range" if nonlinear
-                   else "; the optimum may lie beyond it")
-            )
-    return out
-
-
-LAG_DELAY = "lag_delay_s"
-"""Name of the lag's effective delay ``2 zeta / wn`` among a fit's derived quantities."""
-
-
-def _lag_delay(free_names: Sequence[str], theta_free: np.ndarray, unc: polish_mod.Uncertainty,
-               ) -> tuple[dict[str, dict[str, Any]], dict[tuple[str, str], str]]:
-    """The lag's effective delay when ``wn`` and ``zeta`` are not separately identified.
-
-    ``2 zeta / wn`` is the first moment (mean delay) of the lag's impulse response:
-    ``wn^2 / (s^2 + 2 zeta wn s + wn^2) = 1 - (2 zeta / wn) s + O(s^2)``. A lag fast against
-    the inputs (or heavily damped, nearly first order with that time constant) acts on them
-    through this term alone, so the data fix the delay and leave ``wn`` and ``zeta`` free to
-    trade along it (|correlation| near 1). The delay's standard error is the delta method's
-    ``g' C g`` with ``g = (-2 zeta / wn^2, 2 / wn)``; ``g`` is orthogonal to the trade-off
-    direction ``(wn, zeta)``, so it stays finite when the two errors are huge.
+    For each of :meth:`~model.hitch.HitchModel.identified_combinations` whose two parameters are
+    free and correlated beyond :data:`optim.polish.CORRELATION_WARN`: its value at the fit, with
+    the delta method's standard error ``sqrt(g' C g)`` (``g`` its gradient, ``C`` the pair's
+    covariance, or the pseudo-inverse's when the covariance is not finite).
 
     Returns
     -------
     derived
-        ``{"lag_delay_s": {value, std_error, unit, description}}`` or ``{}``.
+        ``{name: {value, std_error, unit, description}}``.
     notes
-        ``{("wn", "zeta"): warning}`` replacing the generic correlation warning of the pair.
+        ``{(a, b): warning}`` replacing the generic correlation warning of the pair.
     """
-    if "wn" not in free_names or "zeta" not in free_names:
-        return {}, {}
-    i, j = free_names.index("wn"), free_names.index("zeta")
-    c = unc.correlation[i, j]
-    if not (np.isfinite(c) and abs(c) > polish_mod.CORRELATION_WARN):
-        return {}, {}
-    wn, zeta = float(theta_free[i]), float(theta_free[j])
-    value = 2.0 * zeta / wn
-    g = np.array([-2.0 * zeta / wn**2, 2.0 / wn])
-    cov = unc.covariance[np.ix_([i, j], [i, j])]
-    if not np.all(np.isfinite(cov)):
-        cov = unc.pseudo_covariance[np.ix_([i, j], [i, j])]
-    var = float(g @ cov @ g)
-    se = float(np.sqrt(var)) if np.isfinite(var) and var >= 0 else None
-    derived = {LAG_DELAY: {
-        "value": value,
-        "std_error": se,
-        "unit": "s",
-        "description": "effective delay 2 zeta / wn of the response lag (identified even when "
-                       "wn and zeta separately are not)",
-    }}
-    pm = f" ± {se * 1e3:.3g}" if se is not None else ""
-    note = (
-        f"wn and zeta are {'' if c > 0 else 'anti-'}correlated ({c:+.4f}): on these runs the lag "
-        "acts only through its mean delay (it is fast against the inputs, or heavily damped), so "
-        "the data do not determine its natural frequency and damping ratio separately (their "
-        "values and standard errors are not meaningful), but they do determine its effective "
-        f"delay 2 zeta / wn = {value * 1e3:.4g}{pm} ms ({LAG_DELAY})"
-    )
-    return derived, {("wn", "zeta"): note}
+    derived: dict[str, dict[str, Any]] = {}
+    notes: dict[tuple[str, str], str] = {}
+    for q in model.identified_combinations():
+        if not all(n in free_names for n in q.of):
+            continue
+        i, j = free_names.index(q.of[0]), free_names.index(q.of[1])
+        c = unc.correlation[i, j]
+        if not (np.isfinite(c) and abs(c) > polish_mod.CORRELATION_WARN):
+            continue
+        x = np.array([theta_free[i], theta_free[j]], dtype=np.float64)
+        value = q.value(x)
+        g = q.gradient(x)
+        cov = unc.covariance[np.ix_([i, j], [i, j])]
+        if not np.all(np.isfinite(cov)):
+            cov = unc.pseudo_covariance[np.ix_([i, j], [i, j])]
+        var = float(g @ cov @ g)
+        se = float(np.sqrt(var)) if np.isfinite(var) and var >= 0 else None
+        derived[q.name] = {"value": value, "std_error": se, "unit": q.unit,
+                           "description": q.description}
+        notes[q.of] = q.note(float(c), value, se)
+    return derived, notes
 
 
 def fit_load_case(
@@ -693,16 +347,16 @@ def fit_load_case(
     payload_kg: float | None = None,
     load_case: int = 0,
     progress: _Job | None = None,
-) -> tuple[LoadCaseFit, _Solved]:
+) -> LoadCaseFit:
     """Fit ``model`` to the runs of one load case (see the module docstring for the steps)."""
     t0 = time.perf_counter()
     if progress is None:
-        n_speeds = len(_speed_groups(runs))
+        n_speeds = len(speed_groups(runs))
         n_folds = n_speeds if options.cross_validate and n_speeds >= 2 else 0
         progress = _Job(None, 1 + n_folds, options, 1, t0,
                         total_weight=PRIMARY_BUDGET_WEIGHT + n_folds)
     slot = progress.swarm(stage="fit", load_case=load_case, payload_kg=payload_kg, model=model.name)
-    s = _solve(model, runs, options, slot, polish=options.polish)
+    s = solve(model, runs, options, slot, polish=options.polish)
     names = model.param_names
     free_names = s.layout.free_names
     warnings: list[str] = []
@@ -718,8 +372,9 @@ def fit_load_case(
         corr = {a: {b: float(unc.correlation[i, j]) for j, b in enumerate(free_names)}
                 for i, a in enumerate(free_names)}
         cond = unc.condition_number
-        derived, notes = _lag_delay(free_names, s.theta_free, unc)
-        warnings += polish_mod.identifiability_warnings(free_names, unc, pair_notes=notes)
+        derived, notes = _identified_combinations(model, free_names, s.theta_free, unc)
+        warnings += polish_mod.identifiability_warnings(free_names, unc, pair_notes=notes,
+                                                        hints=model.conditioning_hints())
         polish_info = PolishInfo(
             success=s.polish.success, message=s.polish.message, nfev=s.polish.nfev,
             cost_before_rms_N=s.polish.cost_before_rms_N, cost_after_rms_N=s.polish.cost_rms_N,
@@ -727,7 +382,7 @@ def fit_load_case(
             residual_lag1_autocorrelation=unc.lag1_autocorrelation,
             std_error_inflation=unc.inflation, dof=unc.dof,
         )
-    warnings += _bound_warnings(s)
+    warnings += bound_warnings(s)
     sw = s.swarm
     cut = sum(r == "time" for r in sw.stop_reasons)
     if cut:
@@ -779,7 +434,7 @@ def fit_load_case(
 
     cv: list[CrossValidationFold] = []
     if options.cross_validate:
-        groups = _speed_groups(runs)
+        groups = speed_groups(runs)
         if len(groups) < 2:
             warnings.append("cross-validation skipped: the load case has runs of a single speed")
         else:
@@ -787,7 +442,7 @@ def fit_load_case(
                 train = [r for r in runs if r not in held]
                 slot = progress.swarm(stage="cross-validation", load_case=load_case,
                                       payload_kg=payload_kg, model=model.name)
-                fold = _solve(model, train, options, slot, polish=options.polish)
+                fold = solve(model, train, options, slot, polish=options.polish)
                 held_sim = build_simulator(model, held, window_s=options.window_s)
                 pred = held_sim.predict_windowed(fold.theta[None, :])[0]
                 ref = held_sim.y
@@ -807,7 +462,7 @@ def fit_load_case(
         correlation=corr,
         cost_rms_N=s.cost_rms_N,
         oracle_cost_rms_N=oracle_cost,
-        pso=_pso_info(s, options),
+        pso=pso_info(s, options),
         warnings=warnings,
         cross_validation=cv,
         per_run=per_run,
@@ -827,7 +482,7 @@ def fit_load_case(
         n_samples=s.sim.n_windowed,
         elapsed_s=time.perf_counter() - t0,
     )
-    return fit, s
+    return fit
 
 
 def _versions() -> tuple[str, dict[str, str]]:
@@ -906,7 +561,7 @@ def fit_runs(
     n_swarms = 0
     weight = 0.0
     for _, members in groups:
-        n_speeds = len(_speed_groups(members))
+        n_speeds = len(speed_groups(members))
         n_folds = n_speeds if options.cross_validate and n_speeds >= 2 else 0
         n_swarms += 1 + len(compared) + n_folds
         weight += PRIMARY_BUDGET_WEIGHT + len(compared) + n_folds
@@ -915,7 +570,7 @@ def fit_runs(
     load_cases: list[LoadCaseFit] = []
     comparison: list[ModelComparison] = []
     for index, (payload, members) in enumerate(groups):
-        fit, _ = fit_load_case(model, members, options, payload_kg=payload, load_case=index,
+        fit = fit_load_case(model, members, options, payload_kg=payload, load_case=index,
                                progress=progress)
         load_cases.append(fit)
         costs = {model.name: fit.cost_rms_N}
@@ -925,7 +580,7 @@ def fit_runs(
         for cm, copt in compared:
             slot = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
                                   model=cm.name)
-            s = _solve(cm, members, copt, slot, polish=copt.polish)
+            s = solve(cm, members, copt, slot, polish=copt.polish)
             costs[cm.name] = s.cost_rms_N
             params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
             preds = s.evaluator.predict_runs(s.theta)

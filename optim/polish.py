@@ -278,12 +278,15 @@ def identifiability_warnings(
     unc: Uncertainty,
     *,
     pair_notes: Mapping[tuple[str, str], str] | None = None,
+    hints: Sequence[tuple[Sequence[str], str]] = (),
 ) -> list[str]:
     """Plain-language warnings naming the coefficients the data cannot tell apart.
 
     ``pair_notes`` maps a pair of names (in ``names`` order) to the warning given instead of the
     generic one when that pair is correlated (e.g. the lag's ``wn`` and ``zeta``, whose
-    identified combination the caller reports).
+    identified combination the caller reports). ``hints``: ``((names, why), ...)`` from the
+    model (:meth:`model.hitch.HitchModel.conditioning_hints`); the first whose names the weakest
+    direction involves says why a fit is ill-conditioned.
     """
     out: list[str] = []
     corr = unc.correlation
@@ -306,12 +309,7 @@ def identifiability_warnings(
         weights = np.abs(v) / np.max(np.abs(v))
         involved = [names[k] for k in order if weights[k] > 0.2]
         cond = "infinite" if not np.isfinite(unc.condition_number) else f"{unc.condition_number:.3g}"
-        why = ""
-        if "B24" in involved:
-            why = (" (typical when F_zh is quasi-static, so B24 F_zh mimics the acceleration and "
-                   "offset terms)")
-        elif {"wn", "zeta"} & set(involved):
-            why = " (typical of a lag fast against the inputs: only its mean delay shows)"
+        why = next((f" ({text})" for names_, text in hints if set(names_) & set(involved)), "")
         out.append(
             f"ill-conditioned fit (condition number {cond}): the combination of "
             f"{', '.join(involved)} is barely constrained by these runs{why}; fix one of "

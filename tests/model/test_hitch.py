@@ -26,14 +26,8 @@ from model.vehicle import TABLE1, semitrailer_mass_kg
 
 RTOL = 1e-9
 FZ_SOURCES = ("measured", "load-transfer")
-CONFIGS = [
-    ("velocity", {}),
-    ("legacy", {}),
-    ("two-mode", {}),
-    ("two-mode", {"blend_width_mps2": 0.5}),
-    ("lagged", {}),
-    ("lagged", {"base": "two-mode"}),
-]
+# Every catalogue model with each of its example option sets.
+CONFIGS = [(name, opts) for name, cls in MODELS.items() for opts in cls.EXAMPLE_OPTIONS]
 
 
 @pytest.fixture(scope="module")

@@ -6,19 +6,15 @@ import numpy as np
 import pytest
 
 from model.errors import RunFormatError
-from model.hitch import get_model
+from model.hitch import MODELS, get_model
 from model.hitch_naive import naive_predict, naive_residual_rms, synthetic_braking_run
 from model.run import run_from_arrays
 from model.simulate import LoadCaseSimulator
 
 RTOL = 1e-9
 WINDOW = (0.0, 9.0)
-CONFIGS = [
-    ("velocity", {}),
-    ("legacy", {}),
-    ("two-mode", {}),
-    ("lagged", {}),
-]
+# Every catalogue model with its default options.
+CONFIGS = [(name, {}) for name in MODELS]
 
 
 @pytest.fixture(scope="module")

@@ -1,26 +1,13 @@
-"""Hitch-force models: the catalogue the service fits.
+"""The base class of every hitch model and its evaluation engine.
 
 A model maps a run's recorded inputs (speed, acceleration, displacement, vertical hitch force,
 brake signal) and a coefficient vector to the predicted longitudinal hitch force F_xh (N), for a
-whole swarm of coefficient vectors at once.
-
-Catalogue
----------
-``velocity``
-    Thesis Eq. 5, the default: ``F_xh = -A21 v - A22 a + A23 x - B24 F_zh - C25 S_br - O_ff``.
-``legacy``
-    The same without the velocity term (the model the thesis improved on).
-``two-mode``
-    A braking and a towing coefficient set of the velocity form, blended by a logistic of the
-    tractor acceleration of fixed width (option ``blend_width_mps2``), so the model stays linear.
-``lagged``
-    The velocity model (option ``base``: any of the above) followed by a second-order response lag
-    with natural frequency ``wn`` (rad/s) and damping ratio ``zeta``: nonlinear in those two.
-    First-order-hold discretisation, so it becomes its base model as ``wn -> inf``.
-
-Every model takes ``fz_source="measured"`` (TruckSim ``Fz_H``) or ``"load-transfer"`` (thesis
-Eq. 1-2, see :mod:`model.load_transfer`, with the semitrailer mass tare + the run's payload and a
-nonlinear parameter ``K2``).
+whole swarm of coefficient vectors at once. :class:`HitchModel` does the work every model shares:
+the F_zh source (measured, or the load-transfer equations with ``K2``), the design matrix and its
+K2 dependence, the evaluation of a swarm (with output dynamics through FFT convolution), and
+data-scaled search bounds. A subclass says only what is its own: its terms, its dynamics, and
+what the fit report should know about it (the "subclass hooks" and "what the fit and the report
+need to know" sections of the class).
 
 Conventions
 -----------
@@ -30,16 +17,6 @@ the linear coefficients first, then the model's own nonlinear parameters (``wn``
 is linear in the rest, and :meth:`HitchModel.design` gives the design matrix so that
 ``predict(theta) == design(theta_nl) @ theta_lin``; optimisers use that for sufficient
 statistics, least-squares oracles and separable fits.
-
-Adding a model
---------------
-Write one subclass of :class:`HitchModel` that sets :attr:`~HitchModel.name` and
-:attr:`~HitchModel.description` and implements :meth:`~HitchModel._linear_parameters`,
-:meth:`~HitchModel._column_roles` and :meth:`~HitchModel._columns` (the design columns, affine in
-F_zh); register it with :func:`register`. The F_zh source, K2, swarm evaluation and bounds come
-from the base class. A model with its own dynamics also overrides
-:meth:`~HitchModel._dynamic_parameters`, :meth:`~HitchModel.response_kernel` and
-:meth:`~HitchModel._dynamic_bounds`.
 """
 
 from __future__ import annotations
@@ -47,13 +24,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.fft
-from scipy.special import expit
 
 from model.errors import RunFormatError
 from model.load_transfer import load_transfer_N, static_hitch_fz_N
@@ -62,20 +38,11 @@ from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitr
 
 __all__ = [
     "FZ_SOURCES",
-    "MODELS",
     "HitchModel",
-    "LaggedModel",
-    "LegacyModel",
+    "IdentifiedCombination",
     "Parameter",
     "RunInputs",
     "StepKernel",
-    "TwoModeModel",
-    "VelocityModel",
-    "apply_response",
-    "get_model",
-    "register",
-    "second_order_foh_kernel",
-    "second_order_step_response",
 ]
 
 FZ_SOURCES = ("measured", "load-transfer")
@@ -83,7 +50,8 @@ FZ_SOURCES = ("measured", "load-transfer")
 
 K2_BOUNDS = (0.0, 3.0)
 """Search range of K2: 0 is no load transfer, 1 the rigid-body value; up to 3 lets it absorb the
-trailer-brake moment term the thesis drops (DOMAIN.md section 2) and pitch dynamics."""
+trailer-brake moment term the thesis drops (docs/domain.md, "Load transfer") and pitch
+dynamics."""
 
 
 @dataclass(frozen=True)
@@ -172,6 +140,35 @@ class RunInputs:
                       None if self.design_k2 is None else spec(self.design_k2))
             self._spectra[nfft] = cached
         return cached
+
+
+@dataclass(frozen=True)
+class IdentifiedCombination:
+    """A function of two parameters the data determine when the two are not separately
+    identified (strongly correlated), reported among a fit's derived quantities.
+
+    Attributes
+    ----------
+    name, unit, description
+        As the report shows it.
+    of
+        The two parameter names, in the model's order.
+    value
+        Value from the two parameters' values (an array of two).
+    gradient
+        Its gradient by the two, for the delta-method standard error.
+    note
+        ``note(correlation, value, std_error or None)``: the warning given for the pair instead
+        of the generic "these two are correlated".
+    """
+
+    name: str
+    unit: str
+    description: str
+    of: tuple[str, str]
+    value: Callable[[np.ndarray], float]
+    gradient: Callable[[np.ndarray], np.ndarray]
+    note: Callable[[float, float, float | None], str]
 
 
 class StepKernel:
@@ -290,6 +287,42 @@ class HitchModel(ABC):
     def _option_dict(self) -> dict[str, Any]:
         """Options of the subclass (besides the F_zh ones), for :meth:`options`."""
         return {}
+
+    # -- what the fit and the report need to know ----------------------------------------
+    EXAMPLE_OPTIONS: ClassVar[tuple[dict[str, Any], ...]] = ({},)
+    """Option sets (besides the F_zh ones) that exercise the model's distinct code paths; the
+    tests run every catalogue model with each."""
+
+    def conditioning_hints(self) -> tuple[tuple[tuple[str, ...], str], ...]:
+        """``((names, why), ...)``: the likely cause of an ill-conditioned fit whose weakest
+        direction involves any of ``names``; the first that matches is shown."""
+        return ()
+
+    def identified_combinations(self) -> tuple[IdentifiedCombination, ...]:
+        """What the data determine when a pair of this model's parameters is not separately
+        identified (e.g. the lag's delay ``2 zeta / wn``)."""
+        return ()
+
+    def naive_static(self, p: Mapping[str, float], signals: Mapping[str, np.ndarray],
+                     fz_N: np.ndarray) -> np.ndarray:
+        """Plain reference of the static prediction of one particle, ``(n_samples,)``, for
+        :mod:`model.hitch_naive`.
+
+        ``p``: parameter name -> value; ``signals``: role -> SI array (the roles of
+        :meth:`_column_roles`); ``fz_N``: the F_zh of the particle. Models write their terms out
+        one by one here, independently of :meth:`_columns`; this default, for models that do
+        not, is the design columns times the coefficients.
+        """
+        lin = np.array([p[q.name] for q in self.parameters if q.linear])
+        return self._columns(signals, fz_N) @ lin
+
+    def naive_output(self, u: np.ndarray, p: Mapping[str, float], dt_s: float) -> np.ndarray:
+        """Plain reference of the model's output dynamics applied to the static prediction
+        ``u`` of one particle (identity for a static model)."""
+        if self.n_dynamic:
+            raise NotImplementedError(f"model {self.name!r} has output dynamics but no plain "
+                                      "reference of them (naive_output)")
+        return u
 
     # -- parameters ------------------------------------------------------------------------
     @property
@@ -540,387 +573,3 @@ class HitchModel(ABC):
             hi = np.append(hi, K2_BOUNDS[1])
         return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
 
-
-# -- the thesis's linear models ------------------------------------------------------------
-
-_VELOCITY_PARAMS = (
-    Parameter("A21", "N s/m", "velocity coefficient (-A21 v)"),
-    Parameter("A22", "kg", "acceleration coefficient (-A22 a), of the order of the semitrailer mass"),
-    Parameter("A23", "N/m", "displacement coefficient (+A23 x)"),
-    Parameter("B24", "1", "vertical hitch force coefficient (-B24 F_zh)"),
-    Parameter("C25", "N/MPa", "brake signal coefficient (-C25 S_br)"),
-    Parameter("O_ff", "N", "offset (-O_ff)"),
-)
-
-_VELOCITY_ROLES = ("speed", "accel", "displacement", "brake")
-
-
-def _velocity_columns(signals: Mapping[str, np.ndarray], fz_N: np.ndarray) -> np.ndarray:
-    """Columns of thesis Eq. 5 with their signs: [-v, -a, +x, -F_zh, -S_br, -1]."""
-    v = signals["speed"]
-    return np.column_stack([
-        -v,
-        -signals["accel"],
-        signals["displacement"],
-        -fz_N,
-        -signals["brake"],
-        -np.ones_like(v),
-    ])
-
-
-class VelocityModel(HitchModel):
-    """Thesis Eq. 5: F_xh = -A21 v - A22 a + A23 x - B24 F_zh - C25 S_br - O_ff."""
-
-    name = "velocity"
-    description = "thesis Eq. 5, the new braking hitch model with a velocity term"
-
-    def _linear_parameters(self) -> tuple[Parameter, ...]:
-        return _VELOCITY_PARAMS
-
-    def _column_roles(self) -> tuple[str, ...]:
-        return _VELOCITY_ROLES
-
-    def _columns(self, signals, fz_N):
-        return _velocity_columns(signals, fz_N)
-
-
-class LegacyModel(HitchModel):
-    """The model the thesis improved on: Eq. 5 without the velocity term."""
-
-    name = "legacy"
-    description = "thesis Eq. 5 without the velocity term (the old model)"
-
-    def _linear_parameters(self) -> tuple[Parameter, ...]:
-        return _VELOCITY_PARAMS[1:]
-
-    def _column_roles(self) -> tuple[str, ...]:
-        return ("accel", "displacement", "brake")
-
-    def _columns(self, signals, fz_N):
-        a = signals["accel"]
-        return np.column_stack([-a, signals["displacement"], -fz_N, -signals["brake"],
-                                -np.ones_like(a)])
-
-
-def braking_weight(accel_mps2, blend_width_mps2: float) -> np.ndarray:
-    """Weight of the braking set, ``1 / (1 + exp(a / width))``: 1 in hard braking, 1/2 at a = 0."""
-    return expit(-np.asarray(accel_mps2, dtype=np.float64) / blend_width_mps2)
-
-
-class TwoModeModel(HitchModel):
-    """Separate braking and towing sets of the velocity form, blended by the tractor acceleration.
-
-    ``F_xh = w_b(a) F_velocity(theta_brake) + (1 - w_b(a)) F_velocity(theta_tow)`` with
-    ``w_b(a) = 1 / (1 + exp(a / blend_width_mps2))``. The width is an option, not a parameter, so
-    the model is linear in all twelve coefficients; a smooth blend avoids chattering near a = 0.
-
-    Parameters
-    ----------
-    blend_width_mps2
-        Logistic width (m/s^2); the weight goes from 0.27 to 0.73 over +-1 width.
-    **options
-        F_zh options of :class:`HitchModel`.
-    """
-
-    name = "two-mode"
-    description = ("braking and towing coefficient sets of thesis Eq. 5, blended by a logistic "
-                   "of the tractor acceleration")
-    DEFAULT_BLEND_WIDTH_MPS2 = 0.2
-
-    def __init__(self, *, blend_width_mps2: float = DEFAULT_BLEND_WIDTH_MPS2, **options) -> None:
-        width = float(blend_width_mps2)
-        if not (width > 0 and math.isfinite(width)):
-            raise ValueError(f"blend_width_mps2 must be a positive number, not {blend_width_mps2!r}")
-        self.blend_width_mps2 = width
-        super().__init__(**options)
-
-    def _linear_parameters(self) -> tuple[Parameter, ...]:
-        out = []
-        for mode, what in (("brake", "braking"), ("tow", "towing")):
-            out += [Parameter(f"{p.name}_{mode}", p.unit, f"{what} set: {p.description}")
-                    for p in _VELOCITY_PARAMS]
-        return tuple(out)
-
-    def _column_roles(self) -> tuple[str, ...]:
-        return _VELOCITY_ROLES
-
-    def _columns(self, signals, fz_N):
-        X = _velocity_columns(signals, fz_N)
-        w = braking_weight(signals["accel"], self.blend_width_mps2)[:, None]
-        return np.concatenate([w * X, (1.0 - w) * X], axis=1)
-
-    def _option_dict(self) -> dict[str, Any]:
-        return {"blend_width_mps2": self.blend_width_mps2}
-
-
-# -- the response lag ----------------------------------------------------------------------
-
-def _expm1_over_x(x: np.ndarray) -> np.ndarray:
-    safe = np.where(x == 0.0, 1.0, x)
-    return np.where(x == 0.0, 1.0, np.expm1(safe) / safe)
-
-
-def _check_lag(wn_radps, zeta) -> tuple[np.ndarray, np.ndarray]:
-    wn = np.asarray(wn_radps, dtype=np.float64).reshape(-1, 1)
-    z = np.asarray(zeta, dtype=np.float64).reshape(-1, 1)
-    if not (np.all(np.isfinite(wn)) and np.all(wn > 0)):
-        raise ValueError(f"lag natural frequency wn must be finite and > 0 rad/s, got {wn.ravel()}")
-    if not (np.all(np.isfinite(z)) and np.all(z >= 0)):
-        raise ValueError(f"lag damping ratio zeta must be finite and >= 0, got {z.ravel()}")
-    if wn.shape[0] != z.shape[0]:
-        raise ValueError(f"wn and zeta must be the same length, got {wn.shape[0]} and {z.shape[0]}")
-    return wn, z
-
-
-def _second_order_modes(wn: np.ndarray, z: np.ndarray, t: np.ndarray):
-    """The free response of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` as two functions of ``t``.
-
-    ``c = e^{-zeta wn t} cos(wd t)``, ``s = e^{-zeta wn t} sin(wd t) / wd`` (underdamped) or with
-    cosh/sinh and ``r = wn sqrt(zeta^2 - 1)`` (overdamped), ``s -> t e^{-wn t}`` at critical
-    damping. Written so that nothing overflows or cancels badly: ``sin(wd t) / wd`` stays accurate
-    as ``zeta -> 1``, the two decaying exponentials use the stable slow rate
-    ``wn / (zeta + sqrt(zeta^2 - 1))`` and ``expm1`` where they nearly coincide. Both satisfy
-    ``c' = -zeta wn c + wn^2 (zeta^2 - 1) s`` and ``s' = c - zeta wn s``.
-
-    ``wn``, ``z`` are ``(P, 1)``, ``t`` ``(1, m)``; returns two ``(P, m)`` arrays.
-    """
-    c = np.empty((wn.shape[0], t.shape[1]))
-    s = np.empty_like(c)
-    q = (z - 1.0) * (z + 1.0)
-    root = np.sqrt(np.abs(q))
-    under = (q < 0).ravel()
-    if under.any():
-        w, zu = wn[under], z[under]
-        wd = w * root[under]
-        decay = np.exp(-zu * w * t)
-        angle = wd * t
-        c[under] = decay * np.cos(angle)
-        # sin(wd t) / wd, not zeta / sqrt(1 - zeta^2): no blow-up as zeta -> 1 (wd -> 0)
-        s[under] = decay * np.where(wd > 0, np.sin(angle) / np.where(wd > 0, wd, 1.0), t)
-    over = ~under
-    if over.any():
-        w, zo, ro = wn[over], z[over], root[over]
-        slow_rate = w / (zo + ro)          # = zeta wn - r, without the cancellation
-        fast_rate = w * (zo + ro)          # = zeta wn + r
-        rb = 0.5 * (fast_rate - slow_rate)
-        fast = np.exp(-fast_rate * t)
-        slow = np.exp(-slow_rate * t)
-        c[over] = 0.5 * (slow + fast)
-        rt = rb * t
-        near = rt < 0.5
-        s_near = fast * t * _expm1_over_x(2.0 * np.where(near, rt, 0.0))
-        s_far = (slow - fast) / (2.0 * np.where(rb > 0, rb, 1.0))
-        s[over] = np.where(near, s_near, s_far)
-    return c, s
-
-
-def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarray:
-    """Continuous unit step response of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` at ``t = k dt``.
-
-    ``S(t) = 1 - e^{-zeta wn t} [cos(wd t) + zeta wn sin(wd t) / wd]`` (and its overdamped and
-    critical forms, see :func:`_second_order_modes`), ``(P, n)``, ``S[0] = 0``. This is the
-    zero-order-hold step kernel; the lag itself uses :func:`second_order_foh_kernel`.
-
-    Parameters
-    ----------
-    wn_radps, zeta
-        ``(P,)`` natural frequencies (rad/s, > 0) and damping ratios (>= 0).
-    dt_s
-        Sample interval (s).
-    n
-        Number of samples.
-    """
-    wn, z = _check_lag(wn_radps, zeta)
-    t = np.arange(n, dtype=np.float64)[None, :] * float(dt_s)
-    c, s = _second_order_modes(wn, z, t)
-    return 1.0 - c - (z * wn) * s
-
-
-def second_order_foh_kernel(wn_radps, zeta, dt_s: float, n: int) -> np.ndarray:
-    """First-order-hold (triangle-hold) step kernel of ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``.
-
-    ``K[j]`` is the output at ``t_j`` when the input rises linearly from 0 at ``t_{-1}`` to 1 at
-    ``t_0`` and stays there: the mean of the continuous step response ``S`` over
-    ``[t_j, t_{j+1}]``. With it, :func:`apply_response` is exact for inputs that are linear
-    between samples. In closed form, with the error ``e = 1 - S`` and its antiderivative
-    ``E = (e' + 2 zeta wn e) / wn^2 = (2 zeta / wn) c + (2 zeta^2 - 1) s`` (``E' = -e`` follows
-    from the ODE; ``c``, ``s`` from :func:`_second_order_modes`)::
-
-        K[j] = 1 - (E(t_j) - E(t_{j+1})) / dt
-
-    Properties: ``K[0]``, the mean of ``S`` over the first interval, is the direct feedthrough
-    (``1 - 2 zeta / (wn dt)`` for a fast lag), so ``K -> 1`` and the lag vanishes as
-    ``wn -> inf``; ``K[j] -> 1`` (unit DC gain) for a damped lag; the poles are the exact
-    ``e^{p dt}``.
-
-    Parameters
-    ----------
-    wn_radps, zeta
-        ``(P,)`` natural frequencies (rad/s, > 0) and damping ratios (>= 0).
-    dt_s
-        Sample interval (s).
-    n
-        Number of samples.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(P, n)``.
-    """
-    wn, z = _check_lag(wn_radps, zeta)
-    dt = float(dt_s)
-    t = np.arange(n + 1, dtype=np.float64)[None, :] * dt
-    c, s = _second_order_modes(wn, z, t)
-    E = (2.0 * z / wn) * c + (2.0 * z * z - 1.0) * s
-    return 1.0 - (E[:, :-1] - E[:, 1:]) / dt
-
-
-def apply_response(u: np.ndarray, step_kernel: np.ndarray) -> np.ndarray:
-    """Pass ``u`` through the linear system whose hold step kernel is ``step_kernel``.
-
-    The system starts at rest in steady state with the first sample (``y[0] = u[0]``); each
-    input increment ``du[i] = u[i] - u[i-1]`` contributes ``du[i] K[k - i]`` to ``y[k]``:
-    ``y[k] = u[0] + sum_{i<=k} du[i] K[k - i]``, one FFT convolution per particle along the
-    sample axis. ``K`` fixes the hold: :func:`second_order_foh_kernel` (the lag's, input linear
-    between samples, ``K[0]`` the direct feedthrough) or :func:`second_order_step_response`
-    (zero-order hold, ``K[0] = 0``: one sample of delay).
-
-    Parameters
-    ----------
-    u
-        ``(P, n)`` or ``(P, n, k)`` (broadcastable: a leading 1 is fine) signals, samples on axis 1.
-    step_kernel
-        ``(P, n)`` step kernels.
-    """
-    u = np.asarray(u, dtype=np.float64)
-    n = u.shape[1]
-    K = step_kernel[:, :n]
-    if u.ndim == 3:
-        K = K[:, :, None]
-    du = np.diff(u, axis=1, prepend=u[:, :1])
-    nfft = scipy.fft.next_fast_len(2 * n - 1, real=True)
-    spec = scipy.fft.rfft(du, nfft, axis=1) * scipy.fft.rfft(K, nfft, axis=1)
-    conv = scipy.fft.irfft(spec, nfft, axis=1)[:, :n]
-    return u[:, :1] + conv
-
-
-_LAG_PARAMS = (
-    Parameter("wn", "rad/s", "natural frequency of the second-order response lag", linear=False),
-    Parameter("zeta", "1", "damping ratio of the second-order response lag", linear=False),
-)
-
-ZETA_BOUNDS = (0.1, 2.0)
-"""Search range of the lag's damping ratio: lightly damped to well overdamped."""
-
-WN_NYQUIST_MULTIPLE = 4.0
-"""The lag's natural frequency is searched up to this multiple of the Nyquist frequency
-(``pi / dt`` rad/s) of the coarsest run. At 4x even the slow pole of the most damped lag in
-:data:`ZETA_BOUNDS`, ``wn (zeta - sqrt(zeta^2 - 1)) = 0.27 wn`` at zeta 2, lies beyond the Nyquist
-frequency, so every lag the samples resolve is inside the box; at the top the lag is a sub-sample
-delay of ``2 zeta / wn <= 0.32 dt`` (0.016 dt at the lowest zeta: practically the static model,
-which the first-order hold reaches as ``wn -> inf``). Higher would only spread a linearly scaled
-swarm over lags the data cannot tell apart."""
-
-
-class LaggedModel(HitchModel):
-    """A static hitch model followed by a second-order response lag.
-
-    ``F_xh = L_{wn, zeta}[F_base]`` with ``L`` the system ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``,
-    at rest in steady state with the first sample (``F_xh[0] = F_base[0]``). The lag is linear,
-    so for fixed ``(wn, zeta)`` the model stays linear in the base coefficients: :meth:`design`
-    returns the lagged design columns ``(P, n, k)``.
-
-    Discretisation: first-order (triangle) hold, :func:`second_order_foh_kernel`. It is exact
-    when the input is linear between samples, the natural reading of smooth recorded channels,
-    keeps the exact poles ``e^{p dt}`` and unit DC gain, and has direct feedthrough, so as
-    ``wn -> inf`` the lag vanishes and the model becomes its static base; a zero-order hold
-    instead delays the output by one sample however fast the lag (``S[0] = 0``: ``y[k] ->
-    u[k-1]``), which put the static fit out of the lagged model's reach. Tustin also has
-    feedthrough but warps the frequency axis (pre-warping matches a single frequency and breaks
-    down as ``wn`` nears the Nyquist frequency) and does not reproduce the sampled step response.
-
-    Parameters
-    ----------
-    base
-        The static model lagged: ``"velocity"`` (default), ``"legacy"`` or ``"two-mode"``.
-    blend_width_mps2
-        Passed to a ``two-mode`` base.
-    **options
-        F_zh options of :class:`HitchModel`.
-    """
-
-    name = "lagged"
-    description = ("thesis Eq. 5 followed by a second-order response lag (natural frequency wn, "
-                   "damping ratio zeta)")
-    BASES = ("velocity", "legacy", "two-mode")
-
-    def __init__(self, *, base: str = "velocity", blend_width_mps2: float | None = None,
-                 **options) -> None:
-        if base not in self.BASES:
-            raise ValueError(f"lagged base must be one of {', '.join(self.BASES)}, not {base!r}")
-        base_opts = {}
-        if blend_width_mps2 is not None:
-            if base != "two-mode":
-                raise ValueError("blend_width_mps2 applies to a two-mode base only")
-            base_opts["blend_width_mps2"] = blend_width_mps2
-        self.base = MODELS[base](**base_opts)
-        super().__init__(**options)
-
-    def _linear_parameters(self) -> tuple[Parameter, ...]:
-        return self.base._linear_parameters()
-
-    def _column_roles(self) -> tuple[str, ...]:
-        return self.base._column_roles()
-
-    def _columns(self, signals, fz_N):
-        return self.base._columns(signals, fz_N)
-
-    def _dynamic_parameters(self) -> tuple[Parameter, ...]:
-        return _LAG_PARAMS
-
-    def response_kernel(self, theta_dyn, dt_s, n):
-        theta_dyn = np.atleast_2d(theta_dyn)
-        return second_order_foh_kernel(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)
-
-    def _dynamic_bounds(self, runs):
-        dt_max = max(r.dt_s for r in runs)
-        duration = min(float(r.time_s[-1] - r.time_s[0]) for r in runs)
-        hi = WN_NYQUIST_MULTIPLE * math.pi / dt_max
-        lo = min(2.0 * math.pi / duration, 0.1 * hi)
-        return np.array([lo, ZETA_BOUNDS[0]]), np.array([hi, ZETA_BOUNDS[1]])
-
-    def _option_dict(self) -> dict[str, Any]:
-        return {"base": self.base.name, **self.base._option_dict()}
-
-
-MODELS: dict[str, type[HitchModel]] = {}
-
-
-def register(cls: type[HitchModel]) -> type[HitchModel]:
-    """Add a model class to the catalogue under its :attr:`~HitchModel.name`."""
-    MODELS[cls.name] = cls
-    return cls
-
-
-for _cls in (VelocityModel, LegacyModel, TwoModeModel, LaggedModel):
-    register(_cls)
-
-
-def get_model(name: str, **options) -> HitchModel:
-    """An instance of the catalogue's model ``name`` with ``options``.
-
-    Raises
-    ------
-    KeyError
-        With the list of known names.
-    ValueError
-        An option the model does not take, or a bad option value.
-    """
-    try:
-        cls = MODELS[name]
-    except KeyError:
-        raise KeyError(f"unknown hitch model {name!r}; known: {', '.join(sorted(MODELS))}") from None
-    try:
-        return cls(**options)
-    except TypeError as exc:
-        raise ValueError(f"hitch model {name!r}: {exc}") from None
