@@ -11,7 +11,7 @@ positive)::
     m2 a_x2 = 2 F_x3 + F_xh - F_d2 - m2 g sin(phi)                                   (Eq. 4)
 
 Eq. 3 carries ``+ (H2 - H1) sin(phi)``, not the thesis's printed ``-``: only then does vertical
-equilibrium ``F_zh + 2 F_z3 = m2 g cos(phi)`` hold on a grade (DOMAIN.md section 2).
+equilibrium ``F_zh + 2 F_z3 = m2 g cos(phi)`` hold on a grade (docs/domain.md, "Load transfer").
 
 Sign of the transfer: braking is ``a_x2 < 0``, so ``dW_T2 < 0`` and F_zh *rises* above its static
 value while the trailer axle unloads (the thesis: "during braking, the load is passed to the hitch
@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 AIR_DENSITY_KGM3 = 1.2
-"""Air density for the semitrailer's drag (DOMAIN.md section 4)."""
+"""Air density for the semitrailer's drag (docs/domain.md, "The reference simulator's targets")."""
 
 
 def _k2_over(K2, a: np.ndarray, vehicle: VehicleParams) -> np.ndarray:

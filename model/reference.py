@@ -39,11 +39,11 @@ All arrays have a leading batch axis; one integration serves every configuration
 Calibration
 -----------
 Every added parameter (``model/reference_params.py``) starts from the literature values of
-DOMAIN.md section 4. Tuned, against the TruckSim column of the thesis's Table 3 (RMS of ``Fx_H``
+docs/domain.md ("targets"). Tuned, against the TruckSim column of the thesis's Table 3 (RMS of ``Fx_H``
 over the 9 s after brake onset) under the realism targets: the brake torques at full treadle
-(per wheel: steer 10.5, drive 15.7, semitrailer 24.0 kN m, from DOMAIN.md's 9 / 15 / 15), the
+(per wheel: steer 10.5, drive 15.7, semitrailer 24.0 kN m, from the targets' 9 / 15 / 15), the
 tyre's peak friction (0.90, from 0.85), the chamber lags (0.15 s on every axle, the short end
-of DOMAIN.md's 0.15-0.20) and the treadle application (0.10 s). Result: all nine RMS values
+of the targets' 0.15-0.20) and the treadle application (0.10 s). Result: all nine RMS values
 within 19 % of Table 3 (-16 % to +19 %), laden peak deceleration 0.46-0.60 g, FMVSS 121 met at
 Table 1's laden mass (74.6 m from 96.6 km/h). ``python -m model.reference --fmvss`` prints the
 measured figures; ``docs/reference-model.md`` records the calibration and its limits.

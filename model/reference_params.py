@@ -4,7 +4,7 @@ Table 1 (:class:`model.vehicle.VehicleParams`) gives masses, geometry, pitch ine
 drag and rolling resistance. It does not give the suspension, the tyre, the brakes or the fifth
 wheel's compliance; those are here, each with its source or reasoning. The calibrated values
 (brake gains, tyre friction) were tuned so that the simulator meets the realism targets of
-DOMAIN.md section 4 and the thesis's Table 3 at once; see ``docs/reference-model.md`` for the
+docs/domain.md ("targets") and the thesis's Table 3 at once; see ``docs/reference-model.md`` for the
 calibration and the figures it produced.
 
 Conventions: "per wheel" is one wheel end (left or right) of an axle, "per axle" both. Pressures
@@ -29,22 +29,22 @@ class ReferenceParams:
     ----------
     suspension_stiffness_Npm
         Vertical stiffness per axle (both sides; suspension and tyre in series, lumped, since the
-        model has no unsprung masses). DOMAIN.md: 0.25-0.5 MN/m per side on the steer axle,
+        model has no unsprung masses). docs/domain.md: 0.25-0.5 MN/m per side on the steer axle,
         0.7-1.0 MN/m per side on drive and trailer axles; we take 0.4, 0.9 and 1.0 MN/m per side.
         The trailer axle gets the stiff end because one axle carries up to 18.5 t here.
     suspension_damping_Nspm
-        Vertical damping per axle (both sides): DOMAIN.md 15-30 kN s/m per side; 20, 30 and 30.
+        Vertical damping per axle (both sides): docs/domain.md: 15-30 kN s/m per side; 20, 30 and 30.
     hitch_stiffness_x_Npm, hitch_stiffness_z_Npm
-        Fifth-wheel compliance, longitudinal and vertical. DOMAIN.md: of the order of 1e7 N/m; a
+        Fifth-wheel compliance, longitudinal and vertical. docs/domain.md: of the order of 1e7 N/m; a
         spring-damper rather than a rigid constraint (reasoning in ``docs/reference-model.md``).
     hitch_damping_x_Nspm, hitch_damping_z_Nspm
         Fifth-wheel damping: about 30 % of critical for the tractor-against-semitrailer mode
         (reduced mass 3.6-4.0 t), so the coupling does not ring at brake application.
     tyre_B, tyre_C, tyre_E, tyre_mu
         Magic Formula longitudinal force ``F = mu Fz sin(C atan(B k - E (B k - atan(B k))))`` on
-        the wheel's dynamic vertical load. Shape: the measured truck tyre of DOMAIN.md (B 5.4,
+        the wheel's dynamic vertical load. Shape: the measured truck tyre of docs/domain.md (B 5.4,
         C 1.40, E -4.5: flat beyond the peak at slip 0.19, a locked wheel slides at 0.84 of the
-        peak). Peak friction 0.90 (dry asphalt; DOMAIN.md's 0.85 and the measured 0.84 are
+        peak). Peak friction 0.90 (dry asphalt; the targets' 0.85 and the measured 0.84 are
         the same road within the spread of truck tyres). Calibrated: at 0.85 the 20 t
         semitrailer axle brakes exactly at the tyre's peak (slip 0.185), where the smallest
         change flips the wheel between rolling and locked; 0.90 leaves it a 6 % margin.
@@ -63,17 +63,17 @@ class ReferenceParams:
         The dynamic carcass deflection (after Rill's first-order tyre dynamics) then holds the
         vehicle like a spring, so it neither creeps nor needs the slip to be meaningful at rest.
     brake_delay_s
-        Pneumatic transport delay from the treadle to each axle's chamber. DOMAIN.md: steer 0.20,
+        Pneumatic transport delay from the treadle to each axle's chamber. docs/domain.md: steer 0.20,
         drive 0.25, semitrailer 0.35 s (the trailer's air travels through the glad hands and the
         relay valve).
     brake_lag_s
-        First-order lag of the chamber pressure after the delay. DOMAIN.md: 0.15-0.20 s; 0.15 on
+        First-order lag of the chamber pressure after the delay. docs/domain.md: 0.15-0.20 s; 0.15 on
         every axle (the short end: the deceleration reaches 90 % of its level 0.55-0.75 s after
         the pedal, and the FMVSS 121 stop keeps a margin).
     brake_gain_NmpMPa
         Brake torque per wheel per MPa of chamber pressure (torque = gain x pressure). Calibrated
         (``docs/reference-model.md``): at full application (``brake_pressure_MPa``) 10.5 kN m per
-        steer wheel, 15.7 kN m per drive wheel, 24.0 kN m per semitrailer wheel. DOMAIN.md's
+        steer wheel, 15.7 kN m per drive wheel, 24.0 kN m per semitrailer wheel. the targets'
         guide is about 9 / 15 / 15 kN m; the semitrailer's single axle here carries 13-18.5 t,
         the load of a tandem group, and brakes like one. With these gains the tractor's brakes
         are torque-limited at every load, the semitrailer's wheels lock when it carries 10 t and
@@ -96,7 +96,7 @@ class ReferenceParams:
         The drive torque that holds the run-in speed is released over this time at the treadle
         application (the driver's foot leaves the throttle).
     air_density_kgpm3
-        Air density for drag (DOMAIN.md: 1.2).
+        Air density for drag (docs/domain.md: 1.2).
     """
 
     suspension_stiffness_Npm: tuple[float, float, float] = (0.8e6, 1.8e6, 2.0e6)

@@ -26,7 +26,7 @@ class VehicleParams:
     B1_m, C1_m
         Tractor CG to rear (drive) axle, CG to front (steer) axle.
     D1_m
-        Hitch ahead of the tractor rear axle (assumed by DOMAIN.md, not printed in the thesis).
+        Hitch ahead of the tractor rear axle (an assumption, not printed in the thesis; docs/domain.md).
     B2_m, C2_m
         Semitrailer CG to its axle, hitch to semitrailer CG: static F_zh = m2 g B2/(B2+C2).
     wheel_radius_m, wheel_inertia_kgm2

@@ -9,7 +9,7 @@ Across runs: peak |F_xh| and peak |load transfer| against initial speed, one lin
 payload (the thesis's Figures 3.5-3.7), so the claim "hitch force grows in proportion to
 velocity" is tested on the user's runs rather than asserted.
 
-Equations (SI, x forward, z up, phi the grade, uphill positive; see DOMAIN.md section 2)::
+Equations (SI, x forward, z up, phi the grade, uphill positive; see docs/domain.md, "Load transfer")::
 
     dW_T2 = m2 (H2 - H1) K2 / (B2 + C2) * a_x2
     F_zh  = m2 g / (B2 + C2) * [B2 cos(phi) - (H2 - H1) sin(phi)] - dW_T2

@@ -1,6 +1,6 @@
 """Particle swarm minimisation through pyswarms, isolated, reproducible and cancellable.
 
-pyswarms 1.3.0 has three habits a service cannot live with (DOMAIN.md section 5):
+pyswarms 1.3.0 has three habits a service cannot live with (docs/domain.md, "pyswarms"):
 
 - It configures logging every time it builds an optimiser (adds a console handler and a
   ``report.log`` file handler to the root logger). :func:`quiet_pyswarms` points ``LOG_CFG`` at the
@@ -76,7 +76,7 @@ LOG_SPAN = 10.0
 """Positive bounds further apart than this ratio are searched in log coordinates."""
 
 CLERC = {"w": 0.7298, "c1": 1.49618, "c2": 1.49618}
-"""Clerc and Kennedy's constriction constants, a sound default (DOMAIN.md section 5)."""
+"""Clerc and Kennedy's constriction constants, a sound default (docs/domain.md, "pyswarms")."""
 
 PENALTY_COST = 1e30
 """Cost given to particles whose objective is NaN or infinite (large, finite, comparable)."""

@@ -2,7 +2,7 @@
 
 Like scipy's ``OptimizeResult``, a :class:`FitReport` has named fields rather than a dict of
 surprises. :meth:`FitReport.to_dict` gives a JSON-safe dict (floats, ints, strings, lists, dicts,
-``None``; non-finite floats become ``None``) with the keys of issue 4, and
+``None``; non-finite floats become ``None``) with the keys below, and
 :meth:`FitReport.from_dict` reads it back.
 
 Layout of ``report.json``::

@@ -1,4 +1,4 @@
-"""The Dockerfile: hadolint-clean, built as issue 5 asks, and the commands it runs work as plain
+"""The Dockerfile: hadolint-clean, and the commands it runs work as plain
 processes (there is no Docker engine here) with the environment it sets."""
 
 from __future__ import annotations

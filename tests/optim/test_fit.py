@@ -158,7 +158,7 @@ def test_single_speed_skips_cross_validation_with_a_warning(load_case_runs):
 
 
 def test_identifiability_warning_names_b24_and_offset(nine_report):
-    """The synthetic F_zh is quasi-static: B24 trades off against O_ff (DOMAIN.md)."""
+    """The synthetic F_zh is quasi-static: B24 trades off against O_ff (docs/domain.md, "Identifiability")."""
     assert any("B24" in w and "O_ff" in w for w in nine_report.load_cases[1].warnings)
 
 
