@@ -24,7 +24,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,8 +40,6 @@ __all__ = [
     "RunLoadTransfer",
     "SpeedTrend",
     "analyze_runs",
-    "render_analysis_markdown",
-    "write_analysis",
 ]
 
 AXLE_LOAD_CHANNELS: tuple[tuple[str, ...], ...] = (("Fz_A3",), ("Fz_L3", "Fz_R3"))
@@ -568,58 +565,3 @@ def analyze_runs(
                 trends.append(_fit_trend(payload, quantity, points))
     return LoadTransferAnalysis(runs=per_run, trends=trends, vehicle=vehicle, tare_kg=float(tare_kg),
                                 grade_deg=float(grade_deg), warnings=warnings)
-
-
-# -- output -------------------------------------------------------------------------------------
-
-def render_analysis_markdown(analysis: LoadTransferAnalysis, *, heading_level: int = 1,
-                             plots: dict[str, str] | None = None) -> str:
-    """Markdown summary of the analysis (the same section the fit report carries).
-
-    Parameters
-    ----------
-    heading_level
-        Level of the top heading.
-    plots
-        Plot name -> relative path of its PNG, to embed (names of :mod:`optim.plots`).
-    """
-    # optim.report renders Markdown and HTML from one set of blocks; imported here because it
-    # imports this module.
-    from optim.report import analysis_blocks, blocks_to_markdown
-
-    return blocks_to_markdown(analysis_blocks(analysis, level=heading_level, plots=plots))
-
-
-def write_analysis(analysis: LoadTransferAnalysis, runs: Sequence[Run], out_dir: str | Path,
-                   *, plots: bool = True) -> dict[str, Path]:
-    """Write ``analysis.json``, ``analysis.md`` and (``plots=True``) ``plots/*.png|svg``.
-
-    ``runs`` are the analysed runs; the analysis already carries every series it plots, so they
-    are only part of the signature for symmetry with :func:`optim.report.write_report`.
-
-    Returns
-    -------
-    dict
-        ``"analysis.json"``, ``"analysis.md"`` and ``"plots/<name>.png"``/``.svg`` -> path.
-    """
-    import json
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written: dict[str, Path] = {}
-    plot_paths: dict[str, str] = {}
-    if plots:
-        from optim import plots as plotting
-
-        files = plotting.write_analysis_plots(analysis, out / "plots")
-        for name, paths in files.items():
-            for p in paths:
-                written[f"plots/{p.name}"] = p
-            plot_paths[name] = f"plots/{name}.png"
-    path = out / "analysis.json"
-    path.write_text(json.dumps(analysis.to_dict(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    written["analysis.json"] = path
-    path = out / "analysis.md"
-    path.write_text(render_analysis_markdown(analysis, plots=plot_paths), encoding="utf-8")
-    written["analysis.md"] = path
-    return written

@@ -575,6 +575,7 @@ def fit_runs(
         load_cases.append(fit)
         costs = {model.name: fit.cost_rms_N}
         params: dict[str, dict[str, float]] = {}
+        built: dict[str, dict[str, Any]] = {}
         nrmse = {model.name: {p.name: p.nrmse_pct for p in fit.per_run}}
         thesis = {model.name: {p.name: p.rms_error_pct for p in fit.per_run}}
         for cm, copt in compared:
@@ -583,6 +584,7 @@ def fit_runs(
             s = solve(cm, members, copt, slot, polish=copt.polish)
             costs[cm.name] = s.cost_rms_N
             params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
+            built[cm.name] = {k: _plain(v) for k, v in cm.options().items()}
             preds = s.evaluator.predict_runs(s.theta)
             nrmse[cm.name], thesis[cm.name] = {}, {}
             for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
@@ -595,7 +597,7 @@ def fit_runs(
         }
         comparison.append(ModelComparison(
             payload_kg=payload, model=model.name, cost_rms_N=costs, improvement_pct=improvement,
-            parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis,
+            parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
         ))
 
     elapsed = time.perf_counter() - t0

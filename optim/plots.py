@@ -622,22 +622,21 @@ def _predict(model_name: str, model_options: Mapping, parameters: Mapping[str, f
     return model.predict(theta, run)[0]
 
 
-def _predict_compared(name: str, primary_options: Mapping, parameters: Mapping[str, float],
+def _predict_compared(name: str, options: Mapping, parameters: Mapping[str, float],
                       run: Run) -> np.ndarray | None:
-    """A compared model's prediction: built with the primary's options when its fitted parameters
-    say so (e.g. a K2 from ``fz_source="load-transfer"``), else with none; ``None`` if neither
-    matches (an overlay is not worth failing the report for)."""
-    for options in (primary_options or {}, {}):
-        try:
-            model = get_model(name, **dict(options))
-        except (KeyError, ValueError):
-            continue
-        if set(model.param_names) == set(parameters):
-            try:
-                return _predict(name, options, parameters, run)
-            except (KeyError, ValueError):  # RunFormatError is a ValueError
-                return None
-    return None
+    """A compared model's prediction with the options the report records it was fitted with;
+    ``None`` when the model cannot be rebuilt with them or predict this run (an overlay is not
+    worth failing the report for)."""
+    try:
+        model = get_model(name, **dict(options))
+    except (KeyError, ValueError):
+        return None
+    if set(model.param_names) != set(parameters):
+        return None
+    try:
+        return _predict(name, options, parameters, run)
+    except (KeyError, ValueError):  # RunFormatError is a ValueError
+        return None
 
 
 def fit_predictions(report, runs: Sequence[Run]) -> dict[str, dict[str, np.ndarray]]:
@@ -659,7 +658,8 @@ def fit_predictions(report, runs: Sequence[Run]) -> dict[str, dict[str, np.ndarr
             if comp is not None:
                 for other, params in comp.parameters.items():
                     if other != lc.model and params:
-                        pred = _predict_compared(other, lc.model_options, params, run)
+                        pred = _predict_compared(other, comp.model_options.get(other, {}),
+                                                 params, run)
                         if pred is not None:
                             preds[other] = pred
             out[name] = preds
@@ -673,8 +673,7 @@ def _window_mask(run: Run, settings: Mapping) -> np.ndarray | None:
     return run.window(w[0], w[1])
 
 
-def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path,
-                    predictions: Mapping[str, Mapping[str, np.ndarray]] | None = None
+def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path
                     ) -> dict[str, tuple[Path, Path]]:
     """Write every fit plot of ``report`` (fit per run, convergence per load case, coefficients).
 
@@ -685,7 +684,7 @@ def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path,
     """
     written: dict[str, tuple[Path, Path]] = {}
     by_name = {r.name: r for r in runs}
-    predictions = predictions if predictions is not None else fit_predictions(report, runs)
+    predictions = fit_predictions(report, runs)
     used: set[str] = set()
     fit_fig = conv_fig = None  # one figure of each kind, redrawn for every plot of that kind
     for lc in report.load_cases:

@@ -20,28 +20,36 @@ from __future__ import annotations
 
 import base64
 import csv
-import html
 import io
 import json
-import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from model.run import Run
-from optim.analysis import TREND_QUANTITIES, LoadTransferAnalysis, analyze_runs
+from optim import plots as plotting
+from optim.analysis import LoadTransferAnalysis, analyze_runs
+from optim.analysis_report import analysis_blocks
+from optim.document import (
+    Block,
+    Bullets,
+    Heading,
+    Image,
+    Paragraph,
+    Table,
+    blocks_to_html,
+    blocks_to_markdown,
+    fmt_finite,
+    fmt_fix,
+    fmt_g,
+    fmt_payload,
+    fmt_pct,
+    fmt_sci,
+    fmt_speed,
+)
 from optim.result import FitReport, LoadCaseFit, ModelComparison
 
 __all__ = [
-    "Bullets",
-    "Heading",
-    "Image",
-    "Paragraph",
-    "Table",
-    "analysis_blocks",
-    "blocks_to_html",
-    "blocks_to_markdown",
     "per_run_csv",
     "render_html",
     "render_markdown",
@@ -66,159 +74,6 @@ PER_RUN_CSV_COLUMNS = (
 ``<model>_rms_error_pct``. ``cv_*`` score the run when it was held out of its load case's fit."""
 
 
-# -- document model -------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Heading:
-    level: int
-    text: str
-
-
-@dataclass(frozen=True)
-class Paragraph:
-    text: str
-
-
-@dataclass(frozen=True)
-class Table:
-    """``align`` has one character per column: ``l`` left, ``r`` right."""
-
-    headers: tuple[str, ...]
-    rows: tuple[tuple[str, ...], ...]
-    align: str = ""
-
-
-@dataclass(frozen=True)
-class Bullets:
-    items: tuple[str, ...]
-    kind: str = ""  # "warning" renders highlighted in HTML
-
-
-@dataclass(frozen=True)
-class Image:
-    name: str
-    src: str
-    alt: str = ""
-
-
-Block = Heading | Paragraph | Table | Bullets | Image
-
-
-def _md_text(text: str) -> str:
-    # "<" would let a run name open raw HTML inside Markdown.
-    return str(text).replace("<", "&lt;").replace("\n", " ")
-
-
-def _md_cell(text: str) -> str:
-    return _md_text(text).replace("|", "\\|")
-
-
-def blocks_to_markdown(blocks: Sequence[Block]) -> str:
-    """Markdown (CommonMark with GitHub tables) of ``blocks``."""
-    out: list[str] = []
-    for b in blocks:
-        if isinstance(b, Heading):
-            out += ["#" * b.level + " " + _md_text(b.text), ""]
-        elif isinstance(b, Paragraph):
-            out += [_md_text(b.text), ""]
-        elif isinstance(b, Table):
-            align = b.align or "l" * len(b.headers)
-            out.append("| " + " | ".join(_md_cell(h) for h in b.headers) + " |")
-            out.append("|" + "|".join("---:" if a == "r" else "---" for a in align) + "|")
-            out += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in b.rows]
-            out.append("")
-        elif isinstance(b, Bullets):
-            out += [f"- {_md_text(i)}" for i in b.items] + [""]
-        elif isinstance(b, Image):
-            alt = _md_text(b.alt or b.name).replace("[", "(").replace("]", ")")
-            out += [f"![{alt}]({b.src.replace(' ', '%20')})", ""]
-    return "\n".join(out).rstrip("\n") + "\n"
-
-
-_CSS = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2em auto;
-       max-width: 1100px; padding: 0 1em; color: #1b1b1b; line-height: 1.45; }
-h1, h2, h3 { line-height: 1.2; }
-h2 { border-bottom: 1px solid #ccc; padding-bottom: .2em; margin-top: 2em; }
-table { border-collapse: collapse; margin: .8em 0; font-size: .92em; }
-th, td { border: 1px solid #ccc; padding: .25em .6em; }
-th { background: #f2f2f2; }
-td.r, th.r { text-align: right; font-variant-numeric: tabular-nums; }
-ul.warning { background: #fff4e5; border-left: 4px solid #e69500; padding: .5em 1em .5em 2em; }
-figure { margin: 1em 0; }
-figure img { max-width: 100%; height: auto; border: 1px solid #eee; }
-figcaption { font-size: .85em; color: #555; }
-""".strip()
-
-
-def blocks_to_html(blocks: Sequence[Block], *, title: str = "hitchfit report") -> str:
-    """One self-contained HTML page of ``blocks`` (inline CSS, every text escaped)."""
-    e = html.escape
-    body: list[str] = []
-    for b in blocks:
-        if isinstance(b, Heading):
-            level = min(max(b.level, 1), 6)
-            body.append(f"<h{level}>{e(b.text)}</h{level}>")
-        elif isinstance(b, Paragraph):
-            body.append(f"<p>{e(b.text)}</p>")
-        elif isinstance(b, Table):
-            align = b.align or "l" * len(b.headers)
-            head = "".join(f'<th class="{a}">{e(h)}</th>' for h, a in zip(b.headers, align, strict=True))
-            rows = "".join(
-                "<tr>" + "".join(f'<td class="{a}">{e(c)}</td>' for c, a in zip(row, align, strict=True))
-                + "</tr>" for row in b.rows)
-            body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
-        elif isinstance(b, Bullets):
-            cls = f' class="{e(b.kind)}"' if b.kind else ""
-            body.append(f"<ul{cls}>" + "".join(f"<li>{e(i)}</li>" for i in b.items) + "</ul>")
-        elif isinstance(b, Image):
-            body.append(f'<figure><img src="{e(b.src)}" alt="{e(b.alt or b.name)}" loading="lazy">'
-                        f"<figcaption>{e(b.name)}</figcaption></figure>")
-    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
-            f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
-            f"<title>{e(title)}</title>\n<style>\n{_CSS}\n</style>\n</head>\n<body>\n"
-            + "\n".join(body) + "\n</body>\n</html>\n")
-
-
-# -- number formatting ----------------------------------------------------------------------
-
-def _finite(x: Any) -> bool:
-    return x is not None and isinstance(x, int | float) and math.isfinite(x)
-
-
-def _sci(x: Any, digits: int = 4) -> str:
-    """Thesis-style ``3.232e4``."""
-    if not _finite(x):
-        return "n/a"
-    if x == 0:
-        return "0"
-    mantissa, exponent = f"{x:.{digits - 1}e}".split("e")
-    exponent = int(exponent)
-    return mantissa if exponent == 0 else f"{mantissa}e{exponent}"
-
-
-def _fix(x: Any, digits: int = 2) -> str:
-    return f"{x:.{digits}f}" if _finite(x) else "n/a"
-
-
-def _g(x: Any, digits: int = 4) -> str:
-    return f"{x:.{digits}g}" if _finite(x) else "n/a"
-
-
-def _pct(x: Any) -> str:
-    if not _finite(x):
-        return "n/a"
-    return f"{x:.4f}" if abs(x) < 0.01 else f"{x:.3g}" if abs(x) < 10 else f"{x:.1f}"
-
-
-def _payload(p: float | None) -> str:
-    return "all runs" if p is None else f"{p / 1e3:g} t"
-
-
-def _speed(s: float | None) -> str:
-    return "?" if s is None else f"{s:g} km/h"
-
-
 # -- tables ---------------------------------------------------------------------------------
 
 TABLE3_HEADERS = ("case", "RMS model (N)", "RMS reference (N)", "thesis % error", "RMSE (N)",
@@ -231,15 +86,15 @@ def table3_rows(report: FitReport) -> list[tuple[str, ...]]:
     for lc in report.load_cases:
         for m in lc.per_run:
             rows.append((
-                f"{_payload(lc.payload_kg)}, {_speed(m.speed_kmh)} ({m.name})",
-                _sci(m.rms_model_N), _sci(m.rms_reference_N), _pct(m.rms_error_pct),
-                _sci(m.rmse_N), _fix(m.nrmse_pct), _fix(m.r2, 4), _sci(m.max_abs_error_N),
+                f"{fmt_payload(lc.payload_kg)}, {fmt_speed(m.speed_kmh)} ({m.name})",
+                fmt_sci(m.rms_model_N), fmt_sci(m.rms_reference_N), fmt_pct(m.rms_error_pct),
+                fmt_sci(m.rmse_N), fmt_fix(m.nrmse_pct), fmt_fix(m.r2, 4), fmt_sci(m.max_abs_error_N),
             ))
     return rows
 
 
 def _mean(values) -> float | None:
-    vals = [v for v in values if _finite(v)]
+    vals = [v for v in values if fmt_finite(v)]
     return sum(vals) / len(vals) if vals else None
 
 
@@ -266,19 +121,19 @@ def table3_text(report: FitReport) -> str:
         out.append("  ".join("-" * w for w in widths))
         out.append(
             f"mean over {len(metrics)} runs: thesis % error "
-            f"{_pct(_mean(m.rms_error_pct for m in metrics))}, "
-            f"NRMSE {_fix(_mean(m.nrmse_pct for m in metrics))} %, "
-            f"R^2 {_fix(_mean(m.r2 for m in metrics), 4)}")
+            f"{fmt_pct(_mean(m.rms_error_pct for m in metrics))}, "
+            f"NRMSE {fmt_fix(_mean(m.nrmse_pct for m in metrics))} %, "
+            f"R^2 {fmt_fix(_mean(m.r2 for m in metrics), 4)}")
     for comp in report.comparison:
         for other, pct in comp.improvement_pct.items():
-            out.append(f"{_payload(comp.payload_kg)}: {report.model} vs {other}: cost "
-                       f"{_sci(comp.cost_rms_N.get(report.model))} N vs "
-                       f"{_sci(comp.cost_rms_N.get(other))} N ({_signed_pct(pct)} lower)")
+            out.append(f"{fmt_payload(comp.payload_kg)}: {report.model} vs {other}: cost "
+                       f"{fmt_sci(comp.cost_rms_N.get(report.model))} N vs "
+                       f"{fmt_sci(comp.cost_rms_N.get(other))} N ({_signed_pct(pct)} lower)")
     return "\n".join(out) + "\n"
 
 
 def _signed_pct(x: Any) -> str:
-    return f"{x:+.2f} %" if _finite(x) else "n/a"
+    return f"{x:+.2f} %" if fmt_finite(x) else "n/a"
 
 
 def _cv_by_run(lc: LoadCaseFit) -> dict[str, Any]:
@@ -305,7 +160,7 @@ def per_run_csv(report: FitReport) -> str:
     writer.writerow(headers)
 
     def num(x):
-        return repr(float(x)) if _finite(x) else ""
+        return repr(float(x)) if fmt_finite(x) else ""
 
     for lc in report.load_cases:
         cv = _cv_by_run(lc)
@@ -339,7 +194,7 @@ def _correlations(lc: LoadCaseFit) -> list[tuple[str, str, float]]:
     pairs, seen = [], set()
     for a, row in lc.correlation.items():
         for b, r in row.items():
-            if a == b or (b, a) in seen or not _finite(r):
+            if a == b or (b, a) in seen or not fmt_finite(r):
                 continue
             seen.add((a, b))
             if abs(r) >= CORRELATION_SHOWN:
@@ -356,23 +211,23 @@ def _settings_text(settings: Mapping[str, Any]) -> str:
 
 def _fit_statistics(lc: LoadCaseFit) -> Table:
     pso = lc.pso
-    rows = [("cost: RMS residual at the reported coefficients", f"{_sci(lc.cost_rms_N, 7)} N")]
+    rows = [("cost: RMS residual at the reported coefficients", f"{fmt_sci(lc.cost_rms_N, 7)} N")]
     if lc.oracle_cost_rms_N is not None:
-        rows.append(("least-squares optimum (oracle)", f"{_sci(lc.oracle_cost_rms_N, 7)} N"))
+        rows.append(("least-squares optimum (oracle)", f"{fmt_sci(lc.oracle_cost_rms_N, 7)} N"))
         rows.append(("reported cost above the oracle", _oracle_gap_text(lc)))
-        if _finite(lc.pso_cost_rms_N) and _finite(lc.oracle_cost_rms_N) and lc.oracle_cost_rms_N > 0:
+        if fmt_finite(lc.pso_cost_rms_N) and fmt_finite(lc.oracle_cost_rms_N) and lc.oracle_cost_rms_N > 0:
             gap = (lc.pso_cost_rms_N - lc.oracle_cost_rms_N) / lc.oracle_cost_rms_N * 100
-            rows.append(("PSO alone (before polish) above the oracle", f"{_g(gap, 3)} %"))
+            rows.append(("PSO alone (before polish) above the oracle", f"{fmt_g(gap, 3)} %"))
     else:
         rows.append(("least-squares optimum (oracle)", "none: the model is nonlinear in its "
                      "parameters"))
     if lc.pso_cost_rms_N is not None:
-        rows.append(("PSO best before polish", f"{_sci(lc.pso_cost_rms_N, 7)} N"))
+        rows.append(("PSO best before polish", f"{fmt_sci(lc.pso_cost_rms_N, 7)} N"))
     if lc.polish is not None:
         p = lc.polish
         rows.append(("polish (least squares from the PSO best)",
                      f"{'accepted' if p.accepted else 'rejected'}, {p.nfev} evaluations, "
-                     f"{_sci(p.cost_before_rms_N, 7)} -> {_sci(p.cost_after_rms_N, 7)} N"))
+                     f"{fmt_sci(p.cost_before_rms_N, 7)} -> {fmt_sci(p.cost_after_rms_N, 7)} N"))
     rows.append(("PSO", f"{pso.particles} particles, {pso.restarts} restarts, "
                  f"{pso.iterations_run} iterations in all, seed {pso.seed}"
                  + (f", {pso.mode}" if pso.mode else "")
@@ -380,13 +235,13 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
                     if pso.log_scaled else "")))
     if pso.best_costs:
         rows.append(("best cost per restart",
-                     ", ".join(_sci(c) for c in pso.best_costs) + " N"
-                     + f" (spread {_sci(pso.spread_cost_rms_N)} N)"))
+                     ", ".join(fmt_sci(c) for c in pso.best_costs) + " N"
+                     + f" (spread {fmt_sci(pso.spread_cost_rms_N)} N)"))
     if pso.stop_reasons:
         its = pso.iterations_per_restart or [None] * len(pso.stop_reasons)
         rows.append(("restarts stopped by", ", ".join(
             f"{s} ({i} it.)" if i is not None else s for s, i in zip(pso.stop_reasons, its, strict=False))))
-    rows.append(("condition number of the scaled Jacobian", _sci(lc.condition_number, 3)))
+    rows.append(("condition number of the scaled Jacobian", fmt_sci(lc.condition_number, 3)))
     rows.append(("samples fitted", str(lc.n_samples)))
     rows.append(("time", f"{lc.elapsed_s:.2f} s"))
     return Table(("statistic", "value"), tuple(rows), "ll")
@@ -395,15 +250,15 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
 def _oracle_gap_text(lc: LoadCaseFit) -> str:
     """The gap to the oracle, with the bound on the rounding of the oracle's cost next to it
     (a gap inside that bound is no gap: the two costs are equal to working precision)."""
-    text = f"{_g(lc.oracle_gap_pct, 3)} %"
+    text = f"{fmt_g(lc.oracle_gap_pct, 3)} %"
     rounding, oracle = lc.oracle_rounding_rms_N, lc.oracle_cost_rms_N
-    if not _finite(rounding):
+    if not fmt_finite(rounding):
         return text
-    text += f" (the oracle's cost is exact to ± {_sci(rounding, 3)} N"
-    if _finite(oracle) and oracle > 0:
+    text += f" (the oracle's cost is exact to ± {fmt_sci(rounding, 3)} N"
+    if fmt_finite(oracle) and oracle > 0:
         rounding_pct = rounding / oracle * 100
-        text += f" = {_g(rounding_pct, 3)} %"
-        if _finite(lc.oracle_gap_pct) and abs(lc.oracle_gap_pct) <= rounding_pct:
+        text += f" = {fmt_g(rounding_pct, 3)} %"
+        if fmt_finite(lc.oracle_gap_pct) and abs(lc.oracle_gap_pct) <= rounding_pct:
             text += "; the gap is within it, the costs are equal"
     return text + ")"
 
@@ -413,9 +268,9 @@ def _derived(lc: LoadCaseFit) -> Table:
     rows = []
     for name, d in lc.derived.items():
         value, se = d.get("value"), d.get("std_error")
-        rel = (f"{abs(se / value) * 100:.3g} %" if _finite(se) and _finite(value) and value != 0
+        rel = (f"{abs(se / value) * 100:.3g} %" if fmt_finite(se) and fmt_finite(value) and value != 0
                else "n/a")
-        rows.append((name, f"{_g(value, 6)} ± {_g(se, 3)}", rel, str(d.get("unit", "")),
+        rows.append((name, f"{fmt_g(value, 6)} ± {fmt_g(se, 3)}", rel, str(d.get("unit", "")),
                      str(d.get("description", ""))))
     return Table(("quantity", "value ± std. error", "rel. error", "unit", "meaning"),
                  tuple(rows), "lrrll")
@@ -428,13 +283,13 @@ def _coefficients(lc: LoadCaseFit) -> Table:
     for name, value in lc.parameters.items():
         se = lc.std_errors.get(name)
         fixed = name in (lc.fixed or {})
-        rel = (f"{abs(se / value) * 100:.3g} %" if _finite(se) and _finite(value) and value != 0
+        rel = (f"{abs(se / value) * 100:.3g} %" if fmt_finite(se) and fmt_finite(value) and value != 0
                else "n/a")
         bounds = lc.bounds.get(name)
         rows.append((
-            name, _g(value, 6), "fixed" if fixed else _g(se, 3), "" if fixed else rel,
-            lc.units.get(name, ""), _g(oracle.get(name), 6) if oracle else "",
-            f"[{_g(bounds[0], 3)}, {_g(bounds[1], 3)}]" if bounds else "", desc.get(name, ""),
+            name, fmt_g(value, 6), "fixed" if fixed else fmt_g(se, 3), "" if fixed else rel,
+            lc.units.get(name, ""), fmt_g(oracle.get(name), 6) if oracle else "",
+            f"[{fmt_g(bounds[0], 3)}, {fmt_g(bounds[1], 3)}]" if bounds else "", desc.get(name, ""),
         ))
     headers = ("parameter", "value", "std. error", "rel. error", "unit", "least squares",
                "search bounds", "meaning")
@@ -456,7 +311,7 @@ def _comparison_table(report: FitReport) -> Table | None:
                *[f"{report.model} lower than {m}" for m in others])
     rows = []
     for c in report.comparison:
-        rows.append((_payload(c.payload_kg), *[_sci(c.cost_rms_N.get(m)) for m in models],
+        rows.append((fmt_payload(c.payload_kg), *[fmt_sci(c.cost_rms_N.get(m)) for m in models],
                      *[_signed_pct(c.improvement_pct.get(m)) for m in others]))
     return Table(headers, tuple(rows), "l" + "r" * (len(headers) - 1))
 
@@ -468,106 +323,21 @@ def _comparison_runs_table(lc: LoadCaseFit, comp: ModelComparison) -> Table | No
     headers = ("run", *[f"NRMSE {m} (%)" for m in models], *[f"thesis % error {m}" for m in models])
     rows = []
     for name in lc.runs:
-        rows.append((name, *[_fix(comp.nrmse_pct[m].get(name)) for m in models],
-                     *[_pct(comp.rms_error_pct.get(m, {}).get(name)) for m in models]))
+        rows.append((name, *[fmt_fix(comp.nrmse_pct[m].get(name)) for m in models],
+                     *[fmt_pct(comp.rms_error_pct.get(m, {}).get(name)) for m in models]))
     return Table(headers, tuple(rows), "l" + "r" * (len(headers) - 1))
 
 
 def _cross_validation(lc: LoadCaseFit) -> Table:
-    rows = tuple((f.held_out, _speed(f.speed_kmh), _fix(f.nrmse_pct), _sci(f.rmse_N), _fix(f.r2, 4),
-                  _pct(f.rms_error_pct)) for f in lc.cross_validation)
+    rows = tuple((f.held_out, fmt_speed(f.speed_kmh), fmt_fix(f.nrmse_pct), fmt_sci(f.rmse_N), fmt_fix(f.r2, 4),
+                  fmt_pct(f.rms_error_pct)) for f in lc.cross_validation)
     return Table(("held out", "speed", "NRMSE (%)", "RMSE (N)", "R^2", "thesis % error"), rows,
                  "llrrrr")
-
-
-def _plot_src(plots: Mapping[str, str], name: str) -> str | None:
-    return plots.get(name)
-
-
-def analysis_blocks(analysis: LoadTransferAnalysis | Mapping[str, Any], *, level: int = 1,
-                    plots: Mapping[str, str] | None = None) -> list[Block]:
-    """The load-transfer section, from a :class:`~optim.analysis.LoadTransferAnalysis` or its
-    :meth:`~optim.analysis.LoadTransferAnalysis.to_dict` (so a stored report re-renders)."""
-    from optim import plots as plotting
-
-    d = analysis.to_dict() if isinstance(analysis, LoadTransferAnalysis) else analysis
-    plots = plots or {}
-    v = d["vehicle"]
-    blocks: list[Block] = [
-        Heading(level, "Load-transfer analysis"),
-        Paragraph(
-            f"Semitrailer longitudinal load transfer (thesis Eq. 1) {d['equations']['load_transfer']}, "
-            f"with H2 - H1 = {v['H2_m'] - v['H1_m']:.3f} m, B2 + C2 = {v['B2_m'] + v['C2_m']:.3f} m, "
-            f"K2 = {v['K2']:g}, m2 = {d['tare_kg']:g} kg tare + payload, grade {d['grade_deg']:g} deg. "
-            "F_zh and the trailer axle load follow from Eq. 2-3 (model) and, where the file has "
-            "them, from Fz_H and Fz_A3 (measured). Implied K2: the K2 that best explains the "
-            "measured F_zh. Load-transfer peaks are magnitudes (the transfer is negative in braking)."),
-        Heading(level + 1, "Per run"),
-    ]
-
-    def kn(x, digits=1):
-        return "n/a" if not _finite(x) else f"{x / 1e3:.{digits}f}"
-
-    def ext(s, key):
-        return None if s is None else s[key]
-
-    rows = []
-    for r in d["runs"]:
-        rows.append((
-            r["name"], "n/a" if r["payload_kg"] is None else f"{r['payload_kg'] / 1e3:g}",
-            "n/a" if r["speed_kmh"] is None else f"{r['speed_kmh']:g}", r["accel_source"],
-            kn(r["peak_abs_hitch_fx_N"]), kn(r["peak_abs_load_transfer_N"]),
-            f"{kn(ext(r['hitch_fz_model_N'], 'max'))} / {kn(ext(r['hitch_fz_measured_N'], 'max'))}",
-            f"{kn(ext(r['axle_load_model_N'], 'min'))} / {kn(ext(r['axle_load_measured_N'], 'min'))}",
-            _fix(r["implied_K2"], 3),
-        ))
-    blocks.append(Table(
-        ("run", "payload (t)", "speed (km/h)", "a_x2 from", "peak |F_xh| (kN)",
-         "peak |dW_T2| (kN)", "F_zh max model / measured (kN)",
-         "axle load min model / measured (kN)", "implied K2"),
-        tuple(rows), "lrrlrrrrr"))
-    blocks.append(Heading(level + 1, "Against initial speed"))
-    rows = []
-    for t in d["trends"]:
-        rows.append((_payload(t["payload_kg"]), TREND_QUANTITIES.get(t["quantity"], t["quantity"]),
-                     str(t["n"]),
-                     "n/a" if t["slope_per_kmh"] is None else f"{t['slope_per_kmh'] / 1e3:.4g}",
-                     kn(t["intercept"], 2), _fix(t["r2"], 4),
-                     "n/a" if not _finite(t.get("change_pct")) else f"{t['change_pct']:+.3g}",
-                     ("n/a" if not _finite(t.get("proportional_change_pct"))
-                      else f"{t['proportional_change_pct']:+.3g}"),
-                     _fix(t.get("elasticity"), 2)))
-    blocks.append(Paragraph(
-        "Change: of the trend line from the lowest to the highest speed tested, next to the change "
-        "that proportionality to speed would give. Elasticity d ln(value) / d ln(speed): 1 means "
-        "in proportion to speed, 0 independent of it."))
-    blocks.append(Table(("payload", "quantity", "runs", "slope (kN per km/h)", "intercept (kN)",
-                         "R^2", "change (%)", "in proportion (%)", "elasticity"),
-                        tuple(rows), "llrrrrrrr"))
-    blocks.append(Bullets(tuple(f"{_payload(t['payload_kg'])}: {t['verdict']}" for t in d["trends"])))
-    notes = list(d.get("warnings", []))
-    for r in d["runs"]:
-        notes += [f"{r['name']}: {w}" for w in r.get("warnings", [])]
-    if notes:
-        blocks += [Heading(level + 1, "Notes"), Bullets(tuple(notes))]
-    images = []
-    if plotting.PEAKS_VS_SPEED in plots:
-        images.append(Image(plotting.PEAKS_VS_SPEED, plots[plotting.PEAKS_VS_SPEED],
-                            "peak |F_xh| and peak load transfer against initial speed"))
-    for r in d["runs"]:
-        name = plotting.load_transfer_plot_name(r["name"])
-        if name in plots:
-            images.append(Image(name, plots[name], f"load transfer of {r['name']}"))
-    if images:
-        blocks += [Heading(level + 1, "Plots"), *images]
-    return blocks
 
 
 def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping | None = None,
                   plots: Mapping[str, str] | None = None) -> list[Block]:
     """Everything of the report as blocks (see the module docstring)."""
-    from optim import plots as plotting
-
     plots = plots or {}
     comparisons = {c.payload_kg: c for c in report.comparison}
     n_runs = sum(len(lc.runs) for lc in report.load_cases)
@@ -611,7 +381,7 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
                          "fitted coefficients against payload with standard errors")]
 
     for lc in report.load_cases:
-        blocks.append(Heading(2, f"Load case {_payload(lc.payload_kg)}: {', '.join(lc.runs)}"))
+        blocks.append(Heading(2, f"Load case {fmt_payload(lc.payload_kg)}: {', '.join(lc.runs)}"))
         if lc.warnings:
             blocks.append(Bullets(tuple(lc.warnings), kind="warning"))
         blocks += [Heading(3, "Fit statistics"), _fit_statistics(lc),
@@ -652,7 +422,7 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
                 images.append(Image(plot, plots[plot], f"measured and fitted F_xh of {name}"))
         conv = plotting.convergence_plot_name(lc.payload_kg)
         if conv in plots:
-            images.append(Image(conv, plots[conv], f"PSO convergence, {_payload(lc.payload_kg)}"))
+            images.append(Image(conv, plots[conv], f"PSO convergence, {fmt_payload(lc.payload_kg)}"))
         if images:
             blocks += [Heading(3, "Plots"), *images]
 
@@ -665,8 +435,8 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
         blocks.append(Table(
             ("run", "file", "format", "payload", "speed", "samples", "sha256"),
             tuple((str(i.get("name", "")), str(i.get("source", "")), str(i.get("format", "")),
-                   _payload(i.get("payload_kg")) if i.get("payload_kg") is not None else "n/a",
-                   _speed(i.get("speed_kmh")), str(i.get("n_samples", "")), str(i.get("sha256", "")))
+                   fmt_payload(i.get("payload_kg")) if i.get("payload_kg") is not None else "n/a",
+                   fmt_speed(i.get("speed_kmh")), str(i.get("n_samples", "")), str(i.get("sha256", "")))
                   for i in inputs), "lllrrrl"))
     return blocks
 
@@ -734,8 +504,6 @@ def write_report(
     ``report.json`` is :meth:`FitReport.to_dict` plus a ``"load_transfer"`` key holding the
     analysis's ``to_dict()`` (``FitReport.from_dict`` ignores it).
     """
-    from optim import plots as plotting
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if analysis is None and runs:

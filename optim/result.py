@@ -488,6 +488,10 @@ class ModelComparison:
         Model name -> run name -> NRMSE (%).
     rms_error_pct
         Model name -> run name -> the thesis's metric (%).
+    model_options
+        Compared model name -> the options it was built with (``get_model(name, **options)``
+        rebuilds it): the primary's when it takes them, else its defaults. Plots predict with
+        these rather than guessing.
     """
 
     payload_kg: float | None
@@ -497,6 +501,7 @@ class ModelComparison:
     parameters: dict[str, dict[str, float]] = field(default_factory=dict)
     nrmse_pct: dict[str, dict[str, float]] = field(default_factory=dict)
     rms_error_pct: dict[str, dict[str, float]] = field(default_factory=dict)
+    model_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return _json_safe(dataclasses.asdict(self))
@@ -514,6 +519,7 @@ class ModelComparison:
             parameters=nested(d.get("parameters", {})),
             nrmse_pct=nested(d.get("nrmse_pct", {})),
             rms_error_pct=nested(d.get("rms_error_pct", {})),
+            model_options={k: dict(v) for k, v in d.get("model_options", {}).items()},
         )
 
 

@@ -58,7 +58,8 @@ def summary_text(analysis) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from optim.analysis import analyze_runs, write_analysis
+    from optim.analysis import analyze_runs
+    from optim.analysis_report import write_analysis
 
     kwargs = {"grade_deg": args.grade_deg}
     if args.tare_kg is not None:

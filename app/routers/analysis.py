@@ -62,7 +62,8 @@ def sweep_partial_analyses(analyses_dir: FsPath) -> int:
 
 
 def _compute(services, session, run_ids: list[str], out: FsPath) -> None:
-    from optim.analysis import analyze_runs, write_analysis
+    from optim.analysis import analyze_runs
+    from optim.analysis_report import write_analysis
 
     rows = {r.id: r for r in session.scalars(select(RunRow).where(RunRow.id.in_(run_ids)))}
     missing = [i for i in run_ids if i not in rows]

@@ -12,7 +12,8 @@ from model.errors import RunFormatError
 from model.run import run_from_arrays
 from model.units import G0
 from model.vehicle import DEFAULT_TRAILER_TARE_KG, VehicleParams
-from optim.analysis import analyze_run, analyze_runs, render_analysis_markdown, write_analysis
+from optim.analysis import analyze_run, analyze_runs
+from optim.analysis_report import render_analysis_markdown, write_analysis
 
 VEHICLE = VehicleParams()
 PER_G = (VEHICLE.H2_m - VEHICLE.H1_m) * VEHICLE.K2 / VEHICLE.trailer_wheelbase_m * G0
