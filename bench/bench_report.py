@@ -37,7 +37,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 import optim  # noqa: E402
+import optim.analysis_report  # noqa: E402
+import optim.figures  # noqa: E402
 import optim.plots as new_plots  # noqa: E402
+import optim.report  # noqa: E402
 from model.reference import DEFAULT_PAYLOADS_KG, DEFAULT_SPEEDS_KMH, simulate_braking  # noqa: E402
 from model.run import build_run  # noqa: E402
 from optim.fit import fit_runs  # noqa: E402
@@ -71,8 +74,8 @@ def old_plots_module() -> types.ModuleType | None:
 
 @contextmanager
 def plots_as(module: types.ModuleType, clock: list[float]) -> Iterator[None]:
-    """``module`` serves ``from optim import plots`` (as write_report does), its two writers
-    timed into ``clock[0]``."""
+    """``module`` serves as ``optim.plots`` (also where the report modules bound it on import),
+    its two writers timed into ``clock[0]``."""
     writers = {name: getattr(module, name) for name in ("write_fit_plots", "write_analysis_plots")}
 
     def timed(fn):
@@ -87,11 +90,16 @@ def plots_as(module: types.ModuleType, clock: list[float]) -> Iterator[None]:
     for name, fn in writers.items():
         setattr(module, name, timed(fn))
     saved = sys.modules["optim.plots"]
+    users = (optim.report, optim.analysis_report)
     sys.modules["optim.plots"] = optim.plots = module
+    for user in users:
+        user.plotting = module
     try:
         yield
     finally:
         sys.modules["optim.plots"] = optim.plots = saved
+        for user in users:
+            user.plotting = saved
         for name, fn in writers.items():
             setattr(module, name, fn)
 
@@ -117,7 +125,7 @@ def time_report(module, report, runs, repeat: int, scratch: Path) -> tuple:
 @contextmanager
 def phase_clock(phases: dict[str, float]) -> Iterator[None]:
     """Add the time spent in Agg draws, PNG encoding and SVG saves into ``phases``."""
-    targets = [(FigureCanvasAgg, "draw", "Agg draw"), (new_plots, "png_bytes", "PNG encode"),
+    targets = [(FigureCanvasAgg, "draw", "Agg draw"), (optim.figures, "png_bytes", "PNG encode"),
                (Figure, "savefig", "SVG save")]
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in targets]
 

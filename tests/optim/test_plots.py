@@ -9,10 +9,11 @@ import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
+from matplotlib.ticker import FixedFormatter
 
 from model.hitch import get_model
 from model.run import run_from_arrays
-from optim import plots
+from optim import figures, plots
 from optim.analysis import analyze_runs
 from optim.result import FitReport, LoadCaseFit, PSOInfo
 
@@ -186,7 +187,7 @@ def test_analysis_plots(tmp_path):
 def test_plotting_never_imports_pyplot(tmp_path):
     code = f"""
 import sys, numpy as np
-from optim import plots
+from optim import figures, plots
 t = np.linspace(0, 1, 50)
 plots.save_figure(plots.fit_figure(t, t, t), {str(tmp_path)!r}, "a")
 plots.save_figure(plots.convergence_figure([[3.0, 2.0]]), {str(tmp_path)!r}, "b")
@@ -297,7 +298,7 @@ def test_save_figure_leaves_the_ticks_automatic(tmp_path):
     before = [type(ax.yaxis.get_major_locator()) for ax in fig.axes]
     plots.save_figure(fig, tmp_path, "a")
     assert [type(ax.yaxis.get_major_locator()) for ax in fig.axes] == before
-    assert not any(isinstance(ax.yaxis.get_major_formatter(), plots.FixedFormatter)
+    assert not any(isinstance(ax.yaxis.get_major_formatter(), FixedFormatter)
                    for ax in fig.axes)
 
 
@@ -336,7 +337,7 @@ def _text_boxes(fig):
 
 def assert_labels_readable(fig, name):
     """Every text inside the figure, no axis label on a tick label, as the files are drawn."""
-    with plots._ready_to_save(fig):
+    with figures.ready_to_save(fig):
         fig.canvas.draw()
         frame = fig.bbox
         boxes = _text_boxes(fig)
