@@ -147,10 +147,11 @@ class LoadCaseSimulator:
                 groups.append((inp.dt_s, inp.n_samples, [i]))
         self._dt_groups = groups
         # Without output dynamics a sample's prediction needs only that sample: evaluate the
-        # windowed samples alone.
+        # windowed samples alone, through a fixed design (so not for static nonlinear
+        # parameters, whose design depends on them).
         self._windowed_inputs = None
         self._residual_ops: tuple[np.ndarray, ...] | None = None
-        if model.n_dynamic == 0:
+        if model.n_dynamic == 0 and model.n_static_nonlinear == 0:
             self._windowed_inputs = tuple(inp.windowed(sp)
                                           for inp, sp in zip(self.inputs, self._spans, strict=True))
             # residual = [lin, K2 lin, 1] @ [design0, design_k2, -y]^T: one product per run

@@ -10,9 +10,9 @@ and the comparison with the other models; across load cases a Table-3-style tabl
 thesis's columns (RMS model, RMS reference, the "percentage error") next to the honest waveform
 metrics (RMSE, NRMSE, R^2, largest error); the load-transfer analysis; the inputs' checksums.
 
-Markdown and HTML are rendered from one list of blocks (:class:`Heading`, :class:`Paragraph`,
-:class:`Table`, :class:`Bullets`, :class:`Image`), so the two never disagree. HTML is one
-self-contained page (inline CSS, every text escaped); plots are linked relatively
+The report is a list of blocks (:mod:`optim.document`, which renders them as Markdown and HTML);
+the load-transfer section comes from :mod:`optim.analysis_report`; one load case's part is
+:func:`load_case_blocks` (or :func:`fit_report`, as text). Plots are linked relatively
 (``plots/<name>.png``) or embedded as data URIs.
 """
 
@@ -50,6 +50,8 @@ from optim.document import (
 from optim.result import FitReport, LoadCaseFit, ModelComparison
 
 __all__ = [
+    "fit_report",
+    "load_case_blocks",
     "per_run_csv",
     "render_html",
     "render_markdown",
@@ -335,6 +337,68 @@ def _cross_validation(lc: LoadCaseFit) -> Table:
                  "llrrrr")
 
 
+def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, level: int = 2,
+                     plots: Mapping[str, str] | None = None) -> list[Block]:
+    """The report of one load case, in the manner of lmfit's ``fit_report``: its warnings, fit
+    statistics, coefficients with standard errors and units, derived quantities, correlations,
+    cross-validation, the compared models per run and its plots (those in ``plots``).
+
+    Usable on its own, e.g. ``blocks_to_markdown(load_case_blocks(report.load_cases[0]))`` or
+    :func:`fit_report`; ``comp`` is the load case's entry of ``FitReport.comparison``.
+    """
+    plots = plots or {}
+    blocks: list[Block] = []
+    blocks.append(Heading(level, f"Load case {fmt_payload(lc.payload_kg)}: {', '.join(lc.runs)}"))
+    if lc.warnings:
+        blocks.append(Bullets(tuple(lc.warnings), kind="warning"))
+    blocks += [Heading(level + 1, "Fit statistics"), _fit_statistics(lc),
+               Heading(level + 1, "Coefficients"), _coefficients(lc)]
+    if lc.derived:
+        blocks += [Heading(level + 1, "Derived quantities"),
+                   Paragraph("Combinations of the coefficients that the runs determine even "
+                             "where the coefficients themselves are not separately "
+                             "identifiable (standard errors by the delta method)."),
+                   _derived(lc)]
+    pairs = _correlations(lc)
+    blocks.append(Heading(level + 1, "Correlations"))
+    if pairs:
+        blocks.append(Paragraph(f"Parameter correlations with |r| >= {CORRELATION_SHOWN:g} "
+                                "(from the Jacobian of the polish), largest first."))
+        blocks.append(Table(("parameters", "correlation", ""), tuple(
+            (f"{a}, {b}", f"{r:+.4f}",
+             "not separately identifiable" if abs(r) >= CORRELATION_UNIDENTIFIABLE else "")
+            for a, b, r in pairs), "lrl"))
+    else:
+        blocks.append(Paragraph(
+            "No correlations available." if not lc.correlation else
+            f"All parameter correlations are below {CORRELATION_SHOWN:g} in magnitude."))
+    if lc.cross_validation:
+        blocks += [Heading(level + 1, "Leave-one-speed-out cross-validation"),
+                   Paragraph("Each fold fits the load case without the held-out speed and "
+                             "scores the held-out run with those coefficients."),
+                   _cross_validation(lc)]
+    if comp is not None:
+        t = _comparison_runs_table(lc, comp)
+        if t is not None:
+            blocks += [Heading(level + 1, "Models compared per run"), t]
+    images = []
+    for name in lc.runs:
+        plot = plotting.fit_plot_name(name)
+        if plot in plots:
+            images.append(Image(plot, plots[plot], f"measured and fitted F_xh of {name}"))
+    conv = plotting.convergence_plot_name(lc.payload_kg)
+    if conv in plots:
+        images.append(Image(conv, plots[conv], f"PSO convergence, {fmt_payload(lc.payload_kg)}"))
+    if images:
+        blocks += [Heading(level + 1, "Plots"), *images]
+    return blocks
+
+
+def fit_report(lc: LoadCaseFit, comp: ModelComparison | None = None) -> str:
+    """One load case's report as Markdown text (see :func:`load_case_blocks`)."""
+    return blocks_to_markdown(load_case_blocks(lc, comp, level=1))
+
+
 def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping | None = None,
                   plots: Mapping[str, str] | None = None) -> list[Block]:
     """Everything of the report as blocks (see the module docstring)."""
@@ -381,50 +445,7 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
                          "fitted coefficients against payload with standard errors")]
 
     for lc in report.load_cases:
-        blocks.append(Heading(2, f"Load case {fmt_payload(lc.payload_kg)}: {', '.join(lc.runs)}"))
-        if lc.warnings:
-            blocks.append(Bullets(tuple(lc.warnings), kind="warning"))
-        blocks += [Heading(3, "Fit statistics"), _fit_statistics(lc),
-                   Heading(3, "Coefficients"), _coefficients(lc)]
-        if lc.derived:
-            blocks += [Heading(3, "Derived quantities"),
-                       Paragraph("Combinations of the coefficients that the runs determine even "
-                                 "where the coefficients themselves are not separately "
-                                 "identifiable (standard errors by the delta method)."),
-                       _derived(lc)]
-        pairs = _correlations(lc)
-        blocks.append(Heading(3, "Correlations"))
-        if pairs:
-            blocks.append(Paragraph(f"Parameter correlations with |r| >= {CORRELATION_SHOWN:g} "
-                                    "(from the Jacobian of the polish), largest first."))
-            blocks.append(Table(("parameters", "correlation", ""), tuple(
-                (f"{a}, {b}", f"{r:+.4f}",
-                 "not separately identifiable" if abs(r) >= CORRELATION_UNIDENTIFIABLE else "")
-                for a, b, r in pairs), "lrl"))
-        else:
-            blocks.append(Paragraph(
-                "No correlations available." if not lc.correlation else
-                f"All parameter correlations are below {CORRELATION_SHOWN:g} in magnitude."))
-        if lc.cross_validation:
-            blocks += [Heading(3, "Leave-one-speed-out cross-validation"),
-                       Paragraph("Each fold fits the load case without the held-out speed and "
-                                 "scores the held-out run with those coefficients."),
-                       _cross_validation(lc)]
-        comp = comparisons.get(lc.payload_kg)
-        if comp is not None:
-            t = _comparison_runs_table(lc, comp)
-            if t is not None:
-                blocks += [Heading(3, "Models compared per run"), t]
-        images = []
-        for name in lc.runs:
-            plot = plotting.fit_plot_name(name)
-            if plot in plots:
-                images.append(Image(plot, plots[plot], f"measured and fitted F_xh of {name}"))
-        conv = plotting.convergence_plot_name(lc.payload_kg)
-        if conv in plots:
-            images.append(Image(conv, plots[conv], f"PSO convergence, {fmt_payload(lc.payload_kg)}"))
-        if images:
-            blocks += [Heading(3, "Plots"), *images]
+        blocks += load_case_blocks(lc, comparisons.get(lc.payload_kg), plots=plots)
 
     if analysis is not None:
         blocks += analysis_blocks(analysis, level=2, plots=plots)

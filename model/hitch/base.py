@@ -32,6 +32,7 @@ import numpy as np
 import scipy.fft
 
 from model.errors import RunFormatError
+from model.hitch.lag import apply_response
 from model.load_transfer import load_transfer_N, static_hitch_fz_N
 from model.run import Run
 from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitrailer_mass_kg
@@ -100,6 +101,10 @@ class RunInputs:
     metadata
         ``fz_source``; for the load-transfer F_zh also ``semitrailer_mass_kg``, ``a_x2_source``
         (``"trailer_accel"`` or ``"accel"``) and ``static_hitch_fz_N``.
+    signals, fz_terms
+        For models with static nonlinear parameters (whose columns depend on them, so
+        ``design0`` is not defined and holds NaN): the role signals, and F_zh as
+        ``(fz0, dfz_dk2)`` (F_zh = fz0 + K2 dfz_dk2; ``(hitch_fz_N, None)`` when measured).
     """
 
     name: str
@@ -111,6 +116,8 @@ class RunInputs:
     metadata: dict[str, Any] = field(default_factory=dict)
     _spectra: dict[int, tuple[np.ndarray, np.ndarray | None]] = field(
         default_factory=dict, repr=False)
+    signals: Mapping[str, np.ndarray] | None = field(default=None, repr=False)
+    fz_terms: tuple[np.ndarray, np.ndarray | None] | None = field(default=None, repr=False)
 
     def windowed(self, mask: np.ndarray | slice) -> RunInputs:
         """The inputs restricted to the samples of ``mask`` (boolean or slice), for models without
@@ -247,7 +254,8 @@ class HitchModel(ABC):
         k2 = (Parameter("K2", "1", "load-transfer uncertainty compensator (thesis Eq. 1) inside "
                         "the computed F_zh", linear=False),) if self.uses_load_transfer else ()
         self.parameters: tuple[Parameter, ...] = (
-            *self._linear_parameters(), *self._dynamic_parameters(), *k2)
+            *self._linear_parameters(), *self._dynamic_parameters(),
+            *self._static_nonlinear_parameters(), *k2)
         names = self.param_names
         if len(set(names)) != len(names):
             raise ValueError(f"model {self.name!r} has duplicate parameter names: {names}")
@@ -261,12 +269,30 @@ class HitchModel(ABC):
     def _column_roles(self) -> tuple[str, ...]:
         """Run roles :meth:`_columns` reads (F_zh excluded: the base class supplies it)."""
 
-    @abstractmethod
     def _columns(self, signals: Mapping[str, np.ndarray], fz_N: np.ndarray) -> np.ndarray:
         """Design columns ``(n_samples, n_linear)`` from the role signals and an F_zh ``(n,)``.
 
         Must be affine in ``fz_N``: the base class derives the K2 dependence from two calls.
+        Every model implements it, except one with static nonlinear parameters, which implements
+        :meth:`_nonlinear_columns` instead.
         """
+        raise NotImplementedError(f"model {self.name!r} defines no design columns (_columns)")
+
+    def _static_nonlinear_parameters(self) -> tuple[Parameter, ...]:
+        """Nonlinear parameters inside the design columns (after the dynamics, before ``K2``),
+        such as a saturation level; a model with any implements :meth:`_nonlinear_columns` and
+        :meth:`_static_nonlinear_bounds`."""
+        return ()
+
+    def _nonlinear_columns(self, signals: Mapping[str, np.ndarray], fz_N: np.ndarray,
+                           theta_s: np.ndarray) -> np.ndarray:
+        """Design columns ``(P, n_samples, n_linear)`` at the static nonlinear values
+        ``theta_s`` ``(P, m)``, for F_zh ``(P, n_samples)``, for the whole swarm at once."""
+        raise NotImplementedError(f"model {self.name!r} has static nonlinear parameters but no "
+                                  "_nonlinear_columns")
+
+    def _static_nonlinear_bounds(self, runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray]:
+        return np.empty(0), np.empty(0)
 
     def _dynamic_parameters(self) -> tuple[Parameter, ...]:
         """Nonlinear parameters of the model's own dynamics (before ``K2``)."""
@@ -314,6 +340,10 @@ class HitchModel(ABC):
         not, is the design columns times the coefficients.
         """
         lin = np.array([p[q.name] for q in self.parameters if q.linear])
+        if self.n_static_nonlinear:
+            theta_s = np.array([[p[q.name] for q in self._static_nonlinear_parameters()]])
+            fz = np.asarray(fz_N, dtype=np.float64)[None, :]
+            return self._nonlinear_columns(signals, fz, theta_s)[0] @ lin
         return self._columns(signals, fz_N) @ lin
 
     def naive_output(self, u: np.ndarray, p: Mapping[str, float], dt_s: float) -> np.ndarray:
@@ -360,6 +390,10 @@ class HitchModel(ABC):
     def n_dynamic(self) -> int:
         return len(self._dynamic_parameters())
 
+    @property
+    def n_static_nonlinear(self) -> int:
+        return len(self._static_nonlinear_parameters())
+
     def options(self) -> dict[str, Any]:
         """The options this instance was built with, JSON-safe: ``get_model(name, **options())``
         rebuilds it."""
@@ -396,10 +430,31 @@ class HitchModel(ABC):
         run.require(*self.required_roles())
         signals = {role: run.signal(role) for role in self._column_roles()}
         n = run.n_samples
+        if self.n_static_nonlinear:
+            return self._prepare_static_nonlinear(run, signals)
         if not self.uses_load_transfer:
             fz = run.signal("hitch_fz")
             return RunInputs(run.name, n, run.dt_s, self._columns(signals, fz), None, fz,
                              {"fz_source": self.fz_source})
+        fz0, dfz_dk2, k2, meta = self._load_transfer_terms(run)
+        design0 = self._columns(signals, fz0)
+        design_k2 = self._columns(signals, dfz_dk2) - self._columns(signals, np.zeros(n))
+        return RunInputs(run.name, n, run.dt_s, design0, design_k2, fz0 + k2 * dfz_dk2, meta)
+
+    def _prepare_static_nonlinear(self, run: Run, signals: dict[str, np.ndarray]) -> RunInputs:
+        n, k = run.n_samples, len(self._linear_parameters())
+        undefined = np.full((n, k), np.nan)
+        if not self.uses_load_transfer:
+            fz = run.signal("hitch_fz")
+            return RunInputs(run.name, n, run.dt_s, undefined, None, fz,
+                             {"fz_source": self.fz_source}, signals=signals, fz_terms=(fz, None))
+        fz0, dfz_dk2, k2, meta = self._load_transfer_terms(run)
+        return RunInputs(run.name, n, run.dt_s, undefined, None, fz0 + k2 * dfz_dk2, meta,
+                         signals=signals, fz_terms=(fz0, dfz_dk2))
+
+    def _load_transfer_terms(self, run: Run) -> tuple[np.ndarray, np.ndarray, float, dict[str, Any]]:
+        """The load-transfer F_zh of ``run`` as ``fz0 + K2 dfz_dk2``: ``(fz0, dfz_dk2, the
+        vehicle's own K2, metadata)``."""
         if run.payload_kg is None:
             raise RunFormatError(
                 "the load-transfer F_zh needs the semitrailer mass (tare + payload) but the run "
@@ -413,15 +468,11 @@ class HitchModel(ABC):
         else:
             a_x2, a_source = run.signal("accel"), "accel"
         grade = math.radians(self.grade_deg)
-        fz0 = np.full(n, float(static_hitch_fz_N(vehicle, grade)))
+        fz0 = np.full(run.n_samples, float(static_hitch_fz_N(vehicle, grade)))
         dfz_dk2 = -load_transfer_N(vehicle, a_x2, K2=1.0)
-        design0 = self._columns(signals, fz0)
-        design_k2 = self._columns(signals, dfz_dk2) - self._columns(signals, np.zeros(n))
-        return RunInputs(
-            run.name, n, run.dt_s, design0, design_k2, fz0 + vehicle.K2 * dfz_dk2,
-            {"fz_source": self.fz_source, "semitrailer_mass_kg": vehicle.m2_kg,
-             "a_x2_source": a_source, "static_hitch_fz_N": float(fz0[0])},
-        )
+        meta = {"fz_source": self.fz_source, "semitrailer_mass_kg": vehicle.m2_kg,
+                "a_x2_source": a_source, "static_hitch_fz_N": float(fz0[0])}
+        return fz0, dfz_dk2, vehicle.K2, meta
 
     # -- evaluation ------------------------------------------------------------------------
     def split_nonlinear(self, theta_nl) -> tuple[np.ndarray, np.ndarray | None]:
@@ -435,6 +486,23 @@ class HitchModel(ABC):
                              f"got theta_nl of shape {nl.shape}")
         k2 = nl[:, -1] if self.uses_load_transfer else None
         return nl[:, : self.n_dynamic], k2
+
+    def _static_nonlinear_design(self, inp: RunInputs, theta_nl: np.ndarray, kernel) -> np.ndarray:
+        """Design ``(P, n, k)`` of a model with static nonlinear parameters: its columns per
+        particle, through the output dynamics when it has any."""
+        if inp.signals is None or inp.fz_terms is None:
+            raise ValueError(f"run {inp.name!r} was not prepared by model {self.name!r}")
+        nl = np.atleast_2d(np.asarray(theta_nl, dtype=np.float64))
+        theta_dyn, k2 = self.split_nonlinear(nl)
+        theta_s = nl[:, self.n_dynamic: self.n_dynamic + self.n_static_nonlinear]
+        fz0, dfz = inp.fz_terms
+        fz = (np.broadcast_to(fz0, (nl.shape[0], inp.n_samples)) if k2 is None
+              else fz0[None, :] + k2[:, None] * dfz[None, :])
+        X = self._nonlinear_columns(inp.signals, fz, theta_s)
+        kern = self._kernel_for(inp, theta_dyn, kernel)
+        if kern is None:
+            return X
+        return apply_response(X, kern.step)
 
     def _kernel_for(self, inp: RunInputs, theta_dyn: np.ndarray, kernel) -> StepKernel | None:
         if self.n_dynamic == 0:
@@ -462,6 +530,8 @@ class HitchModel(ABC):
         if theta_nl is None:
             raise ValueError(f"model {self.name!r} is nonlinear: design needs theta_nl "
                              f"({[self.param_names[i] for i in self.nonlinear_index]})")
+        if self.n_static_nonlinear:
+            return self._static_nonlinear_design(inp, theta_nl, kernel)
         theta_dyn, k2 = self.split_nonlinear(theta_nl)
         P = theta_dyn.shape[0]
         kern = self._kernel_for(inp, theta_dyn, kernel)
@@ -491,6 +561,9 @@ class HitchModel(ABC):
         lin = theta[:, self.linear_index]
         if self.is_linear:
             return lin @ inp.design0.T
+        if self.n_static_nonlinear:
+            X = self._static_nonlinear_design(inp, theta[:, self.nonlinear_index], kernel)
+            return np.einsum("pnk,pk->pn", X, lin)
         theta_dyn, k2 = self.split_nonlinear(theta[:, self.nonlinear_index])
         kern = self._kernel_for(inp, theta_dyn, kernel)
         if kern is None:
@@ -568,6 +641,9 @@ class HitchModel(ABC):
     def nonlinear_bounds(self, runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray]:
         """Bounds of the nonlinear parameters, in the order of :attr:`nonlinear_index`."""
         lo, hi = self._dynamic_bounds(list(runs))
+        if self.n_static_nonlinear:
+            lo_s, hi_s = self._static_nonlinear_bounds(list(runs))
+            lo, hi = np.append(lo, lo_s), np.append(hi, hi_s)
         if self.uses_load_transfer:
             lo = np.append(lo, K2_BOUNDS[0])
             hi = np.append(hi, K2_BOUNDS[1])
