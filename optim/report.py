@@ -436,8 +436,8 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
     if comp_table is not None:
         blocks += [Heading(2, "Model comparison"),
                    Paragraph("Cost (RMS residual) of each model fitted to the same runs; the last "
-                             "columns say how much lower the primary model's cost is (for "
-                             "'legacy', what the velocity term buys)."),
+                             "columns say how much lower the primary model's cost is (what "
+                             "its extra terms buy over a model it extends)."),
                    comp_table]
     if plotting.COEFFICIENTS in plots:
         blocks += [Heading(2, "Coefficients against payload"),

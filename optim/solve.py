@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -28,10 +28,24 @@ from optim.objective import (
 )
 from optim.result import FitInputError, PSOInfo
 
-if TYPE_CHECKING:
-    from optim.fit import FitOptions
+__all__ = ["SolveOptions", "Solved", "bound_warnings", "pso_info", "solve", "speed_groups"]
 
-__all__ = ["Solved", "bound_warnings", "pso_info", "solve", "speed_groups"]
+
+class SolveOptions(Protocol):
+    """What a solve reads of the fit options (:class:`optim.fit.FitOptions` has it all)."""
+
+    window_s: tuple[float | None, float | None] | None
+    weights: Mapping[str, float]
+    fixed: Mapping[str, float]
+    bounds: Mapping[str, tuple[float, float]]
+    method: str
+    search_space: str
+    particles: int
+    iterations: int
+    restarts: int
+    seed: int
+    ftol: float
+    stall_iterations: int
 
 
 @dataclass
@@ -91,7 +105,7 @@ def _search_space(objective, lo: np.ndarray, hi: np.ndarray, search: np.ndarray,
 def solve(
     model: HitchModel,
     runs: Sequence[Run],
-    options: FitOptions,
+    options: SolveOptions,
     slot: Slot,
     *,
     polish: bool,
@@ -151,7 +165,7 @@ def speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]
     return sorted(out, key=lambda g: (g[1] is None, g[1] or 0.0, g[0]))
 
 
-def pso_info(s: Solved, options: FitOptions) -> PSOInfo:
+def pso_info(s: Solved, options: SolveOptions) -> PSOInfo:
     sw = s.swarm
     return PSOInfo(
         particles=options.particles,
