@@ -1,6 +1,7 @@
 """Hitch-force models: the catalogue the service fits.
 
 The package: :mod:`~model.hitch.base` (the base class and the evaluation engine),
+:mod:`~model.hitch.inputs` (a run as a model reads it, the step kernels of a swarm),
 :mod:`~model.hitch.registry` (the catalogue), :mod:`~model.hitch.lag` (the response lag's
 mathematics), and one module per model (:mod:`~model.hitch.velocity`,
 :mod:`~model.hitch.legacy`, :mod:`~model.hitch.two_mode`, :mod:`~model.hitch.lagged`).
@@ -48,9 +49,8 @@ from model.hitch.base import (
     HitchModel,
     IdentifiedCombination,
     Parameter,
-    RunInputs,
-    StepKernel,
 )
+from model.hitch.inputs import RunInputs, StepKernel
 from model.hitch.lag import apply_response, second_order_foh_kernel, second_order_step_response
 from model.hitch.lagged import LAG_DELAY, LaggedModel
 from model.hitch.legacy import LegacyModel
