@@ -12,6 +12,11 @@ For each load case (the runs of one payload, all speeds together):
    (:mod:`optim.oracle`) is reported beside it, with the gap;
 4. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
    procedure for each ``compare`` model on the same runs.
+
+Steps 1-3 for one model and one set of runs are :func:`optim.solve.solve`; the time budget and
+progress of the whole job are :mod:`optim.budget`. What a model contributes to the report beyond
+its fit (identified combinations of parameters, hints on ill-conditioning) comes from the model
+class, so nothing here depends on which model is fitted.
 """
 
 from __future__ import annotations
@@ -348,7 +353,26 @@ def fit_load_case(
     load_case: int = 0,
     progress: _Job | None = None,
 ) -> LoadCaseFit:
-    """Fit ``model`` to the runs of one load case (see the module docstring for the steps)."""
+    """Fit ``model`` to the runs of one load case (see the module docstring for the steps).
+
+    Parameters
+    ----------
+    model
+        The model, built.
+    runs
+        The load case's runs (all speeds).
+    options
+        :class:`FitOptions` (``model``, ``model_options`` and ``compare`` are not read here).
+    payload_kg, load_case
+        Which load case this is, for the result and the progress reports.
+    progress
+        The job this fit is part of (:class:`optim.budget.Job`); default a job of this load
+        case alone, without a callback.
+
+    Returns
+    -------
+    LoadCaseFit
+    """
     t0 = time.perf_counter()
     if progress is None:
         n_speeds = len(speed_groups(runs))
