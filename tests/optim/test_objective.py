@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.hitch import get_model
+from model.hitch import MODELS, get_model
 from model.hitch_naive import naive_residual_rms
 from optim.objective import (
     LinearObjective,
@@ -31,7 +31,11 @@ def swarm(model, runs, n=7, seed=0):
     return lo + (hi - lo) * rng.random((n, lo.size))
 
 
-@pytest.mark.parametrize("name", ["velocity", "legacy", "two-mode"])
+# Every catalogue model that is linear in its coefficients (with its default options).
+LINEAR_MODELS = [name for name in MODELS if get_model(name).is_linear]
+
+
+@pytest.mark.parametrize("name", LINEAR_MODELS)
 def test_sufficient_statistics_equal_the_plain_residual(runs, name):
     model = get_model(name)
     sim = build_simulator(model, runs, window_s=WINDOW, weights=WEIGHTS)
