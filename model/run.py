@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,7 +85,8 @@ class RawRun:
     source
         File name used in messages (the primary file: ``.csv``, ``.erd``, ``.vs``, ``.mat``).
     format
-        ``"csv-native"``, ``"csv-converted"``, ``"erd"``, ``"vs32"``, ``"vs64"`` or ``"mat"``.
+        ``"csv-native"``, ``"csv-converted"``, ``"erd"``, ``"vs32"``, ``"vs64"``, ``"mat"``,
+        ``"mdf4"`` or ``"mdf3"``.
     names
         Channel short names in column order, without the time channel; unique (readers refuse a
         file that names two channels alike, see :func:`first_duplicate`).
@@ -104,6 +105,12 @@ class RawRun:
     aliases
         Per channel, other names the file gives it (ERD ``SHORTNAM`` where ``NAME`` differs, VS
         ``Name Aliases`` after the first), else ``None``. :meth:`column` finds a channel by them too.
+    notes
+        What the reader changed on the way in (channels resampled onto another time base, say);
+        :func:`build_run` starts the run's warnings with them.
+    retime
+        For a file with several time bases (MDF): the same run on the time base of the named
+        channel; :func:`build_run` calls it with the hitch-force channel. ``None`` otherwise.
     """
 
     source: str
@@ -116,6 +123,8 @@ class RawRun:
     sha256: str = ""
     long_names: tuple[str, ...] | None = None
     aliases: tuple[tuple[str, ...], ...] | None = None
+    notes: tuple[str, ...] = ()
+    retime: Callable[[str], RawRun] | None = None
 
     def column(self, name: str) -> int | None:
         """Column index of channel ``name``: exact name, then exact alias, then case-insensitive name."""
@@ -417,8 +426,10 @@ def build_run(
             f"{', '.join(ROLE_QUANTITIES)}",
             source=raw.source,
         )
+    if raw.retime is not None:
+        raw = raw.retime(channel_map.get("hitch_fx", DEFAULT_CHANNELS["hitch_fx"]))
     _check_time(raw, min_samples)
-    warnings: list[str] = []
+    warnings: list[str] = list(raw.notes)
     used: dict[str, str] = {}
     si: dict[str, np.ndarray] = {}
     for role, default in DEFAULT_CHANNELS.items():
@@ -458,7 +469,7 @@ def build_run(
         idx = 0 if onset is None else int(np.searchsorted(t, onset))
         speed_from_channel = float(speed[idx] * 3.6)
 
-    stem = re.sub(r"\.(csv|erd|bin|vs|vsb|mat)$", "", raw.source, flags=re.IGNORECASE)
+    stem = re.sub(r"\.(csv|erd|bin|vs|vsb|mat|mf4|mdf)$", "", raw.source, flags=re.IGNORECASE)
     from_name = parse_thesis_name(name or "") or parse_thesis_name(stem) or parse_thesis_name(raw.title)
     payload_source = speed_source = None
     if payload_kg is not None:

@@ -21,6 +21,7 @@ from model.errors import RunFormatError
 from model.formats.csv import parse_csv, sniff_csv, write_csv
 from model.formats.erd import is_erd, parse_erd, write_erd
 from model.formats.mat import is_mat, parse_mat, write_mat
+from model.formats.mdf import is_mdf, mdf_version, parse_mdf, write_mdf
 from model.formats.vs import is_vs, parse_vs, vsb_header, write_vs
 from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, RawRun, Run, build_run
 from model.units import VEHICLESIM_DEFAULTS, si_factor
@@ -37,17 +38,17 @@ __all__ = [
     "write_run",
 ]
 
-FORMATS = ("csv-native", "csv-converted", "erd", "vs32", "vs64", "mat")
+FORMATS = ("csv-native", "csv-converted", "erd", "vs32", "vs64", "mat", "mdf4")
 """Every format :func:`write_run` writes and :func:`read_raw` reads."""
 
-PRIMARY_SUFFIXES = (".csv", ".erd", ".vs", ".mat")
+PRIMARY_SUFFIXES = (".csv", ".erd", ".vs", ".mat", ".mf4", ".mdf")
 """Extensions :func:`expand_inputs` picks from a directory (the content still decides the format)."""
 
 _SIBLING = {"erd": ".bin", "vs": ".vsb"}
 _PRIMARY_OF = {".bin": ".erd", ".vsb": ".vs"}
 _WHAT = {"erd": "an ERD header", "vs": "a VS header"}
 _EXPECTED = ("expected a TruckSim/CarSim CSV, an ERD (.erd with its .bin), a VS (.vs with its .vsb) "
-             "or a MAT v5 file")
+             "or a MAT v5 file, or an ASAM MDF (.mf4, .mdf)")
 MANIFEST = "manifest.json"
 
 
@@ -64,6 +65,8 @@ def _kind(data: bytes) -> str | None:
         return "vs"
     if is_mat(data):
         return "mat"
+    if is_mdf(data):
+        return mdf_version(data)
     if vsb_header(data) is not None:
         return "vsb"
     return sniff_csv(data)
@@ -98,6 +101,8 @@ def _parse(kind: str, name: str, data: bytes, sibling_name: str | None, sibling:
         return parse_csv(data, name)
     if kind == "mat":
         return parse_mat(data, name)
+    if kind in ("mdf4", "mdf3"):
+        return parse_mdf(data, name)
     assert sibling is not None and sibling_name is not None
     if not sibling:
         raise RunFormatError(f"empty file (0 bytes), the data file of {name}", source=sibling_name)
@@ -294,6 +299,8 @@ def write_run(raw: RawRun | Run, path: str | Path, fmt: str) -> list[Path]:
         return write_vs(raw, path, bytes_per_value=4 if fmt == "vs32" else 8)
     if fmt == "mat":
         return write_mat(raw, path)
+    if fmt == "mdf4":
+        return write_mdf(raw, path)
     raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
 
 
