@@ -23,6 +23,7 @@ from app.blobs import BlobStore
 from app.body_limit import BodySizeLimit
 from app.db import make_engine, make_sessionmaker, redacted_url, upgrade_database
 from app.dependencies import Services, require_api_key
+from app.docs_pages import install_docs_pages
 from app.jobs import JobRunner, WorkerConfig, recover_interrupted_jobs
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
 from app.routers import analysis, fits, health, models, runs
@@ -140,6 +141,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.services = None
     app.dependency_overrides[get_settings] = lambda: settings
     install_problem_handlers(app)
+    install_docs_pages(app)
 
     protected = [Depends(require_api_key)]
     app.include_router(health.router)
