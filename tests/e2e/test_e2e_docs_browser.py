@@ -1,4 +1,5 @@
-"""``/docs`` and ``/redoc`` in headless Chromium with the network blocked: every route is listed.
+"""The service in headless Chromium with the network blocked: ``/docs`` and ``/redoc`` list every
+route; a fit's HTML report shows its images.
 
 Chromium resolves no host name but 127.0.0.1 and sends everything else to a proxy that is not
 there, so a page that needs a CDN stays blank (the control test shows it does). Without Chromium
@@ -17,16 +18,14 @@ from pathlib import Path
 
 import httpx
 import pytest
+from cdp import BLOCKED_NETWORK, Browser
+from service_helpers import wait_for_fit
 
 from app.docs_pages import ASSETS, ASSETS_URL, assets_dir
 
 pytestmark = pytest.mark.e2e
 
 METHODS = {"get", "put", "post", "delete", "patch", "head", "options"}
-BLOCKED_NETWORK = [
-    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
-    "--proxy-server=http://127.0.0.1:9",  # the discard port: nothing answers there
-]
 
 
 def chromium() -> str:
@@ -158,3 +157,56 @@ def test_control_a_cdn_page_stays_blank_with_the_network_blocked(start_server, t
     assert 'id="swagger-ui"' in dom
     assert parse(dom).found == []
     assert "swagger-ui-wrap" not in dom and "information-container" not in dom
+
+
+# -- a fit's HTML report: its images load ----------------------------------------------------------
+
+IMAGES_LOADED = """(async () => {
+  const images = Array.from(document.images);
+  for (const img of images) img.loading = "eager";  // the report defers them below the fold
+  const settled = images.map(img => img.complete ? null
+                                  : new Promise(done => { img.onload = img.onerror = done; }));
+  await Promise.race([Promise.all(settled), new Promise(done => setTimeout(done, 20000))]);
+  return images.map(img => [img.getAttribute("src"), img.naturalWidth]);
+})()"""
+
+
+def _fitted_report_url(server, reference_dir, headers) -> str:
+    with server.client(headers=headers) as http:
+        ids = []
+        for name in ("BR20060", "BR20080", "BR20100"):
+            path = reference_dir / f"{name}.csv"
+            r = http.post("/runs", files=[("files", (path.name, path.read_bytes(), "text/csv"))])
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        r = http.post("/fits", json={"run_ids": ids, "cross_validate": False, "compare": [],
+                                     "pso": {"particles": 12, "iterations": 30, "restarts": 1}})
+        assert r.status_code == 202, r.text
+        fit = wait_for_fit(http, r.json()["id"], timeout_s=300)
+        assert fit["status"] == "succeeded", fit
+        assert len(fit["links"]["plots"]) >= 3
+    return f"{server.url}/fits/{fit['id']}/report?format=html"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("api_key", [
+    None,
+    pytest.param("report-test-key", marks=pytest.mark.xfail(
+        reason="with an API key the report's <img> requests carry no X-API-Key and get 401: "
+               "the report must embed its plots or sign its image links", strict=True,
+        raises=AssertionError)),
+], ids=["open", "api-key"])
+def test_html_report_images_load(start_server, reference_dir, tmp_path, api_key):
+    executable = chromium()
+    server = start_server(**({"HITCHFIT_API_KEY": api_key} if api_key else {}))
+    headers = {"X-API-Key": api_key} if api_key else {}
+    url = _fitted_report_url(server, reference_dir, headers)
+    browser = Browser(executable, tmp_path / "profile-report")
+    try:
+        browser.open(url, page_headers=headers)
+        assert browser.evaluate("document.title").startswith("hitchfit")
+        images = browser.evaluate(IMAGES_LOADED)
+    finally:
+        browser.close()
+    assert len(images) >= 3
+    assert [src for src, width in images if not width] == []
