@@ -28,7 +28,7 @@ import io
 import struct
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -170,7 +170,6 @@ class MdfGroups:
     groups: tuple[MdfGroup, ...]
     title: str = ""
     sha256: str = ""
-    notes: tuple[str, ...] = field(default=())
 
     def __call__(self, channel: str) -> RawRun:
         return self.on_time_base(channel)
@@ -195,7 +194,7 @@ class MdfGroups:
         why = f"of {channel!r}" if target is not None else "of the fastest group"
         if target is None:
             target = min(self.groups, key=lambda g: (g.interval_s, -len(g.names), g.index))
-        notes = list(self.notes)
+        notes: list[str] = []
         t = target.time_s
         keep = np.ones(t.shape[0], dtype=bool)
         if len(self.groups) > 1:
@@ -254,8 +253,8 @@ def _check_increasing(group: MdfGroup, source: str) -> None:
     if np.any(dt <= 0):
         bad = int(np.flatnonzero(dt <= 0)[0]) + 1
         raise RunFormatError(
-            f"time of {group.label} does not increase ({group.time_s[bad - 1]!r} then "
-            f"{group.time_s[bad]!r} s): it cannot be interpolated", source=source,
+            f"time of {group.label} does not increase ({float(group.time_s[bad - 1])!r} then "
+            f"{float(group.time_s[bad])!r} s): it cannot be interpolated", source=source,
             location=f"{group.label}, sample {bad}")
 
 

@@ -279,3 +279,23 @@ def test_write_mdf_renames_for_a_logger(raws, tmp_path):
     path = write_mdf(raws[0], tmp_path / "r.mf4", rename={"Fx_H": "KingpinFx"})[0]
     raw = read_raw(path)
     assert "KingpinFx" in raw.names and "Fx_H" not in raw.names
+
+
+def test_a_group_whose_time_steps_back_is_refused_naming_it(raws, tmp_path):
+    slow, fast = logger_groups(raws[0])
+    t = slow.time_s.copy()
+    t[7] = t[6]  # a logger that stamped two frames alike
+    write_mdf_groups([MdfGroup(t, slow.names, slow.units, slow.data, comment="CAN"), fast],
+                     tmp_path / "stuck.mf4")
+    with pytest.raises(RunFormatError, match=r"channel group 0 'CAN', sample 7: time of channel "
+                                             r"group 0 'CAN' does not increase \(0\.24 then 0\.24 s\)"):
+        read_run(tmp_path / "stuck.mf4", channel_map=LOGGER_MAP)
+
+
+def test_a_run_from_a_logger_file_pickles_with_its_groups(raws, tmp_path):
+    import pickle
+
+    run = read_run(write_logger_file(raws[0], tmp_path / "log.mf4"), channel_map=LOGGER_MAP)
+    again = pickle.loads(pickle.dumps(run))
+    np.testing.assert_array_equal(again.speed_mps, run.speed_mps)
+    assert again.raw.retime is not None and again.metadata["warnings"] == run.metadata["warnings"]
