@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 SAMPLES = Path(__file__).resolve().parents[1].parent / "shared" / "samples"
+
+# Property tests: few examples, the same ones every run, by default (the suite stays fast and a
+# failure reproduces); HITCHFIT_HYPOTHESIS_PROFILE=slow searches for real (new examples each run,
+# remembered in .hypothesis/). No deadline: two cores are shared, timings say nothing here.
+settings.register_profile("fast", max_examples=25, deadline=None, derandomize=True, database=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("slow", max_examples=1000, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HITCHFIT_HYPOTHESIS_PROFILE", "fast"))
 
 
 @pytest.fixture(scope="session")

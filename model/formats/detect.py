@@ -164,6 +164,10 @@ def _pair(files: Mapping[str, bytes]) -> tuple[str, str, str | None]:
         raise RunFormatError("no files given")
     kinds = {name: _classify(_name(name), data) for name, data in files.items()}
     primaries = [n for n, k in kinds.items() if k not in (None, "vsb")]
+    # float32 records can happen to read as a CSV header: named as a header's data file, it is data
+    data_names = {PurePath(_name(n)).with_suffix(_SIBLING[kinds[n]]).name.lower()
+                  for n in primaries if kinds[n] in _SIBLING}
+    primaries = [n for n in primaries if kinds[n] in _SIBLING or _name(n).lower() not in data_names]
     if len(primaries) > 1:
         listed = ", ".join(_name(n) for n in primaries)
         raise RunFormatError(
