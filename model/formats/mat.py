@@ -23,6 +23,7 @@ import numpy as np
 import scipy.io
 
 from model.errors import RunFormatError
+from model.formats.mat5_check import check_mat5
 from model.run import RawRun
 
 __all__ = ["is_mat", "parse_mat", "write_mat"]
@@ -51,6 +52,7 @@ def parse_mat(data: bytes, source: str) -> RawRun:
             "MATLAB 7.3 (HDF5) MAT files are not supported; save the run with save(..., '-v7')",
             source=source,
         )
+    check_mat5(data, source)  # scipy crashes (segfault), not raises, on some inconsistent files
     try:
         variables = scipy.io.loadmat(io.BytesIO(data), squeeze_me=False, chars_as_strings=True)
     except Exception as exc:  # scipy raises several types for a corrupt file

@@ -13,12 +13,15 @@ Example counts come from the hypothesis profile (tests/conftest.py): small by de
 from __future__ import annotations
 
 import contextlib
+import io
 import re
+import struct
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.io
 from hypothesis import assume, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -162,8 +165,7 @@ def _read_everything(files: dict[str, bytes]) -> None:
             step(files)
 
 
-@pytest.mark.parametrize("fmt", [pytest.param(f, marks=pytest.mark.skip(reason="scipy's loadmat "
-                         "segfaults on some mutated files")) if f == "mat" else f for f in FORMATS])
+@pytest.mark.parametrize("fmt", FORMATS)
 @given(data=st.data())
 def test_mutated_files_raise_only_run_format_error(fmt, data):
     raw = data.draw(raw_runs(fmt))
@@ -195,3 +197,34 @@ def test_erd_data_that_reads_as_a_csv_header_is_still_the_data_file():
     assert files["run.bin"] == b"\x1e,\xe5*" * 2
     assert detect_format(files) == "erd"
     assert read_raw_files(files).data[0, 0] == value
+
+
+def _mat(variables: dict, **kwargs) -> bytes:
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, variables, format="5", oned_as="column", **kwargs)
+    return buf.getvalue()
+
+
+def test_mat_array_whose_part_runs_past_it_is_refused_not_a_segfault():
+    # what the mutations found, rebuilt: in the third array the name and real-part tags became one
+    # 128-byte "name", the array claims 8 bytes more than it holds, another array follows; scipy's
+    # loadmat then reads an array as numeric data and the process dies (SIGSEGV)
+    b = bytearray(_mat({"Time": np.arange(16) * 0.1, "Vx": np.ones(16), "Ax": np.ones(16)}))
+    third = 128 + 2 * (8 + 176)
+    b[third + 40:third + 56] = struct.pack("<II", 1, 128)
+    struct.pack_into("<I", b, third + 4, 184)
+    b += b[128:128 + 8 + 176]
+    with pytest.raises(RunFormatError, match=r"x\.mat: byte 672: corrupt MAT file: element of 176 "
+                                             r"bytes runs past the end of its parent"):
+        read_raw_files({"x.mat": bytes(b)})
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_mat_check_passes_what_scipy_writes(compress):
+    variables = {"Time": np.arange(5.0), "Vx": np.arange(5.0) * 2, "Flag": np.ones(5, dtype=bool),
+                 "N": np.arange(5, dtype=np.int16), "Title": "a run",
+                 "Cells": np.array([[1.0, "x"]], dtype=object), "S": {"a": 1.0, "b": "two"},
+                 "Z": np.arange(5) * (1 + 1j)}
+    raw = read_raw_files({"x.mat": _mat(variables, do_compression=compress)})
+    assert raw.names == ("Vx", "Flag", "N")
+    np.testing.assert_array_equal(raw.data[:, 0], np.arange(5.0) * 2)
