@@ -184,6 +184,11 @@ def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> Ra
             f"RECBYTES {recbytes} for {nchan} channels: expected {4 * nchan} (float32)",
             source=source, location="line 2",
         )
+    if recbytes > len(binary):
+        # refused here, before the name records are sliced into NCHAN fields: a .bin that holds a
+        # record bounds NCHAN by the upload's size (NCHAN 10**12 would ask for terabytes)
+        decode_records(binary, offset=0, bytes_per_value=recbytes // nchan, n_channels=nchan,
+                       source=binary_name)
     records = _records(lines, source)
     by_key: dict[str, _Record] = {}
     for rec in records:

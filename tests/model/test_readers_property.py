@@ -228,3 +228,13 @@ def test_mat_check_passes_what_scipy_writes(compress):
     raw = read_raw_files({"x.mat": _mat(variables, do_compression=compress)})
     assert raw.names == ("Vx", "Flag", "N")
     np.testing.assert_array_equal(raw.data[:, 0], np.arange(5.0) * 2)
+
+
+def test_erd_nchan_beyond_the_data_file_is_refused_before_slicing_names():
+    # NCHAN 10**12 with a matching RECBYTES: the SHORTNAM record was padded to 8 * 10**12
+    # characters (MemoryError) before the .bin was looked at
+    n = 10**12
+    header = b"ERDFILEV2.00\n%d, -1, -1, %d, 1, 0.025\nSHORTNAMVx\nEND\n" % (n, 4 * n)
+    with pytest.raises(RunFormatError, match=r"r\.bin: record 0: 8 data bytes are not a whole "
+                                             r"number of 4000000000000-byte records"):
+        read_raw_files({"r.erd": header, "r.bin": bytes(8)})
