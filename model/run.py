@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from model.errors import RunFormatError
-from model.units import G0, VEHICLESIM_DEFAULTS, to_si
+from model.plausibility import check_plausible, check_time_plausible
+from model.units import G0, SI_UNITS, VEHICLESIM_DEFAULTS, to_si
 
 __all__ = [
     "DEFAULT_CHANNELS",
@@ -330,7 +331,10 @@ def _check_time(raw: RawRun, min_samples: int = MIN_SAMPLES) -> None:
 def _channel_si(raw: RawRun, role: str, col: int) -> np.ndarray:
     quantity = ROLE_QUANTITIES[role]
     unit = raw.units[col] or VEHICLESIM_DEFAULTS[quantity]
-    values = to_si(raw.data[:, col], unit, quantity, source=raw.source, channel=raw.names[col])
+    with np.errstate(over="ignore"):  # 1e308 kN overflows: refused below as implausible
+        values = to_si(raw.data[:, col], unit, quantity, source=raw.source, channel=raw.names[col])
+    check_plausible(values, role, SI_UNITS[quantity], channel=raw.names[col], source=raw.source,
+                    time_s=raw.time_s, file_unit=unit, file_values=raw.data[:, col])
     finite = np.isfinite(values)
     # Station only cross-checks the integrated speed: a gap in it costs the check, not the run.
     if not np.all(finite) and role not in CHECK_ONLY_ROLES:
@@ -417,6 +421,7 @@ def build_run(
             f"{', '.join(ROLE_QUANTITIES)}",
             source=raw.source,
         )
+    check_time_plausible(raw.time_s, raw.source)  # first: 1e308 s would overflow the step checks
     _check_time(raw, min_samples)
     warnings: list[str] = []
     used: dict[str, str] = {}
@@ -443,8 +448,12 @@ def build_run(
     displacement = None
     if speed is not None:
         if accel is None:
-            accel = np.gradient(speed, t) if t.shape[0] > 1 else np.zeros_like(speed)
+            with np.errstate(over="ignore"):  # a step of 1e-300 s: refused just below
+                accel = np.gradient(speed, t) if t.shape[0] > 1 else np.zeros_like(speed)
             accel_source = "differentiated speed"
+            check_plausible(accel, "accel", SI_UNITS["acceleration"], channel=used["speed"],
+                            source=raw.source, time_s=t,
+                            what="acceleration differentiated from the speed")
         displacement = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
 
     station = si.get("station")
