@@ -151,7 +151,8 @@ def decode_records(binary: bytes, *, offset: int, bytes_per_value: int, n_channe
     if n == 0:
         raise RunFormatError("the data file holds no records", source=source)
     dtype = "<f4" if bytes_per_value == 4 else "<f8"
-    return np.frombuffer(binary, dtype=dtype, offset=offset).reshape(n, n_channels).astype(np.float64)
+    with np.errstate(invalid="ignore"):  # a signalling NaN is a NaN: build_run refuses it if used
+        return np.frombuffer(binary, dtype=dtype, offset=offset).reshape(n, n_channels).astype(np.float64)
 
 
 def pair_sha256(header: bytes, binary: bytes) -> str:

@@ -238,3 +238,16 @@ def test_erd_nchan_beyond_the_data_file_is_refused_before_slicing_names():
     with pytest.raises(RunFormatError, match=r"r\.bin: record 0: 8 data bytes are not a whole "
                                              r"number of 4000000000000-byte records"):
         read_raw_files({"r.erd": header, "r.bin": bytes(8)})
+
+
+@pytest.mark.parametrize("fmt", ["erd", "vs32"])
+def test_a_signalling_nan_in_float32_data_reads_as_nan_without_a_warning(fmt):
+    # float32 bytes 01 00 80 7f: converting them to float64 raised numpy's "invalid value
+    # encountered in cast" (an exception wherever warnings are errors, a log line per upload else)
+    raw = RawRun("mem", "memory", ("Vx",), ("km/h",), np.zeros((12, 1)), np.arange(12.0))
+    files = _write(raw, fmt)
+    data_name = next(n for n in files if n.endswith((".bin", ".vsb")))
+    files[data_name] = files[data_name][: len(files[data_name]) - 8] + b"\x01\x00\x80\x7f" * 2
+    assert np.isnan(read_raw_files(files).data[-2:]).all()
+    with pytest.raises(RunFormatError, match="NaN or inf"):
+        read_run_files(files)
