@@ -32,7 +32,7 @@ from model.errors import RunFormatError
 from model.run import RawRun, first_duplicate
 from model.units import si_factor
 
-__all__ = ["ERD_MAGIC", "decode_records", "format_erd_header", "implicit_time_step", "is_erd",
+__all__ = ["ERD_MAGIC", "decode_records", "format_erd_header", "implicit_time", "implicit_time_step", "is_erd",
            "pair_sha256", "parse_erd", "write_erd"]
 
 ERD_MAGIC = b"ERDFILEV"
@@ -235,7 +235,7 @@ def parse_erd(header: bytes, binary: bytes, source: str, binary_name: str) -> Ra
 
     data = decode_records(binary, offset=0, bytes_per_value=recbytes // nchan, n_channels=nchan,
                           source=binary_name)
-    time_s = (xstart + np.arange(data.shape[0]) * dt) * scale
+    time_s = implicit_time(xstart, dt, scale, data.shape[0], source=source, what="XSTART + i DT")
     aliases = None
     if "NAME" in fields:
         aliases = tuple((s,) if s and s != nm else () for s, nm in zip(short, names, strict=True))
@@ -280,6 +280,24 @@ def _short_names(raw: RawRun) -> list[str]:
         used.add(pick)
         out.append(pick)
     return out
+
+
+def implicit_time(start: float, step: float, scale: float, n: int, *, source: str,
+                  what: str) -> np.ndarray:
+    """Sample times ``(start + i step) scale`` of a format that stores time implicitly (ERD, VS).
+
+    Raises
+    ------
+    RunFormatError
+        When a time overflows (a step of ``1e308``): no run has such a time base.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        time_s = (start + np.arange(n) * step) * scale
+    if not np.all(np.isfinite(time_s)):
+        bad = int(np.flatnonzero(~np.isfinite(time_s))[0])
+        raise RunFormatError(f"the time of record {bad}, {what} = {start!r} + {bad} x {step!r} "
+                             "(in seconds), is beyond floating point range", source=source)
+    return time_s
 
 
 def implicit_time_step(time_s: np.ndarray, fmt: str) -> tuple[float, float]:

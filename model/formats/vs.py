@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from model.errors import RunFormatError
-from model.formats.erd import decode_records, implicit_time_step, pair_sha256
+from model.formats.erd import decode_records, implicit_time, implicit_time_step, pair_sha256
 from model.run import RawRun, first_duplicate
 from model.units import si_factor
 
@@ -134,7 +134,8 @@ def parse_vs(header: bytes, binary: bytes, source: str, binary_name: str) -> Raw
         names=tuple(names),
         units=tuple(units),
         data=data,
-        time_s=(xstart + np.arange(data.shape[0]) * xstep) * scale,
+        time_s=implicit_time(xstart, xstep, scale, data.shape[0], source=source,
+                             what="XStart + i XStep"),
         title=str(group.get("Title") or ""),
         sha256=pair_sha256(header, binary),
         long_names=tuple(long_names),

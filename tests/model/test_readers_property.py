@@ -251,3 +251,23 @@ def test_a_signalling_nan_in_float32_data_reads_as_nan_without_a_warning(fmt):
     assert np.isnan(read_raw_files(files).data[-2:]).all()
     with pytest.raises(RunFormatError, match="NaN or inf"):
         read_run_files(files)
+
+
+@pytest.mark.parametrize(("fmt", "changes"), [
+    ("erd", [(b"1, 1.000000\n", b"1, 1e308\n")]),
+    ("vs64", [(b'"XStep": 1.0', b'"XStep": 1e308')]),
+    ("vs32", [(b'"XStart": 0.0', b'"XStart": 1.7e308'), (b'"XUnits": "s"', b'"XUnits": "min"')]),
+])
+def test_a_time_step_that_overflows_the_time_base_is_refused(fmt, changes):
+    # ERD line 2 '3, -1, -1, 12, 1, 1e308' (DT) with three records: time 2e308 overflowed to inf
+    # with numpy's "overflow encountered in multiply"
+    raw = RawRun("mem", "memory", ("Ax", "Ax_2", "Fx_H"), (None,) * 3, np.zeros((3, 3)),
+                 np.arange(3.0))
+    files = _write(raw, fmt)
+    header = next(iter(files))
+    for old, new in changes:
+        assert old in files[header]
+        files[header] = files[header].replace(old, new)
+    with pytest.raises(RunFormatError, match=r"the time of record \d, .* is beyond floating point "
+                                             r"range"):
+        read_raw_files(files)
