@@ -32,9 +32,9 @@ from model.formats.erd import implicit_time_step
 from model.run import DEFAULT_CHANNELS, RawRun
 
 _SUFFIX = {"csv-native": ".csv", "csv-converted": ".csv", "erd": ".erd", "vs32": ".vs",
-           "vs64": ".vs", "mat": ".mat"}
+           "vs64": ".vs", "mat": ".mat", "mdf4": ".mf4"}
 _FLOAT32 = {"csv-converted", "erd", "vs32"}
-_HAS_UNITS = {"erd", "vs32", "vs64"}
+_HAS_UNITS = {"erd", "vs32", "vs64", "mdf4"}
 _UNITS = ["km/h", "m/s", "g", "m/s2", "N", "kN", "MPa", "bar", "m", "mm", "s", "deg", "rad", "-"]
 
 # names every format can carry (a MATLAB variable, an ERD field, a CSV column), TruckSim's own
