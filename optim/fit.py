@@ -19,13 +19,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
 import numpy as np
 
-from model.hitch import HitchModel, get_model
+from model.hitch import HitchModel
 from model.run import Run
 from optim import metrics, oracle, pso
 from optim import polish as polish_mod
@@ -36,6 +36,14 @@ from optim.objective import (
     SimulatorObjective,
     build_simulator,
     make_objective,
+)
+from optim.options import (
+    FitOptions,
+    RunMeta,
+    _plain,
+    check,
+    compare_model,
+    group_by_payload,
 )
 from optim.result import (
     CrossValidationFold,
@@ -75,240 +83,6 @@ model's or a cross-validation fold's (1)."""
 
 RESTART_SPREAD_WARN = 0.01
 """Restarts whose best costs differ by more than this fraction disagree (warning)."""
-
-
-@dataclass(frozen=True)
-class FitOptions:
-    """How to fit.
-
-    Attributes
-    ----------
-    model, model_options
-        Catalogue name and options (``fz_source``, ...) of the primary model.
-    compare
-        Models also fitted on the same runs, for the comparison (default the thesis's old model).
-        The primary's options are passed to them when they accept them.
-    particles, iterations, restarts, seed
-        Swarm size, iteration budget per restart, independent restarts, and the seed they derive
-        from.
-    window_s
-        ``(start, stop)`` in seconds relative to brake onset (either ``None`` for open).
-    bounds
-        Parameter name -> ``(low, high)`` overriding the data-derived bounds.
-    fixed
-        Parameter name -> value held fixed (removed from the search).
-    weights
-        Run name -> weight of its samples in the objective (default 1).
-    single_group
-        Fit all runs as one group even without payloads.
-    cross_validate
-        Leave-one-speed-out cross-validation within each load case.
-    time_budget_s
-        Wall-time budget of the whole job (``None``: iterations only): every load case's
-        primary fit, compared models and cross-validation folds with all their restarts, and the
-        work between them. It is shared out as the job goes (see :class:`_Job`); when it cuts a
-        search short the report says so in a warning.
-    ftol, stall_iterations
-        Stall stop: a restart ends when its best cost improved by no more than ``ftol``
-        (relative) over ``stall_iterations`` iterations.
-    polish
-        Local least-squares refinement from the PSO best (also gives the standard errors).
-    method
-        ``"auto"``, ``"full"`` (PSO over every free parameter) or ``"separable"`` (PSO over the
-        nonlinear parameters, least squares for the linear ones per particle). ``"auto"`` uses
-        sufficient statistics for linear models and
-        :data:`optim.objective.DEFAULT_NONLINEAR_METHOD` for nonlinear ones.
-    search_space
-        ``"whitened"`` (linear coefficients rotated and scaled by the data's normal matrix,
-        nonlinear ones box-scaled; see :func:`optim.pso.whitened_space`) or ``"box"`` (every
-        bound mapped to [-1, 1]).
-    """
-
-    model: str = "velocity"
-    model_options: Mapping[str, Any] = field(default_factory=dict)
-    compare: tuple[str, ...] = ("legacy",)
-    particles: int = 40
-    iterations: int = 200
-    restarts: int = 3
-    seed: int = 0
-    window_s: tuple[float | None, float | None] | None = None
-    bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    fixed: Mapping[str, float] = field(default_factory=dict)
-    weights: Mapping[str, float] = field(default_factory=dict)
-    single_group: bool = False
-    cross_validate: bool = True
-    time_budget_s: float | None = None
-    ftol: float = 1e-5
-    stall_iterations: int = 20
-    polish: bool = True
-    method: str = "auto"
-    search_space: str = "whitened"
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-safe settings for the report."""
-        return {
-            "model": self.model,
-            "model_options": {k: _plain(v) for k, v in dict(self.model_options).items()},
-            "compare": list(self.compare),
-            "particles": self.particles,
-            "iterations": self.iterations,
-            "restarts": self.restarts,
-            "seed": self.seed,
-            "window_s": None if self.window_s is None else list(self.window_s),
-            "bounds": {k: [float(v[0]), float(v[1])] for k, v in dict(self.bounds).items()},
-            "fixed": {k: float(v) for k, v in dict(self.fixed).items()},
-            "weights": {k: float(v) for k, v in dict(self.weights).items()},
-            "single_group": self.single_group,
-            "cross_validate": self.cross_validate,
-            "time_budget_s": self.time_budget_s,
-            "ftol": self.ftol,
-            "stall_iterations": self.stall_iterations,
-            "polish": self.polish,
-            "method": self.method,
-            "search_space": self.search_space,
-            "pso_constants": dict(pso.CLERC),
-            "bh_strategy": "intermediate",
-        }
-
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> FitOptions:
-        """Options from :meth:`to_dict` output (or a JSON request); informational keys
-        (``pso_constants``, ``bh_strategy``) are ignored, unknown ones refused.
-
-        Raises
-        ------
-        FitInputError
-            An unknown key.
-        """
-        info = {"pso_constants", "bh_strategy"}
-        fields = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - fields - info)
-        if unknown:
-            raise FitInputError(f"unknown fit option(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
-        kw = {k: v for k, v in d.items() if k in fields}
-        if "compare" in kw:
-            kw["compare"] = tuple(kw["compare"])
-        if kw.get("window_s") is not None:
-            kw["window_s"] = tuple(kw["window_s"])
-        if "bounds" in kw:
-            kw["bounds"] = {k: (float(v[0]), float(v[1])) for k, v in kw["bounds"].items()}
-        return cls(**kw)
-
-
-def _plain(v: Any) -> Any:
-    if isinstance(v, bool | int | float | str) or v is None:
-        return v
-    if hasattr(v, "__dataclass_fields__"):
-        return {k: _plain(getattr(v, k)) for k in v.__dataclass_fields__}
-    return str(v)
-
-
-# -- input checks ---------------------------------------------------------------------------
-
-
-def _build_model(name: str, options: Mapping[str, Any]) -> HitchModel:
-    try:
-        return get_model(name, **dict(options))
-    except KeyError as exc:
-        raise FitInputError(str(exc.args[0]) if exc.args else str(exc)) from None
-    except (TypeError, ValueError) as exc:
-        raise FitInputError(f"bad options {dict(options)} for model {name!r}: {exc}") from None
-
-
-def _compare_model(name: str, options: Mapping[str, Any]) -> tuple[HitchModel, str | None]:
-    """A compared model with the primary's options if it takes them, else with none."""
-    if options:
-        try:
-            return get_model(name, **dict(options)), None
-        except KeyError as exc:
-            raise FitInputError(str(exc.args[0]) if exc.args else str(exc)) from None
-        except (TypeError, ValueError):
-            note = f"compared model {name!r} does not take the options {dict(options)}; fitted with its defaults"
-            return _build_model(name, {}), note
-    return _build_model(name, {}), None
-
-
-def _check_options(options: FitOptions, runs: Sequence[Run]) -> None:
-    if options.particles < 2:
-        raise FitInputError(f"particles must be at least 2, got {options.particles}")
-    if options.iterations < 1:
-        raise FitInputError(f"iterations must be at least 1, got {options.iterations}")
-    if options.restarts < 1:
-        raise FitInputError(f"restarts must be at least 1, got {options.restarts}")
-    if options.stall_iterations < 1:
-        raise FitInputError(f"stall_iterations must be at least 1, got {options.stall_iterations}")
-    if options.time_budget_s is not None and not options.time_budget_s > 0:
-        raise FitInputError(f"time_budget_s must be positive, got {options.time_budget_s}")
-    if options.method not in ("auto", "full", "separable"):
-        raise FitInputError(f"unknown method {options.method!r}; expected auto, full or separable")
-    if options.search_space not in ("whitened", "box"):
-        raise FitInputError(f"unknown search_space {options.search_space!r}; expected whitened or box")
-    if options.window_s is not None:
-        w = tuple(options.window_s)
-        if len(w) != 2:
-            raise FitInputError(f"window_s must be (start, stop) in s after brake onset, got {w}")
-        if w[0] is not None and w[1] is not None and not w[1] > w[0]:
-            raise FitInputError(f"window_s stop {w[1]} s must be after start {w[0]} s")
-    names = [r.name for r in runs]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise FitInputError(f"several runs are named {', '.join(map(repr, dup))}; give each run its own name")
-    unknown = sorted(set(options.weights) - set(names))
-    if unknown:
-        raise FitInputError(
-            f"weights name unknown run(s) {', '.join(map(repr, unknown))}; runs: {', '.join(names)}"
-        )
-    for k, v in options.weights.items():
-        if not (np.isfinite(v) and v >= 0):
-            raise FitInputError(f"weight of run {k!r} must be a finite number >= 0, got {v}")
-
-
-def _check_params(model: HitchModel, options: FitOptions) -> None:
-    names = model.param_names
-    for what, mapping in (("bounds", options.bounds), ("fixed", options.fixed)):
-        unknown = sorted(set(mapping) - set(names))
-        if unknown:
-            raise FitInputError(
-                f"{what} name unknown parameter(s) {', '.join(unknown)} of model {model.name!r}; "
-                f"its parameters: {', '.join(names)}"
-            )
-    for k, (lo, hi) in options.bounds.items():
-        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
-            raise FitInputError(f"bounds of {k} must be finite with low < high, got ({lo}, {hi})")
-    for k, v in options.fixed.items():
-        if not np.isfinite(v):
-            raise FitInputError(f"fixed value of {k} must be finite, got {v}")
-    if len(options.fixed) >= len(names):
-        raise FitInputError(f"every parameter of {model.name!r} is fixed; nothing left to fit")
-
-
-def group_by_payload(runs: Sequence[Run], *, single_group: bool = False) -> list[tuple[float | None, list[Run]]]:
-    """``[(payload_kg, runs)]`` ascending by payload; one group of all runs if ``single_group``.
-
-    Raises
-    ------
-    FitInputError
-        No runs, or a run without payload (unless ``single_group``), saying how to give one.
-    """
-    if not runs:
-        raise FitInputError("no runs to fit")
-    if single_group:
-        payloads = {r.payload_kg for r in runs}
-        return [(payloads.pop() if len(payloads) == 1 else None, list(runs))]
-    missing = [r.name for r in runs if r.payload_kg is None]
-    if missing:
-        raise FitInputError(
-            f"run(s) {', '.join(map(repr, missing))} have no payload, so they cannot be grouped "
-            "into load cases: name the file BRmmsss (e.g. BR20080 = 20 000 kg at 80 km/h), list "
-            "its payload_kg in a manifest.json beside it, pass payload_kg (CLI --payload-kg), or "
-            "fit all runs as one group (single_group=True)"
-        )
-    groups: dict[float, list[Run]] = {}
-    for r in runs:
-        key = next((k for k in groups if abs(k - r.payload_kg) < 1e-6), float(r.payload_kg))
-        groups.setdefault(key, []).append(r)
-    return [(k, groups[k]) for k in sorted(groups)]
 
 
 # -- progress and the time budget ----------------------------------------------------------
@@ -876,16 +650,15 @@ def fit_runs(
     """
     t0 = time.perf_counter()
     runs = list(runs)
+    # Channels are checked below as the runs are read (naming the file's channel), not here.
+    model = check(options, [RunMeta.of_run(r, with_roles=False) for r in runs])
     groups = group_by_payload(runs, single_group=options.single_group)
-    _check_options(options, runs)
-    model = _build_model(options.model, options.model_options)
-    _check_params(model, options)
     compared: list[tuple[HitchModel, FitOptions]] = []
     report_warnings: list[str] = []
     for name in dict.fromkeys(options.compare):
         if name == options.model:
             continue
-        cm, note = _compare_model(name, options.model_options)
+        cm, note = compare_model(name, options.model_options)
         if note:
             report_warnings.append(note)
         # Bounds and fixed values name the primary's parameters; keep those the compared model shares.

@@ -8,22 +8,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from typing import Any
-
-import numpy as np
 
 from app.cli._args import float_arg, key_value
 from model.errors import RunFormatError
 from model.formats import expand_inputs, read_raw
-from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, Run, build_run
-from model.units import G0, VEHICLESIM_DEFAULTS
+from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, build_run
+from model.summary import summarize
 
 HELP = "show format, samples, channels, load case and braking figures of run files"
-
-STATIC_WINDOW_S = 1.0
-"""Without a brake channel, static F_zh is the mean over this first stretch of the run."""
 
 
 def _channel_arg(text: str) -> tuple[str, str]:
@@ -40,49 +34,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="initial speed of every run (default: name, manifest, or speed channel)")
     parser.add_argument("--channel", type=_channel_arg, action="append", default=[], metavar="ROLE=NAME",
                         help=f"use channel NAME for ROLE (roles: {', '.join(ROLE_QUANTITIES)}); repeatable")
-
-
-def _finite(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
-
-
-def summarize(run: Run) -> dict[str, Any]:
-    """The ``inspect`` record of one run (the keys of the ``--json`` output).
-
-    ``hitch_fz_static_N`` is the mean of F_zh before brake onset, or over the first
-    :data:`STATIC_WINDOW_S` seconds when the run has no brake channel (or never brakes);
-    ``null`` when braking starts at the first sample.
-    """
-    t = run.time_s
-    role_of = {channel: role for role, channel in run.channels.items()}
-    channels = []
-    for name, unit in zip(run.raw.names, run.raw.units, strict=True):
-        role = role_of.get(name)
-        if unit is None and role is not None:
-            unit = VEHICLESIM_DEFAULTS[ROLE_QUANTITIES[role]]  # what build_run assumed
-        channels.append({"name": name, "units": unit})
-    onset = run.brake_onset_s
-    decel = None if run.accel_mps2 is None else float(np.max(-run.accel_mps2)) / G0
-    fx_min = None if run.hitch_fx_N is None else float(np.min(run.hitch_fx_N))
-    fz_static = None
-    if run.hitch_fz_N is not None:
-        before = t < onset if onset is not None else t < t[0] + STATIC_WINDOW_S
-        fz_static = float(np.mean(run.hitch_fz_N[before])) if before.any() else None
-    n = run.n_samples
-    return {
-        "name": run.name,
-        "format": run.format,
-        "n_samples": n,
-        "duration_s": float(t[-1] - t[0]),
-        "sample_interval_s": _finite(run.dt_s) if n > 1 else None,
-        "channels": channels,
-        "payload_kg": run.payload_kg,
-        "speed_kmh": run.speed_kmh,
-        "brake_onset_s": onset,
-        "peak_decel_g": _finite(decel),
-        "hitch_fx_min_N": _finite(fx_min),
-        "hitch_fz_static_N": _finite(fz_static),
-    }
 
 
 def _fmt(value: Any, unit: str = "", spec: str = ".6g") -> str:
@@ -145,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         for warning in one.metadata.get("warnings", []):
             print(f"hitchfit: warning: {one.name}: {warning}", file=sys.stderr)
-        records.append(summarize(one))
+        records.append(summarize(one))  # the same record the service stores
     if args.json:
         print(json.dumps(records, indent=2, allow_nan=False))
     else:
