@@ -17,8 +17,8 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.blobs import BlobStore
-from app.jobs import JobRunner
 from app.problems import ProblemError
+from app.runner import JobRunner
 from app.settings import Settings, get_settings
 
 __all__ = [

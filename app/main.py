@@ -1,9 +1,9 @@
 """The FastAPI application: :func:`create_app` and its lifespan.
 
 The lifespan owns everything with a life longer than a request: it creates or migrates the
-database (Alembic ``upgrade head``), recovers from a crash (fits left ``running`` become
-``failed``, see :mod:`app.jobs`; stray temporary files, unreferenced blobs and half-written
-analyses are swept), and starts and stops the worker process pool that runs the fits.
+database (Alembic ``upgrade head``), cleans up after the previous server (:mod:`app.startup`),
+and starts and stops the runner (:mod:`app.runner`) and its local executor
+(:mod:`app.executors.local`) that run the fits.
 """
 
 from __future__ import annotations
@@ -16,18 +16,19 @@ from typing import Any
 from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
-from sqlalchemy import select
 
 from app import __version__
 from app.blobs import BlobStore
 from app.body_limit import BodySizeLimit
 from app.db import make_engine, make_sessionmaker, redacted_url, upgrade_database
 from app.dependencies import Services, require_api_key
-from app.jobs import JobRunner, WorkerConfig, recover_interrupted_jobs
+from app.executors.local import LocalExecutor
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
 from app.routers import analysis, fits, health, models, runs
+from app.runner import JobRunner
 from app.settings import Settings, get_settings
-from app.tables import RunFileRow
+from app.startup import clean_up
+from app.worker import WorkerConfig
 
 __all__ = ["create_app"]
 
@@ -63,20 +64,12 @@ def _prepare(settings: Settings) -> Services:
     upgrade_database(engine)
     factory = make_sessionmaker(engine)
     blobs = BlobStore(settings.blob_dir)
-    recovered = recover_interrupted_jobs(factory, settings.fits_dir)
-    if recovered["failed"]:
-        log.warning("%d fit(s) were running when the server stopped; marked failed",
-                    recovered["failed"])
-    analysis.sweep_partial_analyses(settings.analyses_dir)
-    with factory() as session:
-        referenced = set(session.scalars(select(RunFileRow.sha256)))
-    swept = blobs.sweep(referenced)
-    if swept:
-        log.info("removed %d stray blob file(s) left by an interrupted upload", len(swept))
+    clean_up(factory, settings.fits_dir, analyses_dir=settings.analyses_dir, blobs=blobs)
     config = WorkerConfig(database_url=url, data_dir=str(settings.data_dir.resolve()),
                           progress_interval_s=settings.progress_interval_s,
                           fit_time_budget_s=settings.fit_time_budget_s)
-    runner = JobRunner(factory, config, settings.workers, warm=settings.warm_workers)
+    runner = JobRunner(factory, LocalExecutor(config, settings.workers,
+                                              warm=settings.warm_workers))
     log.info("hitchfit %s: database %s, data in %s, %d worker(s)", __version__,
              redacted_url(url), settings.data_dir.resolve(), settings.workers)
     return Services(settings=settings, engine=engine, factory=factory, blobs=blobs,

@@ -1,9 +1,11 @@
 """Errors as RFC 9457 problem details (``application/problem+json``).
 
 Every error the service returns is a :class:`Problem` whose ``detail`` tells the caller what to
-change. Routes raise :class:`ProblemError`; the handlers here also turn framework errors (unknown
-route, validation, malformed body) and, as a last resort, unexpected exceptions into problems, so
-no caller ever sees a bare traceback.
+change. Routes raise :class:`ProblemError`; the layers below raise their own errors
+(:mod:`app.errors`, ``optim.options.FitRequestError``, ``model.errors.RunFormatError``), which
+:func:`domain_problem` alone maps to problems (status, type, title). The handlers here also turn
+framework errors (unknown route, validation, malformed body) and, as a last resort, unexpected
+exceptions into problems, so no caller ever sees a bare traceback.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app import errors
 from model.errors import RunFormatError
+from optim.result import FitInputError
 
 __all__ = [
     "JSON_BODY_EXAMPLES",
@@ -27,6 +31,7 @@ __all__ = [
     "PROBLEM_MEDIA_TYPE",
     "Problem",
     "ProblemError",
+    "domain_problem",
     "install_problem_handlers",
     "problem_response",
     "problem_responses",
@@ -112,6 +117,36 @@ def run_format_problem(exc: RunFormatError, *, status: int = 422) -> ProblemErro
                         file=exc.source, location=exc.location)
 
 
+# status, type slug and title of each error of the layers below.
+_DOMAIN: list[tuple[type[Exception], int, str, str | None]] = [
+    (errors.NotFound, 404, "not-found", None),
+    (errors.Conflict, 409, "conflict", None),
+    (errors.RunBytesLost, 409, "run-bytes-lost", "Stored run bytes lost"),
+    (errors.UploadRejected, 422, "upload", None),
+    (errors.UnknownChannel, 422, "unknown-channel", None),
+    (errors.UnknownRuns, 422, "unknown-run", None),
+    (errors.OverCap, 422, "request-cap", "Request over a cap"),
+    (errors.IdempotencyKeyReused, 422, "idempotency-key-reused", None),
+]
+
+
+def domain_problem(exc: Exception) -> ProblemError:
+    """The problem for an error of the layers below the routes (see the module docstring)."""
+    if isinstance(exc, RunFormatError):
+        return run_format_problem(exc)
+    for cls, status, kind, title in _DOMAIN:
+        if isinstance(exc, cls):
+            return ProblemError(status, str(exc), kind=kind, title=title, **exc.details)
+    if isinstance(exc, FitInputError):
+        kind = getattr(exc, "kind", None) or "fit-request"
+        details = dict(getattr(exc, "details", {}))
+        extensions: dict[str, Any] = {"field": getattr(exc, "field", None)}
+        if kind == "missing-channel":
+            extensions.update(run_id=details.get("source"), roles=details.get("roles"))
+        return ProblemError(422, str(exc), kind=kind, **extensions)
+    raise TypeError(f"no problem for {type(exc).__name__}") from exc
+
+
 def _loc_text(loc: Any) -> str:
     parts = [str(p) for p in loc if p not in ("body",)] or [str(p) for p in loc]
     return ".".join(parts)
@@ -125,9 +160,11 @@ def install_problem_handlers(app: FastAPI) -> None:
         return problem_response(exc.status, exc.detail, kind=exc.kind, title=exc.title,
                                 instance=request.url.path, headers=exc.headers, **exc.extensions)
 
-    @app.exception_handler(RunFormatError)
-    async def _run_format(request: Request, exc: RunFormatError) -> JSONResponse:
-        return await _problem(request, run_format_problem(exc))
+    async def _domain(request: Request, exc: Exception) -> JSONResponse:
+        return await _problem(request, domain_problem(exc))
+
+    for cls in (RunFormatError, FitInputError, errors.AppError):
+        app.add_exception_handler(cls, _domain)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -22,11 +22,12 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.blobs import BlobStore, DamagedBlobError
-from app.cli.inspect import summarize as run_summary  # the same record as `hitchfit inspect --json`
-from app.problems import ProblemError, run_format_problem
+from app.errors import NotFound, RunBytesLost, UnknownChannel, UnknownRuns, UploadRejected
 from app.tables import FitRunRow, RunFileRow, RunRow, utcnow
 from model.errors import RunFormatError
+from model.jsonsafe import json_safe
 from model.run import Run
+from model.summary import summarize  # the same record as `hitchfit inspect --json`
 from model.units import SI_UNITS, si_factor
 
 __all__ = [
@@ -35,9 +36,12 @@ __all__ = [
     "clean_file_name",
     "delete_run",
     "delete_run_blobs",
+    "get_row",
+    "get_rows",
     "new_id",
     "read_upload",
     "rebuild_run",
+    "rows_by_id",
     "run_columns",
     "store_upload",
 ]
@@ -87,18 +91,6 @@ def _build_options(name: str | None, payload_kg: float | None, speed_kmh: float 
     return build
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _jsonable(value.tolist())
-    return value
-
-
 @dataclass
 class StoredUpload:
     row: RunRow
@@ -108,34 +100,39 @@ class StoredUpload:
 def read_upload(files: Sequence[tuple[str, bytes]], *, name: str | None = None,
                 payload_kg: float | None = None, speed_kmh: float | None = None,
                 channel_map: dict[str, str] | None = None) -> tuple[Run, dict[str, bytes], dict]:
-    """Read and interpret an upload; raise :class:`ProblemError` (422) naming what to change."""
+    """Read and interpret an upload.
+
+    Raises
+    ------
+    UploadRejected
+        Not one run's files.
+    RunFormatError
+        A file that cannot be read or used, naming it and where.
+    """
     if not files:
-        raise ProblemError(422, "no file uploaded: send the run as multipart field 'files' (one "
-                           "CSV or MAT, or an .erd+.bin pair, or a .vs+.vsb pair)", kind="upload")
+        raise UploadRejected("no file uploaded: send the run as multipart field 'files' (one "
+                             "CSV or MAT, or an .erd+.bin pair, or a .vs+.vsb pair)")
     if len(files) > MAX_FILES_PER_RUN:
-        raise ProblemError(422, f"{len(files)} files uploaded as one run; a run is one CSV or MAT "
-                           "file, or an .erd+.bin pair, or a .vs+.vsb pair: upload one run per "
-                           "request", kind="upload")
+        raise UploadRejected(f"{len(files)} files uploaded as one run; a run is one CSV or MAT "
+                             "file, or an .erd+.bin pair, or a .vs+.vsb pair: upload one run per "
+                             "request")
     named: dict[str, bytes] = {}
     for i, (fname, data) in enumerate(files):
         clean = clean_file_name(fname, i)
         if clean in named:
-            raise ProblemError(422, f"two uploaded files are both named {clean!r}; a pair needs "
-                               "its two files (e.g. run.erd and run.bin)", kind="upload",
-                               file=clean)
+            raise UploadRejected(f"two uploaded files are both named {clean!r}; a pair needs "
+                                 "its two files (e.g. run.erd and run.bin)", file=clean)
         named[clean] = data
     build = _build_options(name, payload_kg, speed_kmh, channel_map)
     try:
         run = _read(named, build)
-    except RunFormatError as exc:
-        raise run_format_problem(exc) from exc
-    except ProblemError:
+    except RunFormatError:
         raise
     except Exception as exc:  # a reader bug must still answer the caller, not crash the request
         log.exception("reader failed on upload %s", ", ".join(named))
-        raise ProblemError(422, f"{', '.join(named)}: the file could not be read "
-                           f"({type(exc).__name__}: {exc}); check that it is a TruckSim CSV, ERD, "
-                           "VS or MAT output", kind="run-format", file=next(iter(named))) from exc
+        raise RunFormatError(f"the file could not be read ({type(exc).__name__}: {exc}); check "
+                             "that it is a TruckSim CSV, ERD, VS or MAT output",
+                             source=", ".join(named)) from exc
     return run, named, build
 
 
@@ -143,7 +140,7 @@ def store_upload(factory: sessionmaker[Session], blobs: BlobStore,
                  files: Sequence[tuple[str, bytes]], **kwargs: Any) -> StoredUpload:
     """Validate an upload and store it; the same upload twice returns the first run."""
     run, named, build = read_upload(files, **kwargs)
-    summary = _jsonable(run_summary(run))
+    summary = json_safe(summarize(run))
     primary = run.raw.source if run.raw.source in named else next(iter(named))
     order = [primary] + [n for n in named if n != primary]
     sha = run.sha256 or hashlib.sha256(b"".join(named[n] for n in order)).hexdigest()
@@ -227,8 +224,8 @@ def delete_run(session: Session, row: RunRow) -> list[str]:
 def rebuild_run(row: RunRow, blobs: BlobStore) -> Run:
     """The :class:`Run` of a stored row, read again from its bytes.
 
-    Raises :class:`ProblemError` 409 naming the run and file when a blob is missing from the
-    data directory or damaged there (an upload of the same bytes restores it).
+    Raises :class:`~app.errors.RunBytesLost` naming the run and file when a blob is missing from
+    the data directory or damaged there (an upload of the same bytes restores it).
     """
     files: dict[str, bytes] = {}
     for f in row.files:
@@ -239,11 +236,10 @@ def rebuild_run(row: RunRow, blobs: BlobStore) -> Run:
             log.error("run %s: blob %s of %s is %s the data directory", row.id, f.sha256, f.name,
                       state)
             names = " + ".join(g.name for g in row.files)
-            raise ProblemError(
-                409, f"the stored bytes of run {row.id} ({row.name}) are {state} the server's "
+            raise RunBytesLost(
+                f"the stored bytes of run {row.id} ({row.name}) are {state} the server's "
                 f"data directory (file {f.name}); upload {names} again to restore them, or "
-                f"delete the run (DELETE /runs/{row.id})", kind="run-bytes-lost",
-                title="Stored run bytes lost", run_id=row.id, file=f.name) from exc
+                f"delete the run (DELETE /runs/{row.id})", run_id=row.id, file=f.name) from exc
     return _read(files, dict(row.build_options or {}))
 
 
@@ -266,8 +262,8 @@ def run_columns(run: Run, names: Sequence[str] | None) -> list[tuple[str, str | 
 
     Canonical names (:data:`CANONICAL_COLUMNS`) are the run's SI channels; any other name is a raw
     channel of the file, converted to SI where the file states a unit hitchfit knows and returned
-    as in the file otherwise (unit ``None``). Raises :class:`ProblemError` 422 naming an unknown
-    channel and the closest names.
+    as in the file otherwise (unit ``None``). Raises :class:`~app.errors.UnknownChannel` naming
+    an unknown channel and the closest names.
     """
     if not names:
         names = [c for c, (attr, _) in CANONICAL_COLUMNS.items()
@@ -278,18 +274,17 @@ def run_columns(run: Run, names: Sequence[str] | None) -> list[tuple[str, str | 
             attr, unit = CANONICAL_COLUMNS[name]
             values = getattr(run, attr)
             if values is None:
-                raise ProblemError(422, f"run {run.name!r} has no channel for {name!r} (its file "
-                                   "lacks the channel for that role)", kind="unknown-channel",
-                                   channel=name)
+                raise UnknownChannel(f"run {run.name!r} has no channel for {name!r} (its file "
+                                     "lacks the channel for that role)", channel=name)
             out.append((name, unit, np.asarray(values, dtype=np.float64)))
             continue
         col = run.raw.column(name)
         if col is None:
             close = run.raw.closest_names(name)
             hint = f"; closest: {', '.join(close)}" if close else ""
-            raise ProblemError(
-                422, f"no channel {name!r} in run {run.name!r}{hint}; canonical SI channels: "
-                f"{', '.join(CANONICAL_COLUMNS)}", kind="unknown-channel", channel=name)
+            raise UnknownChannel(
+                f"no channel {name!r} in run {run.name!r}{hint}; canonical SI channels: "
+                f"{', '.join(CANONICAL_COLUMNS)}", channel=name)
         unit = run.raw.units[col]
         values = run.raw.data[:, col]
         quantity = _quantity_of(unit)
@@ -298,6 +293,31 @@ def run_columns(run: Run, names: Sequence[str] | None) -> list[tuple[str, str | 
             unit = SI_UNITS[quantity]
         out.append((run.raw.names[col], unit, np.asarray(values, dtype=np.float64)))
     return out
+
+
+def get_row(session: Session, run_id: str) -> RunRow:
+    """The run ``run_id``; :class:`~app.errors.NotFound` if there is none."""
+    row = session.get(RunRow, run_id)
+    if row is None:
+        raise NotFound(f"no run {run_id}; GET /runs lists the runs")
+    return row
+
+
+def rows_by_id(session: Session, run_ids: Sequence[str]) -> dict[str, RunRow]:
+    """Those of the runs ``run_ids`` that exist, by id."""
+    return {r.id: r for r in session.scalars(select(RunRow).where(RunRow.id.in_(list(run_ids))))}
+
+
+def get_rows(session: Session, run_ids: Sequence[str], *,
+             hint: str = "upload them first (POST /runs) or pick ids from GET /runs"
+             ) -> list[RunRow]:
+    """The runs ``run_ids`` in order; :class:`~app.errors.UnknownRuns` naming those that do not
+    exist."""
+    rows = rows_by_id(session, run_ids)
+    missing = [i for i in run_ids if i not in rows]
+    if missing:
+        raise UnknownRuns(f"no run(s) {', '.join(missing)}; {hint}", run_ids=missing)
+    return [rows[i] for i in run_ids]
 
 
 def new_id() -> str:

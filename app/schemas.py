@@ -229,21 +229,34 @@ class ModelParameter(BaseModel):
 
 class ModelInfo(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
-        "name": "velocity", "description": "thesis Eq. 5, the new braking hitch model",
-        "is_linear": True, "required_channels": ["speed", "accel", "displacement", "hitch_fz",
-                                                 "brake"],
-        "options": {},
+        "name": "velocity", "default": True,
+        "description": "thesis Eq. 5, the new braking hitch model",
+        "linear": True, "is_linear": True,
+        "required_roles": ["speed", "accel", "displacement", "hitch_fz", "brake"],
+        "required_channels": ["speed", "accel", "displacement", "hitch_fz", "brake"],
+        "options": {"fz_source": "measured"},
         "parameters": [{"name": "A21", "unit": "N s/m", "description": "velocity coefficient",
                         "linear": True, "default_bounds": None}],
+        "with_load_transfer": {"linear": False, "extra_parameters": [
+            {"name": "K2", "unit": "-", "description": "load-transfer gain", "linear": False,
+             "default_bounds": None}], "required_roles": ["speed", "accel", "displacement",
+                                                          "brake"]},
         "default_bounds_rule": "±10 rms(F_xh) / rms(regressor) for each linear coefficient",
     }]})
 
     name: str
+    default: bool = Field(False, description="The model a fit uses when it names none.")
     description: str
-    is_linear: bool
-    required_channels: list[str]
-    options: dict[str, Any]
+    linear: bool = Field(..., description="Linear in its coefficients.")
+    is_linear: bool = Field(..., description="Same as `linear`.")
     parameters: list[ModelParameter]
+    required_roles: list[str] = Field(..., description="Run roles it reads besides the target "
+                                      "hitch_fx.")
+    required_channels: list[str] = Field(..., description="Same as `required_roles`.")
+    options: dict[str, Any] = Field(..., description="Every keyword option with its default.")
+    with_load_transfer: dict[str, Any] | None = Field(
+        None, description="What fz_source=\"load-transfer\" changes: linear, extra_parameters, "
+        "required_roles.")
     default_bounds_rule: str
 
 
@@ -267,7 +280,7 @@ class WorkerHealth(BaseModel):
 class Health(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "status": "ok", "version": "0.1.0",
-        "database": {"ok": True, "backend": "sqlite", "revision": "0001", "error": None},
+        "database": {"ok": True, "backend": "sqlite", "revision": "0002", "error": None},
         "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
     }]})
 

@@ -110,7 +110,10 @@ class FitRow(Base):
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
     status: Mapped[str] = mapped_column(String(16), default="queued")
+    # As the client sent it (echoed by GET /fits/{id}) ...
     request: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # ... and as the engine fits it (FitOptions.to_dict(); None for fits queued before 0002).
+    options: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     run_ids: Mapped[list[Any]] = mapped_column(JSON)
     idempotency_key: Mapped[str | None] = mapped_column(String(255), unique=True)
     request_sha256: Mapped[str] = mapped_column(String(64))

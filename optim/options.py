@@ -18,7 +18,6 @@ import numpy as np
 from model.hitch import HitchModel, get_model
 from model.jsonsafe import json_safe
 from model.run import DEFAULT_CHANNELS
-from optim import pso
 from optim.result import FitInputError
 
 if TYPE_CHECKING:
@@ -192,6 +191,8 @@ class FitOptions:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe settings (for the report, and to store a request; see :meth:`from_dict`)."""
+        from optim import pso  # the swarm's constants; imported late, it loads pyswarms
+
         return {
             "model": self.model,
             "model_options": {k: _plain(v) for k, v in dict(self.model_options).items()},

@@ -17,6 +17,7 @@ from app.cli._args import float_arg, key_value, positive_int
 from app.cli._terminal import progress_bar
 from model.errors import RunFormatError
 from model.run import ROLE_QUANTITIES, Run
+from optim.options import DEFAULT_MODEL, FitRequestError, RunMeta, check_run_names
 
 HELP = "fit a hitch model to runs and write report.json/.md/.html, runs.csv and plots"
 
@@ -104,7 +105,7 @@ def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,
     from model.formats import expand_inputs, read_run
 
     runs: list[Run] = []
-    origin: dict[str, Path] = {}
+    origin: list[Path] = []
     for path, kwargs in expand_inputs(inputs):
         kw = dict(kwargs)
         if payload_kg is not None:
@@ -113,11 +114,12 @@ def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,
             run = read_run(path, channel_map=channel_map or None, **kw)
         except OSError as exc:
             raise RunFormatError(f"cannot read the file: {exc.strerror or exc}", source=str(path)) from None
-        if run.name in origin:
-            raise CliError(f"two runs are named {run.name!r}: {origin[run.name]} and {path}; "
-                           "give them distinct file names")
-        origin[run.name] = path
+        origin.append(path)
         runs.append(run)
+    try:
+        check_run_names([RunMeta(r.name, source=str(p)) for r, p in zip(runs, origin, strict=True)])
+    except FitRequestError as exc:
+        raise CliError(str(exc)) from None
     return runs
 
 
@@ -157,8 +159,8 @@ def plots_written(written: dict[str, Path]) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_input_arguments(parser)
-    parser.add_argument("--model", default="velocity",
-                        help="hitch model to fit (see 'hitchfit models'; default velocity)")
+    parser.add_argument("--model", default=DEFAULT_MODEL,
+                        help=f"hitch model to fit (see 'hitchfit models'; default {DEFAULT_MODEL})")
     parser.add_argument("--model-option", type=option_arg, action="append", default=[],
                         metavar="KEY=VALUE",
                         help="model option (repeatable), e.g. fz_source=load-transfer")
@@ -211,38 +213,17 @@ def _fit_options(args: argparse.Namespace):
     return FitOptions(**kw)
 
 
-def _check_models(options) -> None:
-    from model.hitch import MODELS, get_model
-
-    for name in (options.model, *options.compare):
-        if name not in MODELS:
-            raise CliError(f"unknown hitch model {name!r}; known: {', '.join(sorted(MODELS))} "
-                           "(see 'hitchfit models')")
-    try:
-        get_model(options.model, **dict(options.model_options))
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-
-
-def _check_payloads(runs: Sequence[Run], single_group: bool) -> None:
-    missing = [r.name for r in runs if r.payload_kg is None]
-    if missing and not single_group:
-        raise CliError(
-            f"no payload for {', '.join(missing)}: name the file BRmmsss (mm tonnes, sss km/h, "
-            "e.g. BR20080.csv), list it with payload_kg in a manifest.json beside it, pass "
-            "--payload-kg N, or fit everything as one group with --single-group")
-
-
 def run(args: argparse.Namespace) -> int:
     from optim.fit import fit_runs
+    from optim.options import check
     from optim.report import table3_text, write_report
     from optim.result import FitInputError
 
     try:
         options = _fit_options(args)
-        _check_models(options)
         runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel))
-        _check_payloads(runs, options.single_group)
+        # The channels are checked as the engine reads the runs (naming the file's channel).
+        check(options, [RunMeta.of_run(r, with_roles=False) for r in runs])
         callback, close = progress_callback(sys.stderr.isatty() and not args.quiet)
         try:
             report = fit_runs(runs, options, callback=callback)

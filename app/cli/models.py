@@ -3,66 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import sys
 from typing import Any
 
-HELP = "list the hitch models with their parameters, units and options"
+from app.catalogue import catalogue
 
-DEFAULT_MODEL = "velocity"
+HELP = "list the hitch models with their parameters, units and options"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="machine-readable output")
-
-
-def _options(cls) -> dict[str, Any]:
-    """Keyword options of a model class and its bases, with their defaults."""
-    out: dict[str, Any] = {}
-    for klass in reversed(cls.__mro__):
-        init = klass.__dict__.get("__init__")
-        if init is None:
-            continue
-        for p in inspect.signature(init).parameters.values():
-            if p.kind is p.KEYWORD_ONLY:
-                default = None if p.default is p.empty else p.default
-                out[p.name] = default if isinstance(default, str | int | float | bool | None) else repr(default)
-    return out
-
-
-def _parameter(p) -> dict[str, Any]:
-    return {"name": p.name, "unit": p.unit, "description": p.description, "linear": p.linear}
-
-
-def catalogue() -> list[dict[str, Any]]:
-    """Every registered model as a JSON-safe dict (default options, plus what
-    ``fz_source="load-transfer"`` adds)."""
-    from model.hitch import FZ_SOURCES, MODELS, get_model
-
-    out = []
-    # The default first, then in the catalogue's own order.
-    for name in sorted(MODELS, key=lambda n: n != DEFAULT_MODEL):
-        model = get_model(name)
-        entry = {
-            "name": name,
-            "default": name == DEFAULT_MODEL,
-            "description": model.description,
-            "linear": model.is_linear,
-            "parameters": [_parameter(p) for p in model.parameters],
-            "required_roles": list(model.required_roles()),
-            "options": _options(MODELS[name]),
-        }
-        if "load-transfer" in FZ_SOURCES:
-            lt = get_model(name, fz_source="load-transfer")
-            have = set(model.param_names)
-            entry["with_load_transfer"] = {
-                "linear": lt.is_linear,
-                "extra_parameters": [_parameter(p) for p in lt.parameters if p.name not in have],
-                "required_roles": list(lt.required_roles()),
-            }
-        out.append(entry)
-    return out
 
 
 def catalogue_text(models: list[dict[str, Any]]) -> str:

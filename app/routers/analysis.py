@@ -19,9 +19,9 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
-from sqlalchemy import select
 
 from app.dependencies import ServicesDep, SessionDep, SettingsDep, require_json
+from app.fit_request import check_run_count
 from app.problems import (
     JSON_BODY_EXAMPLES,
     RUN_BYTES_LOST_EXAMPLE,
@@ -29,11 +29,9 @@ from app.problems import (
     problem_responses,
     run_format_problem,
 )
-from app.routers.fits import check_run_count
-from app.run_store import rebuild_run
+from app.run_store import get_rows, rebuild_run
 from app.schemas import AnalysisOut, AnalysisRequest
 from app.settings import Settings
-from app.tables import RunRow
 from model.errors import RunFormatError
 
 router = APIRouter(prefix="/analysis", tags=["analysis"])
@@ -53,23 +51,11 @@ def _dir(settings: Settings, aid: str) -> FsPath:
     return settings.analyses_dir / aid
 
 
-def sweep_partial_analyses(analyses_dir: FsPath) -> int:
-    """Remove the half-written analyses a crash left (start-up only); returns how many."""
-    partials = list(analyses_dir.glob("*.partial-*")) if analyses_dir.is_dir() else []
-    for d in partials:
-        shutil.rmtree(d, ignore_errors=True)
-    return len(partials)
-
-
 def _compute(services, session, run_ids: list[str], out: FsPath) -> None:
     from optim.analysis import analyze_runs, write_analysis
 
-    rows = {r.id: r for r in session.scalars(select(RunRow).where(RunRow.id.in_(run_ids)))}
-    missing = [i for i in run_ids if i not in rows]
-    if missing:
-        raise ProblemError(422, f"no run(s) {', '.join(missing)}; upload them first (POST /runs) "
-                           "or pick ids from GET /runs", kind="unknown-run", run_ids=missing)
-    runs = [rebuild_run(rows[i], services.blobs) for i in run_ids]
+    # (half-written analyses a crash left are removed at start-up: app.startup)
+    runs = [rebuild_run(row, services.blobs) for row in get_rows(session, run_ids)]
     partial = out.with_name(f"{out.name}.partial-{os.getpid()}-{id(runs)}")
     shutil.rmtree(partial, ignore_errors=True)
     try:

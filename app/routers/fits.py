@@ -9,10 +9,8 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
-from sqlalchemy import select, update
-from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import defer
 
+from app import fit_request, fit_store, run_store
 from app.dependencies import (
     PageLimit,
     PageOffset,
@@ -22,13 +20,10 @@ from app.dependencies import (
     SettingsDep,
     require_json,
 )
-from app.jobs import fit_option_defaults
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
-from app.run_store import new_id
 from app.schemas import FitOut, FitRequest, FitStatus
 from app.settings import Settings
-from app.tables import FitRow, FitRunRow, RunRow, utcnow
-from model.hitch import MODELS, get_model
+from app.tables import FitRow
 
 router = APIRouter(prefix="/fits", tags=["fits"])
 
@@ -59,135 +54,6 @@ def fit_out(row: FitRow, *, with_report: bool = True) -> FitOut:
         request=dict(row.request), cancel_requested=bool(row.cancel_requested),
         progress_detail=row.progress_detail, links=links,
     )
-
-
-def get_fit_row(session, fit_id: str) -> FitRow:
-    row = session.get(FitRow, fit_id)
-    if row is None:
-        raise ProblemError(404, f"no fit {fit_id}; POST /fits starts one", kind="not-found")
-    return row
-
-
-def _available_roles(channels_used: dict) -> set[str]:
-    roles = set(channels_used or {})
-    if "speed" in roles:
-        # The run derives acceleration (when Ax is absent) and displacement from speed.
-        roles |= {"accel", "displacement"}
-    return roles
-
-
-def _cap(status: int, detail: str, cap: str, limit: float, requested: float) -> ProblemError:
-    return ProblemError(status, detail, kind="request-cap", title="Request over a cap", cap=cap,
-                        limit=limit, requested=requested)
-
-
-def check_run_count(run_ids: list[str], settings: Settings, what: str = "fit") -> None:
-    """422 when a request names more runs than HITCHFIT_MAX_RUNS_PER_FIT (checked before the
-    runs are looked up, so a huge list costs no query)."""
-    if len(run_ids) > settings.max_runs_per_fit:
-        raise _cap(422, f"{len(run_ids)} runs in one {what}, over the cap of "
-                   f"{settings.max_runs_per_fit} (HITCHFIT_MAX_RUNS_PER_FIT); split the {what} "
-                   "by load case", "HITCHFIT_MAX_RUNS_PER_FIT", settings.max_runs_per_fit,
-                   len(run_ids))
-
-
-def validate_fit_request(body: FitRequest, rows: dict[str, RunRow], settings: Settings) -> None:
-    """Everything that can be checked before queueing (after :func:`check_run_count`): 422
-    naming what to change."""
-    missing = [i for i in body.run_ids if i not in rows]
-    if missing:
-        raise ProblemError(422, f"no run(s) {', '.join(missing)}; upload them first (POST /runs) "
-                           "or pick ids from GET /runs", kind="unknown-run", run_ids=missing)
-    runs = [rows[i] for i in body.run_ids]
-
-    names: dict[str, str] = {}
-    for r in runs:
-        if r.name in names:
-            raise ProblemError(422, f"runs {names[r.name]} and {r.id} are both named {r.name!r}; "
-                               "a fit reports per run name: upload one of them with another "
-                               "name (form field 'name')", kind="duplicate-run-name")
-        names[r.name] = r.id
-
-    if body.model not in MODELS:
-        raise ProblemError(422, f"unknown model {body.model!r}; known: "
-                           f"{', '.join(sorted(MODELS))} (GET /models)", kind="unknown-model")
-    for name in body.compare or []:
-        if name not in MODELS:
-            raise ProblemError(422, f"unknown model {name!r} in compare; known: "
-                               f"{', '.join(sorted(MODELS))}", kind="unknown-model")
-    try:
-        model = get_model(body.model, **body.model_options)
-    except (TypeError, ValueError, KeyError) as exc:
-        raise ProblemError(422, f"model_options {body.model_options!r} do not suit model "
-                           f"{body.model!r}: {exc}", kind="model-options") from exc
-
-    params = list(model.param_names)
-    for field in ("bounds", "fixed"):
-        unknown = [p for p in getattr(body, field) if p not in params]
-        if unknown:
-            raise ProblemError(422, f"{field} names unknown parameter(s) {', '.join(unknown)} of "
-                               f"model {body.model!r}; its parameters: {', '.join(params)}",
-                               kind="unknown-parameter")
-    for p, (lo, hi) in body.bounds.items():
-        if not lo < hi:
-            raise ProblemError(422, f"bounds of {p} are [{lo}, {hi}]: the low bound must be "
-                               "below the high one", kind="bounds")
-    both = sorted(set(body.bounds) & set(body.fixed))
-    if both:
-        raise ProblemError(422, f"{', '.join(both)} both bounded and fixed; give each parameter "
-                           "bounds or a fixed value, not both", kind="bounds")
-    if len(body.fixed) >= len(params):
-        raise ProblemError(422, "every parameter is fixed: leave at least one free to fit",
-                           kind="bounds")
-    unknown_w = [k for k in body.weights if k not in rows or k not in body.run_ids]
-    if unknown_w:
-        raise ProblemError(422, f"weights name run(s) {', '.join(unknown_w)} that are not in "
-                           "run_ids; weights are keyed by run id", kind="weights")
-    bad_w = [k for k, w in body.weights.items() if w < 0]
-    if bad_w:
-        raise ProblemError(422, f"negative weight for run(s) {', '.join(bad_w)}; weights must "
-                           "be >= 0", kind="weights")
-    if body.window and body.window.start_s is not None and body.window.stop_s is not None \
-            and not body.window.start_s < body.window.stop_s:
-        raise ProblemError(422, f"window start_s {body.window.start_s} is not before stop_s "
-                           f"{body.window.stop_s}", kind="window")
-
-    if not body.single_group:
-        no_payload = [f"{r.name} ({r.id})" for r in runs if r.payload_kg is None]
-        if no_payload:
-            raise ProblemError(422, f"run(s) {', '.join(no_payload)} have no payload: upload "
-                               "them again with form field payload_kg, name them thesis-style "
-                               "(BR20080 = 20 t at 80 km/h), or set single_group to fit all "
-                               "runs as one group", kind="no-payload")
-
-    needed = {"hitch_fx", *model.required_roles()}
-    for r in runs:
-        lacking = sorted(needed - _available_roles(r.channels_used))
-        if lacking:
-            raise ProblemError(422, f"run {r.name} ({r.id}) has no channel for "
-                               f"{', '.join(lacking)}, which model {body.model!r} needs; upload "
-                               "it with channel_map naming the file's channel for each role "
-                               "(e.g. {\"hitch_fx\": \"Fx_H2\"})", kind="missing-channel",
-                               run_id=r.id, roles=lacking)
-
-    defaults = fit_option_defaults()
-    pso = {k: (v if v is not None else defaults[k])
-           for k, v in body.pso.model_dump().items() if k in ("particles", "iterations",
-                                                              "restarts")}
-    for key, cap_name, cap in (("particles", "HITCHFIT_MAX_PARTICLES", settings.max_particles),
-                               ("iterations", "HITCHFIT_MAX_ITERATIONS", settings.max_iterations),
-                               ("restarts", "HITCHFIT_MAX_RESTARTS", settings.max_restarts)):
-        if pso[key] > cap:
-            raise _cap(422, f"pso.{key} = {pso[key]} is over the cap of {cap} ({cap_name}); ask "
-                       f"for fewer {key}", cap_name, cap, pso[key])
-    samples = sum(r.n_samples for r in runs)
-    work = float(pso["particles"]) * pso["iterations"] * pso["restarts"] * samples
-    if work > settings.max_fit_work:
-        raise _cap(422, f"particles x iterations x restarts x samples = {pso['particles']} x "
-                   f"{pso['iterations']} x {pso['restarts']} x {samples} = {work:.3g}, over the "
-                   f"cap of {settings.max_fit_work:.3g} (HITCHFIT_MAX_FIT_WORK); use fewer "
-                   "particles, iterations or restarts, or fewer or shorter runs",
-                   "HITCHFIT_MAX_FIT_WORK", settings.max_fit_work, work)
 
 
 def _accepted(row: FitRow, status_code: int = 202) -> JSONResponse:
@@ -234,45 +100,18 @@ def create_fit(
 ) -> JSONResponse:
     request = body.model_dump(mode="json")
     digest = hashlib.sha256(json.dumps(request, sort_keys=True).encode()).hexdigest()
-    check_run_count(body.run_ids, settings)
+    fit_request.check_run_count(body.run_ids, settings)
     with services.factory() as session:
         if idempotency_key:
-            existing = session.scalar(select(FitRow).where(FitRow.idempotency_key ==
-                                                           idempotency_key))
+            existing = fit_store.find_by_idempotency_key(session, idempotency_key)
             if existing is not None:
-                return _replay(existing, digest, idempotency_key)
-        rows = {r.id: r for r in session.scalars(select(RunRow).where(
-            RunRow.id.in_(body.run_ids)))}
-        validate_fit_request(body, rows, settings)
-        now = utcnow()
-        row = FitRow(id=new_id(), status="queued", request=request, run_ids=list(body.run_ids),
-                     idempotency_key=idempotency_key or None, request_sha256=digest, progress=0.0,
-                     cancel_requested=False, created_at=now, updated_at=now)
-        session.add(row)
-        session.flush()
-        session.add_all([FitRunRow(fit_id=row.id, run_id=i) for i in body.run_ids])
-        try:
-            session.commit()
-        except IntegrityError:
-            session.rollback()
-            existing = None
-            if idempotency_key:
-                existing = session.scalar(select(FitRow).where(
-                    FitRow.idempotency_key == idempotency_key))
-            if existing is None:
-                raise ProblemError(409, "a run of this fit was deleted while the fit was being "
-                                   "created; upload it again", kind="conflict") from None
-            return _replay(existing, digest, idempotency_key)
+                return _accepted(fit_store.replay(existing, digest, idempotency_key))
+        rows = run_store.rows_by_id(session, body.run_ids)
+    options = fit_request.prepare(request, rows, settings)
+    row = fit_store.create(services.factory, request=request, options=options.to_dict(),
+                           run_ids=body.run_ids, digest=digest, idempotency_key=idempotency_key)
     runner.wake()
     return _accepted(row)
-
-
-def _replay(existing: FitRow, digest: str, key: str) -> JSONResponse:
-    if existing.request_sha256 != digest:
-        raise ProblemError(422, f"Idempotency-Key {key!r} was used for another request (fit "
-                           f"{existing.id}); use a new key for a new request",
-                           kind="idempotency-key-reused", fit_id=existing.id)
-    return _accepted(existing)
 
 
 @router.get(
@@ -288,13 +127,8 @@ def list_fits(
     offset: PageOffset = 0,
 ) -> list[FitOut]:
     """Fits, newest first (reports left out: fetch one fit for its report)."""
-    # The reports (tens of kB of JSON each) are neither loaded nor parsed for a listing.
-    stmt = (select(FitRow).options(defer(FitRow.report))
-            .order_by(FitRow.created_at.desc(), FitRow.id))
-    if status is not None:
-        stmt = stmt.where(FitRow.status == status)
     return [fit_out(row, with_report=False)
-            for row in session.scalars(stmt.offset(offset).limit(limit))]
+            for row in fit_store.list_fits(session, status=status, limit=limit, offset=offset)]
 
 
 @router.get(
@@ -304,7 +138,7 @@ def list_fits(
     responses=problem_responses(401, 404, 422),
 )
 def get_fit(fit_id: FitId, session: SessionDep) -> FitOut:
-    return fit_out(get_fit_row(session, fit_id))
+    return fit_out(fit_store.get(session, fit_id))
 
 
 @router.delete(
@@ -316,31 +150,10 @@ def get_fit(fit_id: FitId, session: SessionDep) -> FitOut:
                      "stops within a PSO iteration; poll until `status` is `cancelled`."},
                **problem_responses(401, 404, 409, 422)},
 )
-def cancel_fit(fit_id: FitId, session: SessionDep) -> JSONResponse:
-    row = get_fit_row(session, fit_id)
-    now = utcnow()
-    if row.status == "queued":
-        done = session.execute(
-            update(FitRow).where(FitRow.id == fit_id, FitRow.status == "queued")
-            .values(status="cancelled", cancel_requested=True, cancel_reason="user",
-                    finished_at=now, updated_at=now)
-            .execution_options(synchronize_session=False)).rowcount
-        session.commit()
-        if done:
-            session.refresh(row)
-            return JSONResponse(fit_out(row).model_dump(mode="json"), status_code=200)
-        session.refresh(row)  # it started meanwhile: cancel it running
-    if row.status == "running":
-        session.execute(update(FitRow).where(FitRow.id == fit_id, FitRow.status == "running")
-                        .values(cancel_requested=True, cancel_reason="user", updated_at=now)
-                        .execution_options(synchronize_session=False))
-        session.commit()
-        session.refresh(row)
-        return JSONResponse(fit_out(row).model_dump(mode="json"), status_code=202)
-    if row.status == "cancelled":
-        return JSONResponse(fit_out(row).model_dump(mode="json"), status_code=200)
-    raise ProblemError(409, f"fit {fit_id} already {row.status}; only a queued or running fit "
-                       "can be cancelled", kind="conflict", fit_status=row.status)
+def cancel_fit(fit_id: FitId, services: ServicesDep) -> JSONResponse:
+    row, outcome = fit_store.cancel(services.factory, fit_id)
+    return JSONResponse(fit_out(row).model_dump(mode="json"),
+                        status_code=202 if outcome == "cancelling" else 200)
 
 
 def _require_succeeded(row: FitRow) -> None:
@@ -390,7 +203,7 @@ def get_report(
     settings: SettingsDep,
     fmt: Annotated[Literal["json", "md", "html", "csv"], Query(alias="format")] = "json",
 ) -> Response:
-    row = get_fit_row(session, fit_id)
+    row = fit_store.get(session, fit_id)
     _require_succeeded(row)
     fname, media = REPORT_FILES[fmt]
     path = _artifact_path(settings, row, fname)
@@ -417,7 +230,7 @@ def get_plot(
                               "`fit_20000kg.png`; `.svg` for the vector version.",
                               max_length=200, examples=["fit_20000kg.png"])],
 ) -> Response:
-    row = get_fit_row(session, fit_id)
+    row = fit_store.get(session, fit_id)
     _require_succeeded(row)
     path = _artifact_path(settings, row, f"plots/{name}") if _PLOT_NAME.match(name) else None
     if path is None:

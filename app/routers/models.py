@@ -5,48 +5,14 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select
 
+from app.catalogue import catalogue
 from app.dependencies import BlobsDep, SessionDep
-from app.problems import RUN_BYTES_LOST_EXAMPLE, ProblemError, problem_responses
-from app.run_store import rebuild_run
-from app.schemas import ModelInfo, ModelParameter
-from app.tables import RunRow
-from model.errors import RunFormatError
-from model.hitch import MODELS, get_model
+from app.problems import RUN_BYTES_LOST_EXAMPLE, problem_responses
+from app.run_store import get_rows, rebuild_run
+from app.schemas import ModelInfo
 
 router = APIRouter(tags=["models"])
-
-BOUNDS_RULE = ("data-derived and sign-free: for each linear coefficient ±10 rms(F_xh) / "
-               "rms(its regressor) over the runs fitted; nonlinear parameters have model-specific "
-               "ranges. Pass ?run_ids= to see the numbers for your runs.")
-
-
-def catalogue(runs=None) -> list[ModelInfo]:
-    out = []
-    for name in sorted(MODELS):
-        model = get_model(name)
-        bounds = None
-        if runs:
-            try:
-                lo, hi = model.default_bounds(runs)
-                bounds = {p: (float(a), float(b)) for p, a, b in zip(model.param_names, lo, hi,
-                                                                      strict=True)}
-            except (RunFormatError, ValueError, NotImplementedError):
-                bounds = None  # the runs lack a channel this model needs
-        out.append(ModelInfo(
-            name=name,
-            description=model.description,
-            is_linear=model.is_linear,
-            required_channels=list(model.required_roles()),
-            options=dict(model.options()),
-            parameters=[ModelParameter(name=p.name, unit=p.unit, description=p.description,
-                                       linear=p.linear,
-                                       default_bounds=bounds.get(p.name) if bounds else None)
-                        for p in model.parameters],
-            default_bounds_rule=BOUNDS_RULE,
-        ))
-    return out
 
 
 @router.get(
@@ -66,10 +32,6 @@ def list_models(
     its options, and its default search bounds for the runs named in `run_ids`."""
     runs = None
     if run_ids:
-        rows = {r.id: r for r in session.scalars(select(RunRow).where(RunRow.id.in_(run_ids)))}
-        missing = [i for i in run_ids if i not in rows]
-        if missing:
-            raise ProblemError(422, f"no run(s) {', '.join(missing)}; GET /runs lists the runs",
-                               kind="unknown-run", run_ids=missing)
-        runs = [rebuild_run(rows[i], blobs) for i in run_ids]
-    return catalogue(runs)
+        runs = [rebuild_run(row, blobs)
+                for row in get_rows(session, run_ids, hint="GET /runs lists the runs")]
+    return [ModelInfo(**m) for m in catalogue(runs)]

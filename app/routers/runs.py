@@ -13,18 +13,21 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
+from app import fit_store
 from app.dependencies import PageLimit, PageOffset, ServicesDep, SessionDep
+from app.errors import Conflict
 from app.problems import RUN_BYTES_LOST_EXAMPLE, ProblemError, problem_responses
 from app.run_store import (
     CANONICAL_COLUMNS,
     delete_run,
     delete_run_blobs,
+    get_row,
     rebuild_run,
     run_columns,
     store_upload,
 )
 from app.schemas import RunOut
-from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow
+from app.tables import RunRow
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -53,13 +56,6 @@ def run_out(row: RunRow) -> RunOut:
         warnings=list(row.warnings or []),
         created_at=row.created_at,
     )
-
-
-def get_run_row(session, run_id: str) -> RunRow:
-    row = session.get(RunRow, run_id)
-    if row is None:
-        raise ProblemError(404, f"no run {run_id}; GET /runs lists the runs", kind="not-found")
-    return row
 
 
 def require_multipart(request: Request) -> None:
@@ -179,7 +175,7 @@ def list_runs(
     responses=problem_responses(401, 404, 422),
 )
 def get_run(run_id: RunId, session: SessionDep) -> RunOut:
-    return run_out(get_run_row(session, run_id))
+    return run_out(get_row(session, run_id))
 
 
 def _fmt(x: float) -> str:
@@ -216,7 +212,7 @@ def get_run_data(
         max_length=2000, examples=[["hitch_fx_N,speed_mps"]])] = None,
     fmt: Annotated[Literal["json", "csv"], Query(alias="format")] = "json",
 ) -> Response:
-    row = get_run_row(session, run_id)
+    row = get_row(session, run_id)
     run = rebuild_run(row, services.blobs)
     names = [n.strip() for item in (channels or []) for n in item.split(",") if n.strip()]
     if names and "time_s" not in names:
@@ -252,16 +248,13 @@ def get_run_data(
 def remove_run(run_id: RunId, services: ServicesDep, session: SessionDep) -> Response:
     """Refused (409) while a queued or running fit uses the run; finished fits keep their
     reports."""
-    row = get_run_row(session, run_id)
-    active = session.execute(
-        select(FitRow.id, FitRow.status).join(FitRunRow, FitRunRow.fit_id == FitRow.id)
-        .where(FitRunRow.run_id == run_id, FitRow.status.in_(ACTIVE_STATUSES))
-    ).all()
+    row = get_row(session, run_id)
+    active = fit_store.active_fits_of_run(session, run_id)
     if active:
         listed = ", ".join(f"{fid} ({status})" for fid, status in active)
-        raise ProblemError(409, f"run {run_id} is used by fit(s) {listed}; cancel them "
-                           "(DELETE /fits/{id}) or wait for them to finish, then delete the run",
-                           kind="conflict", fits=[fid for fid, _ in active])
+        raise Conflict(f"run {run_id} is used by fit(s) {listed}; cancel them (DELETE "
+                       "/fits/{id}) or wait for them to finish, then delete the run",
+                       fits=[fid for fid, _ in active])
     digests = delete_run(session, row)
     session.commit()
     delete_run_blobs(services.factory, services.blobs, digests)

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy import inspect, text
 
-from app.db import current_revision, head_revision, make_engine, redacted_url, upgrade_database
+from app.db import alembic_config, current_revision, make_engine, redacted_url, upgrade_database
 from app.tables import Base
+
+
+def head_revision() -> str | None:
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
 def test_upgrade_head_creates_the_tables_the_models_describe(database_url):

@@ -9,15 +9,11 @@ import pytest
 from service_helpers import LONG_FIT, upload, wait_for_fit
 
 from app.db import make_engine, make_sessionmaker
-from app.jobs import (
-    INTERRUPTED,
-    WorkerConfig,
-    execute_fit,
-    fit_options_from_request,
-    pooled_cost_rms_N,
-    recover_interrupted_jobs,
-)
+from app.fit_request import fit_options_from_request
+from app.fit_store import INTERRUPTED
+from app.startup import clean_up
 from app.tables import FitRow, FitRunRow, utcnow
+from app.worker import WorkerConfig, execute_fit, pooled_cost_rms_N
 from optim.fit import FitOptions
 
 QUICK_REQUEST = {"model": "velocity", "compare": [], "cross_validate": False,
@@ -50,7 +46,7 @@ def test_start_up_marks_fits_left_running_as_failed(make_client, run_files, data
     factory = client.app.state.services.factory
     _add_fit(factory, "a" * 32, ids, "running", started_at=utcnow())
     (data_dir / "fits" / f"{'a' * 32}.partial-123").mkdir(parents=True)
-    recovered = recover_interrupted_jobs(factory, data_dir / "fits")
+    recovered = clean_up(factory, data_dir / "fits")
     assert recovered["failed"] == 1
     row = _status(factory, "a" * 32)
     assert row.status == "failed" and row.finished_at is not None

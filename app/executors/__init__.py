@@ -1,0 +1,65 @@
+"""Where fits run: the small interface between the runner and what executes a unit of work.
+
+:class:`app.runner.JobRunner` decides *what* runs (it claims fits from :mod:`app.fit_store`);
+an :class:`Executor` decides *where*. A unit is one fit today (:class:`WorkUnit` with
+``load_case=None``: the whole fit, as for fits whose load cases are coupled); the field is there
+so that an executor that spreads a fit's load cases over machines can take them one by one. The
+worker side of a unit is :func:`app.worker.execute_fit`; it reports progress and reads the cancel
+flag through the fit store, so cancelling needs nothing from the executor but, past a grace
+period, :meth:`Executor.shutdown` with ``terminate=True``.
+
+A second executor (a Dask cluster, say) is one new module here implementing :class:`Executor`.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Protocol
+
+__all__ = ["Executor", "ExecutorUnavailable", "WorkUnit"]
+
+
+@dataclass(frozen=True)
+class WorkUnit:
+    """One piece of work: fit ``fit_id``, or only its load case ``load_case``."""
+
+    fit_id: str
+    load_case: int | None = None
+
+
+class ExecutorUnavailable(Exception):
+    """The executor cannot take work now (its workers cannot start, or died); the runner
+    retries with a growing pause."""
+
+
+class Executor(Protocol):
+    """Runs :class:`WorkUnit` s somewhere and says how they ended."""
+
+    capacity: int
+    """How many units may run at once."""
+
+    def start(self) -> None:
+        """Get ready to take work (start processes, connect to a cluster)."""
+
+    def submit(self, unit: WorkUnit) -> Future[str]:
+        """Start ``unit``; the future's result is the fit's final status as the worker wrote it
+        (an exception: the unit's worker died or the executor broke).
+
+        Raises
+        ------
+        ExecutorUnavailable
+            The unit could not be started.
+        """
+
+    def broken(self, exc: BaseException) -> bool:
+        """Whether a unit's exception means the executor itself is broken (restart it)."""
+
+    def restart(self) -> None:
+        """Replace broken workers."""
+
+    def shutdown(self, *, terminate: bool) -> None:
+        """Stop; with ``terminate`` also the units still running (they ignored their cancel)."""
+
+    def where(self) -> str:
+        """Where units run, for logs."""
