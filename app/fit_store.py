@@ -30,7 +30,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from app.errors import Conflict, IdempotencyKeyReused, NotFound
-from app.tables import FitRow, FitRunRow, RunRow, utcnow
+from app.run_store import new_id
+from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, utcnow
 
 __all__ = [
     "INTERRUPTED",
@@ -48,7 +49,6 @@ __all__ = [
     "finish_succeeded",
     "get",
     "list_fits",
-    "new_id",
     "record_progress",
     "recover_interrupted",
     "replay",
@@ -59,13 +59,6 @@ __all__ = [
 
 INTERRUPTED = ("interrupted: the server stopped while this fit was running ({why}); nothing of "
                "it was kept. Submit it again (POST /fits with the same body).")
-
-
-def new_id() -> str:
-    """A fresh fit id (the same kind as a run's)."""
-    from app.run_store import new_id as _new
-
-    return _new()
 
 
 def _update(session: Session, *where, **values: Any) -> int:
@@ -100,8 +93,6 @@ def find_by_idempotency_key(session: Session, key: str) -> FitRow | None:
 
 def active_fits_of_run(session: Session, run_id: str) -> list[tuple[str, str]]:
     """``(fit id, status)`` of the queued or running fits that use run ``run_id``."""
-    from app.tables import ACTIVE_STATUSES
-
     return [(fid, status) for fid, status in session.execute(
         select(FitRow.id, FitRow.status).join(FitRunRow, FitRunRow.fit_id == FitRow.id)
         .where(FitRunRow.run_id == run_id, FitRow.status.in_(ACTIVE_STATUSES)))]
@@ -142,10 +133,10 @@ def create(factory: sessionmaker[Session], *, request: dict[str, Any], options: 
                  request_sha256=digest, progress=0.0, cancel_requested=False, created_at=now,
                  updated_at=now)
     with factory() as session:
-        session.add(row)
-        session.flush()
-        session.add_all([FitRunRow(fit_id=row.id, run_id=i) for i in run_ids])
         try:
+            session.add(row)
+            session.flush()  # the fits row first: fit_runs rows reference it
+            session.add_all([FitRunRow(fit_id=row.id, run_id=i) for i in run_ids])
             session.commit()
         except IntegrityError:
             session.rollback()
