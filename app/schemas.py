@@ -7,6 +7,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from optim.options import DEFAULT_MODEL
+
 __all__ = [
     "AnalysisOut",
     "AnalysisRequest",
@@ -125,7 +127,7 @@ class FitRequest(_Strict):
         }]})
 
     run_ids: list[str] = Field(..., min_length=1, description="Ids of uploaded runs.")
-    model: str = Field("velocity", description="Catalogue name (GET /models).")
+    model: str = Field(DEFAULT_MODEL, description="Catalogue name (GET /models).")
     model_options: dict[str, Any] = Field(default_factory=dict,
                                           description="Model options, e.g. {\"fz_source\": "
                                           "\"load-transfer\"}.")

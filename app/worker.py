@@ -33,6 +33,7 @@ from app import fit_store
 from app.blobs import BlobStore
 from app.db import make_engine, make_sessionmaker
 from app.errors import RunBytesLost
+from model.jsonsafe import json_safe
 
 __all__ = ["WorkerConfig", "execute_fit", "init_worker", "pooled_cost_rms_N", "warm_worker"]
 
@@ -152,11 +153,10 @@ class _ProgressWriter:
         if _server_gone():
             self._stop, self.reason = True, "orphaned"
             return True
-        cost = getattr(progress, "best_cost_rms_N", None)
         state = fit_store.record_progress(
             self.factory, self.job_id,
             fraction=min(1.0, max(0.0, float(getattr(progress, "fraction", 0.0) or 0.0))),
-            best_cost_rms_N=float(cost) if cost is not None and math.isfinite(cost) else None,
+            best_cost_rms_N=json_safe(getattr(progress, "best_cost_rms_N", None)),
             detail=progress.to_dict() if hasattr(progress, "to_dict") else {})
         if not state.running:
             # Not ours any more (a restarted server marked it failed): stop quietly.

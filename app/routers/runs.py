@@ -28,6 +28,7 @@ from app.run_store import (
 )
 from app.schemas import RunOut
 from app.tables import RunRow
+from model.jsonsafe import json_safe
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -232,7 +233,7 @@ def get_run_data(
         "n_samples": run.n_samples,
         "columns": [c for c, _, _ in cols],
         "units": {c: u for c, u, _ in cols},
-        "data": {c: [x if math.isfinite(x) else None for x in v.tolist()] for c, _, v in cols},
+        "data": {c: json_safe(v) for c, _, v in cols},
     }
     return JSONResponse(body)
 
