@@ -397,7 +397,8 @@ def _check_roles(runs: Sequence[RunMeta], models: Sequence[HitchModel]) -> None:
                     f"run {r.label} has no channel for {channels}, which model {model.name!r} "
                     "needs; give the file's channel for each role (upload field channel_map, "
                     "e.g. {\"hitch_fx\": \"Fx_H2\"}; CLI --channel hitch_fx=Fx_H2)",
-                    field="channels", kind="missing-channel", run=r.name, roles=lacking)
+                    field="channels", kind="missing-channel", run=r.name, source=r.source,
+                    roles=lacking)
 
 
 def check(options: FitOptions, runs: Sequence[RunMeta]) -> HitchModel:
