@@ -24,7 +24,7 @@ from optim.options import (
     roles_of_channels,
 )
 
-__all__ = ["check_run_count", "fit_options_from_request", "prepare", "run_meta"]
+__all__ = ["check_run_count", "fit_options_from_request", "prepare", "require_runs", "run_meta"]
 
 
 def check_run_count(run_ids: Sequence[str], settings: Settings, what: str = "fit") -> None:

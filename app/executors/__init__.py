@@ -8,7 +8,8 @@ worker side of a unit is :func:`app.worker.execute_fit`; it reports progress and
 flag through the fit store, so cancelling needs nothing from the executor but, past a grace
 period, :meth:`Executor.shutdown` with ``terminate=True``.
 
-A second executor (a Dask cluster, say) is one new module here implementing :class:`Executor`.
+A second executor (a Dask cluster, say) is one new module here implementing :class:`Executor`
+(docs/app-modules.md follows one fit through the runner, the executor and the worker).
 """
 
 from __future__ import annotations
