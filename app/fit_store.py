@@ -25,13 +25,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from sqlalchemy import func, select, update
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from app.errors import Conflict, IdempotencyKeyReused, NotFound
-from app.run_store import new_id
-from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, utcnow
+from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, new_id, utcnow
 
 __all__ = [
     "INTERRUPTED",
@@ -47,6 +46,7 @@ __all__ = [
     "finish_cancelled",
     "finish_failed",
     "finish_succeeded",
+    "forget_run",
     "get",
     "list_fits",
     "record_progress",
@@ -96,6 +96,12 @@ def active_fits_of_run(session: Session, run_id: str) -> list[tuple[str, str]]:
     return [(fid, status) for fid, status in session.execute(
         select(FitRow.id, FitRow.status).join(FitRunRow, FitRunRow.fit_id == FitRow.id)
         .where(FitRunRow.run_id == run_id, FitRow.status.in_(ACTIVE_STATUSES)))]
+
+
+def forget_run(session: Session, run_id: str) -> None:
+    """Unlink a run being deleted from the fits that used it (finished fits keep their reports;
+    the caller commits)."""
+    session.execute(delete(FitRunRow).where(FitRunRow.run_id == run_id))
 
 
 def count_queued(factory: sessionmaker[Session]) -> int:

@@ -11,19 +11,19 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, select
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app import fit_store
 from app.blobs import BlobStore, DamagedBlobError
 from app.errors import NotFound, RunBytesLost, UnknownChannel, UnknownRuns, UploadRejected
-from app.tables import FitRunRow, RunFileRow, RunRow, utcnow
+from app.tables import RunFileRow, RunRow, new_id, utcnow
 from model.errors import RunFormatError
 from model.jsonsafe import json_safe
 from model.run import Run
@@ -216,7 +216,7 @@ def delete_run_blobs(factory: sessionmaker[Session], blobs: BlobStore, digests: 
 def delete_run(session: Session, row: RunRow) -> list[str]:
     """Delete ``row`` and its file rows (the caller commits, then deletes unreferenced blobs)."""
     digests = [f.sha256 for f in row.files]
-    session.execute(delete(FitRunRow).where(FitRunRow.run_id == row.id))
+    fit_store.forget_run(session, row.id)
     session.delete(row)
     return digests
 
@@ -318,8 +318,3 @@ def get_rows(session: Session, run_ids: Sequence[str], *,
     if missing:
         raise UnknownRuns(f"no run(s) {', '.join(missing)}; {hint}", run_ids=missing)
     return [rows[i] for i in run_ids]
-
-
-def new_id() -> str:
-    """A fresh run or fit id."""
-    return uuid.uuid4().hex

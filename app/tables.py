@@ -7,6 +7,7 @@ sees the same state.
 
 from __future__ import annotations
 
+import uuid
 from datetime import UTC, datetime
 from typing import Any
 
@@ -25,7 +26,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-__all__ = ["ACTIVE_STATUSES", "Base", "FitRow", "FitRunRow", "RunFileRow", "RunRow", "utcnow"]
+__all__ = ["ACTIVE_STATUSES", "Base", "FitRow", "FitRunRow", "RunFileRow", "RunRow", "new_id", "utcnow"]
 
 # Of the statuses a fit goes through (app.schemas.FitStatus), those in which it holds its runs.
 ACTIVE_STATUSES = ("queued", "running")
@@ -33,6 +34,11 @@ ACTIVE_STATUSES = ("queued", "running")
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+def new_id() -> str:
+    """A fresh run or fit id."""
+    return uuid.uuid4().hex
 
 
 class UTCDateTime(TypeDecorator):
