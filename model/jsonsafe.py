@@ -32,8 +32,8 @@ def json_safe(value: Any) -> Any:
     Any
         ``None``, ``bool``, ``int``, finite ``float``, ``str``, ``list`` or ``dict`` with string
         keys: non-finite floats become ``None``, numpy scalars and arrays Python numbers and
-        lists, tuples and sets lists (sets sorted when their items allow), dataclasses dicts of
-        their fields, paths strings, and anything else its ``str``.
+        lists, tuples and sets lists (sets sorted when their items allow), objects with a
+        ``to_dict()`` method what it returns, dataclasses dicts of their fields, paths strings, and anything else its ``str``.
     """
     if value is None or isinstance(value, bool | str):
         return value
@@ -47,6 +47,9 @@ def json_safe(value: Any) -> Any:
         return json_safe(value.tolist())
     if isinstance(value, Mapping):
         return {str(k): json_safe(v) for k, v in value.items()}
+    if callable(getattr(value, "to_dict", None)) and not isinstance(value, type):
+        # a result object knows its own JSON form (its keys, its derived fields)
+        return json_safe(value.to_dict())
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: json_safe(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, list | tuple):

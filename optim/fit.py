@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from model.hitch import HitchModel
+from model.jsonsafe import json_safe
 from model.run import Run
 from optim import metrics, oracle
 from optim import polish as polish_mod
@@ -38,7 +39,6 @@ from optim.objective import build_simulator
 from optim.options import (
     FitOptions,
     RunMeta,
-    _plain,
     check,
     compare_model,
     group_by_payload,
@@ -263,7 +263,7 @@ def fit_load_case(
         warnings=warnings,
         cross_validation=cv,
         per_run=per_run,
-        model_options={k: _plain(v) for k, v in model.options().items()},
+        model_options={k: json_safe(v) for k, v in model.options().items()},
         units=dict(zip(names, model.param_units, strict=True)),
         oracle_parameters=oracle_params,
         oracle_gap_pct=oracle_gap,
@@ -380,7 +380,7 @@ def fit_runs(
             s = solve(cm, members, copt, slot, polish=copt.polish)
             costs[cm.name] = s.cost_rms_N
             params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
-            built[cm.name] = {k: _plain(v) for k, v in cm.options().items()}
+            built[cm.name] = {k: json_safe(v) for k, v in cm.options().items()}
             preds = s.evaluator.predict_runs(s.theta)
             nrmse[cm.name], thesis[cm.name] = {}, {}
             for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
@@ -414,7 +414,7 @@ def fit_runs(
             "payload_kg": r.payload_kg, "speed_kmh": r.speed_kmh, "n_samples": r.n_samples,
         } for r in runs],
         input_sha256={r.name: r.sha256 for r in runs},
-        model_options={k: _plain(v) for k, v in model.options().items()},
+        model_options={k: json_safe(v) for k, v in model.options().items()},
         elapsed_s=time.perf_counter() - t0,
         warnings=report_warnings,
     )

@@ -195,7 +195,7 @@ class FitOptions:
 
         return {
             "model": self.model,
-            "model_options": {k: _plain(v) for k, v in dict(self.model_options).items()},
+            "model_options": {k: json_safe(v) for k, v in dict(self.model_options).items()},
             "compare": list(self.compare),
             "particles": self.particles,
             "iterations": self.iterations,
@@ -240,10 +240,6 @@ class FitOptions:
         if "bounds" in kw:
             kw["bounds"] = {k: (float(v[0]), float(v[1])) for k, v in kw["bounds"].items()}
         return cls(**kw)
-
-
-def _plain(v: Any) -> Any:
-    return json_safe(v)
 
 
 # -- the check -------------------------------------------------------------------------------

@@ -29,10 +29,11 @@ polish, elapsed time).
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
+
+from model.jsonsafe import json_safe
 
 __all__ = [
     "CrossValidationFold",
@@ -55,25 +56,6 @@ class FitInputError(ValueError):
 
 class FitCancelled(Exception):
     """The progress callback asked to stop; raised within one PSO iteration of the request."""
-
-
-def _json_safe(value: Any) -> Any:
-    """Recursively turn numpy scalars/arrays, tuples and non-finite floats into JSON-safe values."""
-    if value is None or isinstance(value, bool | str):
-        return value
-    if isinstance(value, int):
-        return int(value)
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return value.to_dict() if hasattr(value, "to_dict") else _json_safe(dataclasses.asdict(value))
-    if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if hasattr(value, "tolist"):  # numpy arrays and scalars, without importing numpy here
-        return _json_safe(value.tolist())
-    if isinstance(value, list | tuple | set | frozenset):
-        return [_json_safe(v) for v in value]
-    return str(value)
 
 
 def _float_or_none(value: Any) -> float | None:
@@ -120,7 +102,7 @@ class PerRunMetrics:
     weight: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(dataclasses.asdict(self))
+        return json_safe(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PerRunMetrics:
@@ -211,7 +193,7 @@ class PSOInfo:
     objective_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(dataclasses.asdict(self))
+        return json_safe(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PSOInfo:
@@ -272,7 +254,7 @@ class PolishInfo:
     dof: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(dataclasses.asdict(self))
+        return json_safe(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PolishInfo:
@@ -315,7 +297,7 @@ class CrossValidationFold:
     parameters: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(dataclasses.asdict(self))
+        return json_safe(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> CrossValidationFold:
@@ -418,7 +400,7 @@ class LoadCaseFit:
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return _json_safe(d)
+        return json_safe(d)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> LoadCaseFit:
@@ -504,7 +486,7 @@ class ModelComparison:
     model_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(dataclasses.asdict(self))
+        return json_safe(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ModelComparison:
@@ -567,7 +549,7 @@ class FitReport:
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return _json_safe(d)
+        return json_safe(d)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FitReport:
@@ -646,4 +628,4 @@ class FitProgress:
     stage: str = "fit"
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(dataclasses.asdict(self))
+        return json_safe(dataclasses.asdict(self))
