@@ -7,11 +7,10 @@ renders a :class:`~optim.analysis.LoadTransferAnalysis` or its ``to_dict()`` (a 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from model.run import Run
 from optim import plots as plotting
 from optim.analysis import TREND_QUANTITIES, LoadTransferAnalysis
 from optim.document import (
@@ -121,12 +120,11 @@ def render_analysis_markdown(analysis: LoadTransferAnalysis, *, heading_level: i
     return blocks_to_markdown(analysis_blocks(analysis, level=heading_level, plots=plots))
 
 
-def write_analysis(analysis: LoadTransferAnalysis, runs: Sequence[Run], out_dir: str | Path,
+def write_analysis(analysis: LoadTransferAnalysis, out_dir: str | Path,
                    *, plots: bool = True) -> dict[str, Path]:
     """Write ``analysis.json``, ``analysis.md`` and (``plots=True``) ``plots/*.png|svg``.
 
-    ``runs`` are the analysed runs; the analysis already carries every series it plots, so they
-    are only part of the signature for symmetry with :func:`optim.report.write_report`.
+    The analysis carries every series it plots, so no runs are needed.
 
     Returns
     -------

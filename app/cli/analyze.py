@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel))
         analysis = analyze_runs(runs, **kwargs)
-        written = write_analysis(analysis, runs, args.out, plots=not args.no_plots)
+        written = write_analysis(analysis, args.out, plots=not args.no_plots)
     except (RunFormatError, CliError) as exc:
         return error("analyze", str(exc))
     except OSError as exc:

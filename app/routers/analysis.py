@@ -61,7 +61,7 @@ def _compute(services, session, run_ids: list[str], out: FsPath) -> None:
     shutil.rmtree(partial, ignore_errors=True)
     try:
         analysis = analyze_runs(runs)
-        write_analysis(analysis, runs, partial, plots=True)
+        write_analysis(analysis, partial, plots=True)
     except RunFormatError as exc:
         shutil.rmtree(partial, ignore_errors=True)
         raise run_format_problem(exc) from exc

@@ -254,7 +254,7 @@ def test_markdown_lists_every_run_and_verdict():
 
 def test_write_analysis_writes_json_markdown_and_plots(tmp_path):
     runs = nine_runs()[:3:2]
-    written = write_analysis(analyze_runs(runs), runs, tmp_path)
+    written = write_analysis(analyze_runs(runs), tmp_path)
     assert json.loads((tmp_path / "analysis.json").read_text())["runs"][0]["name"] == "BR10060"
     md = (tmp_path / "analysis.md").read_text()
     assert "](plots/peaks_vs_speed.png)" in md
@@ -266,6 +266,6 @@ def test_write_analysis_writes_json_markdown_and_plots(tmp_path):
 
 def test_write_analysis_without_plots(tmp_path):
     runs = nine_runs()[:2]
-    written = write_analysis(analyze_runs(runs), runs, tmp_path, plots=False)
+    written = write_analysis(analyze_runs(runs), tmp_path, plots=False)
     assert sorted(written) == ["analysis.json", "analysis.md"]
     assert not (tmp_path / "plots").exists()
