@@ -15,6 +15,7 @@ pool's other processes.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -211,8 +212,10 @@ def _execute_fit(job_id: str, config: WorkerConfig) -> str:
         check(options, [RunMeta.of_run(r, source=i) for r, i in zip(runs, job.run_ids,
                                                                      strict=True)])
         report = fit_runs(runs, options, callback=writer)
-        report_dict = report.to_dict()
         artifacts = _write_artifacts(report, runs, partial, out_root / job_id)
+        # The row stores the document report.json holds, so GET /fits/{id} and the report file
+        # never differ (the file adds the load-transfer analysis of the runs to the engine's report).
+        report_dict = json.loads((out_root / job_id / "report.json").read_text(encoding="utf-8"))
     except FitCancelled:
         shutil.rmtree(partial, ignore_errors=True)
         if writer.reason in ("shutdown", "orphaned"):

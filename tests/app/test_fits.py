@@ -179,6 +179,8 @@ def test_fit_runs_in_a_worker_and_reports(client, run_files):
     fit_id = fit["id"]
     j = client.get(f"/fits/{fit_id}/report")
     assert j.status_code == 200 and j.json()["load_cases"][0]["cost_rms_N"] == costs[0]
+    # One document: the fit's stored report is report.json, load-transfer analysis included.
+    assert j.json() == report and "load_transfer" in report
     for fmt, media, marker in (("md", "text/markdown", "|"), ("html", "text/html", "<"),
                                ("csv", "text/csv", ",")):
         resp = client.get(f"/fits/{fit_id}/report", params={"format": fmt})
