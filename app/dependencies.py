@@ -20,6 +20,7 @@ from app.blobs import BlobStore
 from app.problems import ProblemError
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
+from app.signing import valid_plot_signature
 
 __all__ = [
     "BlobsDep",
@@ -84,11 +85,16 @@ api_key_header = APIKeyHeader(
 )
 
 
-def require_api_key(settings: SettingsDep,
+def require_api_key(request: Request, settings: SettingsDep,
                     supplied: Annotated[str | None, Security(api_key_header)] = None) -> None:
-    """401 unless the server has no API key or the request carries the right one."""
+    """401 unless the server has no API key or the request carries the right one (or, for a GET
+    of a plot, the signed link the HTML report gave it: :mod:`app.signing`)."""
     expected = settings.api_key.get_secret_value() if settings.api_key else None
     if not expected:
+        return
+    if not supplied and request.method in ("GET", "HEAD") and valid_plot_signature(
+            expected, request.url.path, request.query_params.get("exp"),
+            request.query_params.get("sig")):
         return
     if not supplied:
         raise ProblemError(401, "this server needs an API key: send it in header X-API-Key",

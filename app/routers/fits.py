@@ -23,6 +23,7 @@ from app.dependencies import (
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
 from app.schemas import FitOut, FitRequest, FitStatus
 from app.settings import Settings
+from app.signing import sign_report_links
 from app.tables import FitRow
 
 router = APIRouter(prefix="/fits", tags=["fits"])
@@ -212,6 +213,11 @@ def get_report(
             return JSONResponse(row.report)
         raise ProblemError(404, f"fit {fit_id} has no {fname} (its report files are gone from "
                            "the data directory); fit again", kind="not-found")
+    if fmt == "html" and settings.api_key:
+        # the browser fetches the images without the key header: sign their links
+        html = sign_report_links(path.read_text(encoding="utf-8"), fit_id,
+                                 settings.api_key.get_secret_value())
+        return Response(html, media_type=media)
     return FileResponse(path, media_type=media)
 
 

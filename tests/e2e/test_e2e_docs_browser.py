@@ -191,10 +191,8 @@ def _fitted_report_url(server, reference_dir, headers) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("api_key", [
     None,
-    pytest.param("report-test-key", marks=pytest.mark.xfail(
-        reason="with an API key the report's <img> requests carry no X-API-Key and get 401: "
-               "the report must embed its plots or sign its image links", strict=True,
-        raises=AssertionError)),
+    # with a key, the report's <img> requests carry no X-API-Key: the served page signs them
+    "report-test-key",
 ], ids=["open", "api-key"])
 def test_html_report_images_load(start_server, reference_dir, tmp_path, api_key):
     executable = chromium()
