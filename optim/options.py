@@ -39,6 +39,12 @@ __all__ = [
 DEFAULT_MODEL = "velocity"
 """The catalogue model fitted when a request names none."""
 
+PARAM_MAGNITUDE_LIMIT = 1e9
+"""Largest |value| of a fixed parameter or a bound, in the parameter's SI unit (docs/limits.md)."""
+
+WEIGHT_RANGE = (1e-6, 1e6)
+"""A run's weight is 0 (left out) or inside this range (docs/limits.md)."""
+
 # Run attribute -> the role whose channel fills it (only the roles models read).
 _ROLE_ATTRIBUTES = {
     "hitch_fx": "hitch_fx_N",
@@ -334,9 +340,15 @@ def _check_weights(options: FitOptions, names: Sequence[str]) -> None:
         raise FitRequestError(
             f"weights name unknown run(s) {', '.join(map(repr, unknown))}; runs: {', '.join(names)}",
             field="weights", kind="weights")
+    lo, hi = WEIGHT_RANGE
     for k, v in options.weights.items():
         if not (np.isfinite(v) and v >= 0):
             raise FitRequestError(f"weight of run {k!r} must be a finite number >= 0, got {v}",
+                                  field="weights", kind="weights")
+        if v != 0 and not lo <= v <= hi:
+            # beyond this spread the weighted normal matrix loses every digit of the lighter runs
+            raise FitRequestError(f"weight of run {k!r} is {v:g}: a weight is 0 (run left out) or "
+                                  f"between {lo:g} and {hi:g} (docs/limits.md)",
                                   field="weights", kind="weights")
 
 
@@ -356,6 +368,14 @@ def _check_params(model: HitchModel, options: FitOptions) -> None:
         if not np.isfinite(v):
             raise FitRequestError(f"fixed value of {k} must be finite, got {v}", field="fixed",
                                   kind="bounds")
+    limit = PARAM_MAGNITUDE_LIMIT
+    for what, values in (("bounds", [(k, b) for k, lh in options.bounds.items() for b in lh]),
+                         ("fixed", list(options.fixed.items()))):
+        for k, v in values:
+            if abs(v) > limit:
+                raise FitRequestError(
+                    f"{what} of {k}: {v:g} is beyond any hitch model; |value| <= {limit:g} in "
+                    f"{k}'s SI unit (docs/limits.md)", field=what, kind="bounds")
     both = sorted(set(options.bounds) & set(options.fixed))
     if both:
         raise FitRequestError(f"{', '.join(both)} both bounded and fixed; give each parameter "

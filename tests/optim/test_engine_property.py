@@ -23,6 +23,7 @@ from model.hitch import MODELS, get_model
 from model.plausibility import LIMITS
 from model.run import Run, run_from_arrays
 from optim.fit import FitInputError, FitOptions, fit_runs
+from optim.options import FitRequestError
 
 _MODELS = sorted(MODELS)
 
@@ -122,8 +123,8 @@ def test_plausible_runs_and_options_fit_or_raise_fit_input_error(case):
     _fit_or_input_error(*case)
 
 
-@pytest.mark.xfail(strict=False, reason="fixed, bounds and weights have no magnitude limits yet: "
-                   "1e300 and the like end in NaN costs, LinAlgError, scipy ValueErrors")
+@pytest.mark.xfail(strict=False, reason="magnitudes are limited now (docs/limits.md), but the lag's "
+                   "wn/zeta domain is not checked yet (FOUND): a draw may still hit it")
 @settings(phases=[Phase.explicit, Phase.generate])  # no shrinking: the failures are known (FOUND)
 @given(case=cases(extreme=True))
 def test_extreme_but_finite_options_fit_or_raise_fit_input_error(case):
@@ -151,14 +152,28 @@ FOUND = {
     "fixed zeta < 0": _quick(model="lagged", fixed={"zeta": -378.29}),
     "bounds of zeta all negative": _quick(model="lagged", bounds={"zeta": (-2.0, -1e-83)},
                                           method="full", search_space="box"),
-    # magnitudes: finite but absurd options
-    "weight 1e300": _quick(model="lagged", weights={"BR10060": 1e300}, method="full"),
-    "fixed A21 -1e300": _quick(model="lagged", fixed={"A21": -1e300}, bounds={"A23": (0.0, 1e150)},
-                               method="full"),
-    "fixed B24 -1e300 with weights 1e300 and 1e-12": _quick(
-        model="lagged", fixed={"B24": -1e300}, weights={"BR10060": 1e300, "BR10080": 1e-12},
-        search_space="box"),
 }
+
+# magnitudes: finite but absurd options, refused by optim.options.check (docs/limits.md)
+ABSURD = {
+    "weight 1e300": (_quick(model="lagged", weights={"BR10060": 1e300}, method="full"), "weights"),
+    "weight 1e-12": (_quick(weights={"BR10060": 1e-12}), "weights"),
+    "fixed A21 -1e300": (_quick(model="lagged", fixed={"A21": -1e300},
+                                bounds={"A23": (0.0, 1e150)}, method="full"), "bounds"),
+    "bound A23 up to 1e150": (_quick(bounds={"A23": (0.0, 1e150)}), "bounds"),
+    "fixed B24 -1e300 with weights 1e300 and 1e-12": (_quick(
+        model="lagged", fixed={"B24": -1e300}, weights={"BR10060": 1e300, "BR10080": 1e-12},
+        search_space="box"), "weights"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ABSURD))
+def test_absurd_magnitudes_are_refused_naming_the_field(two_runs, case):
+    options, field = ABSURD[case]
+    with pytest.raises(FitRequestError) as info:
+        fit_runs(two_runs, options)
+    assert info.value.field == field
+    assert "docs/limits.md" in str(info.value)
 
 
 @pytest.mark.xfail(strict=True, reason="the engine does not check these inputs yet (see FOUND)")
