@@ -1,0 +1,158 @@
+"""How a fit's time grows with the work, measured as a user meets it: the command line and HTTP.
+
+Generates its data with ``hitchfit generate`` (VS files), then times, side by side in one run:
+
+=====================================================  ============================================
+row                                                    what runs
+=====================================================  ============================================
+nine runs, 40 Hz, velocity (the reference row)         ``hitchfit fit DIR --out OUT --no-plots``
+nine runs, 1 kHz, velocity                             the same at a 1 ms output interval
+102 runs, 1 kHz, velocity                              6 payloads x 17 speeds, default CV/comparison
+nine runs, 40 Hz, lagged                               ``--model lagged``
+nine runs, 1 kHz, lagged                               (minutes today: ``--quick`` leaves it out)
+nine runs, 40 Hz, velocity, over HTTP                  upload nine runs, ``POST /fits``, poll until
+                                                       ``succeeded`` (a ``hitchfit serve`` on
+                                                       loopback, SQLite, one worker)
+first PNG of that fit over HTTP                        ``GET`` of its first plot link
+=====================================================  ============================================
+
+Each row prints its wall time and its ratio to the reference row. Every number is one run of a
+fresh process (a user's fit starts one), on one BLAS thread; the machine is shared, so expect
+noise of some percent. The fit's own report says where its time went.
+
+Run: ``.venv/bin/python bench/bench_scaling.py [--quick] [--keep DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+HITCHFIT = [str(Path(sys.executable).with_name("hitchfit"))]
+NINE = {"payloads": "10000,20000,30000", "speeds": "60,80,100"}
+STUDY = {"payloads": ",".join(str(p) for p in range(5000, 30001, 5000)),
+         "speeds": ",".join(str(s) for s in range(40, 121, 5))}
+
+
+def _run(args: list[str]) -> float:
+    t0 = time.perf_counter()
+    proc = subprocess.run(HITCHFIT + args, capture_output=True, text=True)
+    elapsed = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"hitchfit {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    return elapsed
+
+
+def _generate(out: Path, interval_s: float, grid: dict[str, str]) -> Path:
+    _run(["generate", str(out), "--format", "vs", "--interval", str(interval_s),
+          "--payloads", grid["payloads"], "--speeds", grid["speeds"]])
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _http_rows(runs_dir: Path, work: Path) -> tuple[float, float]:
+    """(upload -> succeeded, first PNG) in seconds, against a fresh ``hitchfit serve``."""
+    import httpx
+
+    port = _free_port()
+    env = dict(os.environ, HITCHFIT_DATA_DIR=str(work / "data"), HITCHFIT_WORKERS="1")
+    server = subprocess.Popen(HITCHFIT + ["serve", "--host", "127.0.0.1", "--port", str(port)],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, timeout=60) as api:
+            for _ in range(600):
+                try:
+                    if api.get("/health").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.1)
+            else:
+                raise SystemExit("hitchfit serve did not answer /health within a minute")
+            t0 = time.perf_counter()
+            ids = []
+            for vs in sorted(runs_dir.glob("BR*.vs")):
+                files = [("files", (vs.name, vs.read_bytes())),
+                         ("files", (vs.with_suffix(".vsb").name, vs.with_suffix(".vsb").read_bytes()))]
+                r = api.post("/runs", files=files)
+                r.raise_for_status()
+                ids.append(r.json()["id"])
+            r = api.post("/fits", json={"run_ids": ids})
+            r.raise_for_status()
+            fit_id = r.json()["id"]
+            while True:
+                fit = api.get(f"/fits/{fit_id}").json()
+                if fit["status"] in ("succeeded", "failed", "cancelled"):
+                    break
+                time.sleep(0.05)
+            fitted = time.perf_counter() - t0
+            if fit["status"] != "succeeded":
+                raise SystemExit(f"the HTTP fit ended {fit['status']}: {fit.get('error')}")
+            png = next(u for u in fit["links"]["plots"] if u.endswith(".png"))
+            t1 = time.perf_counter()
+            api.get(png).raise_for_status()
+            return fitted, time.perf_counter() - t1
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="leave out the 1 kHz lagged row")
+    parser.add_argument("--keep", type=Path, help="generate into and keep this directory")
+    args = parser.parse_args()
+    work = args.keep or Path(tempfile.mkdtemp(prefix="hitchfit-bench-scaling-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        t0 = time.perf_counter()
+        nine40 = _generate(work / "nine-40hz", 0.025, NINE)
+        nine1k = _generate(work / "nine-1khz", 0.001, NINE)
+        study = _generate(work / "study-1khz", 0.001, STUDY)
+        print(f"generated the runs in {time.perf_counter() - t0:.1f} s under {work}\n")
+
+        rows: list[tuple[str, float]] = []
+
+        def fit(label: str, runs: Path, *extra: str) -> None:
+            out = work / f"out-{len(rows)}"
+            rows.append((label, _run(["fit", str(runs), "--out", str(out), "--no-plots", *extra])))
+            print(f"  {label}: {rows[-1][1]:.2f} s", flush=True)
+
+        fit("nine runs, 40 Hz, velocity, no plots", nine40)
+        fit("nine runs, 1 kHz, velocity", nine1k)
+        fit(f"{len(list(study.glob('BR*.vs')))} runs, 1 kHz, velocity", study)
+        fit("nine runs, 40 Hz, lagged", nine40, "--model", "lagged")
+        if not args.quick:
+            fit("nine runs, 1 kHz, lagged", nine1k, "--model", "lagged")
+        fitted, png = _http_rows(nine40, work / "http")
+        rows.append(("nine runs, 40 Hz, velocity, upload -> succeeded over HTTP", fitted))
+        rows.append(("first PNG of that fit over HTTP", png))
+
+        ref = rows[0][1]
+        width = max(len(label) for label, _ in rows)
+        print(f"\n{'work':<{width}}  {'wall s':>8}  {'ratio':>6}")
+        for label, seconds in rows:
+            print(f"{label:<{width}}  {seconds:8.2f}  {seconds / ref:6.2f}")
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
