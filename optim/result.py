@@ -8,6 +8,7 @@ surprises. :meth:`FitReport.to_dict` gives a JSON-safe dict (floats, ints, strin
 Layout of ``report.json``::
 
     {
+      "schema_version": 1,
       "model": "velocity", "model_options": {...}, "settings": {...FitOptions...},
       "version": "0.1.0", "software": {"hitchfit": ..., "numpy": ..., "scipy": ..., "pyswarms": ...},
       "inputs": [{"name", "sha256", "format", "source", "payload_kg", "speed_kmh", "n_samples"}],
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
+    "REPORT_SCHEMA_VERSION",
     "CrossValidationFold",
     "FitCancelled",
     "FitInputError",
@@ -46,6 +48,11 @@ __all__ = [
     "PerRunMetrics",
     "PolishInfo",
 ]
+
+
+REPORT_SCHEMA_VERSION = 1
+"""``schema_version`` of ``report.json``: bumped by a change that removes or renames a field (an
+added field does not bump it); see ``docs/report-schema.md``."""
 
 
 class FitInputError(ValueError):
@@ -567,7 +574,7 @@ class FitReport:
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return _json_safe(d)
+        return {"schema_version": REPORT_SCHEMA_VERSION, **_json_safe(d)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FitReport:

@@ -20,6 +20,17 @@ settings.register_profile("slow", max_examples=1000, deadline=None,
 settings.load_profile(os.environ.get("HITCHFIT_HYPOTHESIS_PROFILE", "fast"))
 
 
+@pytest.fixture(autouse=True)
+def _report_files_validate(request):
+    """Every report.json a test wrote under its tmp_path validates against the report schema."""
+    root = request.getfixturevalue("tmp_path") if "tmp_path" in request.fixturenames else None
+    yield
+    if root is not None:
+        from report_check import assert_valid_report_files
+
+        assert_valid_report_files(root)
+
+
 @pytest.fixture(scope="session")
 def samples_dir() -> Path:
     """``../shared/samples``; tests that need it skip cleanly when it is absent."""
