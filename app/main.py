@@ -24,8 +24,9 @@ from app.db import make_engine, make_sessionmaker, redacted_url, upgrade_databas
 from app.dependencies import Services, require_api_key
 from app.docs_pages import install_docs_pages
 from app.executors.local import LocalExecutor
+from app.openapi import install_openapi, operation_id
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
-from app.routers import analysis, fits, health, models, runs
+from app.routers import analysis, fits, health, models, runs, schemas
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
 from app.startup import clean_up
@@ -130,7 +131,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             services.engine.dispose()
 
     app = FastAPI(title="hitchfit", version=__version__, description=DESCRIPTION,
-                  openapi_tags=TAGS, lifespan=lifespan)
+                  openapi_tags=TAGS, lifespan=lifespan, generate_unique_id_function=operation_id)
     app.state.services = None
     app.dependency_overrides[get_settings] = lambda: settings
     install_problem_handlers(app)
@@ -138,6 +139,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     protected = [Depends(require_api_key)]
     app.include_router(health.router)
+    app.include_router(schemas.router)
     for module in (runs, fits, analysis, models):
         app.include_router(module.router, dependencies=protected)
 
@@ -149,5 +151,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Outermost, so an oversize body is refused before anything reads it.
     app.add_middleware(BodySizeLimit, upload_limit=settings.max_upload_bytes,
                        upload_limit_mb=settings.max_upload_mb)
-    app.openapi = lambda: _problem_openapi(app)  # type: ignore[method-assign]
+    install_openapi(app, _problem_openapi)
     return app

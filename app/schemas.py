@@ -8,6 +8,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from optim.options import DEFAULT_MODEL
+from optim.report_schema import report_model
 
 __all__ = [
     "AnalysisOut",
@@ -15,6 +16,7 @@ __all__ = [
     "ChannelInfo",
     "FitLinks",
     "FitOut",
+    "FitReport",
     "FitRequest",
     "FitStatus",
     "Health",
@@ -25,6 +27,9 @@ __all__ = [
     "RunOut",
     "Window",
 ]
+
+FitReport = report_model()
+"""The report (``report.json``) as a pydantic model, made from the engine's dataclasses."""
 
 FitStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -183,7 +188,9 @@ class FitOut(BaseModel):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-    report: dict[str, Any] | None = Field(None, description="report.json once succeeded.")
+    report: FitReport | None = Field(None, description="report.json once succeeded (its "
+                                     "`load_transfer` is null here; GET /fits/{id}/report "
+                                     "has it).")
     run_ids: list[str]
     request: dict[str, Any] = Field(default_factory=dict, description="The request as accepted.")
     cancel_requested: bool

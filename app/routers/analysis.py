@@ -22,6 +22,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from app.dependencies import ServicesDep, SessionDep, SettingsDep, require_json
 from app.fit_request import check_run_count
+from app.openapi import BINARY
 from app.problems import (
     JSON_BODY_EXAMPLES,
     RUN_BYTES_LOST_EXAMPLE,
@@ -170,7 +171,8 @@ def get_analysis(analysis_id: AnalysisId, settings: SettingsDep, fmt: _FORMAT = 
     "/{analysis_id}/plots/{name}",
     summary="A plot of an analysis (PNG or SVG)",
     response_class=Response,
-    responses={200: {"description": "The plot.", "content": {"image/png": {}, "image/svg+xml": {}}},
+    responses={200: {"description": "The plot.", "content": {"image/png": {"schema": BINARY},
+                                                            "image/svg+xml": {"schema": BINARY}}},
                **problem_responses(401, 404, 422)},
 )
 def get_analysis_plot(analysis_id: AnalysisId, settings: SettingsDep,

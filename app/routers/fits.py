@@ -20,8 +20,9 @@ from app.dependencies import (
     SettingsDep,
     require_json,
 )
+from app.openapi import BINARY
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
-from app.schemas import FitOut, FitRequest, FitStatus
+from app.schemas import FitOut, FitReport, FitRequest, FitStatus
 from app.settings import Settings
 from app.tables import FitRow
 
@@ -35,6 +36,24 @@ REPORT_FILES = {
     "html": ("report.html", "text/html; charset=utf-8"),
     "csv": ("runs.csv", "text/csv; charset=utf-8"),
 }
+REPORT_EXAMPLE = {
+    "schema_version": 1, "model": "velocity", "settings": {"model": "velocity", "particles": 40,
+                                                           "iterations": 200, "restarts": 3},
+    "load_cases": [{
+        "payload_kg": 20000.0, "runs": ["BR20060", "BR20080", "BR20100"], "model": "velocity",
+        "parameters": {"A21": 180.0, "A22": 22000.0, "A23": 2.5, "B24": 0.08, "C25": 2500.0,
+                       "O_ff": 400.0},
+        "std_errors": {"A21": 3.1, "A22": 410.0, "A23": 0.04, "B24": 0.002, "C25": 35.0,
+                       "O_ff": 12.0},
+        "correlation": {"A21": {"A22": -0.42}}, "cost_rms_N": 1530.2,
+        "oracle_cost_rms_N": 1530.1, "oracle_gap_pct": 0.0065, "n_samples": 1443,
+        "pso": {"particles": 40, "iterations_run": 412, "restarts": 3, "seed": 0},
+        "per_run": [{"name": "BR20080", "speed_kmh": 80.0, "rms_model_N": 41234.5,
+                     "rms_reference_N": 41190.2, "rms_error_pct": 0.107, "rmse_N": 1502.3,
+                     "nrmse_pct": 3.65, "r2": 0.9987, "max_abs_error_N": 4210.0}]}],
+}
+"""An abridged report.json (the docs' example of ``?format=json``; valid against its schema)."""
+
 _PLOT_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,200}\.(png|svg)$")
 
 
@@ -181,20 +200,17 @@ def _artifact_path(settings: Settings, row: FitRow, relative: str):
     response_class=Response,
     responses={200: {"description": "report.json, report.md, report.html (its plots link to "
                                     "/fits/{id}/plots/...) or runs.csv (the per-run table).",
+                     "model": FitReport,
                      "content": {
-                         "application/json": {"schema": {"type": "object"}, "example": {
-                             "model": "velocity", "load_cases": [{
-                                 "payload_kg": 20000.0, "runs": ["BR20060", "BR20080", "BR20100"],
-                                 "parameters": {"A21": 180.0, "A22": 22000.0, "A23": 2.5,
-                                                "B24": 0.08, "C25": 2500.0, "O_ff": 400.0},
-                                 "cost_rms_N": 1530.2, "n_samples": 1443}]}},
                          "text/markdown": {"schema": {"type": "string"},
                                            "example": "# hitchfit report: velocity\n..."},
                          "text/html": {"schema": {"type": "string"},
                                        "example": "<!DOCTYPE html>\n<html lang=\"en\">..."},
                          "text/csv": {"schema": {"type": "string"}, "example":
                                       "payload_kg,run,speed_kmh,model,rms_model_N,...\n"
-                                      "20000.0,BR20080,80.0,velocity,41234.5,...\n"}}},
+                                      "20000.0,BR20080,80.0,velocity,41234.5,...\n"},
+                         "application/json": {"example": REPORT_EXAMPLE},
+                     }},
                **problem_responses(401, 404, 409, 422)},
 )
 def get_report(
@@ -219,7 +235,8 @@ def get_report(
     "/{fit_id}/plots/{name}",
     summary="A plot of a fit's report (PNG or SVG)",
     response_class=Response,
-    responses={200: {"description": "The plot.", "content": {"image/png": {}, "image/svg+xml": {}}},
+    responses={200: {"description": "The plot.", "content": {"image/png": {"schema": BINARY},
+                                                            "image/svg+xml": {"schema": BINARY}}},
                **problem_responses(401, 404, 409, 422)},
 )
 def get_plot(

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from report_check import assert_valid_report
 
 from model.formats import write_run
 from model.run import RawRun, run_from_arrays
@@ -98,11 +99,20 @@ FINISHED = ("succeeded", "failed", "cancelled")
 
 def wait_for_fit(client, fit_id: str, statuses=FINISHED, timeout_s: float = 120.0,
                  poll_s: float = 0.1) -> dict:
-    """Poll ``GET /fits/{id}`` (TestClient or httpx) until its status is one of ``statuses``."""
+    """Poll ``GET /fits/{id}`` (TestClient or httpx) until its status is one of ``statuses``.
+
+    A succeeded fit's report, as ``GET /fits/{id}`` and ``GET /fits/{id}/report`` serve it, must
+    validate against the published report schema.
+    """
     deadline = time.monotonic() + timeout_s
     while True:
         body = client.get(f"/fits/{fit_id}").json()
         if body["status"] in statuses:
+            if body["status"] == "succeeded":
+                assert_valid_report(body["report"], f"GET /fits/{fit_id} report")
+                served = client.get(f"/fits/{fit_id}/report", params={"format": "json"})
+                if served.status_code == 200:  # (tests that delete the files expect a 404)
+                    assert_valid_report(served.json(), f"GET /fits/{fit_id}/report")
             return body
         if time.monotonic() > deadline:
             pytest.fail(f"fit {fit_id} still {body['status']} after {timeout_s} s: {body}")

@@ -116,7 +116,7 @@ def test_the_api_key_guards_every_documented_route_but_health(make_client, opena
         url = path.format(run_id="x", fit_id="x", analysis_id="x", name="a.png")
         for method in item:
             r = client.request(method.upper(), url)
-            if path == "/health":
+            if path in ("/health", "/schemas/report.json"):
                 assert r.status_code == 200
             else:
                 assert r.status_code == 401, f"{method} {path}: {r.status_code}"
