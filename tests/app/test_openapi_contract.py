@@ -102,7 +102,6 @@ def test_served_reports_carry_the_schema_version_and_validate(client, run_files)
     assert r.status_code == 202, r.text
     fit = wait_for_fit(client, r.json()["id"])  # validates both served forms
     assert fit["status"] == "succeeded", fit["error"]
-    assert fit["report"]["schema_version"] == 1 and fit["report"]["load_transfer"] is None
+    assert fit["report"]["schema_version"] == 1 and fit["report"]["load_transfer"]["runs"]
     served = client.get(f"/fits/{fit['id']}/report").json()
-    assert served["schema_version"] == 1 and served["load_transfer"]["runs"]
-    assert served["load_cases"] == fit["report"]["load_cases"]
+    assert served == fit["report"]  # one document: the stored report is report.json
