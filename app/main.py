@@ -27,6 +27,7 @@ from app.executors.local import LocalExecutor
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
 from app.routers import analysis, fits, health, models, runs
 from app.runner import JobRunner
+from app.security_headers import SecurityHeaders
 from app.settings import Settings, get_settings
 from app.startup import clean_up
 from app.worker import WorkerConfig
@@ -37,15 +38,20 @@ log = logging.getLogger("hitchfit.app")
 
 DESCRIPTION = """Fit hitch-force models of a tractor-semitrailer to TruckSim braking runs.
 
-1. Upload runs: `POST /runs` (multipart field `files`: one CSV or MAT, an `.erd`+`.bin` pair or a
-   `.vs`+`.vsb` pair).
+1. Upload runs: `POST /runs` (multipart field `files`: one CSV, MAT or MDF4 (`.mf4`) file, an
+   `.erd`+`.bin` pair or a `.vs`+`.vsb` pair; or one `.zip` of many runs, such as a TruckSim
+   `Results` folder).
 2. Start a fit: `POST /fits` with their ids; it answers 202 with `Location: /fits/{id}`.
 3. Poll `GET /fits/{id}` until `status` is `succeeded`, then fetch `GET /fits/{id}/report?format=md`
    and the plots listed in `links.plots`.
 
 Errors are RFC 9457 problem details (`application/problem+json`) whose `detail` says what to
-change. When the server sets `HITCHFIT_API_KEY`, every route but `/health` and the docs needs
-header `X-API-Key`.
+change.
+"""
+
+API_KEY_NOTE = """
+This server sets `HITCHFIT_API_KEY`: every route but `/health` and the docs needs header
+`X-API-Key`.
 """
 
 TAGS = [
@@ -77,12 +83,36 @@ def _prepare(settings: Settings) -> Services:
                     runner=runner)
 
 
-def _problem_openapi(app: FastAPI) -> dict[str, Any]:
-    """The OpenAPI document, with error responses typed ``application/problem+json``."""
+def _without_api_key(schema: dict[str, Any]) -> None:
+    """Drop the ``X-API-Key`` scheme: a server without a key must not ask clients for one."""
+    schemes = schema.get("components", {}).get("securitySchemes", {})
+    dropped = {name for name, scheme in schemes.items()
+               if scheme.get("type") == "apiKey" and scheme.get("name") == "X-API-Key"}
+    for name in dropped:
+        del schemes[name]
+    if not schemes:
+        schema.get("components", {}).pop("securitySchemes", None)
+    for path_item in schema.get("paths", {}).values():
+        for op in path_item.values():
+            security = [req for req in op.get("security", []) if not dropped & set(req)]
+            if security:
+                op["security"] = security
+            else:
+                op.pop("security", None)
+            responses = op.get("responses", {})
+            responses.pop("401", None)
+
+
+def _problem_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
+    """The OpenAPI document, with error responses typed ``application/problem+json``, and
+    ``X-API-Key`` declared only when the server has a key."""
     if app.openapi_schema:
         return app.openapi_schema
-    schema = get_openapi(title=app.title, version=app.version, description=app.description,
+    description = app.description + (API_KEY_NOTE if settings.api_key else "")
+    schema = get_openapi(title=app.title, version=app.version, description=description,
                          routes=app.routes, tags=app.openapi_tags)
+    if not settings.api_key:
+        _without_api_key(schema)
     problem_ref = {"$ref": "#/components/schemas/Problem"}
     for path_item in schema.get("paths", {}).values():
         for op in path_item.values():
@@ -149,5 +179,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Outermost, so an oversize body is refused before anything reads it.
     app.add_middleware(BodySizeLimit, upload_limit=settings.max_upload_bytes,
                        upload_limit_mb=settings.max_upload_mb)
-    app.openapi = lambda: _problem_openapi(app)  # type: ignore[method-assign]
+    # Outside even the size limit, so its refusals carry the headers too.
+    app.add_middleware(SecurityHeaders, docs_paths=(app.docs_url, app.redoc_url,
+                                                    f"{app.docs_url}/oauth2-redirect"))
+    app.openapi = lambda: _problem_openapi(app, settings)  # type: ignore[method-assign]
     return app

@@ -20,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from app import errors
 from model.errors import RunFormatError
@@ -152,6 +153,21 @@ def _loc_text(loc: Any) -> str:
     return ".".join(parts)
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route answers on the request's path. Routes are split per method, and
+    the router's own 405 names only the first route it tried; asking every route about every
+    method finds them all."""
+    methods = []
+    for method in _METHODS:
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
+            methods.append(method)
+    return methods
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Register the handlers that make every error a problem."""
 
@@ -172,7 +188,11 @@ def install_problem_handlers(app: FastAPI) -> None:
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no route {request.url.path}; the routes are listed at /docs"
         elif exc.status_code == 405:
-            detail = f"{request.method} is not allowed on {request.url.path}; see /docs"
+            allowed = allowed_methods(request)
+            detail = (f"{request.method} is not allowed on {request.url.path}; allowed: "
+                      f"{', '.join(allowed)} (see /docs)")
+            return problem_response(405, detail, instance=request.url.path,
+                                    headers={"Allow": ", ".join(allowed)})
         elif exc.status_code == 400 and "parsing the body" in detail:
             detail = ("the request body could not be parsed: send multipart/form-data for "
                       "uploads and a JSON object (Content-Type: application/json) elsewhere")

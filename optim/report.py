@@ -19,13 +19,13 @@ the load-transfer section comes from :mod:`optim.analysis_report`; one load case
 from __future__ import annotations
 
 import base64
-import csv
 import io
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from model import csvsafe
 from model.run import Run
 from optim import plots as plotting
 from optim.analysis import LoadTransferAnalysis, analyze_runs
@@ -158,7 +158,7 @@ def per_run_csv(report: FitReport) -> str:
     for m in others:
         headers += [f"{m}_nrmse_pct", f"{m}_rms_error_pct"]
     buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
+    writer = csvsafe.writer(buf)  # a run name may look like a formula to a spreadsheet
     writer.writerow(headers)
 
     def num(x):

@@ -22,6 +22,7 @@ from app.dependencies import (
 )
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
 from app.schemas import FitOut, FitRequest, FitStatus
+from app.security_headers import content_disposition
 from app.settings import Settings
 from app.tables import FitRow
 
@@ -207,12 +208,13 @@ def get_report(
     _require_succeeded(row)
     fname, media = REPORT_FILES[fmt]
     path = _artifact_path(settings, row, fname)
+    saved_as = {"Content-Disposition": content_disposition(f"hitchfit-{row.id}-{fname}")}
     if path is None:
         if fmt == "json" and row.report is not None:
-            return JSONResponse(row.report)
+            return JSONResponse(row.report, headers=saved_as)
         raise ProblemError(404, f"fit {fit_id} has no {fname} (its report files are gone from "
                            "the data directory); fit again", kind="not-found")
-    return FileResponse(path, media_type=media)
+    return FileResponse(path, media_type=media, headers=saved_as)
 
 
 @router.get(
@@ -238,5 +240,6 @@ def get_plot(
         raise ProblemError(404, f"fit {fit_id} has no plot {name!r}; it has: "
                            f"{', '.join(sorted(have)) or 'none'}", kind="not-found")
     media = "image/svg+xml" if name.endswith(".svg") else "image/png"
-    return FileResponse(path, media_type=media)
+    return FileResponse(path, media_type=media, headers={
+        "Content-Disposition": content_disposition(f"hitchfit-{row.id}-{name}")})
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
@@ -27,7 +26,9 @@ from app.run_store import (
     store_upload,
 )
 from app.schemas import RunOut
+from app.security_headers import content_disposition
 from app.tables import RunRow
+from model import csvsafe
 from model.jsonsafe import json_safe
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -221,12 +222,12 @@ def get_run_data(
     cols = run_columns(run, names or None)
     if fmt == "csv":
         buf = io.StringIO()
-        writer = csv.writer(buf, lineterminator="\n")
+        writer = csvsafe.writer(buf)  # channel names are the file's, and may look like formulas
         writer.writerow([c for c, _, _ in cols])
         for i in range(run.n_samples):
             writer.writerow([_fmt(v[i]) for _, _, v in cols])
         return Response(buf.getvalue(), media_type="text/csv; charset=utf-8",
-                        headers={"Content-Disposition": f'inline; filename="{run_id}.csv"'})
+                        headers={"Content-Disposition": content_disposition(f"{row.id}.csv")})
     body = {
         "run_id": row.id,
         "name": row.name,
