@@ -6,7 +6,7 @@ from this server or embedded as ``data:``; its one inline style sheet), and the 
 whose scripts, style sheet and favicon this server hosts itself (see :mod:`app.docs_pages`);
 their inline start-up script is allowed by its hash, computed from the page as sent, so the
 policy follows the page when FastAPI changes it. Downloads name their file with
-:func:`content_disposition`. See ``docs/security-headers.md``.
+:func:`content_disposition`. See ``docs/serving.md``.
 """
 
 from __future__ import annotations

@@ -74,6 +74,24 @@ class Settings(BaseSettings):
         default_factory=list,
         description="Origins allowed by CORS, comma-separated (empty: CORS off).",
     )
+    # uvicorn reads headers as long as a client likes: these bound what slow or idle clients can
+    # hold; an exposed server belongs behind a reverse proxy with a header timeout
+    # (docs/serving.md).
+    limit_concurrency: int = Field(
+        200, ge=1, le=100_000,
+        description="Most connections (and requests) `hitchfit serve` serves at once; beyond "
+        "it uvicorn answers 503 at once instead of queueing.")
+    backlog: int = Field(
+        128, ge=1, le=65535,
+        description="Connections the operating system queues before `hitchfit serve` accepts "
+        "them.")
+    timeout_keep_alive_s: int = Field(
+        5, ge=1, le=3600,
+        description="An idle keep-alive connection is closed after this many seconds.")
+    max_header_kb: int = Field(
+        16, ge=1, le=1024,
+        description="Largest request head (request line and headers) `hitchfit serve` reads, "
+        "KiB; a longer one is refused with 400.")
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
         "info", description="uvicorn log level for `hitchfit serve`.")
 

@@ -5,7 +5,7 @@ or carriage return lead some of them to one), so a run named ``=HYPERLINK("http:
 would become a live link in ``runs.csv``. Following OWASP's advice on CSV injection, such a text
 cell gets a leading ``'``, which spreadsheets show as the text itself. Numbers are written as
 they are: ``-512.0`` is a number to a spreadsheet, not a formula, and the files stay numeric.
-See ``docs/csv-output.md``.
+See ``docs/serving.md``.
 """
 
 from __future__ import annotations

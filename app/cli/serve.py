@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None:
         os.environ["HITCHFIT_WORKERS"] = str(args.workers)
 
+    from app.db import DatabaseUnreachable, check_reachable
     from app.main import create_app
     from app.settings import get_settings
 
@@ -49,6 +50,25 @@ def run(args: argparse.Namespace) -> int:
             print(f"hitchfit serve: error: {name}={err.get('input')!r}: {err['msg']}",
                   file=sys.stderr)
         return 2
+    try:
+        # Before uvicorn: a lifespan that fails prints its whole traceback.
+        check_reachable(settings.resolved_database_url)
+    except DatabaseUnreachable as exc:
+        print(f"hitchfit serve: error: {exc}\nhitchfit serve: {exc.hint}", file=sys.stderr)
+        return 1
     uvicorn.run(create_app(settings), host=args.host, port=args.port,
-                log_level=args.log_level or settings.log_level, proxy_headers=False)
+                log_level=args.log_level or settings.log_level, **uvicorn_limits(settings))
     return 0
+
+
+def uvicorn_limits(settings) -> dict:
+    """The keywords of ``uvicorn.run`` that bound what clients can hold (``HITCHFIT_*``)."""
+    return {
+        # h11, whether or not httptools is installed: only h11 bounds the request head.
+        "http": "h11",
+        "h11_max_incomplete_event_size": settings.max_header_kb * 1024,
+        "limit_concurrency": settings.limit_concurrency,
+        "backlog": settings.backlog,
+        "timeout_keep_alive": settings.timeout_keep_alive_s,
+        "proxy_headers": False,
+    }
