@@ -24,6 +24,7 @@ from starlette.routing import Match
 
 from app import errors
 from model.errors import RunFormatError
+from model.formats.zipped import UnsafeZipError, ZipLimitError, ZipRefusedError
 from optim.result import FitInputError
 
 __all__ = [
@@ -131,8 +132,34 @@ _DOMAIN: list[tuple[type[Exception], int, str, str | None]] = [
 ]
 
 
+# Which setting or fixed limit each ZipLimitError.limit is.
+_ZIP_LIMITS = {
+    "unzipped_bytes": ("HITCHFIT_MAX_UNZIPPED_MB", "raise HITCHFIT_MAX_UNZIPPED_MB on the server "
+                       "or upload the runs in several zips"),
+    "members": ("zip-members", "upload the runs in several zips"),
+    "ratio": ("zip-compression-ratio", "a run file does not compress that much: zip the run "
+              "files themselves"),
+}
+
+
+def zip_problem(exc: ZipRefusedError) -> ProblemError:
+    """A zip refused as a whole: 413 over a limit (naming it), 422 for an unsafe member."""
+    base = run_format_problem(exc)
+    if isinstance(exc, ZipLimitError):
+        limit, advice = _ZIP_LIMITS.get(exc.limit, (exc.limit, "split the zip"))
+        return ProblemError(413, f"{base.detail}; nothing was stored: {advice}",
+                            kind="zip-limit", title="Zip over a limit", file=exc.source,
+                            location=exc.location, limit=limit, allowed=exc.allowed,
+                            found=exc.found)
+    return ProblemError(422, base.detail, kind="unsafe-zip", title="Unsafe zip",
+                        file=exc.source, location=exc.location)
+
+
 def domain_problem(exc: Exception) -> ProblemError:
     """The problem for an error of the layers below the routes (see the module docstring)."""
+    # Before RunFormatError, which they subclass.
+    if isinstance(exc, ZipRefusedError) and isinstance(exc, UnsafeZipError | ZipLimitError):
+        return zip_problem(exc)
     if isinstance(exc, RunFormatError):
         return run_format_problem(exc)
     for cls, status, kind, title in _DOMAIN:
@@ -230,7 +257,7 @@ _DESCRIPTIONS = {
     404: "No such resource.",
     409: "Conflicts with the resource's current state.",
     413: "The request body is over its limit: `HITCHFIT_MAX_UPLOAD_MB` for an upload, 1 MiB for "
-         "a JSON body.",
+         "a JSON body; or an uploaded zip is over one of its limits (`limit` names it).",
     415: "Wrong content type.",
     422: "The request cannot be used as sent; `detail` says what to change.",
     503: "A dependency (the database) is unavailable.",

@@ -25,6 +25,7 @@ from app.blobs import BlobStore, DamagedBlobError
 from app.errors import NotFound, RunBytesLost, UnknownChannel, UnknownRuns, UploadRejected
 from app.tables import RunFileRow, RunRow, new_id, utcnow
 from model.errors import RunFormatError
+from model.formats.zipped import ZipLimits, is_zip, read_zip
 from model.jsonsafe import json_safe
 from model.run import Run
 from model.summary import summarize  # the same record as `hitchfit inspect --json`
@@ -33,6 +34,7 @@ from model.units import SI_UNITS, si_factor
 __all__ = [
     "CANONICAL_COLUMNS",
     "StoredUpload",
+    "StoredZip",
     "clean_file_name",
     "delete_run",
     "delete_run_blobs",
@@ -44,11 +46,15 @@ __all__ = [
     "rows_by_id",
     "run_columns",
     "store_upload",
+    "store_zip",
 ]
 
 log = logging.getLogger("hitchfit.app")
 
 MAX_FILES_PER_RUN = 2
+
+ONE_RUN = ("one CSV, MAT or MDF4 (.mf4) file, or an .erd+.bin pair, or a .vs+.vsb pair")
+"""What one run's upload is, for messages."""
 
 CANONICAL_COLUMNS: dict[str, tuple[str, str]] = {
     "time_s": ("time_s", "s"),
@@ -110,12 +116,14 @@ def read_upload(files: Sequence[tuple[str, bytes]], *, name: str | None = None,
         A file that cannot be read or used, naming it and where.
     """
     if not files:
-        raise UploadRejected("no file uploaded: send the run as multipart field 'files' (one "
-                             "CSV or MAT, or an .erd+.bin pair, or a .vs+.vsb pair)")
+        raise UploadRejected(f"no file uploaded: send the run as multipart field 'files' "
+                             f"({ONE_RUN}), or one .zip of runs")
+    if len(files) > 1 and any(is_zip(data) for _, data in files):
+        raise UploadRejected("a .zip is uploaded alone: send it as the only file of the request "
+                             "(it may hold any number of runs)")
     if len(files) > MAX_FILES_PER_RUN:
-        raise UploadRejected(f"{len(files)} files uploaded as one run; a run is one CSV or MAT "
-                             "file, or an .erd+.bin pair, or a .vs+.vsb pair: upload one run per "
-                             "request")
+        raise UploadRejected(f"{len(files)} files uploaded as one run; a run is {ONE_RUN}: "
+                             "upload one run per request, or all of them in one .zip")
     named: dict[str, bytes] = {}
     for i, (fname, data) in enumerate(files):
         clean = clean_file_name(fname, i)
@@ -131,8 +139,8 @@ def read_upload(files: Sequence[tuple[str, bytes]], *, name: str | None = None,
     except Exception as exc:  # a reader bug must still answer the caller, not crash the request
         log.exception("reader failed on upload %s", ", ".join(named))
         raise RunFormatError(f"the file could not be read ({type(exc).__name__}: {exc}); check "
-                             "that it is a TruckSim CSV, ERD, VS or MAT output",
-                             source=", ".join(named)) from exc
+                             "that it is a TruckSim/CarSim CSV, ERD, VS or MAT output or an MDF4 "
+                             "(.mf4) measurement", source=", ".join(named)) from exc
     return run, named, build
 
 
@@ -140,6 +148,82 @@ def store_upload(factory: sessionmaker[Session], blobs: BlobStore,
                  files: Sequence[tuple[str, bytes]], **kwargs: Any) -> StoredUpload:
     """Validate an upload and store it; the same upload twice returns the first run."""
     run, named, build = read_upload(files, **kwargs)
+    return _store_run(factory, blobs, run, named, build)
+
+
+@dataclass
+class StoredZip:
+    """The runs of one zip (member path, stored run) and its skipped members."""
+
+    runs: list[tuple[str, StoredUpload]]
+    skipped: list[dict[str, str]]
+
+
+def store_zip(factory: sessionmaker[Session], blobs: BlobStore, data: bytes, *, source: str,
+              max_unzipped_bytes: int, name: str | None = None,
+              payload_kg: float | None = None, speed_kmh: float | None = None,
+              channel_map: dict[str, str] | None = None) -> StoredZip:
+    """Read every run of a zip (:func:`model.formats.zipped.read_zip`) and store each.
+
+    Payload, speed and channel map apply to every run. A zip refused as a whole (unsafe, over a
+    limit, unreadable) stores nothing; a run already stored is returned as it is. If storing
+    fails part way, the runs this call created are removed again.
+
+    Raises
+    ------
+    UnsafeZipError, ZipLimitError
+        The zip as a whole is refused.
+    UploadRejected
+        A ``name`` (each run is named from its header or folder), or no run in the zip.
+    RunFormatError
+        Not a readable zip.
+    """
+    if name:
+        raise UploadRejected("a name cannot be given with a .zip: each run in it is named from "
+                             "its title, else its folder; rename the runs' folders or upload "
+                             "the run alone to name it")
+    limits = ZipLimits(max_unzipped_bytes=max_unzipped_bytes)
+    cmap = dict(sorted(channel_map.items())) if channel_map else None
+    try:
+        contents = read_zip(data, source=source, limits=limits, payload_kg=payload_kg,
+                            speed_kmh=speed_kmh, channel_map=cmap)
+    except RunFormatError:
+        raise
+    except Exception as exc:  # a reader bug must still answer the caller, not crash the request
+        log.exception("reading zip %s failed", source)
+        raise RunFormatError(f"the zip could not be read ({type(exc).__name__}: {exc})",
+                             source=source) from exc
+    if not contents.runs:
+        raise UploadRejected(f"no run in {source}: {len(contents.skipped)} member(s), none a run "
+                             f"({ONE_RUN}); 'skipped' says why for each",
+                             file=source, skipped=contents.skipped)
+    stored: list[tuple[str, StoredUpload]] = []
+    try:
+        for zr in contents.runs:
+            named = {clean_file_name(path, i): blob for i, (path, blob) in enumerate(zr.files.items())}
+            stored.append((next(iter(zr.files)), _store_run(factory, blobs, zr.run, named,
+                                                            dict(zr.build))))
+    except BaseException:
+        _forget_created([s for _, s in stored if s.created], factory, blobs)
+        raise
+    return StoredZip(runs=stored, skipped=contents.skipped)
+
+
+def _forget_created(created: Sequence[StoredUpload], factory: sessionmaker[Session],
+                    blobs: BlobStore) -> None:
+    digests: list[str] = []
+    with factory() as session:
+        for s in created:
+            row = session.get(RunRow, s.row.id)
+            if row is not None:
+                digests += delete_run(session, row)
+        session.commit()
+    delete_run_blobs(factory, blobs, digests)
+
+
+def _store_run(factory: sessionmaker[Session], blobs: BlobStore, run: Run,
+               named: dict[str, bytes], build: dict[str, Any]) -> StoredUpload:
+    """Store one validated run (blobs, then its row); an identical upload returns the first."""
     summary = json_safe(summarize(run))
     primary = run.raw.source if run.raw.source in named else next(iter(named))
     order = [primary] + [n for n in named if n != primary]

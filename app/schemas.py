@@ -23,7 +23,10 @@ __all__ = [
     "PSOSettings",
     "RunFile",
     "RunOut",
+    "SkippedMember",
     "Window",
+    "ZipRunOut",
+    "ZipUploadOut",
 ]
 
 FitStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -85,6 +88,26 @@ class RunOut(BaseModel):
     channel_map: dict[str, str] = Field(..., description="Role -> channel actually used.")
     warnings: list[str]
     created_at: datetime
+
+
+class ZipRunOut(RunOut):
+    """A run of an uploaded zip: the stored run, the member it was read from, whether it is new."""
+
+    member: str = Field(..., description="Path of the run's (header) file inside the zip.")
+    created: bool = Field(..., description="False when the same run was stored before: that run.")
+
+
+class SkippedMember(BaseModel):
+    member: str = Field(..., description="Path inside the zip.")
+    reason: str = Field(..., description="Why it is not a run (not a run file, unreadable, a "
+                        "zip inside the zip, a data file without its header).")
+
+
+class ZipUploadOut(BaseModel):
+    """What one uploaded `.zip` gave: every run in it, and the members that are not runs."""
+
+    runs: list[ZipRunOut]
+    skipped: list[SkippedMember]
 
 
 # -- fits ------------------------------------------------------------------------------------

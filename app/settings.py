@@ -47,6 +47,9 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(
         100.0, gt=0, description="Largest upload request (all files of one run together), MB."
     )
+    max_unzipped_mb: float = Field(
+        512.0, gt=0, description="Largest total uncompressed size of an uploaded `.zip` of "
+        "runs, MB (MiB); its compressed size counts against HITCHFIT_MAX_UPLOAD_MB.")
     workers: int = Field(
         default_factory=_default_workers, ge=1, le=64,
         description="Worker processes that run fits (fits beyond this wait queued).",
@@ -115,6 +118,10 @@ class Settings(BaseSettings):
     @property
     def max_upload_bytes(self) -> int:
         return int(self.max_upload_mb * 1024 * 1024)
+
+    @property
+    def max_unzipped_bytes(self) -> int:
+        return int(self.max_unzipped_mb * 1024 * 1024)
 
     @property
     def blob_dir(self) -> Path:

@@ -18,17 +18,20 @@ from app.errors import Conflict
 from app.problems import RUN_BYTES_LOST_EXAMPLE, ProblemError, problem_responses
 from app.run_store import (
     CANONICAL_COLUMNS,
+    clean_file_name,
     delete_run,
     delete_run_blobs,
     get_row,
     rebuild_run,
     run_columns,
     store_upload,
+    store_zip,
 )
-from app.schemas import RunOut
+from app.schemas import RunOut, SkippedMember, ZipRunOut, ZipUploadOut
 from app.security_headers import content_disposition
 from app.tables import RunRow
 from model import csvsafe
+from model.formats.zipped import is_zip
 from model.jsonsafe import json_safe
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -86,9 +89,19 @@ def _channel_map(text: str | None) -> dict[str, str] | None:
     return value
 
 
-_UPLOAD_DOC = """Upload one run: one CSV or MAT file, or an `.erd` + `.bin` pair, or a `.vs` + `.vsb`
-pair, as multipart field `files` (repeat it for a pair). The format is detected from the content;
-file names only pair the files and appear in messages.
+_UPLOAD_DOC = """Upload one run: one CSV, MAT or MDF4 (`.mf4`) file, or an `.erd` + `.bin` pair, or a
+`.vs` + `.vsb` pair, as multipart field `files` (repeat it for a pair). The format is detected
+from the content; file names only pair the files and appear in messages.
+
+Or upload many runs at once: one `.zip` of run files (a TruckSim/CarSim `Results` folder with
+its `Run_<uuid>` folders, or any tree of runs) as the only file. Every run in it is stored and
+the answer is `{"runs": [...], "skipped": [{"member", "reason"}]}` (201 if any run is new, 200
+if all were stored before): each run is named from its title, else its folder; payload and speed
+from the form fields (for every run), else a `manifest.json` in the zip, else a thesis-style
+name. Members that are not runs (`.par` files, pictures, a zip inside the zip) or cannot be read
+are listed in `skipped` with the reason. A zip with an absolute, `..` or link member is a 422;
+one over a limit (uncompressed size `HITCHFIT_MAX_UNZIPPED_MB`, 5000 members, a compression
+ratio of 100) is a 413 naming the limit; nothing is stored then.
 
 Payload and initial speed come from the form fields if given, else from a thesis-style name
 (`BR20080` = 20 000 kg at 80 km/h) in the file name or title. `channel_map` renames roles to the
@@ -100,14 +113,15 @@ record or channel; nothing is stored then.
 
     curl -F files=@BR20080.csv http://127.0.0.1:8000/runs
     curl -F files=@run.erd -F files=@run.bin -F payload_kg=20000 http://127.0.0.1:8000/runs
+    curl -F files=@Results.zip -F payload_kg=20000 http://127.0.0.1:8000/runs
 """
 
 
 @router.post(
     "",
     status_code=201,
-    response_model=RunOut,
-    summary="Upload a run",
+    response_model=RunOut | ZipUploadOut,
+    summary="Upload a run (or a zip of runs)",
     description=_UPLOAD_DOC,
     dependencies=[Depends(require_multipart)],
     openapi_extra={"requestBody": {"content": {"multipart/form-data": {"example": {
@@ -125,13 +139,14 @@ async def upload_run(
     response: Response,
     services: ServicesDep,
     files: Annotated[list[UploadFile], File(
-        description="The run's file(s): one .csv/.mat, or .erd + .bin, or .vs + .vsb.")],
+        description="The run's file(s): one .csv/.mat/.mf4, or .erd + .bin, or .vs + .vsb; or "
+        "one .zip of runs.")],
     payload_kg: Annotated[float | None, Form(ge=0, le=1e6, description="Cargo mass (kg).",
                                              examples=[20000])] = None,
     speed_kmh: Annotated[float | None, Form(gt=0, le=1000, description="Initial speed (km/h).",
                                             examples=[80])] = None,
     name: Annotated[str | None, Form(max_length=255, description="Run name (default: the file "
-                                     "name's stem).", examples=["BR20080"])] = None,
+                                     "name's stem; not with a zip).", examples=["BR20080"])] = None,
     channel_map: Annotated[str | None, Form(
         max_length=10_000, description='JSON object role -> channel, e.g. {"brake": "PbkCh_L1"}; '
         'roles: speed, accel, hitch_fx, hitch_fz, brake, station, trailer_speed, trailer_accel.',
@@ -141,6 +156,17 @@ async def upload_run(
     uploads = []
     for f in files:
         uploads.append((f.filename or "", await f.read()))
+    if len(uploads) == 1 and is_zip(uploads[0][1]):
+        source = clean_file_name(uploads[0][0], 0)
+        got = await run_in_threadpool(
+            store_zip, services.factory, services.blobs, uploads[0][1], source=source,
+            max_unzipped_bytes=services.settings.max_unzipped_bytes, name=name or None,
+            payload_kg=payload_kg, speed_kmh=speed_kmh, channel_map=cmap)
+        response.status_code = 201 if any(s.created for _, s in got.runs) else 200
+        return ZipUploadOut(
+            runs=[ZipRunOut(**run_out(s.row).model_dump(), member=member, created=s.created)
+                  for member, s in got.runs],
+            skipped=[SkippedMember(**item) for item in got.skipped])
     stored = await run_in_threadpool(
         store_upload, services.factory, services.blobs, uploads, name=name or None,
         payload_kg=payload_kg, speed_kmh=speed_kmh, channel_map=cmap)
