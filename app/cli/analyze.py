@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     if args.tare_kg is not None:
         kwargs["tare_kg"] = args.tare_kg
     try:
-        runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel))
+        runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel),
+                         command="analyze")
         analysis = analyze_runs(runs, **kwargs)
         written = write_analysis(analysis, runs, args.out, plots=not args.no_plots)
     except (RunFormatError, CliError) as exc:

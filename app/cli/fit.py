@@ -15,6 +15,7 @@ from typing import Any
 
 from app.cli._args import float_arg, key_value, positive_int
 from app.cli._terminal import progress_bar
+from app.cli._zips import is_zip_path, zip_runs
 from model.errors import RunFormatError
 from model.run import ROLE_QUANTITIES, Run
 from optim.options import DEFAULT_MODEL, FitRequestError, RunMeta, check_run_names
@@ -80,7 +81,8 @@ def bound_arg(text: str) -> tuple[str, tuple[float, float]]:
 
 def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("inputs", nargs="+", metavar="INPUT",
-                        help="run files (CSV, ERD, VS, MAT) or directories of them")
+                        help="run files (CSV, ERD, VS, MAT, MDF4), directories of them, or .zip "
+                        "files of runs (e.g. a TruckSim Results folder)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR",
                         help="directory to write into (created if missing)")
     parser.add_argument("--payload-kg", type=float_arg, metavar="N",
@@ -92,8 +94,9 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,
-              channel_map: dict[str, str] | None = None) -> list[Run]:
-    """Read every run of ``inputs`` (files or directories).
+              channel_map: dict[str, str] | None = None, command: str = "fit") -> list[Run]:
+    """Read every run of ``inputs`` (files, directories, or zips of runs: the members a zip
+    skips are warnings on stderr).
 
     Raises
     ------
@@ -105,19 +108,27 @@ def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,
     from model.formats import expand_inputs, read_run
 
     runs: list[Run] = []
-    origin: list[Path] = []
-    for path, kwargs in expand_inputs(inputs):
+    origin: list[str] = []
+    zips = [given for given in inputs if is_zip_path(given)]
+    # files and directories first (expanded together, so a file named twice is read once)
+    for path, kwargs in expand_inputs([g for g in inputs if g not in zips]):
         kw = dict(kwargs)
         if payload_kg is not None:
             kw["payload_kg"] = payload_kg
         try:
             run = read_run(path, channel_map=channel_map or None, **kw)
         except OSError as exc:
-            raise RunFormatError(f"cannot read the file: {exc.strerror or exc}", source=str(path)) from None
-        origin.append(path)
+            raise RunFormatError(f"cannot read the file: {exc.strerror or exc}",
+                                 source=str(path)) from None
+        origin.append(str(path))
         runs.append(run)
+    for given in zips:
+        for where, run in zip_runs(given, command=command, payload_kg=payload_kg,
+                                   channel_map=channel_map):
+            origin.append(where)
+            runs.append(run)
     try:
-        check_run_names([RunMeta(r.name, source=str(p)) for r, p in zip(runs, origin, strict=True)])
+        check_run_names([RunMeta(r.name, source=p) for r, p in zip(runs, origin, strict=True)])
     except FitRequestError as exc:
         raise CliError(str(exc)) from None
     return runs

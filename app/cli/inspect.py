@@ -12,9 +12,10 @@ import sys
 from typing import Any
 
 from app.cli._args import float_arg, key_value
+from app.cli._zips import is_zip_path, zip_runs
 from model.errors import RunFormatError
 from model.formats import expand_inputs, read_raw
-from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, build_run
+from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, Run, build_run
 from model.summary import summarize
 
 HELP = "show format, samples, channels, load case and braking figures of run files"
@@ -26,7 +27,8 @@ def _channel_arg(text: str) -> tuple[str, str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="+", metavar="FILE",
-                        help="run files (.csv, .erd, .vs, .mat; format by content) or directories")
+                        help="run files (.csv, .erd, .vs, .mat, .mf4; format by content), "
+                        "directories, or .zip files of runs")
     parser.add_argument("--json", action="store_true", help="print a JSON array, one object per run")
     parser.add_argument("--payload-kg", type=float_arg, default=None,
                         help="payload of every run (default: BRmmsss name, or manifest.json)")
@@ -68,6 +70,12 @@ def _table(rec: dict[str, Any]) -> str:
     return "\n".join([rec["name"], *(f"  {k:<{width}}  {v}" for k, v in rows)])
 
 
+def _record(one: Run) -> dict[str, Any]:
+    for warning in one.metadata.get("warnings", []):
+        print(f"hitchfit: warning: {one.name}: {warning}", file=sys.stderr)
+    return summarize(one)  # the same record the service stores
+
+
 def run(args: argparse.Namespace) -> int:
     channel_map = dict(args.channel)
     unknown = sorted(set(channel_map) - set(DEFAULT_CHANNELS))
@@ -77,12 +85,22 @@ def run(args: argparse.Namespace) -> int:
         return 2
     records: list[dict[str, Any]] = []
     failed = 0
+    zips = [given for given in args.files if is_zip_path(given)]
     try:
-        inputs = expand_inputs(args.files)
+        # files and directories first (expanded together, so a file named twice is read once)
+        runs: list[Any] = list(expand_inputs([g for g in args.files if g not in zips]))
+        for given in zips:
+            runs += [run for _, run in zip_runs(
+                given, command="inspect", payload_kg=args.payload_kg,
+                speed_kmh=args.speed_kmh, channel_map=channel_map)]
     except RunFormatError as exc:
         print(f"hitchfit: error: {exc}", file=sys.stderr)
         return 2
-    for path, kwargs in inputs:
+    for item in runs:
+        if isinstance(item, Run):  # read from a zip already
+            records.append(_record(item))
+            continue
+        path, kwargs = item
         if args.payload_kg is not None:
             kwargs["payload_kg"] = args.payload_kg
         if args.speed_kmh is not None:
@@ -94,9 +112,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"hitchfit: error: {exc}", file=sys.stderr)
             failed += 1
             continue
-        for warning in one.metadata.get("warnings", []):
-            print(f"hitchfit: warning: {one.name}: {warning}", file=sys.stderr)
-        records.append(summarize(one))  # the same record the service stores
+        records.append(_record(one))
     if args.json:
         print(json.dumps(records, indent=2, allow_nan=False))
     else:
