@@ -117,6 +117,19 @@ record or channel; nothing is stored then.
 """
 
 
+_RUN_EXAMPLE = RunOut.model_config["json_schema_extra"]["examples"][0]
+_UPLOAD_EXAMPLES = {
+    "run": {"summary": "One run", "value": _RUN_EXAMPLE},
+    "zip": {"summary": "A zip of runs", "value": {
+        "runs": [{**_RUN_EXAMPLE, "name": "BR20080 hitchfit reference: 20000 kg cargo, 80 km/h",
+                  "member": "Results/Run_3f2a9c1e-6b7d-4e1a-9c2f-0a1b2c3d4e5f/LastRun.erd",
+                  "created": True}],
+        "skipped": [{"member": "Results/Run_3f2a9c1e-6b7d-4e1a-9c2f-0a1b2c3d4e5f/LastRun.par",
+                     "reason": "not a run: unknown format: text whose first line is 'PARSFILE'"}],
+    }},
+}
+
+
 @router.post(
     "",
     status_code=201,
@@ -129,9 +142,11 @@ record or channel; nothing is stored then.
         "payload_kg": 20000, "speed_kmh": 80, "channel_map": '{"brake": "PbkCh_L1"}'}}}}},
     responses={
         200: {"model": RunOut, "description": "The same upload was stored before: that run."},
-        201: {"description": "Stored; `Location` is the new run.",
-              "headers": {"Location": {"description": "/runs/{id}",
-                                       "schema": {"type": "string"}}}},
+        201: {"description": "Stored; `Location` is the new run. A zip: every run in it, and "
+                             "the members skipped.",
+              "headers": {"Location": {"description": "/runs/{id} (not for a zip)",
+                                       "schema": {"type": "string"}}},
+              "content": {"application/json": {"examples": _UPLOAD_EXAMPLES}}},
         **problem_responses(400, 401, 413, 415, 422),
     },
 )
