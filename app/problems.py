@@ -248,7 +248,9 @@ def install_problem_handlers(app: FastAPI) -> None:
                       request.url.path, incident)
         return problem_response(500, f"unexpected server error (incident {incident}); this is a "
                                 "bug in hitchfit, please report it with the incident id",
-                                kind="internal", instance=request.url.path, incident=incident)
+                                kind="internal", instance=request.url.path, incident=incident,
+                                # this answer leaves outside app.security_headers: say it here
+                                headers={"X-Content-Type-Options": "nosniff"})
 
 
 _DESCRIPTIONS = {
