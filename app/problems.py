@@ -20,9 +20,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from app import errors
 from model.errors import RunFormatError
+from model.formats.zipped import UnsafeZipError, ZipLimitError, ZipRefusedError
 from optim.result import FitInputError
 
 __all__ = [
@@ -130,8 +132,34 @@ _DOMAIN: list[tuple[type[Exception], int, str, str | None]] = [
 ]
 
 
+# Which setting or fixed limit each ZipLimitError.limit is.
+_ZIP_LIMITS = {
+    "unzipped_bytes": ("HITCHFIT_MAX_UNZIPPED_MB", "raise HITCHFIT_MAX_UNZIPPED_MB on the server "
+                       "or upload the runs in several zips"),
+    "members": ("zip-members", "upload the runs in several zips"),
+    "ratio": ("zip-compression-ratio", "a run file does not compress that much: zip the run "
+              "files themselves"),
+}
+
+
+def zip_problem(exc: ZipRefusedError) -> ProblemError:
+    """A zip refused as a whole: 413 over a limit (naming it), 422 for an unsafe member."""
+    base = run_format_problem(exc)
+    if isinstance(exc, ZipLimitError):
+        limit, advice = _ZIP_LIMITS.get(exc.limit, (exc.limit, "split the zip"))
+        return ProblemError(413, f"{base.detail}; nothing was stored: {advice}",
+                            kind="zip-limit", title="Zip over a limit", file=exc.source,
+                            location=exc.location, limit=limit, allowed=exc.allowed,
+                            found=exc.found)
+    return ProblemError(422, base.detail, kind="unsafe-zip", title="Unsafe zip",
+                        file=exc.source, location=exc.location)
+
+
 def domain_problem(exc: Exception) -> ProblemError:
     """The problem for an error of the layers below the routes (see the module docstring)."""
+    # Before RunFormatError, which they subclass.
+    if isinstance(exc, ZipRefusedError) and isinstance(exc, UnsafeZipError | ZipLimitError):
+        return zip_problem(exc)
     if isinstance(exc, RunFormatError):
         return run_format_problem(exc)
     for cls, status, kind, title in _DOMAIN:
@@ -150,6 +178,21 @@ def domain_problem(exc: Exception) -> ProblemError:
 def _loc_text(loc: Any) -> str:
     parts = [str(p) for p in loc if p not in ("body",)] or [str(p) for p in loc]
     return ".".join(parts)
+
+
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route answers on the request's path. Routes are split per method, and
+    the router's own 405 names only the first route it tried; asking every route about every
+    method finds them all."""
+    methods = []
+    for method in _METHODS:
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
+            methods.append(method)
+    return methods
 
 
 def install_problem_handlers(app: FastAPI) -> None:
@@ -172,7 +215,11 @@ def install_problem_handlers(app: FastAPI) -> None:
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no route {request.url.path}; the routes are listed at /docs"
         elif exc.status_code == 405:
-            detail = f"{request.method} is not allowed on {request.url.path}; see /docs"
+            allowed = allowed_methods(request)
+            detail = (f"{request.method} is not allowed on {request.url.path}; allowed: "
+                      f"{', '.join(allowed)} (see /docs)")
+            return problem_response(405, detail, instance=request.url.path,
+                                    headers={"Allow": ", ".join(allowed)})
         elif exc.status_code == 400 and "parsing the body" in detail:
             detail = ("the request body could not be parsed: send multipart/form-data for "
                       "uploads and a JSON object (Content-Type: application/json) elsewhere")
@@ -201,7 +248,9 @@ def install_problem_handlers(app: FastAPI) -> None:
                       request.url.path, incident)
         return problem_response(500, f"unexpected server error (incident {incident}); this is a "
                                 "bug in hitchfit, please report it with the incident id",
-                                kind="internal", instance=request.url.path, incident=incident)
+                                kind="internal", instance=request.url.path, incident=incident,
+                                # this answer leaves outside app.security_headers: say it here
+                                headers={"X-Content-Type-Options": "nosniff"})
 
 
 _DESCRIPTIONS = {
@@ -210,7 +259,7 @@ _DESCRIPTIONS = {
     404: "No such resource.",
     409: "Conflicts with the resource's current state.",
     413: "The request body is over its limit: `HITCHFIT_MAX_UPLOAD_MB` for an upload, 1 MiB for "
-         "a JSON body.",
+         "a JSON body; or an uploaded zip is over one of its limits (`limit` names it).",
     415: "Wrong content type.",
     422: "The request cannot be used as sent; `detail` says what to change.",
     503: "A dependency (the database) is unavailable.",
