@@ -29,6 +29,7 @@ import struct
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -308,7 +309,7 @@ def parse_mdf(data: bytes, source: str) -> RawRun:
     finally:
         mdf.close()
     names = [n for g in groups for n in g.names]
-    twice = first_duplicate([n.lower() for n in names])
+    twice = first_duplicate(names)  # case matters, as in the other formats (Vx and vx are two)
     if twice is not None:
         i, j = twice
         where = [g.label for g in groups if names[i] in g.names or names[j] in g.names]
@@ -365,6 +366,9 @@ def _read_groups(mdf, source: str) -> tuple[list[MdfGroup], str]:
     return groups, _plain(getattr(mdf.header, "description", ""))
 
 
+_EPOCH = datetime(2000, 1, 1, tzinfo=UTC)
+
+
 def write_mdf_groups(groups: Sequence[MdfGroup], path: str | Path, *, title: str = "",
                      version: str = "4.10") -> list[Path]:
     """Write channel groups, each with its own time master, as an MDF file; returns ``[path]``.
@@ -385,7 +389,19 @@ def write_mdf_groups(groups: Sequence[MdfGroup], path: str | Path, *, title: str
                               name=name, unit=unit or "")
                        for j, (name, unit) in enumerate(zip(group.names, group.units, strict=True))]
             mdf.append(signals, comment=group.comment)
-        mdf.save(path, overwrite=True)
+        # Fixed times in the header and the history block: the same run writes the same bytes
+        # (hitchfit's other writers do too; the property tests mutate files byte by byte).
+        mdf.header.start_time = _EPOCH
+        if version >= "4.00":
+            from asammdf.blocks.v4_blocks import FileHistory
+
+            history = FileHistory()
+            history.abs_time = 0
+            history.comment = "<FHcomment><TX>created</TX><tool_id>hitchfit</tool_id></FHcomment>"
+            mdf.file_history.append(history)
+            mdf.save(path, overwrite=True, add_history_block=False)
+        else:
+            mdf.save(path, overwrite=True)
     finally:
         mdf.close()
     return [path]

@@ -234,7 +234,7 @@ def test_a_channel_group_without_time_is_refused(raws, tmp_path):
 
 def test_two_channels_of_one_name_are_refused(raws, tmp_path):
     slow, fast = logger_groups(raws[0])
-    clash = MdfGroup(slow.time_s, ("VehSpd", "AccX", "TrlSpd", "TrlAcc", "kingpinfx"), slow.units,
+    clash = MdfGroup(slow.time_s, ("VehSpd", "AccX", "TrlSpd", "TrlAcc", "KingpinFx"), slow.units,
                      slow.data, comment="CAN")
     write_mdf_groups([clash, fast], tmp_path / "clash.mf4")
     with pytest.raises(RunFormatError, match=r"two channels named 'KingpinFx' \(channel group 0 "
