@@ -16,9 +16,8 @@ at 1 kHz. Printed, in one run:
    the whitened search space (default) and in the plain box space.
 4. Nonlinear models (``lagged``; ``velocity`` with the load-transfer F_zh): the separable search
    against the full search, same budget: cost reached, gap to the better of the two, time; then
-   ``lagged`` against ``velocity`` per load case (cost, the lag's parameters, its effective delay
-   ``2 zeta / wn`` when the two are not separately identified, which parameters were searched in
-   log space).
+   ``lagged`` against ``velocity`` per load case (cost, the lag's delay ``tau`` with its standard
+   error, ``zeta``, the derived natural frequency, which parameters were searched in log space).
 5. A Table-3-style table of the reference fit over the 9 s after brake onset next to the thesis's
    numbers.
 
@@ -253,19 +252,20 @@ def main(argv=None) -> int:
           f"full {winners.count('full')}; default for nonlinear models: "
           f"{DEFAULT_NONLINEAR_METHOD}")
 
-    section("4b. lagged against velocity at 40 Hz (defaults; the lag searched in log space)")
+    section("4b. lagged against velocity at 40 Hz (defaults; the lag by its delay tau from 0)")
     velocity_rep = reports[("40 Hz", "default", "vectorised")]
     lagged_rep = lagged_reports[DEFAULT_NONLINEAR_METHOD][0]
     print(f"{'payload kg':>10} {'velocity N':>11} {'lagged N':>10} {'lag gain %':>10} "
-          f"{'wn rad/s':>9} {'zeta':>6} {'corr':>7} {'delay ms':>14} {'log-scaled':>11}")
+          f"{'tau ms':>14} {'zeta':>6} {'wn rad/s':>9} {'log-scaled':>11}")
     for v, lg in zip(velocity_rep.load_cases, lagged_rep.load_cases, strict=True):
-        d = lg.derived.get("lag_delay_s")
-        delay = (f"{1e3 * d['value']:.3g} ± {1e3 * d['std_error']:.2g}"
-                 if d and d["std_error"] is not None else "-")
+        se = lg.std_errors.get("tau")
+        delay = (f"{1e3 * lg.parameters['tau']:.3g} ± {1e3 * se:.2g}" if se is not None
+                 else f"{1e3 * lg.parameters['tau']:.3g}")
+        wn = lg.derived.get("wn", {}).get("value")
         print(f"{v.payload_kg:10.0f} {v.cost_rms_N:11.2f} {lg.cost_rms_N:10.2f} "
               f"{100 * (v.cost_rms_N - lg.cost_rms_N) / v.cost_rms_N:10.2f} "
-              f"{lg.parameters['wn']:9.4g} {lg.parameters['zeta']:6.3g} "
-              f"{lg.correlation['wn']['zeta']:7.4f} {delay:>14} {','.join(lg.pso.log_scaled):>11}")
+              f"{delay:>14} {lg.parameters['zeta']:6.3g} "
+              f"{wn if wn is not None else float('inf'):9.4g} {','.join(lg.pso.log_scaled):>11}")
 
     section("5. Table-3-style: velocity fit over the 9 s after brake onset (40 Hz) vs the thesis")
     rep = fit_runs(data["40 Hz"], FitOptions(window_s=(0.0, 9.0), compare=(), cross_validate=False))

@@ -117,6 +117,31 @@ def _identified_combinations(model: HitchModel, free_names: Sequence[str], theta
     return derived, notes
 
 
+def _derived_quantities(model: HitchModel, theta: np.ndarray, free_names: Sequence[str],
+                        unc: polish_mod.Uncertainty | None) -> dict[str, dict[str, Any]]:
+    """The model's :meth:`~model.hitch.HitchModel.derived_quantities` at ``theta`` (all
+    parameters, model order), with the delta method's standard error over the free ones among
+    their arguments (``None`` without a covariance, or where the value is not finite)."""
+    names = model.param_names
+    out: dict[str, dict[str, Any]] = {}
+    for q in model.derived_quantities():
+        x = np.array([theta[names.index(n)] for n in q.of], dtype=np.float64)
+        value = float(q.value(x))
+        se = None
+        if unc is not None and np.isfinite(value):
+            g = np.asarray(q.gradient(x), dtype=np.float64)
+            free = [k for k, n in enumerate(q.of) if n in free_names]
+            idx = [free_names.index(q.of[k]) for k in free]
+            cov = unc.covariance[np.ix_(idx, idx)]
+            if not np.all(np.isfinite(cov)):
+                cov = unc.pseudo_covariance[np.ix_(idx, idx)]
+            var = float(g[free] @ cov @ g[free]) if free else 0.0
+            se = float(np.sqrt(var)) if np.isfinite(var) and var >= 0 else None
+        out[q.name] = {"value": value, "std_error": se, "unit": q.unit,
+                       "description": q.description}
+    return out
+
+
 def fit_load_case(
     model: HitchModel,
     runs: Sequence[Run],
@@ -162,6 +187,7 @@ def fit_load_case(
     derived: dict[str, dict[str, Any]] = {}
     polish_info = None
     cond = None
+    unc = None
     if s.polish is not None:
         unc = polish_mod.uncertainty(s.evaluator, s.theta_free, s.polish.jacobian)
         for j, n in enumerate(free_names):
@@ -179,6 +205,7 @@ def fit_load_case(
             residual_lag1_autocorrelation=unc.lag1_autocorrelation,
             std_error_inflation=unc.inflation, dof=unc.dof,
         )
+    derived.update(_derived_quantities(model, s.theta, free_names, unc))
     warnings += bound_warnings(s)
     sw = s.swarm
     cut = sum(r == "time" for r in sw.stop_reasons)

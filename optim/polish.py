@@ -283,8 +283,8 @@ def identifiability_warnings(
     """Plain-language warnings naming the coefficients the data cannot tell apart.
 
     ``pair_notes`` maps a pair of names (in ``names`` order) to the warning given instead of the
-    generic one when that pair is correlated (e.g. the lag's ``wn`` and ``zeta``, whose
-    identified combination the caller reports). ``hints``: ``((names, why), ...)`` from the
+    generic one when that pair is correlated (a pair whose identified combination the caller
+    reports). ``hints``: ``((names, why), ...)`` from the
     model (:meth:`model.hitch.HitchModel.conditioning_hints`); the first whose names the weakest
     direction involves says why a fit is ill-conditioned.
     """

@@ -30,12 +30,9 @@ pyswarms 1.3.0 has three habits a service cannot live with (docs/domain.md, "pys
 The swarm searches a scaled space (:class:`SearchSpace`), never raw units: by default each
 dimension's bounds are mapped to ``[-1, 1]`` (:func:`box_space`), so coefficients that differ by
 six orders of magnitude move alike. A dimension whose bounds are both positive and more than a
-decade apart (:func:`log_scaled`: the lag's natural frequency, searched from a period of the run
-to four times the Nyquist frequency, ~0.5 to 503 rad/s at 40 Hz) is mapped by its logarithm: in
-linear coordinates nine tenths of the swarm would start above 50 rad/s and a slow lag would be
-found late if at all; in log coordinates every decade gets the same share, and the valley of
-equal delay ``2 zeta / wn`` along which a fast lag's two parameters trade off becomes a straight
-line. For linear coefficients :func:`whitened_space` goes further
+decade apart (:func:`log_scaled`: the lag's damping ratio, 0.1 to 2) is mapped by its logarithm,
+so every decade gets the same share of the swarm. A dimension that starts at 0 (the lag's delay,
+0 being no lag; K2) is searched linearly, so its bound, the simpler model, stays reachable. For linear coefficients :func:`whitened_space` goes further
 and rotates and scales them by the data (the eigenvectors of the weighted normal matrix), so that
 the cost's level sets become spheres: a swarm in box coordinates crawls along the narrow valleys
 that correlated regressors make (B24 against O_ff with a quasi-static F_zh), a swarm in whitened

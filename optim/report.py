@@ -3,9 +3,9 @@
 What a reader needs to judge a fit, in the spirit of lmfit's ``fit_report``: per load case the
 fit statistics (cost, the least-squares oracle and the gap to it with the bound on the
 oracle's rounding, PSO restarts and their spread, the parameters searched by their logarithm,
-condition number), the coefficients with standard errors and units, the derived quantities the
-runs identify where coefficients are not (the lag's delay ``2 zeta / wn``), the correlations
-worth a look and plain-language identifiability warnings, leave-one-speed-out cross-validation
+condition number), the coefficients with standard errors and units, the derived quantities
+(the lag's natural frequency ``2 zeta / tau``) and what the runs identify where coefficients are
+not, the correlations worth a look and plain-language identifiability warnings, leave-one-speed-out cross-validation
 and the comparison with the other models; across load cases a Table-3-style table with the
 thesis's columns (RMS model, RMS reference, the "percentage error") next to the honest waveform
 metrics (RMSE, NRMSE, R^2, largest error); the load-transfer analysis; the inputs' checksums.
@@ -266,7 +266,7 @@ def _oracle_gap_text(lc: LoadCaseFit) -> str:
 
 
 def _derived(lc: LoadCaseFit) -> Table:
-    """Identifiable combinations of parameters (e.g. the lag's delay ``2 zeta / wn``)."""
+    """Derived quantities and identifiable combinations (e.g. the lag's ``wn = 2 zeta / tau``)."""
     rows = []
     for name, d in lc.derived.items():
         value, se = d.get("value"), d.get("std_error")

@@ -362,8 +362,9 @@ class LoadCaseFit:
         the optimum's coefficients are huge and cancel, and costs closer than this are equal.
     derived
         Identifiable combinations of parameters, name -> ``{value, std_error, unit,
-        description}``: ``lag_delay_s``, the lag's effective delay ``2 zeta / wn`` (delta-method
-        standard error), when ``wn`` and ``zeta`` are too correlated to be told apart.
+        description}``: the model's derived quantities (the lag's natural frequency ``wn = 2 zeta /
+        tau``, delta-method standard error) and its identified combinations of parameters too
+        correlated to be told apart.
     pso_cost_rms_N, pso_oracle_gap_pct
         The swarm's best before polishing (recomputed from the full residual), and its gap to the
         oracle in percent: the measure of whether the swarm itself found the optimum.

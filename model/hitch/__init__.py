@@ -21,8 +21,8 @@ Catalogue
     tractor acceleration of fixed width (option ``blend_width_mps2``), so the model stays linear.
 ``lagged``
     The velocity model (option ``base``: any of the above) followed by a second-order response lag
-    with natural frequency ``wn`` (rad/s) and damping ratio ``zeta``: nonlinear in those two.
-    First-order-hold discretisation, so it becomes its base model as ``wn -> inf``.
+    with mean delay ``tau`` (s) and damping ratio ``zeta``: nonlinear in those two, ``tau = 0``
+    exactly its base model; the natural frequency ``wn = 2 zeta / tau`` is a derived quantity.
 
 Every model takes ``fz_source="measured"`` (TruckSim ``Fz_H``) or ``"load-transfer"`` (thesis
 Eq. 1-2, see :mod:`model.load_transfer`, with the semitrailer mass tare + the run's payload and a
@@ -33,7 +33,8 @@ Adding a model
 Write one subclass of :class:`HitchModel` that sets :attr:`~HitchModel.name` and
 :attr:`~HitchModel.description` and implements :meth:`~HitchModel._linear_parameters`,
 :meth:`~HitchModel._column_roles` and :meth:`~HitchModel._columns` (the design columns, affine in
-F_zh); register it with :func:`register`. The F_zh source, K2, swarm evaluation and bounds come
+F_zh); register it with :func:`register`. A model that contains a simpler one says so in
+:meth:`~HitchModel.nests` (the fit then never ends above the simpler model's optimum). The F_zh source, K2, swarm evaluation and bounds come
 from the base class. A model with its own dynamics also overrides
 :meth:`~HitchModel._dynamic_parameters`, :meth:`~HitchModel.response_kernel` and
 :meth:`~HitchModel._dynamic_bounds`. What the fit report says about a model (identified
@@ -46,12 +47,19 @@ import; what failed to load is in ``ENTRY_POINT_PROBLEMS``).
 
 from model.hitch.base import (
     FZ_SOURCES,
+    DerivedQuantity,
     HitchModel,
     IdentifiedCombination,
+    Nesting,
     Parameter,
 )
 from model.hitch.inputs import RunInputs, StepKernel
-from model.hitch.lag import apply_response, second_order_foh_kernel, second_order_step_response
+from model.hitch.lag import (
+    apply_response,
+    lag_kernel_from_delay,
+    second_order_foh_kernel,
+    second_order_step_response,
+)
 from model.hitch.lagged import LAG_DELAY, LaggedModel
 from model.hitch.legacy import LegacyModel
 from model.hitch.registry import ENTRY_POINT_GROUP, MODELS, get_model, load_entry_points, register
@@ -64,10 +72,12 @@ __all__ = [
     "FZ_SOURCES",
     "LAG_DELAY",
     "MODELS",
+    "DerivedQuantity",
     "HitchModel",
     "IdentifiedCombination",
     "LaggedModel",
     "LegacyModel",
+    "Nesting",
     "Parameter",
     "RunInputs",
     "StepKernel",
@@ -76,6 +86,7 @@ __all__ = [
     "apply_response",
     "braking_weight",
     "get_model",
+    "lag_kernel_from_delay",
     "load_entry_points",
     "register",
     "second_order_foh_kernel",

@@ -12,7 +12,7 @@ need to know" sections of the class).
 Conventions
 -----------
 ``theta`` is always ``(n_particles, n_params)`` in the order of :attr:`HitchModel.param_names`:
-the linear coefficients first, then the model's own nonlinear parameters (``wn``, ``zeta``), then
+the linear coefficients first, then the model's own nonlinear parameters (``tau``, ``zeta``), then
 ``K2``. Predictions are ``(n_particles, n_samples)``. For fixed nonlinear parameters the prediction
 is linear in the rest, and :meth:`HitchModel.design` gives the design matrix so that
 ``predict(theta) == design(theta_nl) @ theta_lin``; optimisers use that for sufficient
@@ -40,8 +40,10 @@ from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitr
 
 __all__ = [
     "FZ_SOURCES",
+    "DerivedQuantity",
     "HitchModel",
     "IdentifiedCombination",
+    "Nesting",
     "Parameter",
 ]
 
@@ -103,6 +105,51 @@ class IdentifiedCombination:
     value: Callable[[np.ndarray], float]
     gradient: Callable[[np.ndarray], np.ndarray]
     note: Callable[[float, float, float | None], str]
+
+
+@dataclass(frozen=True)
+class DerivedQuantity:
+    """A function of a model's parameters reported beside them in every fit (e.g. the lag's
+    natural frequency ``2 zeta / tau``), with a delta-method standard error.
+
+    Attributes
+    ----------
+    name, unit, description
+        As the report shows it.
+    of
+        The parameter names it depends on, in the model's order.
+    value
+        Value from those parameters' values (an array in ``of`` order); may be infinite.
+    gradient
+        Its gradient by them (NaN where it has none, e.g. at an infinite value).
+    """
+
+    name: str
+    unit: str
+    description: str
+    of: tuple[str, ...]
+    value: Callable[[np.ndarray], float]
+    gradient: Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Nesting:
+    """A simpler model this model contains, and where.
+
+    Attributes
+    ----------
+    model
+        The simpler model, built with the same F_zh options.
+    embed
+        ``embed(theta_simple)``: ``(P, simple.n_params)`` -> ``(P, n_params)``, the parameter
+        vectors of this model that predict exactly what the simpler model predicts.
+    where
+        In words, e.g. ``"no lag: tau = 0"``.
+    """
+
+    model: HitchModel
+    embed: Callable[[np.ndarray], np.ndarray]
+    where: str
 
 
 def _as_vehicle(vehicle: VehicleParams | Mapping[str, float] | None) -> VehicleParams:
@@ -230,8 +277,27 @@ class HitchModel(ABC):
 
     def identified_combinations(self) -> tuple[IdentifiedCombination, ...]:
         """What the data determine when a pair of this model's parameters is not separately
-        identified (e.g. the lag's delay ``2 zeta / wn``)."""
+        identified (e.g. the acceleration and offset terms when F_zh is quasi-static)."""
         return ()
+
+    def derived_quantities(self) -> tuple[DerivedQuantity, ...]:
+        """Functions of the parameters every fit reports beside them (e.g. the lag's natural
+        frequency when its parameters are its delay and damping ratio)."""
+        return ()
+
+    def nests(self) -> tuple[Nesting, ...]:
+        """The simpler models this one contains and at which parameter values (the lag at zero
+        delay, two coefficient sets made equal). The fit evaluates each nested model's optimum
+        in this model's space, seeds the swarm with it, and never ends above it."""
+        return ()
+
+    def _fz_options(self) -> dict[str, Any]:
+        """The F_zh options of this instance, to build a nested model with the same F_zh."""
+        opts: dict[str, Any] = {"fz_source": self.fz_source}
+        if self.uses_load_transfer:
+            opts.update(vehicle=self.vehicle, trailer_tare_kg=self.trailer_tare_kg,
+                        grade_deg=self.grade_deg)
+        return opts
 
     def naive_static(self, p: Mapping[str, float], signals: Mapping[str, np.ndarray],
                      fz_N: np.ndarray) -> np.ndarray:
@@ -381,7 +447,7 @@ class HitchModel(ABC):
     # -- evaluation ------------------------------------------------------------------------
     def split_nonlinear(self, theta_nl) -> tuple[np.ndarray, np.ndarray | None]:
         """Nonlinear values ``(P, n_nonlinear)`` split into the ``(P, n_dynamic)`` parameters of
-        the model's own dynamics (``wn``, ``zeta``) and ``(P,)`` K2 (``None`` without)."""
+        the model's own dynamics (``tau``, ``zeta``) and ``(P,)`` K2 (``None`` without)."""
         nl = np.atleast_2d(np.asarray(theta_nl, dtype=np.float64))
         n_nl = self.nonlinear_index.size
         if nl.shape[1] != n_nl:
@@ -406,7 +472,11 @@ class HitchModel(ABC):
         kern = self._kernel_for(inp, theta_dyn, kernel)
         if kern is None:
             return X
-        return apply_response(X, kern.step)
+        out = apply_response(X, kern.step)
+        ident = np.broadcast_to(kern.identity, (out.shape[0],))
+        if ident.any():
+            out[ident] = np.broadcast_to(X, out.shape)[ident]
+        return out
 
     def _kernel_for(self, inp: RunInputs, theta_dyn: np.ndarray, kernel) -> StepKernel | None:
         if self.n_dynamic == 0:
@@ -454,6 +524,11 @@ class HitchModel(ABC):
         lagged = scipy.fft.irfft(fx * kern.spectrum[:, None, :], kern.nfft, axis=2)
         out = np.ascontiguousarray(lagged[:, :, : inp.n_samples].transpose(0, 2, 1))
         out += row0[:, None, :]
+        ident = np.broadcast_to(kern.identity, (P,))
+        if ident.any():
+            static = (inp.design0[None] if k2 is None
+                      else inp.design0 + k2[ident][:, None, None] * inp.design_k2)
+            out[ident] = static
         return out
 
     def predict_inputs(self, theta, inp: RunInputs, *, kernel=None) -> np.ndarray:
@@ -486,6 +561,12 @@ class HitchModel(ABC):
         spec *= kern.spectrum
         y = scipy.fft.irfft(spec, kern.nfft, axis=1)[:, : inp.n_samples]
         y += u0[:, None]
+        ident = np.broadcast_to(kern.identity, (lin.shape[0],))
+        if ident.any():
+            u = lin[ident] @ inp.design0.T
+            if k2 is not None:
+                u += k2[ident][:, None] * (lin[ident] @ inp.design_k2.T)
+            y[ident] = u
         return y
 
     def design(self, run: Run, theta_nl: np.ndarray | None = None) -> np.ndarray:

@@ -105,6 +105,10 @@ class StepKernel:
         self.n_max = int(self.step.shape[1])
         self.nfft = scipy.fft.next_fast_len(2 * self.n_max - 1, real=True)
         self._spectrum: np.ndarray | None = None
+        self.identity = np.all(self.step == 1.0, axis=1)
+        """``(P,)``: the particles whose dynamics are none (kernel exactly 1, e.g. a lag of zero
+        delay). Their output is the static prediction itself, not its FFT round trip, so such a
+        particle reproduces the static model to the last bit."""
 
     @property
     def spectrum(self) -> np.ndarray:

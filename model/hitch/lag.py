@@ -13,6 +13,7 @@ import scipy.linalg
 
 __all__ = [
     "apply_response",
+    "lag_kernel_from_delay",
     "naive_lag",
     "second_order_foh_kernel",
     "second_order_step_response",
@@ -199,3 +200,44 @@ def naive_lag(u: np.ndarray, wn: float, zeta: float, dt_s: float) -> np.ndarray:
         x1, x2 = (a11 * x1 + a12 * x2 + g01 * uk + g11 * slope,
                   a21 * x1 + a22 * x2 + g02 * uk + g12 * slope)
     return np.array(y)
+
+
+def lag_kernel_from_delay(tau_s, zeta, dt_s: float, n: int) -> np.ndarray:
+    """First-order-hold step kernel of the lag given by its mean delay ``tau = 2 zeta / wn``.
+
+    ``tau = 0`` is no lag: the kernel is exactly 1 throughout, so :func:`apply_response` returns
+    its input and the lagged model is its static base (not merely close to it, as ``wn -> inf``
+    would be). For ``tau > 0`` it is :func:`second_order_foh_kernel` at ``wn = 2 zeta / tau``,
+    which tends to that identity continuously as ``tau -> 0`` (its feedthrough is
+    ``1 - tau / dt`` for a sub-sample delay).
+
+    Parameters
+    ----------
+    tau_s
+        ``(P,)`` mean delays (s, >= 0).
+    zeta
+        ``(P,)`` damping ratios (> 0 where ``tau > 0``; ignored where ``tau = 0``).
+    dt_s
+        Sample interval (s).
+    n
+        Number of samples.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(P, n)``.
+    """
+    tau = np.asarray(tau_s, dtype=np.float64).ravel()
+    z = np.asarray(zeta, dtype=np.float64).ravel()
+    if tau.shape != z.shape:
+        raise ValueError(f"tau and zeta must be the same length, got {tau.size} and {z.size}")
+    if not (np.all(np.isfinite(tau)) and np.all(tau >= 0)):
+        raise ValueError(f"lag delay tau must be finite and >= 0 s, got {tau}")
+    lagging = tau > 0
+    if not (np.all(np.isfinite(z[lagging])) and np.all(z[lagging] > 0)):
+        raise ValueError(f"lag damping ratio zeta must be finite and > 0 where the delay tau > 0, "
+                         f"got {z[lagging]}")
+    out = np.ones((tau.size, int(n)))
+    if lagging.any():
+        out[lagging] = second_order_foh_kernel(2.0 * z[lagging] / tau[lagging], z[lagging], dt_s, n)
+    return out

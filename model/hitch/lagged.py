@@ -1,38 +1,37 @@
-"""``lagged``: a static hitch model followed by a second-order response lag (``wn``, ``zeta``)."""
+"""``lagged``: a static hitch model followed by a second-order response lag (delay ``tau``, ``zeta``)."""
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
-from model.hitch.base import HitchModel, IdentifiedCombination, Parameter
-from model.hitch.lag import naive_lag, second_order_foh_kernel
+from model.hitch.base import DerivedQuantity, HitchModel, Nesting, Parameter
+from model.hitch.lag import lag_kernel_from_delay, naive_lag
 from model.hitch.registry import MODELS
 
-__all__ = ["LAG_DELAY", "LaggedModel"]
+__all__ = ["LAG_DELAY", "TAU_MAX_FRACTION", "ZETA_BOUNDS", "LaggedModel"]
 
-LAG_DELAY = "lag_delay_s"
-"""Name of the lag's effective delay ``2 zeta / wn`` among a fit's derived quantities."""
+LAG_DELAY = "tau"
+"""Name of the lag's mean delay ``2 zeta / wn``, the parameter that switches the lag off at 0."""
 
-
-_LAG_PARAMS = (
-    Parameter("wn", "rad/s", "natural frequency of the second-order response lag", linear=False),
-    Parameter("zeta", "1", "damping ratio of the second-order response lag", linear=False),
-)
+TAU_MAX_FRACTION = 0.1
+"""The lag's delay is searched from 0 (no lag: the base model) up to this fraction of the
+shortest run. The brakes' own transport delays and chamber lags are 0.2-0.55 s in all; a lag
+that delayed the hitch force by more than a tenth of a 12 s run (1.2 s) would no longer be a
+response lag but a model of something else."""
 
 ZETA_BOUNDS = (0.1, 2.0)
 """Search range of the lag's damping ratio: lightly damped to well overdamped."""
 
-WN_NYQUIST_MULTIPLE = 4.0
-"""The lag's natural frequency is searched up to this multiple of the Nyquist frequency
-(``pi / dt`` rad/s) of the coarsest run. At 4x even the slow pole of the most damped lag in
-:data:`ZETA_BOUNDS`, ``wn (zeta - sqrt(zeta^2 - 1)) = 0.27 wn`` at zeta 2, lies beyond the Nyquist
-frequency, so every lag the samples resolve is inside the box; at the top the lag is a sub-sample
-delay of ``2 zeta / wn <= 0.32 dt`` (0.016 dt at the lowest zeta: practically the static model,
-which the first-order hold reaches as ``wn -> inf``). Higher would only spread a linearly scaled
-swarm over lags the data cannot tell apart."""
+_LAG_PARAMS = (
+    Parameter("tau", "s", "mean delay 2 zeta / wn of the second-order response lag; searched "
+              "from 0, which is no lag at all (exactly the base model), to a tenth of the "
+              "shortest run", linear=False),
+    Parameter("zeta", "1", "damping ratio of the second-order response lag; searched from 0.1 "
+              "(lightly damped, ringing) to 2 (overdamped, nearly first order); immaterial at "
+              "tau = 0", linear=False),
+)
 
 
 class LaggedModel(HitchModel):
@@ -40,8 +39,15 @@ class LaggedModel(HitchModel):
 
     ``F_xh = L_{wn, zeta}[F_base]`` with ``L`` the system ``wn^2 / (s^2 + 2 zeta wn s + wn^2)``,
     at rest in steady state with the first sample (``F_xh[0] = F_base[0]``). The lag is linear,
-    so for fixed ``(wn, zeta)`` the model stays linear in the base coefficients: :meth:`design`
+    so for fixed lag parameters the model stays linear in the base coefficients: :meth:`design`
     returns the lagged design columns ``(P, n, k)``.
+
+    Parametrisation: the mean delay ``tau = 2 zeta / wn`` (the first moment of the impulse
+    response) and ``zeta``; ``wn = 2 zeta / tau`` is reported as a derived quantity. ``tau = 0``
+    is no lag, exactly the base model, so the base model's optimum is a point of this model's
+    search space (:meth:`nests`) and the fit can never end worse than it; in ``(wn, zeta)`` the
+    static model sits at ``wn = inf``, outside any box. ``tau`` is also what the data determine
+    best: a lag fast against the inputs acts only through it (``zeta`` then matters little).
 
     Discretisation: first-order (triangle) hold, :func:`second_order_foh_kernel`. It is exact
     when the input is linear between samples, the natural reading of smooth recorded channels,
@@ -63,8 +69,8 @@ class LaggedModel(HitchModel):
     """
 
     name = "lagged"
-    description = ("thesis Eq. 5 followed by a second-order response lag (natural frequency wn, "
-                   "damping ratio zeta)")
+    description = ("thesis Eq. 5 followed by a second-order response lag (mean delay tau, "
+                   "damping ratio zeta; tau = 0 is Eq. 5 itself)")
     BASES = ("velocity", "legacy", "two-mode")
 
     def __init__(self, *, base: str = "velocity", blend_width_mps2: float | None = None,
@@ -93,14 +99,27 @@ class LaggedModel(HitchModel):
 
     def response_kernel(self, theta_dyn, dt_s, n):
         theta_dyn = np.atleast_2d(theta_dyn)
-        return second_order_foh_kernel(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)
+        return lag_kernel_from_delay(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)
 
     def _dynamic_bounds(self, runs):
-        dt_max = max(r.dt_s for r in runs)
         duration = min(float(r.time_s[-1] - r.time_s[0]) for r in runs)
-        hi = WN_NYQUIST_MULTIPLE * math.pi / dt_max
-        lo = min(2.0 * math.pi / duration, 0.1 * hi)
-        return np.array([lo, ZETA_BOUNDS[0]]), np.array([hi, ZETA_BOUNDS[1]])
+        tau_max = TAU_MAX_FRACTION * duration if duration > 0 else 1.0
+        return np.array([0.0, ZETA_BOUNDS[0]]), np.array([tau_max, ZETA_BOUNDS[1]])
+
+    def nests(self) -> tuple[Nesting, ...]:
+        base = type(self.base)(**self.base._option_dict(), **self._fz_options())
+        names = self.param_names
+        zeta_mid = float(np.sqrt(ZETA_BOUNDS[0] * ZETA_BOUNDS[1]))
+
+        def embed(theta_base: np.ndarray) -> np.ndarray:
+            theta_base = np.atleast_2d(theta_base)
+            out = np.empty((theta_base.shape[0], len(names)))
+            by_name = dict(zip(base.param_names, theta_base.T, strict=True))
+            for j, n in enumerate(names):
+                out[:, j] = by_name.get(n, 0.0 if n == "tau" else zeta_mid)
+            return out
+
+        return (Nesting(base, embed, "no lag: tau = 0 (zeta is then immaterial)"),)
 
     def _option_dict(self) -> dict[str, Any]:
         return {"base": self.base.name, **self.base._option_dict()}
@@ -109,44 +128,42 @@ class LaggedModel(HitchModel):
 
     def conditioning_hints(self):
         return (*self.base.conditioning_hints(),
-                (("wn", "zeta"), "typical of a lag fast against the inputs: only its mean delay "
-                                 "shows"))
+                (("zeta",), "typical of a lag fast against the inputs: it acts only through its "
+                            "delay tau, and its damping ratio is barely seen"))
 
-    def identified_combinations(self) -> tuple[IdentifiedCombination, ...]:
-        return (*self.base.identified_combinations(), _DELAY)
+    def identified_combinations(self):
+        return self.base.identified_combinations()
+
+    def derived_quantities(self) -> tuple[DerivedQuantity, ...]:
+        return (*self.base.derived_quantities(), _NATURAL_FREQUENCY)
 
     def naive_static(self, p, signals, fz_N):
         return self.base.naive_static(p, signals, fz_N)
 
     def naive_output(self, u, p, dt_s):
-        return naive_lag(u, p["wn"], p["zeta"], dt_s)
+        if p["tau"] == 0:
+            return np.asarray(u, dtype=np.float64)
+        return naive_lag(u, 2.0 * p["zeta"] / p["tau"], p["zeta"], dt_s)
 
 
-def _delay_note(c: float, value: float, se: float | None) -> str:
-    pm = f" ± {se * 1e3:.3g}" if se is not None else ""
-    return (
-        f"wn and zeta are {'' if c > 0 else 'anti-'}correlated ({c:+.4f}): on these runs the lag "
-        "acts only through its mean delay (it is fast against the inputs, or heavily damped), so "
-        "the data do not determine its natural frequency and damping ratio separately (their "
-        "values and standard errors are not meaningful), but they do determine its effective "
-        f"delay 2 zeta / wn = {value * 1e3:.4g}{pm} ms ({LAG_DELAY})"
-    )
+def _wn(x: np.ndarray) -> float:
+    tau, zeta = float(x[0]), float(x[1])
+    return 2.0 * zeta / tau if tau > 0 else float("inf")
 
 
-_DELAY = IdentifiedCombination(
-    name=LAG_DELAY,
-    unit="s",
-    description="effective delay 2 zeta / wn of the response lag (identified even when wn and "
-                "zeta separately are not)",
-    of=("wn", "zeta"),
-    value=lambda x: 2.0 * float(x[1]) / float(x[0]),
-    gradient=lambda x: np.array([-2.0 * float(x[1]) / float(x[0])**2, 2.0 / float(x[0])]),
-    note=_delay_note,
+def _wn_gradient(x: np.ndarray) -> np.ndarray:
+    tau, zeta = float(x[0]), float(x[1])
+    if tau <= 0:
+        return np.array([np.nan, np.nan])
+    return np.array([-2.0 * zeta / tau**2, 2.0 / tau])
+
+
+_NATURAL_FREQUENCY = DerivedQuantity(
+    name="wn",
+    unit="rad/s",
+    description="natural frequency 2 zeta / tau of the response lag (infinite, no lag, at "
+                "tau = 0)",
+    of=("tau", "zeta"),
+    value=_wn,
+    gradient=_wn_gradient,
 )
-"""``2 zeta / wn`` is the first moment (mean delay) of the lag's impulse response:
-``wn^2 / (s^2 + 2 zeta wn s + wn^2) = 1 - (2 zeta / wn) s + O(s^2)``. A lag fast against the
-inputs (or heavily damped, nearly first order with that time constant) acts on them through this
-term alone, so the data fix the delay and leave ``wn`` and ``zeta`` free to trade along it
-(|correlation| near 1). Its gradient ``(-2 zeta / wn^2, 2 / wn)`` is orthogonal to the trade-off
-direction ``(wn, zeta)``, so the delta method's standard error stays finite when the two
-parameters' errors are huge."""

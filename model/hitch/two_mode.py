@@ -8,8 +8,14 @@ from typing import Any
 import numpy as np
 from scipy.special import expit
 
-from model.hitch.base import HitchModel, Parameter
-from model.hitch.velocity import VELOCITY_PARAMS, VELOCITY_ROLES, eq5_by_terms, velocity_columns
+from model.hitch.base import HitchModel, Nesting, Parameter
+from model.hitch.velocity import (
+    VELOCITY_PARAMS,
+    VELOCITY_ROLES,
+    VelocityModel,
+    eq5_by_terms,
+    velocity_columns,
+)
 
 __all__ = ["TwoModeModel", "braking_weight"]
 
@@ -64,6 +70,16 @@ class TwoModeModel(HitchModel):
     def _option_dict(self) -> dict[str, Any]:
         return {"blend_width_mps2": self.blend_width_mps2}
 
+    def nests(self) -> tuple[Nesting, ...]:
+        # The two weights sum to 1, so equal sets predict what one velocity set predicts.
+        velocity = VelocityModel(**self._fz_options())
+        k = len(VELOCITY_PARAMS)
+
+        def embed(theta_v: np.ndarray) -> np.ndarray:
+            theta_v = np.atleast_2d(theta_v)
+            return np.concatenate([theta_v[:, :k], theta_v[:, :k], theta_v[:, k:]], axis=1)
+
+        return (Nesting(velocity, embed, "equal braking and towing sets"),)
 
     EXAMPLE_OPTIONS: tuple[dict[str, Any], ...] = ({}, {"blend_width_mps2": 0.5})
 

@@ -33,7 +33,7 @@ def test_json_lists_every_model_with_its_parameters():
         assert [p["name"] for p in m["with_load_transfer"]["extra_parameters"]] == ["K2"]
         assert m["with_load_transfer"]["linear"] is False
     lagged = next(m for m in models if m["name"] == "lagged")
-    assert {p["name"]: p["linear"] for p in lagged["parameters"]}["wn"] is False
+    assert {p["name"]: p["linear"] for p in lagged["parameters"]}["tau"] is False
     assert lagged["options"]["base"] == "velocity"
 
 
@@ -46,5 +46,5 @@ def test_text_names_parameters_units_and_kind():
     assert "N s/m" in a21 and "linear" in a21
     for name in MODELS:
         assert any(line.startswith(f"{name}") for line in lines), name
-    assert any("nonlinear" in line and "wn" in line for line in lines)
+    assert any("nonlinear" in line and "tau" in line for line in lines)
     assert "with fz_source=load-transfer" in proc.stdout

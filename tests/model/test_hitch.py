@@ -15,6 +15,7 @@ from model.hitch import (
     StepKernel,
     apply_response,
     get_model,
+    lag_kernel_from_delay,
     second_order_foh_kernel,
     second_order_step_response,
 )
@@ -80,8 +81,9 @@ def test_parameter_names_and_kinds():
     assert tm.is_linear and tm.param_units[1] == "kg"
 
     lg = get_model("lagged", fz_source="load-transfer")
-    assert lg.param_names == ("A21", "A22", "A23", "B24", "C25", "O_ff", "wn", "zeta", "K2")
-    assert lg.param_units[-3:] == ("rad/s", "1", "1")
+    assert lg.param_names == ("A21", "A22", "A23", "B24", "C25", "O_ff", "tau", "zeta", "K2")
+    assert lg.param_units[-3:] == ("s", "1", "1")
+    assert [q.name for q in lg.derived_quantities()] == ["wn"]
     assert lg.linear_index.tolist() == list(range(6))
     assert lg.nonlinear_index.tolist() == [6, 7, 8]
     assert not lg.is_linear
@@ -251,21 +253,33 @@ def test_default_bounds_are_sign_free_and_scale_with_the_data(name, runs):
     np.testing.assert_allclose(hi10[nl], hi[nl])
 
 
-def test_lag_bounds_follow_the_sample_rate(runs):
+def test_lag_bounds_start_at_no_lag_and_follow_the_run_length(runs):
     model = get_model("lagged")
-    lo40, hi40 = model.nonlinear_bounds(runs[:2])
-    lo1k, hi1k = model.nonlinear_bounds(runs[2:])
-    # wn up to four times the Nyquist frequency (pi / dt rad/s) of the coarsest run
-    assert hi40[0] == pytest.approx(4.0 * math.pi * 40.0)
-    assert hi1k[0] == pytest.approx(4.0 * math.pi * 1000.0)
-    assert model.nonlinear_bounds(runs)[1][0] == pytest.approx(hi40[0])
-    assert 0 < lo40[0] < hi40[0] and 0 < lo1k[0] < hi1k[0]
-    assert 0 < lo40[1] < 1 < hi40[1]
-    # at the top of the box even the slow pole of the most damped lag is past the Nyquist frequency
-    wn, z = hi40[0], hi40[1]
-    assert wn * (z - math.sqrt(z * z - 1.0)) > math.pi * 40.0
+    lo, hi = model.nonlinear_bounds(runs)
+    shortest = min(float(r.time_s[-1] - r.time_s[0]) for r in runs)
+    # the delay from exactly 0 (the static model inside the box) to a tenth of the shortest run
+    assert lo[0] == 0.0
+    assert hi[0] == pytest.approx(0.1 * shortest)
+    assert 0 < lo[1] < 1 < hi[1]
     k2 = get_model("lagged", fz_source="load-transfer").nonlinear_bounds(runs)
     assert k2[0][-1] <= 0.95 <= k2[1][-1]
+
+
+def test_lag_kernel_from_delay_is_the_foh_kernel_at_wn_2_zeta_over_tau():
+    dt, n = 0.025, 300
+    tau, zeta = np.array([0.0, 1e-4, 0.05, 0.4]), np.array([0.7, 0.3, 1.0, 1.8])
+    K = lag_kernel_from_delay(tau, zeta, dt, n)
+    assert np.all(K[0] == 1.0)  # no delay: exactly the identity
+    np.testing.assert_array_equal(K[1:], second_order_foh_kernel(2 * zeta[1:] / tau[1:], zeta[1:],
+                                                                 dt, n))
+    # continuous at tau -> 0: a sub-sample delay's feedthrough is 1 - tau / dt
+    assert K[1, 0] == pytest.approx(1.0 - 1e-4 / dt, rel=1e-6)
+    with pytest.raises(ValueError, match="tau"):
+        lag_kernel_from_delay([-0.1], [0.5], dt, n)
+    with pytest.raises(ValueError, match="zeta"):
+        lag_kernel_from_delay([0.1], [0.0], dt, n)
+    # zeta is immaterial at tau = 0, even an unphysical one
+    assert np.all(lag_kernel_from_delay([0.0], [0.0], dt, n) == 1.0)
 
 
 @pytest.mark.parametrize("zeta", [0.0, 0.05, 0.7, 1.0 - 1e-9, 1.0, 1.0 + 1e-9, 1.3, 4.0])
@@ -310,7 +324,7 @@ def test_sampled_step_matches_the_continuous_step_response(wn, zeta):
     # the continuous step response itself (the zero-order-hold kernel)
     np.testing.assert_allclose(second_order_step_response([wn], [zeta], dt, n)[0], S,
                                rtol=0, atol=1e-12)
-    kernel = get_model("lagged").response_kernel(np.array([[wn, zeta]]), dt, n)
+    kernel = get_model("lagged").response_kernel(np.array([[2.0 * zeta / wn, zeta]]), dt, n)
     u = np.where(np.arange(n) >= k0, 1.0, 0.0)[None, :]
     y = apply_response(u, kernel)[0]
     assert np.max(np.abs(y[:k0])) <= 1e-12  # causal: nothing before the input moves
@@ -344,36 +358,38 @@ def test_foh_is_exact_for_a_ramp(zeta):
 
 @pytest.mark.parametrize("run_index", [0, 2])
 def test_a_vanishing_lag_is_the_static_model(runs, run_index):
-    """wn = 1e4 x the sample rate: the lagged prediction is the static one, not one sample late.
+    """tau = 0 is the static model (whatever zeta), to the rounding of a matrix product (no FFT
+    round trip), through the model, the simulator's shared kernels and the lagged design
+    columns; a sub-sample delay is close to it.
 
-    The first-order hold's feedthrough K[0] = 1 - 2 zeta / (wn dt) leaves a residual of about
-    2 zeta / (wn dt) = 4e-4 (zeta 2) of each sample's increment; the tolerance, 1e-3 of the
-    largest increment, is a thousandth of the one-sample delay a zero-order hold leaves."""
+    The first-order hold's feedthrough K[0] = 1 - tau / dt leaves a residual of about tau / dt of
+    each sample's increment: 1e-4 at tau = 1e-4 dt."""
     run = runs[run_index]
-    rate_hz = 1.0 / run.dt_s
     lagged, static = get_model("lagged"), get_model("velocity")
     lin = random_theta(static, runs, 1, seed=21)
     zetas = np.array([0.1, 0.7, 2.0])
-    theta = np.column_stack([np.repeat(lin, 3, axis=0), np.full(3, 1e4 * rate_hz), zetas])
+    theta = np.column_stack([np.repeat(lin, 3, axis=0), np.zeros(3), zetas])
     y_static = static.predict(lin, run)[0]
     y_lagged = lagged.predict(theta, run)
-    step = float(np.max(np.abs(np.diff(y_static))))
-    assert step > 1e-3 * float(np.max(np.abs(y_static)))  # the runs do change between samples
+    exact = 1e-13 * float(np.max(np.abs(y_static)))
     for y in y_lagged:
-        assert y[0] == pytest.approx(y_static[0], rel=1e-12)
-        assert float(np.max(np.abs(y - y_static))) <= 1e-3 * step
-    # the same through the simulator's shared kernels and the lagged design columns
-    # (|rms(a) - rms(b)| <= max|a - b|)
+        np.testing.assert_allclose(y, y_static, rtol=0, atol=exact)
     cost_lagged = LoadCaseSimulator(lagged, [run]).residual_rms(theta)
     cost_static = LoadCaseSimulator(static, [run]).residual_rms(lin)[0]
-    assert np.all(np.abs(cost_lagged - cost_static) <= 1e-3 * step)
-    X, X_static = lagged.design(run, theta[:1, 6:])[0], static.design(run)
-    column_steps = np.max(np.abs(np.diff(X_static, axis=0)), axis=0)
-    assert np.all(np.abs(X - X_static) <= 1e-3 * column_steps + 1e-9 * np.abs(X_static).max(axis=0))
-    # at the top of the run's search box, with the least damping, it is already nearly static
-    lo, hi = lagged.nonlinear_bounds([run])
-    top = np.concatenate([lin[0], [hi[0], lo[1]]])[None, :]
-    assert float(np.max(np.abs(lagged.predict(top, run)[0] - y_static))) <= 0.03 * step
+    np.testing.assert_allclose(cost_lagged, np.full(3, cost_static), rtol=1e-13)
+    np.testing.assert_array_equal(lagged.design(run, theta[:1, 6:])[0], static.design(run))
+    # a mixed swarm: the lagging particle does not disturb the static one
+    mixed = theta[:2].copy()
+    mixed[1, 6] = 0.3
+    y_mixed = lagged.predict(mixed, run)
+    np.testing.assert_allclose(y_mixed[0], y_static, rtol=0, atol=exact)
+    assert float(np.max(np.abs(y_mixed[1] - y_static))) > 0
+    step = float(np.max(np.abs(np.diff(y_static))))
+    assert step > 1e-3 * float(np.max(np.abs(y_static)))  # the runs do change between samples
+    tiny = theta.copy()
+    tiny[:, 6] = 1e-4 * run.dt_s
+    for y in lagged.predict(tiny, run):
+        assert float(np.max(np.abs(y - y_static))) <= 2e-4 * step
 
 
 def test_lag_has_unit_dc_gain():

@@ -57,7 +57,7 @@ def plausible_runs(draw: st.DrawFn, name: str) -> Run:
         raise
 
 
-_LAG_DOMAIN = {"wn": 0.0, "zeta": 0.0}
+_LAG_DOMAIN = {"tau": 0.0, "zeta": 0.0}
 _MAGNITUDE = st.one_of(st.floats(-1e3, 1e3), st.sampled_from([0.0, 1e-300, -1e-300, 1e12, -1e12,
                                                               1e150, -1e150, 1e300, -1e300]))
 
@@ -72,8 +72,8 @@ def options(draw: st.DrawFn, run_names: list[str], extreme: bool) -> FitOptions:
     for p in draw(st.lists(st.sampled_from(params), max_size=3, unique=True)):
         magnitude = _MAGNITUDE if extreme else st.floats(-1e3, 1e3)
         if p in _LAG_DOMAIN and not extreme:
-            # wn > 0 and zeta >= 0 are not checked as inputs (see the xfail tests below)
-            magnitude = st.floats(_LAG_DOMAIN[p], 1e3, exclude_min=p == "wn")
+            # tau >= 0 and zeta > 0 are not checked as inputs (see the xfail tests below)
+            magnitude = st.floats(_LAG_DOMAIN[p], 1e3, exclude_min=p == "zeta")
         if draw(st.booleans()):
             lo, hi = draw(magnitude), draw(magnitude)
             bounds[p] = (min(lo, hi), max(lo, hi) + (1.0 if lo == hi else 0.0))
@@ -145,9 +145,9 @@ def _quick(**kw) -> FitOptions:
 
 
 FOUND = {
-    # lagged model: wn > 0 and zeta >= 0 are required by the kernel (model/hitch.py _check_lag,
+    # lagged model: tau >= 0 and zeta > 0 are required by the kernel (model/hitch/lag.py,
     # a ValueError), but fit_runs checks only that fixed values and bounds are finite
-    "fixed wn <= 0": _quick(model="lagged", fixed={"wn": -0.5}),
+    "fixed tau < 0": _quick(model="lagged", fixed={"tau": -0.5}),
     "fixed zeta < 0": _quick(model="lagged", fixed={"zeta": -378.29}),
     "bounds of zeta all negative": _quick(model="lagged", bounds={"zeta": (-2.0, -1e-83)},
                                           method="full", search_space="box"),

@@ -304,72 +304,63 @@ def test_linear_models_recover_known_coefficients(load_case_runs, made_by, name,
 
 def test_lagged_model_recovers_known_coefficients(load_case_runs, made_by):
     model = get_model("lagged")
-    theta = [*VELOCITY_TRUE, 9.0, 0.5]
+    wn, zeta = 9.0, 0.5
+    theta = [*VELOCITY_TRUE, 2 * zeta / wn, zeta]
     runs = made_by(model, theta, load_case_runs, noise_N=300.0, seed=12)
     lc = fit_runs(runs, FitOptions(model="lagged", compare=(), cross_validate=False)).load_cases[0]
     assert lc.pso.mode == "separable" and lc.pso.n_dims == 2
     assert lc.oracle_cost_rms_N is None
     _within_sigmas(lc, dict(zip(model.param_names, theta, strict=True)))
-    assert lc.parameters["wn"] == pytest.approx(9.0, rel=0.05)
+    assert lc.parameters["tau"] == pytest.approx(2 * zeta / wn, rel=0.05)
+    # the natural frequency is reported as a derived quantity, with its standard error
+    d = lc.derived["wn"]
+    assert d["unit"] == "rad/s" and "2 zeta / tau" in d["description"]
+    assert d["value"] == pytest.approx(2 * lc.parameters["zeta"] / lc.parameters["tau"])
+    assert d["value"] == pytest.approx(wn, rel=0.05)
+    assert 0 < d["std_error"] < 0.05 * wn and abs(d["value"] - wn) < 4 * d["std_error"]
     assert lc.cost_rms_N == pytest.approx(300.0, rel=0.1)
 
 
 @pytest.mark.parametrize("wn,zeta", [(2.0, 0.7), (6.0, 0.5), (200.0, 0.7)],
                          ids=["slow-2", "slow-6", "fast-200"])
-def test_lag_searched_in_log_space_recovers_slow_and_fast_lags(load_case_runs, made_by, wn, zeta):
-    """wn spans ~0.5 to 503 rad/s at 40 Hz (4x Nyquist): searched by its logarithm, a slow lag
-    is found by the swarm itself, not only by the polish, on a modest budget (in linear
-    coordinates nine tenths of the swarm starts above 50 rad/s; with seed 0 it stopped 23 %
-    above the optimum at wn = 2)."""
+def test_lag_search_recovers_slow_and_fast_lags(load_case_runs, made_by, wn, zeta):
+    """The delay is searched linearly from 0, zeta (0.1 to 2) by its logarithm: slow and fast lags
+    are found by the swarm itself, not only by the polish, on a modest budget."""
     model = get_model("lagged")
     lo, hi = model.nonlinear_bounds(load_case_runs)
-    assert hi[0] / lo[0] > 10 and hi[1] / lo[1] > 10
-    theta = [*VELOCITY_TRUE, wn, zeta]
+    assert lo[0] == 0 and hi[1] / lo[1] > 10
+    theta = [*VELOCITY_TRUE, 2 * zeta / wn, zeta]
     runs = made_by(model, theta, load_case_runs, noise_N=300.0, seed=12)
     lc = fit_runs(runs, FitOptions(model="lagged", compare=(), cross_validate=False, particles=20,
                                    iterations=40, restarts=2, seed=0)).load_cases[0]
-    assert lc.pso.log_scaled == ["wn", "zeta"]
-    assert lc.pso.to_dict()["log_scaled"] == ["wn", "zeta"]
-    _within_sigmas(lc, dict(zip(model.param_names, theta, strict=True)))
+    assert lc.pso.log_scaled == ["zeta"]
+    assert lc.pso.to_dict()["log_scaled"] == ["zeta"]
+    _within_sigmas(lc, {k: v for k, v in zip(model.param_names, theta, strict=True)
+                        if not (wn > 100 and k == "zeta")})
     assert lc.pso_cost_rms_N <= 1.01 * lc.cost_rms_N
     assert lc.cost_rms_N == pytest.approx(300.0, rel=0.1)
-    # Nothing is log-scaled where the rule does not apply: K2 starts at 0, linear ones are signed.
+    # Nothing else is log-scaled: tau and K2 start at 0, linear ones are signed.
     k2 = fit_runs(runs, FitOptions(model="lagged", model_options={"fz_source": "load-transfer"},
                                    compare=(), cross_validate=False, particles=10, iterations=5,
                                    restarts=1)).load_cases[0]
-    assert k2.pso.log_scaled == ["wn", "zeta"] and "K2" in k2.bounds
+    assert k2.pso.log_scaled == ["zeta"] and "K2" in k2.bounds
 
 
-def test_a_fast_lag_reports_its_identifiable_delay(load_case_runs, made_by):
-    """A lag above the Nyquist frequency acts as a sub-sample delay: wn and zeta trade off along
-    2 zeta / wn, which the fit reports with its delta-method standard error."""
+def test_a_fast_lag_reports_its_delay_well_determined(load_case_runs, made_by):
+    """A lag above the Nyquist frequency acts as a sub-sample delay: its delay tau, now a
+    parameter, is well determined while zeta (and so wn) is not."""
     model = get_model("lagged")
     wn, zeta = 200.0, 0.7
-    runs = made_by(model, [*VELOCITY_TRUE, wn, zeta], load_case_runs, noise_N=300.0, seed=12)
+    runs = made_by(model, [*VELOCITY_TRUE, 2 * zeta / wn, zeta], load_case_runs, noise_N=300.0,
+                   seed=12)
     rep = fit_runs(runs, FitOptions(model="lagged", compare=(), cross_validate=False, particles=20,
                                     iterations=40, restarts=2))
     lc = rep.load_cases[0]
-    assert abs(lc.correlation["wn"]["zeta"]) > 0.99
-    delay = lc.derived["lag_delay_s"]
-    assert delay["unit"] == "s" and "2 zeta / wn" in delay["description"]
-    assert delay["value"] == pytest.approx(2 * lc.parameters["zeta"] / lc.parameters["wn"])
-    se = delay["std_error"]
-    assert 0 < se < 0.05 * delay["value"]
-    assert abs(delay["value"] - 2 * zeta / wn) < 3 * se
-    # Far better determined than wn and zeta: the delta method sees through their trade-off.
-    assert se / delay["value"] < 0.5 * lc.std_errors["wn"] / lc.parameters["wn"]
-    text = [w for w in lc.warnings if w.startswith("wn and zeta")]
-    assert len(text) == 1
-    assert "not determine" in text[0] and "delay 2 zeta / wn" in text[0] and "lag_delay_s" in text[0]
-    d = rep.to_dict()
-    assert set(d["load_cases"][0]) >= LOAD_CASE_KEYS | {"derived"}
-    back = FitReport.from_dict(json.loads(json.dumps(d, allow_nan=False)))
-    assert back.load_cases[0].derived == lc.derived
-    # A slow lag is identified on its own: no derived delay, no such warning.
-    slow = made_by(model, [*VELOCITY_TRUE, 6.0, 0.5], load_case_runs, noise_N=300.0, seed=12)
-    lc = fit_runs(slow, FitOptions(model="lagged", compare=(), cross_validate=False, particles=20,
-                                   iterations=40, restarts=2)).load_cases[0]
-    assert lc.derived == {} and not any(w.startswith("wn and zeta") for w in lc.warnings)
+    tau, se = lc.parameters["tau"], lc.std_errors["tau"]
+    assert se is not None and 0 < se < 0.05 * tau
+    assert abs(tau - 2 * zeta / wn) < 3 * se
+    se_zeta = lc.std_errors["zeta"]
+    assert se_zeta is None or se_zeta / lc.parameters["zeta"] > 3 * se / tau
 
 
 def test_load_transfer_k2_is_reported_as_not_identifiable(load_case_runs, made_by):

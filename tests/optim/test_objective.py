@@ -101,7 +101,7 @@ def test_separable_cost_is_the_least_squares_cost_at_those_nonlinear_values(runs
     layout = ParameterLayout.build(model, {"A23": 0.0})
     sep = SeparableObjective(model, sim, layout)
     assert [model.param_names[i] for i in sep.search_index] == [
-        n for n in model.param_names if n in ("wn", "zeta", "K2")]
+        n for n in model.param_names if n in ("tau", "zeta", "K2")]
     lo, hi = model.nonlinear_bounds(runs)
     x = lo + (hi - lo) * np.random.default_rng(3).random((5, lo.size))
     costs = sep(x)
@@ -121,7 +121,7 @@ def test_separable_cost_is_the_least_squares_cost_at_those_nonlinear_values(runs
 def test_separable_needs_a_free_nonlinear_parameter(runs):
     model = get_model("lagged")
     sim = build_simulator(model, runs)
-    layout = ParameterLayout.build(model, {"wn": 10.0, "zeta": 0.7})
+    layout = ParameterLayout.build(model, {"tau": 0.14, "zeta": 0.7})
     with pytest.raises(ValueError, match="nonlinear"):
         SeparableObjective(model, sim, layout)
     assert isinstance(make_objective(model, sim, layout, "separable"), LinearObjective)

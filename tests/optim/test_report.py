@@ -385,25 +385,25 @@ def test_fit_statistics_show_the_oracle_rounding_next_to_the_gap(runs, report):
         assert "exact to ± " in render_html(rep)
 
 
-def test_a_fast_lag_shows_its_delay_after_the_coefficients_and_the_log_scaled_parameters(
+def test_a_lag_shows_its_natural_frequency_after_the_coefficients_and_the_log_scaled_parameters(
         load_case_runs, made_by):
-    """A lag far faster than the sampling acts as a delay: the report gives 2 zeta / wn with its
-    error right after the coefficients, and names the parameters the swarm searched by their
-    logarithm."""
+    """The lag's parameters are its delay and damping ratio: the report gives the natural
+    frequency 2 zeta / tau with its error right after the coefficients, and names the parameters
+    the swarm searched by their logarithm."""
     model = get_model("lagged")
-    theta = [150.0, 21000.0, 0.2, 0.3, 8000.0, -40000.0, 200.0, 0.7]
+    theta = [150.0, 21000.0, 0.2, 0.3, 8000.0, -40000.0, 2 * 0.7 / 200.0, 0.7]
     fast = made_by(model, theta, load_case_runs, noise_N=300.0, seed=12)
     rep = fit_runs(fast, FitOptions(model="lagged", compare=(), cross_validate=False,
                                     particles=20, iterations=40, restarts=2))
     lc = rep.load_cases[0]
-    delay = lc.derived["lag_delay_s"]
+    delay = lc.derived["wn"]
     assert lc.pso.log_scaled
     for text in (render_markdown(rep), render_markdown(FitReport.from_dict(rep.to_dict()))):
         coefficients = text.index("### Coefficients")
         derived = text.index("### Derived quantities")
         assert coefficients < derived < text.index("### Correlations")
         ((name, value, rel, unit, meaning),) = _table_rows(text, "quantity")
-        assert name == "lag_delay_s" and unit == "s" and meaning == delay["description"]
+        assert name == "wn" and unit == "rad/s" and meaning == delay["description"]
         assert value == f"{delay['value']:.6g} ± {delay['std_error']:.3g}"
         assert rel == f"{delay['std_error'] / delay['value'] * 100:.3g} %"
         pso = dict(_table_rows(text, "statistic"))["PSO"]
@@ -411,7 +411,7 @@ def test_a_fast_lag_shows_its_delay_after_the_coefficients_and_the_log_scaled_pa
     page = render_html(rep)
     assert "<h3>Derived quantities</h3>" in page
     assert f"{delay['value']:.6g} ± {delay['std_error']:.3g}" in page
-    assert "searched by their logarithm: wn" in page
+    assert "searched by their logarithm: zeta" in page
     # Nothing derived, nothing log-scaled: neither is mentioned.
     md = render_markdown(lsq_report([braking_run("BR20060", 20000, 60, seed=1),
                                      braking_run("BR20080", 20000, 80, seed=2)]))
