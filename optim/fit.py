@@ -2,18 +2,23 @@
 
 For each load case (the runs of one payload, all speeds together):
 
-1. the swarm (:func:`optim.pso.minimize`) searches the free parameters inside data-derived,
-   sign-free bounds (``model.default_bounds``, with the caller's overrides), on the exact
-   sufficient-statistics cost for linear models, or on the simulator / separable cost for
-   nonlinear ones (:mod:`optim.objective`);
-2. :func:`optim.polish.polish` refines the best point by local least squares and gives standard
-   errors, correlations, the condition number and identifiability warnings;
-3. for models linear in their free coefficients the least-squares optimum
-   (:mod:`optim.oracle`) is reported beside it, with the gap;
-4. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
+1. the optimum of each simpler model the model contains (:meth:`~model.hitch.HitchModel.nests`:
+   the lag at zero delay, two-mode with equal sets) is found and put in the model's space;
+2. the swarm (:func:`optim.pso.minimize`) searches the free parameters, its first restart seeded
+   with those points, inside bounds that follow the data (the linear coefficients' box centred
+   on their least-squares values, ``optim.solve``; the caller's bounds bind as given), on the
+   exact sufficient-statistics cost for linear models, or on the simulator / separable cost
+   for nonlinear ones (:mod:`optim.objective`);
+3. :func:`optim.polish.polish` refines the best point by local least squares and gives standard
+   errors, correlations, the condition number and identifiability warnings; the fit never ends
+   above a nested model's optimum;
+4. for models linear in their free coefficients the least-squares optimum
+   (:mod:`optim.oracle`; within the caller's bounds, when given) is reported beside it, with
+   the gap;
+5. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
    procedure for each ``compare`` model on the same runs.
 
-Steps 1-3 for one model and one set of runs are :func:`optim.solve.solve`; the time budget and
+Steps 1-4 for one model and one set of runs are :func:`optim.solve.solve`; the time budget and
 progress of the whole job are :mod:`optim.budget`. What a model contributes to the report beyond
 its fit (identified combinations of parameters, hints on ill-conditioning) comes from the model
 class, so nothing here depends on which model is fitted.
@@ -53,7 +58,7 @@ from optim.result import (
     ModelComparison,
     PolishInfo,
 )
-from optim.solve import bound_warnings, pso_info, solve, speed_groups
+from optim.solve import bound_warnings, nested_summary, pso_info, solve, speed_groups
 
 __all__ = [
     "FitCancelled",
@@ -206,6 +211,14 @@ def fit_load_case(
             std_error_inflation=unc.inflation, dof=unc.dof,
         )
     derived.update(_derived_quantities(model, s.theta, free_names, unc))
+    nested = nested_summary(s)
+    for n in nested:
+        if n["excluded"]:
+            warnings.append(f"the {n['model']} model this one contains ({n['where']}) is not "
+                            f"inside this fit's space: {n['excluded']}; this fit may end above it")
+    if s.fell_back_to:
+        warnings.append(f"the search ended above the optimum of the {s.fell_back_to} model this "
+                        "one contains; the fit was refined from that optimum instead")
     warnings += bound_warnings(s)
     sw = s.swarm
     cut = sum(r == "time" for r in sw.stop_reasons)
@@ -216,11 +229,15 @@ def fit_load_case(
             f"of {options.iterations} iterations): the swarm may not have converged"
             + ("; the polish refined its best" if s.polish is not None and s.polish.accepted else "")
         )
-    if len(sw.restart_costs) > 1 and sw.spread > RESTART_SPREAD_WARN * max(sw.cost, 1e-300):
+    # A restart seeded with a nested model's optimum can stay there; whether independent
+    # searches agree is told by the unseeded ones.
+    spread = sw.spread if not sw.seeded_restarts else sw.unseeded_spread
+    if spread is not None and spread > RESTART_SPREAD_WARN * max(sw.cost, 1e-300):
+        unseeded = [c for r, c in enumerate(sw.restart_costs) if r not in sw.seeded_restarts]
         warnings.append(
-            f"the {len(sw.restart_costs)} restarts disagree: best costs "
-            f"{', '.join(f'{c:.6g}' for c in sw.restart_costs)} N; more particles or iterations "
-            "may find a better optimum"
+            f"the {len(unseeded)} {'unseeded ' if sw.seeded_restarts else ''}restarts disagree: "
+            f"best costs {', '.join(f'{c:.6g}' for c in unseeded)} N; more particles or "
+            "iterations may find a better optimum"
         )
     oracle_cost = oracle_gap = pso_gap = oracle_rounding = None
     oracle_params = None
@@ -305,6 +322,7 @@ def fit_load_case(
         fixed={k: float(v) for k, v in options.fixed.items()},
         n_samples=s.sim.n_windowed,
         elapsed_s=time.perf_counter() - t0,
+        nested=nested,
     )
     return fit
 

@@ -18,6 +18,10 @@ A larger rank is taken only when it lowers the cost by more than the typical rou
 cost (the bound :meth:`optim.objective.LinearObjective.cost_rounding_N` over the square root of
 the number of samples), so a direction that is pure rounding noise (an exactly zero regressor) is
 still dropped and the minimum-norm solution kept.
+
+With bounds the user gave, the optimum is that of the bounded problem (the swarm and the polish
+are held to the same bounds), so the gap is always measured against the optimum of the problem
+actually solved.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import lsq_linear
 
 from optim.objective import LinearObjective
 
@@ -67,12 +72,53 @@ class OracleResult:
         return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
 
-def least_squares_optimum(objective: LinearObjective) -> OracleResult:
+def least_squares_optimum(objective: LinearObjective, *, lower: np.ndarray | None = None,
+                          upper: np.ndarray | None = None) -> OracleResult:
     """Solve the weighted linear least-squares problem of ``objective`` (SVD, see the module
-    docstring for the choice of rank).
+    docstring for the choice of rank), within ``[lower, upper]`` when given.
 
     Columns are scaled to unit norm first, so the rank decision does not depend on units.
+
+    Parameters
+    ----------
+    objective
+        The linear objective.
+    lower, upper
+        ``(n_free,)`` bounds on the free coefficients (``-inf``/``inf`` for none): the user's
+        bounds, which bind the swarm and the polish too, so the optimum reported is that of the
+        same problem. When the unconstrained optimum violates them, the bounded least-squares
+        problem is solved by :func:`scipy.optimize.lsq_linear` (bounded-variable least squares).
     """
+    free = _unbounded_optimum(objective)
+    n = objective.design_weighted.shape[1]
+    lo = np.full(n, -np.inf) if lower is None else np.asarray(lower, dtype=np.float64)
+    hi = np.full(n, np.inf) if upper is None else np.asarray(upper, dtype=np.float64)
+    if np.all(free.theta_free >= lo) and np.all(free.theta_free <= hi):
+        return free
+    return _bounded_optimum(objective, lo, hi, free.singular_values)
+
+
+def _bounded_optimum(objective: LinearObjective, lo: np.ndarray, hi: np.ndarray,
+                     singular_values: np.ndarray) -> OracleResult:
+    A = objective.design_weighted
+    t = objective.target_weighted
+    norms = np.sqrt(np.sum(A * A, axis=0))
+    norms = np.where(norms > 0, norms, 1.0)
+    # The bounds scale with the columns: x_scaled = x * norm.
+    res = lsq_linear(A / norms, t, bounds=(lo * norms, hi * norms), method="bvls",
+                     tol=1e-14)
+    theta_free = np.clip(res.x / norms, lo, hi)
+    return OracleResult(
+        theta_free=theta_free,
+        theta=objective.layout.full(theta_free),
+        cost_rms_N=float(objective.cost_full(theta_free)),
+        rank=int(np.count_nonzero(singular_values > 0)),
+        singular_values=singular_values,
+        rounding_rms_N=float(objective.cost_rounding_N(theta_free)),
+    )
+
+
+def _unbounded_optimum(objective: LinearObjective) -> OracleResult:
     A = objective.design_weighted
     t = objective.target_weighted
     norms = np.sqrt(np.sum(A * A, axis=0))

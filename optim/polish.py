@@ -259,7 +259,11 @@ def uncertainty(objective, theta_free: np.ndarray, jacobian: np.ndarray) -> Unce
         # With a singular Jacobian the correlation of the unscaled normal matrix still shows
         # which coefficients move together.
         G = (J / safe).T @ (J / safe)
-        corr = G / np.sqrt(np.outer(np.diag(G), np.diag(G)))
+        # A parameter the residual does not depend on at all (a zero column: the damping of a
+        # lag of vanishing delay) has no correlation with anything: NaN, not a warning.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = G / np.sqrt(np.outer(np.diag(G), np.diag(G)))
+        corr = np.where(np.isfinite(corr), corr, np.nan)
     return Uncertainty(
         std_errors=se,
         covariance=cov,

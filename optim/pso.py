@@ -220,6 +220,16 @@ class SearchSpace:
             x[..., log] = np.exp(x[..., log])
         return x
 
+    def to_unit(self, x: np.ndarray) -> np.ndarray:
+        """``(P, n)`` swarm coordinates of ``(P, n)`` native positions (the inverse of
+        :meth:`to_native`; not clipped to the bounds)."""
+        s = np.array(np.atleast_2d(x), dtype=np.float64)
+        log = self.log_mask
+        if log.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s[:, log] = np.log(s[:, log])
+        return np.linalg.solve(self.basis, (s - self.origin).T).T
+
 
 def _box_scale(lower: np.ndarray, upper: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Middle and half-width of each dimension's bounds, in log units where ``log``."""
@@ -335,6 +345,8 @@ class SwarmResult:
         Seed of each restart.
     best_restart
         Index of the restart that gave ``x``.
+    seeded_restarts
+        Indices of the restarts that started from ``seed_points``.
     elapsed_s, objective_s
         Wall time of all restarts and the part spent inside the objective.
     options
@@ -353,10 +365,18 @@ class SwarmResult:
     elapsed_s: float
     objective_s: float
     options: dict[str, Any] = field(default_factory=dict)
+    seeded_restarts: list[int] = field(default_factory=list)
 
     @property
     def spread(self) -> float:
         return float(max(self.restart_costs) - min(self.restart_costs))
+
+    @property
+    def unseeded_spread(self) -> float | None:
+        """Spread of the restarts that searched from random swarms alone (``None`` with fewer
+        than two): what says whether independent searches agree."""
+        costs = [c for r, c in enumerate(self.restart_costs) if r not in self.seeded_restarts]
+        return float(max(costs) - min(costs)) if len(costs) >= 2 else None
 
 
 def _velocity(swarm, opt, rng: np.random.RandomState) -> np.ndarray:
@@ -394,6 +414,7 @@ def minimize(
     callback: IterationCallback | None = None,
     options: dict[str, float] | None = None,
     space: SearchSpace | None = None,
+    seed_points: np.ndarray | None = None,
 ) -> SwarmResult:
     """Minimise ``objective`` over the box ``[lower, upper]`` with ``restarts`` global-best swarms.
 
@@ -422,6 +443,16 @@ def minimize(
         ``w``, ``c1``, ``c2``; default :data:`CLERC`.
     space
         The swarm's coordinates; default :func:`box_space` of ``lower``, ``upper``.
+    seed_points
+        ``(k, n_dims)`` native positions the first restart starts with among its particles (the
+        first ``k`` of its random initial swarm are moved there, after the random draws, so the
+        rest of the swarm and its stream are unchanged): a point known to be good, e.g. the
+        optimum of a model this one contains, so the result cannot end above it. Only the first
+        restart: a swarm whose best is a good point from the start gathers around it and can
+        stall there (seeded in every restart, ``two-mode`` stalled 34 % above its optimum at the
+        ``velocity`` optimum on the reference runs), so the others search unseeded. Points
+        outside the box are moved onto it (in swarm coordinates). The seeded restart's stall
+        stop counts only from its first improvement on the seeds.
 
     Returns
     -------
@@ -436,6 +467,12 @@ def minimize(
     unit = (space.lower.copy(), space.upper.copy())
     seeds = restart_seeds(seed, restarts)
     to_native = space.to_native
+    seeded = None
+    if seed_points is not None and np.size(seed_points):
+        seeded = np.clip(space.to_unit(np.atleast_2d(seed_points))[: int(particles)],
+                         unit[0], unit[1])
+        if not np.all(np.isfinite(seeded)):
+            raise ValueError("seed_points must be finite (and positive where searched by log)")
 
     objective_s = 0.0
     t_start = time.perf_counter()
@@ -451,6 +488,9 @@ def minimize(
                             (time_budget_s - (t_restart - t_start)) / (restarts - r))
         rng = np.random.RandomState(rseed)
         position, velocity = _initial_swarm(rng, int(particles), unit[0], unit[1])
+        seeding = seeded is not None and r == 0
+        if seeding:
+            position[: seeded.shape[0]] = seeded
         with _global_random_preserved(), quiet_pyswarms():
             if opt is None:
                 opt = GlobalBestPSO(
@@ -477,7 +517,13 @@ def minimize(
             hist.append(best)
             if callback is not None and callback(r, i + 1, best):
                 raise FitCancelled(f"cancelled by the caller at restart {r}, iteration {i + 1}")
-            if len(hist) > stall_iterations:
+            if seeding and i == 0:
+                seed_cost = float(np.min(swarm.current_cost[: seeded.shape[0]]))
+            # A seeded restart whose best is still the seed has not started to search: its
+            # other particles are still on their way, so its stall clock starts when it
+            # first improves on the seed.
+            moved = not seeding or best < seed_cost
+            if moved and len(hist) > stall_iterations:
                 past = hist[-1 - stall_iterations]
                 if past - best <= ftol * abs(past):
                     reason = "stall"
@@ -513,5 +559,7 @@ def minimize(
             "stall_iterations": stall_iterations, "max_iterations": int(iterations),
             "time_budget_s": time_budget_s, "space": space.kind,
             "log_dims": [int(i) for i in np.flatnonzero(space.log_mask)],
+            "seed_points": 0 if seeded is None else int(seeded.shape[0]),
         },
+        seeded_restarts=[] if seeded is None else [0],
     )

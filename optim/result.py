@@ -388,6 +388,15 @@ class LoadCaseFit:
         Samples in the objective.
     elapsed_s
         Wall time of this load case (PSO, polish, oracle, cross-validation).
+    nested
+        The models this one contains, each ``{model, where, cost_rms_N, parameters,
+        cost_below_N, excluded}``: the nested model's optimum on the same runs (its own
+        ``parameters``), its cost as a point of this model, and how far the fit ended below it
+        (``cost_below_N >= 0``: the fit never ends above it; ``None`` with ``excluded`` saying
+        why when a fixed value or a user's bound keeps the point out of the fit's space).
+    certificate
+        How far the nonlinear search can be trusted (``None`` for a fit with nothing nonlinear
+        free): see :func:`optim.certify.certificate`.
     """
 
     payload_kg: float | None
@@ -416,6 +425,8 @@ class LoadCaseFit:
     fixed: dict[str, float] = field(default_factory=dict)
     n_samples: int = 0
     elapsed_s: float = 0.0
+    nested: list[dict[str, Any]] = field(default_factory=list)
+    certificate: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -461,6 +472,8 @@ class LoadCaseFit:
             fixed={k: float(v) for k, v in d.get("fixed", {}).items()},
             n_samples=int(d.get("n_samples", 0)),
             elapsed_s=float(d.get("elapsed_s", 0.0)),
+            nested=[dict(n) for n in d.get("nested", [])],
+            certificate=None if d.get("certificate") is None else dict(d["certificate"]),
         )
 
     def per_run_by_name(self) -> dict[str, PerRunMetrics]:

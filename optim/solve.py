@@ -8,7 +8,7 @@ material of the report. Warnings about a solve that need only the solve itself a
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -28,7 +28,8 @@ from optim.objective import (
 )
 from optim.result import FitInputError, PSOInfo
 
-__all__ = ["SolveOptions", "Solved", "bound_warnings", "pso_info", "solve", "speed_groups"]
+__all__ = ["NestedPoint", "SolveOptions", "Solved", "bound_warnings", "nested_summary", "pso_info",
+           "solve", "speed_groups"]
 
 
 class SolveOptions(Protocol):
@@ -46,6 +47,33 @@ class SolveOptions(Protocol):
     seed: int
     ftol: float
     stall_iterations: int
+
+
+@dataclass(frozen=True)
+class NestedPoint:
+    """The optimum of a model the fitted one contains, as a point of the fitted model.
+
+    Attributes
+    ----------
+    model, where
+        The nested model's name and where it sits in the fitted one (``"no lag: tau = 0"``).
+    theta
+        The point in the fitted model's parameters (all, model order), ``None`` when it is not
+        in the fit's space (a fixed value or a user's bound excludes it): see ``excluded``.
+    nested_parameters
+        The nested model's own optimum, by name.
+    cost_rms_N
+        The objective there (N), recomputed by the fitted model's evaluator.
+    excluded
+        Why the point is not in the fit's space (``None`` when it is).
+    """
+
+    model: str
+    where: str
+    theta: np.ndarray | None
+    nested_parameters: dict[str, float]
+    cost_rms_N: float | None
+    excluded: str | None = None
 
 
 @dataclass
@@ -68,6 +96,100 @@ class Solved:
     oracle: oracle.OracleResult | None
     search: np.ndarray
     log_searched: np.ndarray
+    nested: list[NestedPoint] = field(default_factory=list)
+    fell_back_to: str | None = None
+    """The nested model whose optimum the fit ended at because the search and polish ended
+    above it (``None``: they did not)."""
+    user_bounds: tuple[str, ...] = ()
+    """Names of the parameters the user bounded (the bounds bind the swarm and polish alike)."""
+
+
+class _NestedSlot:
+    """The slot of a nested model's solve: no share of the time budget (a nested linear model
+    needs no swarm; a nested nonlinear one runs its swarm unbudgeted) and no progress reports."""
+
+    def begin(self) -> float | None:
+        return None
+
+    def on_iteration(self, restart: int, iteration: int, best: float) -> bool | None:
+        return None
+
+    def finish(self, swarm: pso.SwarmResult) -> None:
+        return None
+
+
+def _nested_points(model: HitchModel, runs: Sequence[Run], options: SolveOptions,
+                   layout: ParameterLayout, evaluator, lo: np.ndarray, hi: np.ndarray,
+                   user_bounded: np.ndarray) -> list[NestedPoint]:
+    """The optimum of each model ``model`` nests (:meth:`~model.hitch.HitchModel.nests`) on the
+    same runs, embedded in ``model``'s parameters and costed by ``evaluator``.
+
+    A nested model is fitted with the fixed values and bounds of the names it shares; linear
+    ones exactly (the least-squares oracle), others by :func:`solve` itself (so a chain of
+    nestings is followed). The embedded point must respect the fit's fixed values, the
+    nonlinear parameters' bounds and the user's bounds, or it is reported as excluded.
+    """
+    out = []
+    names = model.param_names
+    for nesting in model.nests():
+        nm = nesting.model
+        shared_fixed = {k: v for k, v in options.fixed.items() if k in nm.param_names}
+        shared_bounds = {k: v for k, v in options.bounds.items() if k in nm.param_names}
+        nopt = _Restricted(options, fixed=shared_fixed, bounds=shared_bounds)
+        nlayout = ParameterLayout.build(nm, shared_fixed)
+        if not nlayout.free.size:
+            continue
+        nsim = build_simulator(nm, runs, window_s=options.window_s, weights=options.weights)
+        nobj = make_objective(nm, nsim, nlayout, options.method)
+        if isinstance(nobj, LinearObjective):
+            nlo, nhi = _bounds(nm, runs, shared_bounds)
+            bounded = _user_mask(nm, shared_bounds)
+            orc = oracle.least_squares_optimum(
+                nobj, lower=np.where(bounded, nlo, -np.inf)[nlayout.free],
+                upper=np.where(bounded, nhi, np.inf)[nlayout.free])
+            theta_n = orc.theta
+        else:
+            theta_n = solve(nm, runs, nopt, _NestedSlot(), polish=True).theta
+        theta = nesting.embed(theta_n[None, :])[0]
+        params = {n: float(v) for n, v in zip(nm.param_names, theta_n, strict=True)}
+        why = None
+        fixed_pos = [i for i in range(len(names)) if i not in set(layout.free.tolist())]
+        for i in fixed_pos:
+            if theta[i] != layout.fixed_values[i]:
+                why = (f"{names[i]} is fixed at {layout.fixed_values[i]:.6g}, the {nm.name} "
+                       f"optimum has {theta[i]:.6g} there")
+                break
+        if why is None:
+            limit = user_bounded | np.isin(np.arange(len(names)), model.nonlinear_index)
+            for i in layout.free:
+                if limit[i] and not (lo[i] <= theta[i] <= hi[i]):
+                    why = (f"the {nm.name} optimum has {names[i]} = {theta[i]:.6g}, outside "
+                           f"the bounds [{lo[i]:.4g}, {hi[i]:.4g}]")
+                    break
+        if why is not None:
+            out.append(NestedPoint(nm.name, nesting.where, None, params, None, why))
+            continue
+        cost = evaluator.cost_full(theta[layout.free])
+        out.append(NestedPoint(nm.name, nesting.where, theta, params, float(cost)))
+    return out
+
+
+class _Restricted:
+    """``options`` with other fixed values and bounds (for a nested model's solve)."""
+
+    def __init__(self, options: SolveOptions, **changes: Any):
+        self._options = options
+        self._changes = changes
+
+    def __getattr__(self, name: str) -> Any:
+        if name in self._changes:
+            return self._changes[name]
+        return getattr(self._options, name)
+
+
+def _user_mask(model: HitchModel, overrides: Mapping[str, tuple[float, float]]) -> np.ndarray:
+    """Boolean per parameter (model order): bounded by the user."""
+    return np.array([n in overrides for n in model.param_names], dtype=bool)
 
 
 def _bounds(model: HitchModel, runs: Sequence[Run], overrides: Mapping[str, tuple[float, float]]):
@@ -79,6 +201,48 @@ def _bounds(model: HitchModel, runs: Sequence[Run], overrides: Mapping[str, tupl
     # A regressor that is zero throughout gives a zero-width box; any value explains it equally.
     zero = ~(hi > lo)
     lo[zero], hi[zero] = lo[zero] - 1.0, hi[zero] + 1.0
+    return lo, hi
+
+
+BOX_MARGIN = 2.0
+"""A linear coefficient's default search box reaches this multiple of its least-squares value
+(plus :data:`BOX_SIGMAS` standard errors) on either side of it."""
+
+BOX_SIGMAS = 10.0
+"""Standard errors of the least-squares value added to a linear coefficient's default box."""
+
+
+def _oracle_std_errors(objective: LinearObjective, orc: oracle.OracleResult) -> np.ndarray:
+    """Plain standard errors ``sqrt(s^2 diag((A'A)^-1))`` of the least-squares coefficients (NaN
+    where the design is singular); only the search box's width depends on them."""
+    # A zero column (a regressor absent from these runs) makes the correlation 0/0; only the
+    # errors are wanted here.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unc = polish_mod.uncertainty(objective, orc.theta_free, objective.design_weighted)
+    return np.where(np.isfinite(unc.std_errors), unc.std_errors, 0.0)
+
+
+def _follow_data(model: HitchModel, layout: ParameterLayout, lo: np.ndarray, hi: np.ndarray,
+                 user_bounded: np.ndarray, centre: np.ndarray, se: np.ndarray):
+    """Default boxes of the free linear coefficients that follow the data: centred on the
+    least-squares value ``c`` (the oracle, or the nested model's optimum for a nonlinear model),
+    ``c +- (BOX_MARGIN |c| + BOX_SIGMAS se)``.
+
+    The scale rule of :meth:`~model.hitch.HitchModel.default_bounds` does not know where the
+    optimum is: with a quasi-static F_zh the optimum's B24 and O_ff can lie far outside it (24
+    against +-3.6), and a swarm cannot find what its box excludes; when the optimum is inside,
+    the scale box is mostly far wider than needed. The box here always contains the optimum
+    with a margin and both signs (``c - 2|c| <= -|c|``), so it still does not presume a sign.
+    User bounds are left as given; a coefficient with ``c = 0`` and no error keeps its scale box.
+    """
+    lo, hi = lo.copy(), hi.copy()
+    free = set(layout.free.tolist())
+    for i in model.linear_index:
+        if i not in free or user_bounded[i] or not np.isfinite(centre[i]):
+            continue
+        half = BOX_MARGIN * abs(centre[i]) + BOX_SIGMAS * (se[i] if np.isfinite(se[i]) else 0.0)
+        if half > 0:
+            lo[i], hi[i] = centre[i] - half, centre[i] + half
     return lo, hi
 
 
@@ -116,6 +280,7 @@ def solve(
         raise FitInputError(str(exc)) from None
     layout = ParameterLayout.build(model, options.fixed)
     lo, hi = _bounds(model, runs, options.bounds)
+    user_bounded = _user_mask(model, options.bounds)
     objective = make_objective(model, sim, layout, options.method)
     if isinstance(objective, SeparableObjective):
         search = objective.search_index
@@ -123,12 +288,27 @@ def solve(
     else:
         search = layout.free
         evaluator = objective
+    nested = _nested_points(model, runs, options, layout, evaluator, lo, hi, user_bounded)
+    inside = [p for p in nested if p.theta is not None]
+    orc = None
+    if isinstance(objective, LinearObjective):
+        orc = oracle.least_squares_optimum(
+            objective, lower=np.where(user_bounded, lo, -np.inf)[layout.free],
+            upper=np.where(user_bounded, hi, np.inf)[layout.free])
+        se = np.zeros(model.n_params)
+        se[layout.free] = _oracle_std_errors(objective, orc)
+        lo, hi = _follow_data(model, layout, lo, hi, user_bounded, orc.theta, se)
+    elif inside:
+        best = min(inside, key=lambda p: p.cost_rms_N)
+        lo, hi = _follow_data(model, layout, lo, hi, user_bounded, best.theta,
+                              np.zeros(model.n_params))
     space = _search_space(objective, lo, hi, search, options.search_space)
     swarm = pso.minimize(
         objective, lo[search], hi[search], space=space,
         particles=options.particles, iterations=options.iterations, restarts=options.restarts,
         seed=options.seed, ftol=options.ftol, stall_iterations=options.stall_iterations,
         time_budget_s=slot.begin(), callback=slot.on_iteration,
+        seed_points=np.array([p.theta[search] for p in inside]) if inside else None,
     )
     slot.finish(swarm)
     if isinstance(objective, SeparableObjective):
@@ -136,21 +316,38 @@ def solve(
     else:
         theta_free = swarm.x
     log_searched = search[space.log_mask]
+    bounded = np.isin(layout.free, model.nonlinear_index) | user_bounded[layout.free]
+    # The polish refines by the logarithm what the swarm searched by it (bounded ones only:
+    # a default linear box is a search aid, not a constraint, so its sign must stay free).
+    log = bounded & np.isin(layout.free, log_searched)
+
+    def refine(start: np.ndarray) -> polish_mod.PolishOutcome:
+        return polish_mod.polish(evaluator, start, lo[layout.free], hi[layout.free],
+                                 bounded=bounded, log=log)
+
     polished = None
     if polish:
-        bounded = np.isin(layout.free, model.nonlinear_index)
-        # The polish refines by the logarithm what the swarm searched by it (bounded ones only:
-        # a linear coefficient's box is no constraint, so its sign must stay free).
-        log = bounded & np.isin(layout.free, log_searched)
-        polished = polish_mod.polish(evaluator, theta_free, lo[layout.free], hi[layout.free],
-                                     bounded=bounded, log=log)
+        polished = refine(theta_free)
         pso_cost, cost = polished.cost_before_rms_N, polished.cost_rms_N
         theta_free = polished.theta_free
     else:
         pso_cost = cost = evaluator.cost_full(theta_free)
-    orc = oracle.least_squares_optimum(objective) if isinstance(objective, LinearObjective) else None
+    # The nested optimum is a point of this model: the fit never ends above it. The seeded
+    # swarm normally sees to that; the separable search's per-particle solve (a pseudo-inverse)
+    # can end a rounding above the nested model's exact oracle, or a polish can fail.
+    fell_back = None
+    best_nested = min(inside, key=lambda p: p.cost_rms_N, default=None)
+    if best_nested is not None and best_nested.cost_rms_N < cost:
+        start = best_nested.theta[layout.free]
+        fell_back = best_nested.model
+        if polish:
+            polished = refine(start)
+            cost, theta_free = polished.cost_rms_N, polished.theta_free
+        else:
+            cost, theta_free = best_nested.cost_rms_N, start
     return Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
-                   cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched)
+                  cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched, nested,
+                  fell_back, tuple(options.bounds))
 
 
 def speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:
@@ -188,6 +385,19 @@ def pso_info(s: Solved, options: SolveOptions) -> PSOInfo:
     )
 
 
+def nested_summary(s: Solved) -> list[dict[str, Any]]:
+    """The report's view of :attr:`Solved.nested` (see ``LoadCaseFit.nested``)."""
+    out = []
+    for p in s.nested:
+        out.append({
+            "model": p.model, "where": p.where, "cost_rms_N": p.cost_rms_N,
+            "parameters": dict(p.nested_parameters),
+            "cost_below_N": None if p.cost_rms_N is None else float(p.cost_rms_N - s.cost_rms_N),
+            "excluded": p.excluded,
+        })
+    return out
+
+
 def bound_warnings(s: Solved) -> list[str]:
     out = []
     names = s.model.param_names
@@ -208,9 +418,12 @@ def bound_warnings(s: Solved) -> list[str]:
         a, b, c = (np.log([x, lo, hi]) if i in log else (x, lo, hi))
         if min(a - b, c - a) < 1e-3 * (c - b):
             nonlinear = i in set(s.model.nonlinear_index.tolist())
+            user = names[i] in s.user_bounds
             out.append(
                 f"the swarm's best {names[i]} = {x:.6g} is at its search bound [{lo:.4g}, {hi:.4g}]"
-                + ("; the data may want a value beyond the model's range" if nonlinear
+                + ("; your bound binds: the fit is the optimum within it, the data want a value "
+                   "beyond it" if user else
+                   "; the data may want a value beyond the model's range" if nonlinear
                    else "; the optimum may lie beyond it")
             )
     return out

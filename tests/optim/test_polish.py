@@ -100,7 +100,7 @@ def test_no_warning_for_a_well_posed_fit(load_case_runs):
 
 def test_nonlinear_polish_with_a_numerical_jacobian_and_bounds(load_case_runs, made_by):
     model = get_model("lagged")
-    theta = [*TRUE, 12.0, 0.6]
+    theta = [*TRUE, 2 * 0.6 / 12.0, 0.6]
     runs = made_by(model, theta, load_case_runs, noise_N=100.0, seed=2)
     sim = build_simulator(model, runs)
     layout = ParameterLayout.build(model)
@@ -111,29 +111,33 @@ def test_nonlinear_polish_with_a_numerical_jacobian_and_bounds(load_case_runs, m
     assert res.accepted and res.cost_rms_N < 0.2 * res.cost_before_rms_N
     assert lo[6] <= res.theta_free[6] <= hi[6]
     assert res.jacobian.shape == (sim.n_windowed, 8)
-    assert res.theta_free[6] == pytest.approx(12.0, rel=0.05)
+    assert res.theta_free[6] == pytest.approx(0.1, rel=0.05)
 
 
 def test_polish_by_the_logarithm_reaches_a_slow_lag_and_reports_a_native_jacobian(load_case_runs,
                                                                                     made_by):
-    """wn refined by its logarithm from ten times too fast; the Jacobian (hence the standard
-    errors) is still per native unit, as a forward difference in rad/s shows."""
+    """zeta refined by its logarithm from twice too damped, the delay from a third of its value;
+    the Jacobian (hence the standard errors) is still per native unit, as forward differences
+    show."""
     model = get_model("lagged")
-    theta = [*TRUE, 2.0, 0.7]
+    theta = [*TRUE, 2 * 0.7 / 2.0, 0.7]
     runs = made_by(model, theta, load_case_runs, noise_N=100.0, seed=3)
     sim = build_simulator(model, runs)
     obj = SimulatorObjective(model, sim, ParameterLayout.build(model))
     lo, hi = model.default_bounds(runs)
     bounded = np.isin(np.arange(8), model.nonlinear_index)
-    start = np.array(theta) * np.array([1.1, 0.9, 1.0, 1.05, 1.1, 0.95, 10.0, 0.8])
-    res = polish(obj, start, lo, hi, bounded=bounded, log=bounded)
-    assert res.accepted and res.theta_free[6] == pytest.approx(2.0, rel=0.01)
+    log = np.arange(8) == 7
+    start = np.array(theta) * np.array([1.1, 0.9, 1.0, 1.05, 1.1, 0.95, 0.33, 2.0])
+    res = polish(obj, start, lo, hi, bounded=bounded, log=log)
+    assert res.accepted and res.theta_free[6] == pytest.approx(0.7, rel=0.01)
+    assert res.theta_free[7] == pytest.approx(0.7, rel=0.02)
     assert res.cost_rms_N == pytest.approx(100.0, rel=0.1)
-    step = 1e-5 * res.theta_free[6]
-    bumped = res.theta_free.copy()
-    bumped[6] += step
-    fd = (obj.residual(bumped) - obj.residual(res.theta_free)) / step
-    # (scipy's own forward difference in log coordinates, converted: agreement to its accuracy)
-    np.testing.assert_allclose(res.jacobian[:, 6], fd, rtol=0, atol=2e-3 * np.abs(fd).max())
+    for j in (6, 7):
+        step = 1e-5 * res.theta_free[j]
+        bumped = res.theta_free.copy()
+        bumped[j] += step
+        fd = (obj.residual(bumped) - obj.residual(res.theta_free)) / step
+        # (scipy's own forward difference in its coordinates, converted: agreement to its accuracy)
+        np.testing.assert_allclose(res.jacobian[:, j], fd, rtol=0, atol=2e-3 * np.abs(fd).max())
     with pytest.raises(ValueError, match="logarithm"):
         polish(obj, start, lo, hi, bounded=bounded, log=np.ones(8, bool))
