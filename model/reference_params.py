@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_PARAMS", "ReferenceParams"]
+__all__ = ["DEFAULT_PARAMS", "SECOND_VEHICLE_PARAMS", "SECOND_VEHICLE_TARE_KG", "ReferenceParams"]
 
 
 @dataclass(frozen=True)
@@ -135,3 +135,16 @@ class ReferenceParams:
 
 DEFAULT_PARAMS = ReferenceParams()
 """The calibrated defaults."""
+
+SECOND_VEHICLE_TARE_KG = 6500.0
+"""Semitrailer tare of the second vehicle: a lighter trailer than the default 8 730 kg."""
+
+SECOND_VEHICLE_PARAMS = DEFAULT_PARAMS.replace(
+    hitch_stiffness_x_Npm=2.0e6,
+    hitch_damping_x_Nspm=5.2e4,
+)
+"""A second vehicle for testing that fits do not depend on one parameter set: a compliant
+coupling (2 MN/m longitudinally instead of 10, a worn or rubber-mounted fifth wheel), damped at
+about 30 % of critical for the tractor-against-semitrailer mode as the default one
+(``2 sqrt(k m)`` with m about 3.8 t), used with :data:`SECOND_VEHICLE_TARE_KG`. The coupling's
+mode drops from about 51 to 23 rad/s, into the band the brakes excite."""

@@ -35,10 +35,11 @@ import numpy as np
 
 from model.hitch import HitchModel
 from model.run import Run
-from optim import metrics, oracle
+from optim import certify, metrics, oracle
 from optim import polish as polish_mod
 from optim.budget import PRIMARY_BUDGET_WEIGHT, ProgressCallback
 from optim.budget import Job as _Job
+from optim.choice import model_choice
 from optim.objective import build_simulator
 from optim.options import (
     FitOptions,
@@ -323,8 +324,30 @@ def fit_load_case(
         n_samples=s.sim.n_windowed,
         elapsed_s=time.perf_counter() - t0,
         nested=nested,
+        certificate=certify.certificate(s),
     )
+    if fit.certificate is not None and fit.certificate.get("beaten"):
+        warnings.append(f"certificate of the nonlinear search: {fit.certificate['statement']}")
     return fit
+
+
+def _held_out_errors(model: HitchModel, runs: Sequence[Run], options: FitOptions, progress: _Job,
+                     load_case: int, payload_kg: float | None) -> list[tuple[str, float]]:
+    """Leave-one-speed-out folds of ``model``: per held-out speed, its label and the RMS error
+    (N) of the fit to the other speeds on it (the primary's folds, for a compared model)."""
+    out = []
+    groups = speed_groups(runs)
+    if len(groups) < 2:
+        return out
+    for label, _, held in groups:
+        train = [r for r in runs if r not in held]
+        slot = progress.swarm(stage="cross-validation", load_case=load_case,
+                              payload_kg=payload_kg, model=model.name)
+        fold = solve(model, train, options, slot, polish=options.polish)
+        held_sim = build_simulator(model, held, window_s=options.window_s)
+        pred = held_sim.predict_windowed(fold.theta[None, :])[0]
+        out.append((label, metrics.rmse(pred, held_sim.y)))
+    return out
 
 
 def _versions() -> tuple[str, dict[str, str]]:
@@ -404,16 +427,25 @@ def fit_runs(
     for _, members in groups:
         n_speeds = len(speed_groups(members))
         n_folds = n_speeds if options.cross_validate and n_speeds >= 2 else 0
-        n_swarms += 1 + len(compared) + n_folds
-        weight += PRIMARY_BUDGET_WEIGHT + len(compared) + n_folds
+        # The compared models are cross-validated on the same folds, for the model choice.
+        n_swarms += 1 + len(compared) + n_folds * (1 + len(compared))
+        weight += PRIMARY_BUDGET_WEIGHT + len(compared) + n_folds * (1 + len(compared))
     progress = _Job(callback, n_swarms, options, len(groups), t0, total_weight=weight)
 
     load_cases: list[LoadCaseFit] = []
     comparison: list[ModelComparison] = []
+    held_out: dict[str, list[tuple[str, float]]] = {model.name: []}
+    n_free = {model.name: model.n_params - len(options.fixed)}
+    for cm, copt in compared:
+        held_out[cm.name] = []
+        n_free[cm.name] = cm.n_params - len(copt.fixed)
     for index, (payload, members) in enumerate(groups):
         fit = fit_load_case(model, members, options, payload_kg=payload, load_case=index,
                                progress=progress)
         load_cases.append(fit)
+        where = "all runs" if payload is None else f"{payload:g} kg"
+        held_out[model.name] += [(f"{where}: {f.held_out}", f.rmse_N)
+                                 for f in fit.cross_validation]
         costs = {model.name: fit.cost_rms_N}
         params: dict[str, dict[str, float]] = {}
         built: dict[str, dict[str, Any]] = {}
@@ -432,6 +464,11 @@ def fit_runs(
                 ref = s.sim.y[sl]
                 nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, ref)
                 thesis[cm.name][run.name] = metrics.rms_error_pct(pred, ref)
+            if fit.cross_validation:
+                held_out[cm.name] += [
+                    (f"{where}: {label}", rmse)
+                    for label, rmse in _held_out_errors(cm, members, copt, progress, index,
+                                                        payload)]
         improvement = {
             name: ((c - fit.cost_rms_N) / c * 100.0 if c > 0 else 0.0)
             for name, c in costs.items() if name != model.name
@@ -441,6 +478,7 @@ def fit_runs(
             parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
         ))
 
+    choice = model_choice(held_out, n_free) if options.cross_validate else None
     elapsed = time.perf_counter() - t0
     note = progress.budget_warning(elapsed)
     if note:
@@ -462,4 +500,5 @@ def fit_runs(
         model_options={k: _plain(v) for k, v in model.options().items()},
         elapsed_s=time.perf_counter() - t0,
         warnings=report_warnings,
+        model_choice=choice,
     )

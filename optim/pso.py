@@ -265,6 +265,7 @@ def whitened_space(
     gram: np.ndarray,
     index: np.ndarray | None = None,
     log: np.ndarray | None = None,
+    coupling: np.ndarray | None = None,
 ) -> SearchSpace:
     """Whiten the dimensions ``index`` by the normal matrix ``gram``; box-scale the others (by
     their logarithm where ``log``, default :func:`log_scaled` of the others).
@@ -286,6 +287,13 @@ def whitened_space(
     log
         Boolean mask of the box-scaled dimensions searched by their logarithm; whitened ones
         never are (their cost is quadratic in native units).
+    coupling
+        ``(k, n)``: the normal matrix's block between the whitened dimensions and all
+        dimensions (native units; only the columns of box-scaled, not log-scaled dimensions
+        are read). With it, moving a box-scaled dimension moves the whitened ones along with it
+        by their least-squares response (``-G^-1 g_j`` per unit), so a box-scaled coefficient
+        correlated with whitened ones does not make a narrow valley; its own native value still
+        moves only with its own coordinate, so its bounds hold exactly.
     """
     lower = np.asarray(lower, dtype=np.float64).ravel()
     upper = np.asarray(upper, dtype=np.float64).ravel()
@@ -310,6 +318,11 @@ def whitened_space(
         extent = np.abs((V * root).T * d) @ half[index]   # |L^(1/2) V' D| @ half
         B = basis.copy()
         B[np.ix_(index, index)] = block
+        if coupling is not None:
+            C = np.asarray(coupling, dtype=np.float64)
+            Ginv = (V / lam) @ V.T / np.outer(d, d)
+            for j in np.flatnonzero(~whitened & ~log):
+                B[index, j] = -(Ginv @ C[:, j]) * half[j]
         basis = B
         lo[index], hi[index] = -extent, extent
     return SearchSpace(origin, basis, lo, hi, "whitened", log)

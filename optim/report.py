@@ -243,6 +243,15 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
         its = pso.iterations_per_restart or [None] * len(pso.stop_reasons)
         rows.append(("restarts stopped by", ", ".join(
             f"{s} ({i} it.)" if i is not None else s for s, i in zip(pso.stop_reasons, its, strict=False))))
+    for n in lc.nested or []:
+        if n.get("cost_rms_N") is None:
+            text = f"not in this fit's space: {n.get('excluded')}"
+        else:
+            text = (f"{fmt_sci(n['cost_rms_N'], 7)} N at its optimum; this fit is "
+                    f"{fmt_sci(n.get('cost_below_N'), 3)} N below it")
+        rows.append((f"contains {n.get('model')} ({n.get('where')})", text))
+    if lc.certificate:
+        rows.append(("certificate of the nonlinear search", str(lc.certificate.get("statement"))))
     rows.append(("condition number of the scaled Jacobian", fmt_sci(lc.condition_number, 3)))
     rows.append(("samples fitted", str(lc.n_samples)))
     rows.append(("time", f"{lc.elapsed_s:.2f} s"))
@@ -439,6 +448,21 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
                              "columns say how much lower the primary model's cost is (what "
                              "its extra terms buy over a model it extends)."),
                    comp_table]
+    if report.model_choice:
+        mc = report.model_choice
+        blocks += [Heading(2, "Model choice on held-out data"),
+                   Paragraph(
+                       "Each model is fitted leaving one speed out and scored on the runs it did "
+                       "not see (RMS error, N); the in-sample cost always favours more "
+                       "parameters, the held-out error does not. Pairs: mean difference of the "
+                       "held-out errors across folds (the model with more parameters minus the "
+                       "other) and its standard error; extra parameters pay for themselves only "
+                       f"when they lower it by more than two standard errors. {mc['statement']}."),
+                   Table(("model", "free parameters", "mean held-out RMSE", "folds"),
+                         tuple((str(r["model"]), str(r["n_params"]),
+                                f"{fmt_sci(r['mean_held_out_rmse_N'], 5)} N", str(r["folds"]))
+                               for r in mc.get("ranking", [])), "lrrr"),
+                   Bullets(tuple(str(p["verdict"]) for p in mc.get("pairs", [])))]
     if plotting.COEFFICIENTS in plots:
         blocks += [Heading(2, "Coefficients against payload"),
                    Image(plotting.COEFFICIENTS, plots[plotting.COEFFICIENTS],

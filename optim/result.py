@@ -565,6 +565,11 @@ class FitReport:
     warnings
         Warnings about the whole job (e.g. a run's own warnings carried through, or the time
         budget cutting swarms short).
+    model_choice
+        Which model the held-out data prefer (:func:`optim.choice.model_choice`): the fitted
+        and compared models ranked by leave-one-speed-out error, paired differences with
+        standard errors, and whether extra parameters pay for themselves; ``None`` without
+        cross-validation or without a compared model.
     """
 
     model: str
@@ -578,6 +583,7 @@ class FitReport:
     model_options: dict[str, Any] = field(default_factory=dict)
     elapsed_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    model_choice: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -597,6 +603,7 @@ class FitReport:
             model_options=dict(d.get("model_options", {})),
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             warnings=[str(w) for w in d.get("warnings", [])],
+            model_choice=None if d.get("model_choice") is None else dict(d["model_choice"]),
         )
 
     def load_case(self, payload_kg: float | None) -> LoadCaseFit:

@@ -15,7 +15,7 @@ import numpy as np
 
 from model.hitch import HitchModel
 from model.run import Run
-from optim import oracle, pso
+from optim import certify, oracle, pso
 from optim import polish as polish_mod
 from optim.budget import Slot
 from optim.objective import (
@@ -102,6 +102,10 @@ class Solved:
     above it (``None``: they did not)."""
     user_bounds: tuple[str, ...] = ()
     """Names of the parameters the user bounded (the bounds bind the swarm and polish alike)."""
+    grid: tuple | None = None
+    """The certificate's grid over the free nonlinear parameters (:func:`optim.certify.grid_scan`)."""
+    from_grid: bool = False
+    """Whether the fit was refined from the grid's best point (the search had missed it)."""
 
 
 class _NestedSlot:
@@ -246,14 +250,23 @@ def _follow_data(model: HitchModel, layout: ParameterLayout, lo: np.ndarray, hi:
     return lo, hi
 
 
-def _search_space(objective, lo: np.ndarray, hi: np.ndarray, search: np.ndarray, kind: str):
+def _search_space(objective, lo: np.ndarray, hi: np.ndarray, search: np.ndarray, kind: str,
+                  user_bounded: np.ndarray):
     """The swarm's coordinates. Box-scaled dimensions with positive bounds more than a decade
-    apart are searched by their logarithm (:func:`optim.pso.log_scaled`); whitened ones never."""
+    apart are searched by their logarithm (:func:`optim.pso.log_scaled`); whitened ones never.
+    A coefficient the user bounded is never whitened: a rotated box reaches outside its native
+    bounds, and the user's bounds bind the swarm."""
     lo_s, hi_s = lo[search], hi[search]
     if kind == "box" or isinstance(objective, SeparableObjective):
         return pso.box_space(lo_s, hi_s)
+    boxed = user_bounded[search]
     if isinstance(objective, LinearObjective):
-        return pso.whitened_space(lo_s, hi_s, objective.gram)
+        pos = np.flatnonzero(~boxed)
+        G = objective.gram[np.ix_(pos, pos)]
+        if not pos.size:
+            return pso.box_space(lo_s, hi_s)
+        return pso.whitened_space(lo_s, hi_s, G, pos,
+                                  coupling=objective.gram[pos] if boxed.any() else None)
     # Full search of a nonlinear model: whiten the linear block by its normal matrix at the
     # middle of the nonlinear bounds (the geometric middle of log-searched ones); the nonlinear
     # parameters stay box-scaled.
@@ -263,6 +276,8 @@ def _search_space(objective, lo: np.ndarray, hi: np.ndarray, search: np.ndarray,
         middle = np.where(log_nl, np.sqrt(np.abs(lo[nl] * hi[nl])), 0.5 * (lo[nl] + hi[nl]))
     mid_nl = np.where(np.isin(nl, search), middle, objective.layout.fixed_values[nl])
     pos, G = objective.linear_gram(mid_nl)
+    keep = ~boxed[pos]
+    pos, G = pos[keep], G[np.ix_(keep, keep)]
     return pso.whitened_space(lo_s, hi_s, G, pos) if pos.size else pso.box_space(lo_s, hi_s)
 
 
@@ -302,7 +317,7 @@ def solve(
         best = min(inside, key=lambda p: p.cost_rms_N)
         lo, hi = _follow_data(model, layout, lo, hi, user_bounded, best.theta,
                               np.zeros(model.n_params))
-    space = _search_space(objective, lo, hi, search, options.search_space)
+    space = _search_space(objective, lo, hi, search, options.search_space, user_bounded)
     swarm = pso.minimize(
         objective, lo[search], hi[search], space=space,
         particles=options.particles, iterations=options.iterations, restarts=options.restarts,
@@ -345,9 +360,29 @@ def solve(
             cost, theta_free = polished.cost_rms_N, polished.theta_free
         else:
             cost, theta_free = best_nested.cost_rms_N, start
+    # The certificate's grid (one or two free nonlinear parameters): a region the swarm missed
+    # is not left unused; the fit is refined from the grid's best point when that is lower.
+    grid = certify.grid_scan(model, sim, layout, lo, hi)
+    from_grid = False
+    if grid is not None:
+        points, grid_costs = grid[0], grid[1]
+        j = int(np.argmin(grid_costs))
+        if grid_costs[j] < cost * (1.0 - certify.BEATEN_NOTE_FRACTION):
+            sep = (objective if isinstance(objective, SeparableObjective)
+                   else SeparableObjective(model, sim, layout))
+            start = sep.assemble(points[j][None, :])[0]
+            if polish:
+                candidate = refine(start)
+                if candidate.cost_rms_N < cost:
+                    polished, from_grid = candidate, True
+                    cost, theta_free = candidate.cost_rms_N, candidate.theta_free
+            else:
+                c = evaluator.cost_full(start)
+                if c < cost:
+                    cost, theta_free, from_grid = c, start, True
     return Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
                   cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched, nested,
-                  fell_back, tuple(options.bounds))
+                  fell_back, tuple(options.bounds), grid, from_grid)
 
 
 def speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:

@@ -73,3 +73,28 @@ def nine_runs() -> list[Run]:
 def load_case_runs() -> list[Run]:
     """One load case (20 t), three speeds at 40 Hz."""
     return _braking_runs()
+
+
+def _reference_dataset(tmp_path_factory: pytest.TempPathFactory, name: str, **kwargs) -> list[Run]:
+    from model.formats import expand_inputs, read_run
+    from model.reference import generate_dataset
+
+    out = tmp_path_factory.mktemp(name)
+    generate_dataset(out, fmt="csv-native", interval_s=0.025, **kwargs)
+    return [read_run(path, **kw) for path, kw in expand_inputs([out])]
+
+
+@pytest.fixture(scope="session")
+def second_vehicle_runs(tmp_path_factory) -> list[Run]:
+    """The nine braking runs of the reference simulator's second vehicle (a compliant coupling
+    and a lighter trailer, ``model.reference_params``), with 1 % sensor noise."""
+    from model.reference_params import SECOND_VEHICLE_PARAMS, SECOND_VEHICLE_TARE_KG
+
+    return _reference_dataset(tmp_path_factory, "second-vehicle", params=SECOND_VEHICLE_PARAMS,
+                              tare_kg=SECOND_VEHICLE_TARE_KG, noise=0.01, seed=1)
+
+
+@pytest.fixture(scope="session")
+def noisy_grade_runs(tmp_path_factory) -> list[Run]:
+    """The nine reference runs on a 3 deg uphill grade with 2 % sensor noise."""
+    return _reference_dataset(tmp_path_factory, "noise-grade", noise=0.02, grade_deg=3.0, seed=2)

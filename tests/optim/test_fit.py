@@ -230,11 +230,12 @@ def test_time_budget_covers_the_whole_job(nine_runs, monkeypatch):
     assert rep.elapsed_s <= budget * 1.05
     swarms = [lc.pso for lc in rep.load_cases]
     assert all(r == "time" for p in swarms for r in p.stop_reasons)
-    # 3 load cases x (fit + legacy + 3 folds) x 2 restarts share it: each restart gets some.
+    # 3 load cases x (fit + legacy + 3 folds of each, for the model choice) x 2 restarts share
+    # it: each restart gets some.
     first, last = swarms[0].iterations_per_restart, swarms[-1].iterations_per_restart
     assert min(last) >= 5 and min(last) >= 0.3 * max(first)
     assert any("time budget of 3 s for the whole job cut the search short" in w
-               and "15 swarms" in w for w in rep.warnings)
+               and "24 swarms" in w for w in rep.warnings)
     assert all(any("time budget cut 2 of 2 restarts" in w for w in lc.warnings)
                for lc in rep.load_cases)
     assert all(b >= a for a, b in zip(seen, seen[1:], strict=False)) and seen[-1] == 1.0
