@@ -12,7 +12,8 @@ to compare with, as linear models have their least-squares oracle. What can be c
 - with more, the spread of the swarm's restarts (independent searches from random swarms):
   a small spread is evidence, not proof, that they found one optimum.
 
-Nothing here depends on the model: only on which parameters are nonlinear and their bounds.
+Nothing here depends on the model: only on which parameters are nonlinear and their bounds
+(``docs/fitting.md``, "The certificate of a nonlinear search").
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ on the other speeds and scored on the held-out runs (their RMS error, N). Every 
 on the same folds, so the comparison is paired: for two models the per-fold difference of their
 held-out errors, its mean over all folds of all load cases and its standard error
 ``std(d) / sqrt(n)``. The model with more free parameters pays for itself when it is better by
-more than :data:`SIGNIFICANCE` standard errors; otherwise the simpler one is preferred.
+more than :data:`SIGNIFICANCE` standard errors; otherwise the simpler one is preferred
+(``docs/fitting.md``, "Choosing a model").
 """
 
 from __future__ import annotations

@@ -3,6 +3,8 @@
 :func:`solve` is the step every fit of :func:`optim.fit.fit_runs` shares (a load case's primary
 fit, a compared model, a cross-validation fold); what it returns, :class:`Solved`, is the raw
 material of the report. Warnings about a solve that need only the solve itself are here too.
+What a solve guarantees (nested models, bounds that follow the data, user bounds that bind,
+the certificate grid) is described in ``docs/fitting.md``.
 """
 
 from __future__ import annotations
