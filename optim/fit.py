@@ -2,18 +2,23 @@
 
 For each load case (the runs of one payload, all speeds together):
 
-1. the swarm (:func:`optim.pso.minimize`) searches the free parameters inside data-derived,
-   sign-free bounds (``model.default_bounds``, with the caller's overrides), on the exact
-   sufficient-statistics cost for linear models, or on the simulator / separable cost for
-   nonlinear ones (:mod:`optim.objective`);
-2. :func:`optim.polish.polish` refines the best point by local least squares and gives standard
-   errors, correlations, the condition number and identifiability warnings;
-3. for models linear in their free coefficients the least-squares optimum
-   (:mod:`optim.oracle`) is reported beside it, with the gap;
-4. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
+1. the optimum of each simpler model the model contains (:meth:`~model.hitch.HitchModel.nests`:
+   the lag at zero delay, two-mode with equal sets) is found and put in the model's space;
+2. the swarm (:func:`optim.pso.minimize`) searches the free parameters, its first restart seeded
+   with those points, inside bounds that follow the data (the linear coefficients' box centred
+   on their least-squares values, ``optim.solve``; the caller's bounds bind as given), on the
+   exact sufficient-statistics cost for linear models, or on the simulator / separable cost
+   for nonlinear ones (:mod:`optim.objective`);
+3. :func:`optim.polish.polish` refines the best point by local least squares and gives standard
+   errors, correlations, the condition number and identifiability warnings; the fit never ends
+   above a nested model's optimum;
+4. for models linear in their free coefficients the least-squares optimum
+   (:mod:`optim.oracle`; within the caller's bounds, when given) is reported beside it, with
+   the gap;
+5. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
    procedure for each ``compare`` model on the same runs.
 
-Steps 1-3 for one model and one set of runs are :func:`optim.solve.solve`; the time budget and
+Steps 1-4 for one model and one set of runs are :func:`optim.solve.solve`; the time budget and
 progress of the whole job are :mod:`optim.budget`. What a model contributes to the report beyond
 its fit (identified combinations of parameters, hints on ill-conditioning) comes from the model
 class, so nothing here depends on which model is fitted.
@@ -31,10 +36,11 @@ import numpy as np
 from model.hitch import HitchModel
 from model.jsonsafe import json_safe
 from model.run import Run
-from optim import metrics, oracle
+from optim import certify, metrics, oracle
 from optim import polish as polish_mod
 from optim.budget import PRIMARY_BUDGET_WEIGHT, ProgressCallback
 from optim.budget import Job as _Job
+from optim.choice import model_choice
 from optim.objective import build_simulator
 from optim.options import (
     FitOptions,
@@ -53,7 +59,7 @@ from optim.result import (
     ModelComparison,
     PolishInfo,
 )
-from optim.solve import bound_warnings, pso_info, solve, speed_groups
+from optim.solve import bound_warnings, nested_summary, pso_info, solve, speed_groups
 
 __all__ = [
     "FitCancelled",
@@ -117,6 +123,31 @@ def _identified_combinations(model: HitchModel, free_names: Sequence[str], theta
     return derived, notes
 
 
+def _derived_quantities(model: HitchModel, theta: np.ndarray, free_names: Sequence[str],
+                        unc: polish_mod.Uncertainty | None) -> dict[str, dict[str, Any]]:
+    """The model's :meth:`~model.hitch.HitchModel.derived_quantities` at ``theta`` (all
+    parameters, model order), with the delta method's standard error over the free ones among
+    their arguments (``None`` without a covariance, or where the value is not finite)."""
+    names = model.param_names
+    out: dict[str, dict[str, Any]] = {}
+    for q in model.derived_quantities():
+        x = np.array([theta[names.index(n)] for n in q.of], dtype=np.float64)
+        value = float(q.value(x))
+        se = None
+        if unc is not None and np.isfinite(value):
+            g = np.asarray(q.gradient(x), dtype=np.float64)
+            free = [k for k, n in enumerate(q.of) if n in free_names]
+            idx = [free_names.index(q.of[k]) for k in free]
+            cov = unc.covariance[np.ix_(idx, idx)]
+            if not np.all(np.isfinite(cov)):
+                cov = unc.pseudo_covariance[np.ix_(idx, idx)]
+            var = float(g[free] @ cov @ g[free]) if free else 0.0
+            se = float(np.sqrt(var)) if np.isfinite(var) and var >= 0 else None
+        out[q.name] = {"value": value, "std_error": se, "unit": q.unit,
+                       "description": q.description}
+    return out
+
+
 def fit_load_case(
     model: HitchModel,
     runs: Sequence[Run],
@@ -162,6 +193,7 @@ def fit_load_case(
     derived: dict[str, dict[str, Any]] = {}
     polish_info = None
     cond = None
+    unc = None
     if s.polish is not None:
         unc = polish_mod.uncertainty(s.evaluator, s.theta_free, s.polish.jacobian)
         for j, n in enumerate(free_names):
@@ -179,6 +211,15 @@ def fit_load_case(
             residual_lag1_autocorrelation=unc.lag1_autocorrelation,
             std_error_inflation=unc.inflation, dof=unc.dof,
         )
+    derived.update(_derived_quantities(model, s.theta, free_names, unc))
+    nested = nested_summary(s)
+    for n in nested:
+        if n["excluded"]:
+            warnings.append(f"the {n['model']} model this one contains ({n['where']}) is not "
+                            f"inside this fit's space: {n['excluded']}; this fit may end above it")
+    if s.fell_back_to:
+        warnings.append(f"the search ended above the optimum of the {s.fell_back_to} model this "
+                        "one contains; the fit was refined from that optimum instead")
     warnings += bound_warnings(s)
     sw = s.swarm
     cut = sum(r == "time" for r in sw.stop_reasons)
@@ -189,11 +230,15 @@ def fit_load_case(
             f"of {options.iterations} iterations): the swarm may not have converged"
             + ("; the polish refined its best" if s.polish is not None and s.polish.accepted else "")
         )
-    if len(sw.restart_costs) > 1 and sw.spread > RESTART_SPREAD_WARN * max(sw.cost, 1e-300):
+    # A restart seeded with a nested model's optimum can stay there; whether independent
+    # searches agree is told by the unseeded ones.
+    spread = sw.spread if not sw.seeded_restarts else sw.unseeded_spread
+    if spread is not None and spread > RESTART_SPREAD_WARN * max(sw.cost, 1e-300):
+        unseeded = [c for r, c in enumerate(sw.restart_costs) if r not in sw.seeded_restarts]
         warnings.append(
-            f"the {len(sw.restart_costs)} restarts disagree: best costs "
-            f"{', '.join(f'{c:.6g}' for c in sw.restart_costs)} N; more particles or iterations "
-            "may find a better optimum"
+            f"the {len(unseeded)} {'unseeded ' if sw.seeded_restarts else ''}restarts disagree: "
+            f"best costs {', '.join(f'{c:.6g}' for c in unseeded)} N; more particles or "
+            "iterations may find a better optimum"
         )
     oracle_cost = oracle_gap = pso_gap = oracle_rounding = None
     oracle_params = None
@@ -278,8 +323,31 @@ def fit_load_case(
         fixed={k: float(v) for k, v in options.fixed.items()},
         n_samples=s.sim.n_windowed,
         elapsed_s=time.perf_counter() - t0,
+        nested=nested,
+        certificate=certify.certificate(s),
     )
+    if fit.certificate is not None and fit.certificate.get("beaten"):
+        warnings.append(f"certificate of the nonlinear search: {fit.certificate['statement']}")
     return fit
+
+
+def _held_out_errors(model: HitchModel, runs: Sequence[Run], options: FitOptions, progress: _Job,
+                     load_case: int, payload_kg: float | None) -> list[tuple[str, float]]:
+    """Leave-one-speed-out folds of ``model``: per held-out speed, its label and the RMS error
+    (N) of the fit to the other speeds on it (the primary's folds, for a compared model)."""
+    out = []
+    groups = speed_groups(runs)
+    if len(groups) < 2:
+        return out
+    for label, _, held in groups:
+        train = [r for r in runs if r not in held]
+        slot = progress.swarm(stage="cross-validation", load_case=load_case,
+                              payload_kg=payload_kg, model=model.name)
+        fold = solve(model, train, options, slot, polish=options.polish)
+        held_sim = build_simulator(model, held, window_s=options.window_s)
+        pred = held_sim.predict_windowed(fold.theta[None, :])[0]
+        out.append((label, metrics.rmse(pred, held_sim.y)))
+    return out
 
 
 def _versions() -> tuple[str, dict[str, str]]:
@@ -359,16 +427,25 @@ def fit_runs(
     for _, members in groups:
         n_speeds = len(speed_groups(members))
         n_folds = n_speeds if options.cross_validate and n_speeds >= 2 else 0
-        n_swarms += 1 + len(compared) + n_folds
-        weight += PRIMARY_BUDGET_WEIGHT + len(compared) + n_folds
+        # The compared models are cross-validated on the same folds, for the model choice.
+        n_swarms += 1 + len(compared) + n_folds * (1 + len(compared))
+        weight += PRIMARY_BUDGET_WEIGHT + len(compared) + n_folds * (1 + len(compared))
     progress = _Job(callback, n_swarms, options, len(groups), t0, total_weight=weight)
 
     load_cases: list[LoadCaseFit] = []
     comparison: list[ModelComparison] = []
+    held_out: dict[str, list[tuple[str, float]]] = {model.name: []}
+    n_free = {model.name: model.n_params - len(options.fixed)}
+    for cm, copt in compared:
+        held_out[cm.name] = []
+        n_free[cm.name] = cm.n_params - len(copt.fixed)
     for index, (payload, members) in enumerate(groups):
         fit = fit_load_case(model, members, options, payload_kg=payload, load_case=index,
                                progress=progress)
         load_cases.append(fit)
+        where = "all runs" if payload is None else f"{payload:g} kg"
+        held_out[model.name] += [(f"{where}: {f.held_out}", f.rmse_N)
+                                 for f in fit.cross_validation]
         costs = {model.name: fit.cost_rms_N}
         params: dict[str, dict[str, float]] = {}
         built: dict[str, dict[str, Any]] = {}
@@ -387,6 +464,11 @@ def fit_runs(
                 ref = s.sim.y[sl]
                 nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, ref)
                 thesis[cm.name][run.name] = metrics.rms_error_pct(pred, ref)
+            if fit.cross_validation:
+                held_out[cm.name] += [
+                    (f"{where}: {label}", rmse)
+                    for label, rmse in _held_out_errors(cm, members, copt, progress, index,
+                                                        payload)]
         improvement = {
             name: ((c - fit.cost_rms_N) / c * 100.0 if c > 0 else 0.0)
             for name, c in costs.items() if name != model.name
@@ -396,6 +478,7 @@ def fit_runs(
             parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
         ))
 
+    choice = model_choice(held_out, n_free) if options.cross_validate else None
     elapsed = time.perf_counter() - t0
     note = progress.budget_warning(elapsed)
     if note:
@@ -417,4 +500,5 @@ def fit_runs(
         model_options={k: json_safe(v) for k, v in model.options().items()},
         elapsed_s=time.perf_counter() - t0,
         warnings=report_warnings,
+        model_choice=choice,
     )

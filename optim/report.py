@@ -3,9 +3,9 @@
 What a reader needs to judge a fit, in the spirit of lmfit's ``fit_report``: per load case the
 fit statistics (cost, the least-squares oracle and the gap to it with the bound on the
 oracle's rounding, PSO restarts and their spread, the parameters searched by their logarithm,
-condition number), the coefficients with standard errors and units, the derived quantities the
-runs identify where coefficients are not (the lag's delay ``2 zeta / wn``), the correlations
-worth a look and plain-language identifiability warnings, leave-one-speed-out cross-validation
+condition number), the coefficients with standard errors and units, the derived quantities
+(the lag's natural frequency ``2 zeta / tau``) and what the runs identify where coefficients are
+not, the correlations worth a look and plain-language identifiability warnings, leave-one-speed-out cross-validation
 and the comparison with the other models; across load cases a Table-3-style table with the
 thesis's columns (RMS model, RMS reference, the "percentage error") next to the honest waveform
 metrics (RMSE, NRMSE, R^2, largest error); the load-transfer analysis; the inputs' checksums.
@@ -243,6 +243,15 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
         its = pso.iterations_per_restart or [None] * len(pso.stop_reasons)
         rows.append(("restarts stopped by", ", ".join(
             f"{s} ({i} it.)" if i is not None else s for s, i in zip(pso.stop_reasons, its, strict=False))))
+    for n in lc.nested or []:
+        if n.get("cost_rms_N") is None:
+            text = f"not in this fit's space: {n.get('excluded')}"
+        else:
+            text = (f"{fmt_sci(n['cost_rms_N'], 7)} N at its optimum; this fit is "
+                    f"{fmt_sci(n.get('cost_below_N'), 3)} N below it")
+        rows.append((f"contains {n.get('model')} ({n.get('where')})", text))
+    if lc.certificate:
+        rows.append(("certificate of the nonlinear search", str(lc.certificate.get("statement"))))
     rows.append(("condition number of the scaled Jacobian", fmt_sci(lc.condition_number, 3)))
     rows.append(("samples fitted", str(lc.n_samples)))
     rows.append(("time", f"{lc.elapsed_s:.2f} s"))
@@ -266,7 +275,7 @@ def _oracle_gap_text(lc: LoadCaseFit) -> str:
 
 
 def _derived(lc: LoadCaseFit) -> Table:
-    """Identifiable combinations of parameters (e.g. the lag's delay ``2 zeta / wn``)."""
+    """Derived quantities and identifiable combinations (e.g. the lag's ``wn = 2 zeta / tau``)."""
     rows = []
     for name, d in lc.derived.items():
         value, se = d.get("value"), d.get("std_error")
@@ -439,6 +448,21 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
                              "columns say how much lower the primary model's cost is (what "
                              "its extra terms buy over a model it extends)."),
                    comp_table]
+    if report.model_choice:
+        mc = report.model_choice
+        blocks += [Heading(2, "Model choice on held-out data"),
+                   Paragraph(
+                       "Each model is fitted leaving one speed out and scored on the runs it did "
+                       "not see (RMS error, N); the in-sample cost always favours more "
+                       "parameters, the held-out error does not. Pairs: mean difference of the "
+                       "held-out errors across folds (the model with more parameters minus the "
+                       "other) and its standard error; extra parameters pay for themselves only "
+                       f"when they lower it by more than two standard errors. {mc['statement']}."),
+                   Table(("model", "free parameters", "mean held-out RMSE", "folds"),
+                         tuple((str(r["model"]), str(r["n_params"]),
+                                f"{fmt_sci(r['mean_held_out_rmse_N'], 5)} N", str(r["folds"]))
+                               for r in mc.get("ranking", [])), "lrrr"),
+                   Bullets(tuple(str(p["verdict"]) for p in mc.get("pairs", [])))]
     if plotting.COEFFICIENTS in plots:
         blocks += [Heading(2, "Coefficients against payload"),
                    Image(plotting.COEFFICIENTS, plots[plotting.COEFFICIENTS],

@@ -351,8 +351,9 @@ class LoadCaseFit:
         the optimum's coefficients are huge and cancel, and costs closer than this are equal.
     derived
         Identifiable combinations of parameters, name -> ``{value, std_error, unit,
-        description}``: ``lag_delay_s``, the lag's effective delay ``2 zeta / wn`` (delta-method
-        standard error), when ``wn`` and ``zeta`` are too correlated to be told apart.
+        description}``: the model's derived quantities (the lag's natural frequency ``wn = 2 zeta /
+        tau``, delta-method standard error) and its identified combinations of parameters too
+        correlated to be told apart.
     pso_cost_rms_N, pso_oracle_gap_pct
         The swarm's best before polishing (recomputed from the full residual), and its gap to the
         oracle in percent: the measure of whether the swarm itself found the optimum.
@@ -376,6 +377,15 @@ class LoadCaseFit:
         Samples in the objective.
     elapsed_s
         Wall time of this load case (PSO, polish, oracle, cross-validation).
+    nested
+        The models this one contains, each ``{model, where, cost_rms_N, parameters,
+        cost_below_N, excluded}``: the nested model's optimum on the same runs (its own
+        ``parameters``), its cost as a point of this model, and how far the fit ended below it
+        (``cost_below_N >= 0``: the fit never ends above it; ``None`` with ``excluded`` saying
+        why when a fixed value or a user's bound keeps the point out of the fit's space).
+    certificate
+        How far the nonlinear search can be trusted (``None`` for a fit with nothing nonlinear
+        free): see :func:`optim.certify.certificate`.
     """
 
     payload_kg: float | None
@@ -404,6 +414,8 @@ class LoadCaseFit:
     fixed: dict[str, float] = field(default_factory=dict)
     n_samples: int = 0
     elapsed_s: float = 0.0
+    nested: list[dict[str, Any]] = field(default_factory=list)
+    certificate: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -449,6 +461,8 @@ class LoadCaseFit:
             fixed={k: float(v) for k, v in d.get("fixed", {}).items()},
             n_samples=int(d.get("n_samples", 0)),
             elapsed_s=float(d.get("elapsed_s", 0.0)),
+            nested=[dict(n) for n in d.get("nested", [])],
+            certificate=None if d.get("certificate") is None else dict(d["certificate"]),
         )
 
     def per_run_by_name(self) -> dict[str, PerRunMetrics]:
@@ -540,6 +554,11 @@ class FitReport:
     warnings
         Warnings about the whole job (e.g. a run's own warnings carried through, or the time
         budget cutting swarms short).
+    model_choice
+        Which model the held-out data prefer (:func:`optim.choice.model_choice`): the fitted
+        and compared models ranked by leave-one-speed-out error, paired differences with
+        standard errors, and whether extra parameters pay for themselves; ``None`` without
+        cross-validation or without a compared model.
     """
 
     model: str
@@ -553,6 +572,7 @@ class FitReport:
     model_options: dict[str, Any] = field(default_factory=dict)
     elapsed_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    model_choice: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -572,6 +592,7 @@ class FitReport:
             model_options=dict(d.get("model_options", {})),
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             warnings=[str(w) for w in d.get("warnings", [])],
+            model_choice=None if d.get("model_choice") is None else dict(d["model_choice"]),
         )
 
     def load_case(self, payload_kg: float | None) -> LoadCaseFit:
