@@ -23,9 +23,11 @@ from optim.options import DEFAULT_MODEL
 
 __all__ = ["BOUNDS_RULE", "catalogue"]
 
-BOUNDS_RULE = ("data-derived and sign-free: for each linear coefficient ±10 rms(F_xh) / "
-               "rms(its regressor) over the runs fitted; nonlinear parameters have model-specific "
-               "ranges. Pass ?run_ids= to see the numbers for your runs.")
+BOUNDS_RULE = ("data-derived and sign-free: a fit searches each linear coefficient in "
+               "c ± (2|c| + 10 standard errors) around its least-squares value c over the runs "
+               "fitted; default_bounds here are the starting scale ±10 rms(F_xh) / rms(its "
+               "regressor). Nonlinear parameters have model-specific ranges, described with each "
+               "parameter. Pass ?run_ids= to see the numbers for your runs.")
 
 
 def _options(cls) -> dict[str, Any]:

@@ -98,13 +98,13 @@ def test_the_schema_refuses_what_a_reader_could_not_use(fitted):
         assert report_errors(bad), what
     # Added fields are not breaking changes (schema_version stays), so they validate.
     more = copy.deepcopy(doc)
-    more["ranking"] = [{"model": "velocity"}]
-    more["load_cases"][0]["certificate"] = {"ok": True}
-    more["load_cases"][0]["per_run"][0]["closed_loop_nrmse_pct"] = 4.0
+    # (names no report has: the ones this test first used, such as certificate, became fields)
+    more["future_ranking"] = [{"model": "velocity"}]
+    more["load_cases"][0]["future_block"] = {"ok": True}
+    more["load_cases"][0]["per_run"][0]["future_metric_pct"] = 4.0
     assert report_errors(more) == []
-    assert sorted(undeclared_keys(more)) == ["/load_cases/0/certificate",
-                                             "/load_cases/0/per_run/0/closed_loop_nrmse_pct",
-                                             "/ranking"]
+    assert sorted(undeclared_keys(more)) == ["/future_ranking", "/load_cases/0/future_block",
+                                             "/load_cases/0/per_run/0/future_metric_pct"]
 
 
 def test_report_files_helper_finds_a_bad_file(tmp_path_factory, fitted):
