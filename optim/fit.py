@@ -412,6 +412,7 @@ def fit_runs(
         inputs=[{
             "name": r.name, "sha256": r.sha256, "format": r.format, "source": r.raw.source,
             "payload_kg": r.payload_kg, "speed_kmh": r.speed_kmh, "n_samples": r.n_samples,
+            "dt_s": r.dt_s,
         } for r in runs],
         input_sha256={r.name: r.sha256 for r in runs},
         model_options={k: _plain(v) for k, v in model.options().items()},

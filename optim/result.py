@@ -10,7 +10,8 @@ Layout of ``report.json``::
     {
       "model": "velocity", "model_options": {...}, "settings": {...FitOptions...},
       "version": "0.1.0", "software": {"hitchfit": ..., "numpy": ..., "scipy": ..., "pyswarms": ...},
-      "inputs": [{"name", "sha256", "format", "source", "payload_kg", "speed_kmh", "n_samples"}],
+      "inputs": [{"name", "sha256", "format", "source", "payload_kg", "speed_kmh", "n_samples",
+                  "dt_s"}],
       "input_sha256": {run name: sha256},
       "load_cases": [LoadCaseFit...],
       "comparison": [ModelComparison...],
@@ -543,7 +544,7 @@ class FitReport:
         Package -> version of what computed it (hitchfit, numpy, scipy, pyswarms).
     inputs
         Per run: ``name``, ``sha256``, ``format``, ``source``, ``payload_kg``, ``speed_kmh``,
-        ``n_samples``.
+        ``n_samples``, ``dt_s`` (the sample interval, which an exported lag's filter needs).
     input_sha256
         Run name -> sha256 of its file(s).
     elapsed_s
