@@ -25,7 +25,7 @@ from app.dependencies import Services, require_api_key
 from app.docs_pages import install_docs_pages
 from app.executors.local import LocalExecutor
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
-from app.routers import analysis, fits, health, models, runs
+from app.routers import analysis, fits, fitted, health, models, runs
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
 from app.startup import clean_up
@@ -138,7 +138,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     protected = [Depends(require_api_key)]
     app.include_router(health.router)
-    for module in (runs, fits, analysis, models):
+    for module in (runs, fits, fitted, analysis, models):
         app.include_router(module.router, dependencies=protected)
 
     if settings.cors_origins:
