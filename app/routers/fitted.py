@@ -29,7 +29,8 @@ router = APIRouter(prefix="/fits", tags=["fits"])
 class PredictionRequest(BaseModel):
     """Runs (already uploaded) to predict with the fit's model."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"run_ids": ["4f1c0b2a9d7e4e35a1f6c3b8d2e0a9f1"]}]})
 
     run_ids: list[Annotated[str, Field(max_length=64)]] = Field(
         ..., min_length=1, description="Ids of uploaded runs (POST /runs).",
@@ -158,7 +159,13 @@ _EXPORT_DOC = """The fit's model for use outside hitchfit.
     description=_EXPORT_DOC,
     response_class=Response,
     responses={200: {"description": "The export.", "content": {
-                         "application/json": {"schema": {"type": "object"}},
+                         "application/json": {"schema": {"type": "object"}, "example": {
+                             "format": "hitchfit-model", "model": "velocity",
+                             "equation": "F_xh = -A21 v - A22 a + A23 x - B24 F_zh - C25 S_br "
+                                         "- O_ff",
+                             "load_cases": [{"payload_kg": 20000.0, "semitrailer_mass_kg": 28730.0,
+                                             "values": {"A21": 180.0, "A22": 22000.0},
+                                             "std_errors": {"A21": 12.0, "A22": 800.0}}]}},
                          "text/x-matlab": {"schema": {"type": "string"}, "example":
                                            "function Fxh = hitchfit_velocity(v, a, x, Fzh, Sbr, "
                                            "m2)\n..."},
