@@ -50,6 +50,7 @@ def _hitchfit(*args, cwd=None) -> subprocess.CompletedProcess:
 def reports(reference_dir, tmp_path_factory):
     """(model, options) index -> report.json of a quick fit of two reference runs (10 t and 20 t
     at 80 km/h: two load cases; the polish of a lagged two-mode model on all nine takes minutes)."""
+    _octave()  # skip (or fail) before fitting anything
     runs = tmp_path_factory.mktemp("two-runs")
     for name in ("BR10080.csv", "BR20080.csv"):
         shutil.copy(reference_dir / name, runs / name)
