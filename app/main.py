@@ -26,7 +26,7 @@ from app.docs_pages import install_docs_pages
 from app.executors.local import LocalExecutor
 from app.openapi import install_openapi, operation_id
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
-from app.routers import analysis, fits, health, models, runs, schemas
+from app.routers import analysis, fits, fitted, health, models, runs, schemas
 from app.runner import JobRunner
 from app.security_headers import SecurityHeaders
 from app.settings import Settings, get_settings
@@ -170,7 +170,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     protected = [Depends(require_api_key)]
     app.include_router(health.router)
     app.include_router(schemas.router)
-    for module in (runs, fits, analysis, models):
+    for module in (runs, fits, fitted, analysis, models):
         app.include_router(module.router, dependencies=protected)
 
     if settings.cors_origins:

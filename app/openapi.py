@@ -47,6 +47,8 @@ OPERATION_IDS: dict[str, str] = {
     "list_models": "list_models",
     "health": "get_health",
     "report_schema": "get_report_schema",
+    "predict_runs": "predict_runs",
+    "export_model": "export_fit_model",
 }
 """Route function name -> operation id. A route missing here is named after its function."""
 

@@ -70,6 +70,8 @@ class RunInput(BaseModel):
     payload_kg: float | None = Field(None, description="Cargo mass (kg).")
     speed_kmh: float | None = Field(None, description="Initial speed (km/h).")
     n_samples: int | None = Field(None, description="Samples in the run.")
+    dt_s: float | None = Field(None, description="Its sample interval (s; the exported lag's "
+                               "filter needs it). Reports written before it was added lack it.")
 
 
 class DerivedQuantity(BaseModel):

@@ -31,6 +31,8 @@ OPERATIONS = {
     ("get", "/models"): "list_models",
     ("get", "/health"): "get_health",
     ("get", "/schemas/report.json"): "get_report_schema",
+    ("post", "/fits/{fit_id}/predictions"): "predict_runs",
+    ("get", "/fits/{fit_id}/export"): "export_fit_model",
 }
 
 BINARY = {"type": "string", "format": "binary"}
