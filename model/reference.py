@@ -130,8 +130,21 @@ CHANNELS: tuple[tuple[str, str, str], ...] = (
     ("AVy_R2", "rpm", "Wheel R2 spin"),
     ("AVy_L3", "rpm", "Wheel L3 spin"),
     ("AVy_R3", "rpm", "Wheel R3 spin"),
+    ("Fx_L1", "N", "Longitudinal force, wheel L1"),
+    ("Fx_R1", "N", "Longitudinal force, wheel R1"),
+    ("Fx_L2", "N", "Longitudinal force, wheel L2"),
+    ("Fx_R2", "N", "Longitudinal force, wheel R2"),
+    ("Fx_L3", "N", "Longitudinal force, wheel L3"),
+    ("Fx_R3", "N", "Longitudinal force, wheel R3"),
 )
-"""Output channels: TruckSim short name, unit as TruckSim writes it, long name."""
+"""Output channels: TruckSim short name, unit as TruckSim writes it, long name.
+
+The per-wheel tyre forces come last (TruckSim numbers axles through the combination: L1/R1 and
+L2/R2 are the tractor's, L3/R3 the semitrailer's): channels added later go at the end so that the
+noise drawn for the earlier ones stays what it was (:func:`_add_noise`)."""
+
+_N_FIRST_CHANNELS = 30
+"""Channels written before the per-wheel tyre forces were added; their noise is drawn first."""
 
 # Channels that carry no sensor noise: positions are integrals (a noisy one would not be a
 # position), Pbk_Con is the commanded treadle signal, not a measurement.
@@ -438,6 +451,7 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
             o[:, 18:21] = pch
             o[:, 21:24] = tb
             o[:, 24:30] = omega * _RPM
+            o[:, 30:36] = ftyre
             if progress is not None:
                 progress(k + 1, n_samples)
         if step == n_steps:
@@ -563,7 +577,11 @@ def _add_noise(values: np.ndarray, names: Sequence[str], noise: float, seed: int
                case: BrakingCase) -> np.ndarray:
     key = [int(seed) & 0xFFFFFFFF, int(round(case.payload_kg)), int(round(case.speed_kmh * 1000))]
     rng = np.random.default_rng(key)
-    draws = rng.standard_normal(values.shape)
+    # Draw the original channels' noise first, then the later ones': a run generated with the
+    # same seed keeps every number it had before channels were added.
+    n = values.shape[0]
+    draws = np.concatenate([rng.standard_normal((n, _N_FIRST_CHANNELS)),
+                            rng.standard_normal((n, values.shape[1] - _N_FIRST_CHANNELS))], axis=1)
     scale = noise * values.std(axis=0)
     for j, name in enumerate(names):
         if name in _NOISELESS:

@@ -44,6 +44,7 @@ ROLE_QUANTITIES: dict[str, str] = {
     "station": "length",
     "trailer_speed": "speed",
     "trailer_accel": "acceleration",
+    "tyre_fx": "force",
 }
 """Each role a channel can play, and the physical quantity its units must be of."""
 
@@ -58,6 +59,16 @@ DEFAULT_CHANNELS: dict[str, str] = {
     "trailer_accel": "Ax_2",
 }
 """TruckSim's channel for each role; a caller's ``channel_map`` overrides any of them."""
+
+TRACTOR_AXLES = (1, 2)
+"""Axles of the tractor (unit 1) whose tyre forces make the ``tyre_fx`` role. TruckSim numbers
+axles through the whole combination, so axle 3 on is the semitrailer's and never counted; a
+tractor with a third axle names its channels with ``channel_map``."""
+
+TYRE_FX_DEFAULT = "+".join(f"Fx_{side}{axle}" for axle in TRACTOR_AXLES for side in "LR")
+"""The ``tyre_fx`` role by default: the tractor's wheels summed (duals ``Fx_L2i`` + ``Fx_L2o``
+where a wheel has no channel of its own, the axle's ``Fx_A2`` where neither is there). A
+``channel_map`` entry names one channel or several joined by ``+``."""
 
 CHECK_ONLY_ROLES = frozenset({"station"})
 """Roles no model reads: they only cross-check others, so NaN in them does not reject a run."""
@@ -172,6 +183,9 @@ class Run:
         The brake signal (MPa; TruckSim ``Pbk_Con`` by default).
     trailer_speed_mps, trailer_accel_mps2
         Semitrailer speed and acceleration where the file has them.
+    tyre_fx_N
+        Sum of the tractor's tyre longitudinal forces (N, positive forward) where the file has
+        them (``channels["tyre_fx"]`` names the channels summed, joined by ``+``).
     payload_kg, speed_kmh
         Load case and initial speed: from the caller, else the thesis name ``BRmmsss``, else
         (speed only) the speed channel at brake onset.
@@ -196,6 +210,7 @@ class Run:
     brake_MPa: np.ndarray | None = None
     trailer_speed_mps: np.ndarray | None = None
     trailer_accel_mps2: np.ndarray | None = None
+    tyre_fx_N: np.ndarray | None = None
     payload_kg: float | None = None
     speed_kmh: float | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
@@ -209,6 +224,7 @@ class Run:
         "trailer_speed": "trailer_speed_mps",
         "trailer_accel": "trailer_accel_mps2",
         "displacement": "displacement_m",
+        "tyre_fx": "tyre_fx_N",
     }
 
     @property
@@ -239,13 +255,19 @@ class Run:
             if getattr(self, self._ROLE_FIELDS[role]) is None:
                 # the displacement is integrated from the speed: the speed channel is what is missing
                 channel_role = "speed" if role == "displacement" else role
-                wanted = self.channels.get(channel_role) or DEFAULT_CHANNELS[channel_role]
+                wanted = (self.channels.get(channel_role)
+                          or DEFAULT_CHANNELS.get(channel_role, TYRE_FX_DEFAULT))
                 close = self.raw.closest_names(wanted)
                 hint = f"; closest channels in the file: {', '.join(close)}" if close else ""
                 extra = ""
                 if role == "hitch_fx":
                     extra = (" (TruckSim writes Fx_H only when a hitch plot or write request is"
                              " linked or 'write all outputs' is on)")
+                elif role == "tyre_fx":
+                    extra = (" (the tractor's tyre longitudinal forces: a channel per wheel, per"
+                             " dual tyre or per axle of axles "
+                             f"{', '.join(map(str, TRACTOR_AXLES))})")
+                    wanted = wanted.split("+")[0]
                 raise RunFormatError(
                     f"missing required channel {wanted!r} for {role}{extra}{hint}; "
                     f"name another channel with channel_map {{{role!r}: NAME}}",
@@ -380,6 +402,49 @@ def _check_station(
         )
 
 
+def _tyre_fx_channels(raw: RawRun, spec: str | None) -> list[int]:
+    """Columns whose sum is the ``tyre_fx`` role; empty when the file lacks an axle's forces.
+
+    ``spec`` is a caller's ``+``-joined channel list (every name must exist), or ``None`` for
+    the tractor's wheels of :data:`TRACTOR_AXLES`: per wheel its own channel, else its two dual
+    tyres; per axle its wheels, else its axle channel. A wheel's channel already carries its duals
+    (TruckSim writes both), so the duals count only where the wheel has none.
+    """
+    if spec is not None:
+        cols = []
+        for name in (part.strip() for part in spec.split("+")):
+            col = raw.column(name) if name else None
+            if col is None:
+                close = raw.closest_names(name) if name else []
+                hint = f"; closest channels in the file: {', '.join(close)}" if close else ""
+                raise RunFormatError(
+                    f"channel {name!r} named for tyre_fx (in {spec!r}) is not in the file{hint}",
+                    source=raw.source, location=f"channel {name!r}",
+                )
+            cols.append(col)
+        return cols
+    cols = []
+    for axle in TRACTOR_AXLES:
+        wheels = []
+        for side in "LR":
+            col = raw.column(f"Fx_{side}{axle}")
+            if col is not None:
+                wheels.append(col)
+                continue
+            duals = [raw.column(f"Fx_{side}{axle}{tyre}") for tyre in "io"]
+            if None in duals:
+                wheels = None
+                break
+            wheels += duals
+        if wheels is None:
+            col = raw.column(f"Fx_A{axle}")
+            if col is None:
+                return []
+            wheels = [col]
+        cols += wheels
+    return cols
+
+
 def _brake_onset(time_s: np.ndarray, brake: np.ndarray | None) -> float | None:
     if brake is None:
         return None
@@ -452,6 +517,12 @@ def build_run(
         used[role] = raw.names[col]
         si[role] = _channel_si(raw, role, col)
 
+    tyre_cols = _tyre_fx_channels(raw, channel_map.get("tyre_fx"))
+    if tyre_cols:
+        # a tyre force is a force like the hitch's and shares its plausibility limit
+        si["tyre_fx"] = np.sum([_channel_si(raw, "hitch_fx", col) for col in tyre_cols], axis=0)
+        used["tyre_fx"] = "+".join(raw.names[col] for col in tyre_cols)
+
     t = raw.time_s
     speed = si.get("speed")
     accel = si.get("accel")
@@ -518,6 +589,7 @@ def build_run(
         brake_MPa=brake,
         trailer_speed_mps=si.get("trailer_speed"),
         trailer_accel_mps2=si.get("trailer_accel"),
+        tyre_fx_N=si.get("tyre_fx"),
         payload_kg=None if payload_kg is None else float(payload_kg),
         speed_kmh=None if speed_kmh is None else float(speed_kmh),
         metadata=metadata,
