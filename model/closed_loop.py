@@ -1,0 +1,555 @@
+"""Closed-loop tractor simulator: a hitch model in place of the semitrailer, for a swarm at once.
+
+The equation-error fit evaluates a hitch model on the recorded motion. In use the model
+*replaces* the semitrailer: its force moves the tractor, which changes the force. This module
+runs that loop for every particle of a swarm and every run of a load case in one numpy
+integration over ``(particles, runs)``.
+
+Mode ``tyre-forces``
+--------------------
+The tractor's recorded tyre longitudinal forces (the run's ``tyre_fx`` role: its wheels, never
+the semitrailer's) drive its longitudinal motion; the coupling force is the model's::
+
+    m1 a = F_tyre(t) - F_d(v) - m1 g sin(phi) - F_xh(v, x, a, S_br(t), F_zh)
+
+with ``F_d = 0.5 rho Cd A1 v|v|`` (:mod:`model.vehicle`). The tyre channels are contact-patch
+forces: TruckSim's, like the reference simulator's, already carry the rolling resistance (it acts
+as a moment on the wheel, so a free-rolling tyre shows ``-Cr F_z``). Adding ``Cr`` times the
+tractor's normal load again would count it twice, so it is an option (``rolling_resistance``)
+for tyre channels that do not carry it, off by default. States: speed ``v`` and displacement
+``x`` (0 at the first sample, as a run's). ``F_zh`` is the run's measured channel or the
+load-transfer equation at the loop's own acceleration, as the model's ``fz_source`` says; other
+model inputs (the brake signal) are the run's, open loop.
+
+Integration
+-----------
+One step per sample, the implicit trapezoidal rule on ``v' = a``, ``x' = v`` with the
+acceleration at the new sample solved from the force balance there::
+
+    v[k+1] = v[k] + h/2 (a[k] + a[k+1]),   x[k+1] = x[k] + h/2 (v[k] + v[k+1])
+
+Why this scheme:
+
+- The inputs exist only at the samples. The trapezoid integrates an input that is linear between
+  samples exactly, needs no value between samples, and is the rule :func:`model.run.build_run`
+  uses for a run's displacement, so the loop and the record measure distance alike.
+- It is A-stable and its stability region is exactly the left half-plane: the linearised discrete
+  loop is stable if and only if the continuous one is, at any step. The ``stable`` flag therefore
+  reports the coefficients, not the sample rate (an explicit scheme would flag a stiff but stable
+  loop at 40 Hz; a backward-Euler step would damp a truly unstable one into looking stable).
+- Second order, like the recorded channels' own sampling allows.
+
+The new acceleration is the root of ``r(a) = m1 a - F_tyre + F_d(v(a)) + m1 g sin(phi) +
+F_xh(v(a), x(a), a)``, with ``v(a)``, ``x(a)`` from the rule above. The model's ``-A22 a`` term
+and everything else enter through the model's design columns, evaluated at two accelerations per
+Newton step (a secant, exact for a model affine in the acceleration, speed and displacement); the
+drag's curvature is resolved by inner Newton steps on that secant. A model found affine at set-up
+(probed at three accelerations on the runs' samples) needs one outer step: the solution is exact
+up to rounding. Otherwise (``two-mode``'s logistic blend) a few outer steps are taken and a
+particle whose residual does not converge is flagged.
+
+At rest: when the speed crosses zero from above while the brake is applied (or the run has no
+brake channel), the tractor stops there (the crossing interpolated within the step, so the
+stopping distance is not quantised to a sample) and stays at rest while the brake is applied:
+the brakes hold it, and the recorded tyre forces at rest are reactions, not drivers.
+
+Instability: a particle whose loop diverges (speed beyond 150 m/s, acceleration beyond
+100 m/s^2, the run-reading limits of ``docs/limits.md``), whose force balance loses its mass
+(``dr/da <= 0``: the coupling's acceleration term cancels the tractor's inertia) or whose
+nonlinear solve does not converge is flagged per run and frozen at its last good state, so no
+NaN or overflow arises. ``docs/closed-loop.md`` describes the loop and its limits.
+
+Models with output dynamics (``lagged``) or static nonlinear parameters are not supported in the
+loop yet: :func:`prepare_loop` refuses them with a clear message.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.errors import RunFormatError
+from model.hitch.base import HitchModel
+from model.load_transfer import AIR_DENSITY_KGM3, load_transfer_N, static_hitch_fz_N
+from model.plausibility import LIMITS
+from model.run import BRAKE_ONSET_FRACTION, Run
+from model.units import G0
+from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitrailer_mass_kg
+
+__all__ = [
+    "MODES",
+    "REASONS",
+    "LoopInputs",
+    "LoopResult",
+    "prepare_loop",
+    "replay_measured",
+    "simulate_loop",
+]
+
+MODES = ("tyre-forces",)
+"""Input modes implemented (``brake-pressure`` is not yet)."""
+
+REASONS = ("", "diverged", "no mass", "no convergence")
+"""Why a particle's loop is unstable, by the codes of :attr:`LoopResult.reason` (0: stable)."""
+
+_STATE_ROLES = ("speed", "accel", "displacement")
+_SPEED_LIMIT = LIMITS["speed"]
+_ACCEL_LIMIT = LIMITS["accel"]
+_SECANT_STEP = 1.0  # m/s^2: exact for affine models, a fair secant over a braking's range else
+_DRAG_ITERATIONS = 3
+_NONLINEAR_ITERATIONS = 8
+_BISECTIONS = 48  # 200 m/s^2 down to 1e-12 m/s^2
+_RESIDUAL_TOLERANCE = 1e-6  # of m1 * 1 m/s^2
+
+
+@dataclass(frozen=True, eq=False)
+class LoopInputs:
+    """The runs of one load case as the loop reads them, padded to a common length.
+
+    Attributes
+    ----------
+    names
+        Run names.
+    n_samples
+        ``(R,)`` samples of each run; past its end a run's inputs repeat its last sample.
+    dt_s
+        ``(R,)`` sample interval of each run.
+    time_s
+        ``(R, n)`` sample times.
+    tyre_fx_N
+        ``(R, n)`` the tractor's summed tyre longitudinal forces.
+    signals
+        Role -> ``(R, n)`` for the open-loop roles the model reads (the brake signal), and the
+        recorded ``speed``, ``accel``, ``displacement`` and ``hitch_fx`` (for comparison).
+    hitch_fz_N
+        ``(R, n)`` measured F_zh, or ``None`` when the model computes it by load transfer.
+    fz_static_N, fz_gain
+        ``(R,)`` load-transfer F_zh as ``fz_static - K2 fz_gain a`` (``None`` if measured).
+    braked
+        ``(R, n)`` whether the brake holds the tractor at rest at each sample.
+    mass_kg, drag_coef, grade_force_N, rolling_coef
+        Tractor mass, ``0.5 rho Cd A1``, ``m1 g sin(phi)`` and ``Cr`` (0 when off).
+    grade_rad
+        Road grade.
+    """
+
+    names: tuple[str, ...]
+    n_samples: np.ndarray
+    dt_s: np.ndarray
+    time_s: np.ndarray
+    tyre_fx_N: np.ndarray
+    signals: dict[str, np.ndarray]
+    hitch_fz_N: np.ndarray | None
+    fz_static_N: np.ndarray | None
+    fz_gain: np.ndarray | None
+    braked: np.ndarray
+    mass_kg: float
+    drag_coef: float
+    grade_force_N: float
+    rolling_coef: float
+    grade_rad: float
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.names)
+
+    @property
+    def n_max(self) -> int:
+        return int(self.tyre_fx_N.shape[1])
+
+
+@dataclass(frozen=True, eq=False)
+class LoopResult:
+    """The closed loop of ``P`` particles over ``R`` runs (padded past each run's end).
+
+    Attributes
+    ----------
+    speed_mps, displacement_m, accel_mps2, hitch_fx_N
+        ``(P, R, n)`` the loop's tractor speed, displacement, acceleration and coupling force.
+    stable
+        ``(P, R)`` False where the loop diverged, lost its mass or did not converge.
+    reason
+        ``(P, R)`` index into :data:`REASONS` (0 for a stable loop).
+    unstable_at_s
+        ``(P, R)`` time of the first unstable sample, NaN for a stable loop.
+    max_residual_N
+        ``(P, R)`` largest force-balance residual of the stable samples (N).
+    inputs
+        What the loop read.
+    """
+
+    speed_mps: np.ndarray
+    displacement_m: np.ndarray
+    accel_mps2: np.ndarray
+    hitch_fx_N: np.ndarray
+    stable: np.ndarray
+    reason: np.ndarray
+    unstable_at_s: np.ndarray
+    max_residual_N: np.ndarray
+    inputs: LoopInputs
+
+    def reason_text(self, particle: int, run: int) -> str:
+        """Why the loop of ``particle`` on run number ``run`` is unstable (``""`` if it is not)."""
+        return REASONS[int(self.reason[particle, run])]
+
+
+def _check_model(model: HitchModel) -> None:
+    if model.n_dynamic or model.n_static_nonlinear:
+        raise ValueError(
+            f"hitch model {model.name!r} has output dynamics or static nonlinear parameters "
+            f"({', '.join(model.param_names[i] for i in model.nonlinear_index)}); the closed loop "
+            "supports models whose force is a function of the present sample only, so far")
+
+
+def _pad(arrays: Sequence[np.ndarray], n: int) -> np.ndarray:
+    out = np.empty((len(arrays), n))
+    for i, a in enumerate(arrays):
+        out[i, : a.shape[0]] = a
+        out[i, a.shape[0]:] = a[-1]
+    return out
+
+
+def prepare_loop(
+    runs: Sequence[Run],
+    model: HitchModel | None = None,
+    *,
+    mode: str = "tyre-forces",
+    vehicle: VehicleParams | None = None,
+    grade_deg: float | None = None,
+    trailer_tare_kg: float | None = None,
+    rolling_resistance: bool = False,
+    air_density_kgpm3: float = AIR_DENSITY_KGM3,
+) -> LoopInputs:
+    """Read what the loop needs from ``runs`` (one load case), once for many swarm evaluations.
+
+    Parameters
+    ----------
+    runs
+        The runs; each needs the ``tyre_fx`` and ``speed`` roles, and what ``model`` reads
+        besides the tractor's motion (its brake signal; F_zh when measured, the payload when
+        computed).
+    model
+        The hitch model, or ``None`` for the measured ``hitch_fx`` (:func:`replay_measured`).
+    mode
+        One of :data:`MODES`.
+    vehicle
+        The tractor's mass, drag area and ``Cr``; default the model's vehicle (thesis Table 1).
+    grade_deg
+        Road grade, uphill positive; default the model's (0 without one).
+    trailer_tare_kg
+        Semitrailer tare for the load-transfer F_zh; default the model's.
+    rolling_resistance
+        Add ``Cr`` times the tractor's normal load (``m1 g cos(phi) + F_zh``) against the motion;
+        off because tyre force channels already carry it (module docstring).
+    air_density_kgpm3
+        For the drag.
+
+    Raises
+    ------
+    RunFormatError
+        A run lacks a channel the loop needs (named), or a payload for the load-transfer F_zh.
+    ValueError
+        An unknown mode, no runs, or a model the loop does not support.
+    """
+    if mode not in MODES:
+        raise ValueError(f"closed-loop mode must be one of {', '.join(MODES)}, not {mode!r}")
+    runs = list(runs)
+    if not runs:
+        raise ValueError("no runs for the closed loop")
+    if model is not None:
+        _check_model(model)
+    veh = vehicle or (model.vehicle if model is not None else TABLE1)
+    grade = math.radians(grade_deg if grade_deg is not None
+                         else (model.grade_deg if model is not None else 0.0))
+    tare = (trailer_tare_kg if trailer_tare_kg is not None
+            else (model.trailer_tare_kg if model is not None else DEFAULT_TRAILER_TARE_KG))
+    open_roles: list[str] = []
+    load_transfer = model is not None and model.uses_load_transfer
+    if model is not None:
+        open_roles = [r for r in model._column_roles() if r not in _STATE_ROLES]
+    for run in runs:
+        run.require("tyre_fx", "speed", *open_roles)
+        if model is None:
+            run.require("hitch_fx")
+        elif not load_transfer:
+            run.require("hitch_fz")
+        elif run.payload_kg is None:
+            raise RunFormatError(
+                "the load-transfer F_zh needs the semitrailer mass (tare + payload) but the run "
+                "has no payload: give payload_kg or name the run BRmmsss", source=run.raw.source)
+    n = max(r.n_samples for r in runs)
+    signals = {role: _pad([r.signal(role) for r in runs], n) for role in open_roles}
+    for role in ("speed", "accel", "displacement", "hitch_fx"):
+        if all(getattr(r, r._ROLE_FIELDS[role]) is not None for r in runs):
+            signals.setdefault(role, _pad([r.signal(role) for r in runs], n))
+    fz = fz_static = fz_gain = None
+    if load_transfer:
+        trailers = [veh.with_semitrailer_mass(semitrailer_mass_kg(r.payload_kg, tare)) for r in runs]
+        fz_static = np.array([float(static_hitch_fz_N(t, grade)) for t in trailers])
+        fz_gain = np.array([float(load_transfer_N(t, 1.0, K2=1.0)) for t in trailers])
+    elif model is not None or (rolling_resistance
+                               and all(r.hitch_fz_N is not None for r in runs)):
+        fz = _pad([r.signal("hitch_fz") for r in runs], n)
+    if rolling_resistance and fz is None and fz_static is None:
+        raise RunFormatError("rolling resistance needs F_zh: the runs have no hitch_fz channel",
+                             source=runs[0].raw.source)
+    braked = np.ones((len(runs), n), dtype=bool)
+    for i, r in enumerate(runs):
+        if r.brake_MPa is not None and float(np.max(r.brake_MPa)) > 0:
+            b = r.brake_MPa > BRAKE_ONSET_FRACTION * float(np.max(r.brake_MPa))
+            braked[i, : b.shape[0]] = b
+            braked[i, b.shape[0]:] = b[-1]
+    return LoopInputs(
+        names=tuple(r.name for r in runs),
+        n_samples=np.array([r.n_samples for r in runs]),
+        dt_s=np.array([r.dt_s for r in runs]),
+        time_s=_pad([r.time_s for r in runs], n),
+        tyre_fx_N=_pad([r.signal("tyre_fx") for r in runs], n),
+        signals=signals,
+        hitch_fz_N=fz,
+        fz_static_N=fz_static,
+        fz_gain=fz_gain,
+        braked=braked,
+        mass_kg=float(veh.m1_kg),
+        drag_coef=0.5 * air_density_kgpm3 * veh.Cd * veh.A1_m2,
+        grade_force_N=float(veh.m1_kg * G0 * math.sin(grade)),
+        rolling_coef=float(veh.Cr) if rolling_resistance else 0.0,
+        grade_rad=grade,
+    )
+
+
+class _ModelForce:
+    """F_xh of a hitch model at the loop's states, ``(P, R)`` per call."""
+
+    def __init__(self, model: HitchModel, theta: np.ndarray, inp: LoopInputs) -> None:
+        theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
+        if theta.shape[1] != model.n_params:
+            raise ValueError(f"model {model.name!r} has {model.n_params} parameters "
+                             f"{list(model.param_names)}, got theta of shape {theta.shape}")
+        self.model, self.inp = model, inp
+        self.P, self.R = theta.shape[0], inp.n_runs
+        self.lin = theta[:, model.linear_index]
+        self.k2 = None
+        if model.uses_load_transfer:
+            _, self.k2 = model.split_nonlinear(theta[:, model.nonlinear_index])
+        self.roles = model._column_roles()
+        self.affine = self._probe_affine()
+
+    def fz(self, a: np.ndarray, k: int) -> np.ndarray:
+        inp = self.inp
+        if inp.hitch_fz_N is not None:
+            return np.broadcast_to(inp.hitch_fz_N[:, k], (self.P, self.R))
+        return inp.fz_static_N[None, :] - self.k2[:, None] * inp.fz_gain[None, :] * a
+
+    def __call__(self, v: np.ndarray, x: np.ndarray, a: np.ndarray, k: int) -> np.ndarray:
+        shape = (self.P, self.R)
+        state = {"speed": v, "accel": a, "displacement": x}
+        signals = {role: np.ascontiguousarray(np.broadcast_to(
+            state[role] if role in state else self.inp.signals[role][:, k], shape)).ravel()
+            for role in self.roles}
+        fz = np.ascontiguousarray(np.broadcast_to(self.fz(a, k), shape)).ravel()
+        cols = self.model._columns(signals, fz).reshape(self.P, self.R, -1)
+        return np.einsum("prk,pk->pr", cols, self.lin)
+
+    def _probe_affine(self) -> bool:
+        """Whether F_xh is affine along the solve's path at a few samples of every run."""
+        inp = self.inp
+        if "speed" not in inp.signals:
+            return False
+        for k in sorted({0, inp.n_max // 2, inp.n_max - 1}):
+            v = np.broadcast_to(inp.signals["speed"][:, k], (self.P, self.R))
+            x = np.broadcast_to(inp.signals["displacement"][:, k], (self.P, self.R))
+            f = [self(v + 0.01 * s, x + 1e-4 * s, np.full((self.P, self.R), s), k)
+                 for s in (-3.0, 0.0, 3.0)]
+            curve = np.abs(f[0] + f[2] - 2.0 * f[1])
+            scale = np.abs(f[0]) + np.abs(f[1]) + np.abs(f[2]) + 1.0
+            if np.any(curve > 1e-9 * scale):
+                return False
+        return True
+
+
+class _MeasuredForce:
+    """The run's recorded F_xh, whatever the loop's state (one particle)."""
+
+    affine = True
+
+    def __init__(self, inp: LoopInputs) -> None:
+        self.inp, self.P = inp, 1
+        self.fxh = inp.signals["hitch_fx"]
+
+    def fz(self, a: np.ndarray, k: int) -> np.ndarray:
+        return self.inp.hitch_fz_N[None, :, k]
+
+    def __call__(self, v, x, a, k):
+        return np.broadcast_to(self.fxh[None, :, k], v.shape)
+
+
+def _run_loop(force, inp: LoopInputs) -> LoopResult:
+    P, R, n = force.P, inp.n_runs, inp.n_max
+    m = inp.mass_kg
+    cd, cr = inp.drag_coef, inp.rolling_coef
+    normal_static = m * G0 * math.cos(inp.grade_rad)
+    outer = 1 if force.affine else _NONLINEAR_ITERATIONS
+    tol = _RESIDUAL_TOLERANCE * m
+
+    out_v = np.empty((P, R, n))
+    out_x = np.empty((P, R, n))
+    out_a = np.empty((P, R, n))
+    out_f = np.empty((P, R, n))
+    reason = np.zeros((P, R), dtype=np.int8)
+    unstable_at = np.full((P, R), np.nan)
+    max_res = np.zeros((P, R))
+
+    def resistances(vv, aa, k):
+        drag = cd * vv * np.abs(vv)
+        d_drag = 2.0 * cd * np.abs(vv)
+        if cr:
+            rr = cr * (normal_static + force.fz(aa, k)) * np.sign(vv)
+            drag = drag + rr
+        return drag, d_drag
+
+    def solve(v0, x0, a0, h, k, active):
+        """Acceleration at sample k with v = v0 + h/2 (a0 + a), x = x0 + h/2 (v0 + v)."""
+        hv = 0.5 * h[None, :]
+        hx = hv * hv
+        tyre = inp.tyre_fx_N[None, :, k]
+
+        def residual(a):
+            vv, xx = v0 + hv * (a0 + a), x0 + hv * (2.0 * v0 + hv * (a0 + a))
+            f = force(vv, xx, a, k)
+            return m * a - tyre + resistances(vv, a, k)[0] + inp.grade_force_N + f, f
+
+        a = a0.copy()
+        bad = np.zeros((P, R), dtype=bool)
+        # a converged element keeps its value while others iterate: the result of a particle
+        # does not depend on the swarm it is evaluated in
+        done = np.zeros((P, R), dtype=bool)
+        for _ in range(outer):
+            a_start = a
+            va, xa = v0 + hv * (a0 + a), x0 + hv * (2.0 * v0 + hv * (a0 + a))
+            f0 = force(va, xa, a, k)
+            slope = (force(va + hv * _SECANT_STEP, xa + hx * _SECANT_STEP, a + _SECANT_STEP, k)
+                     - f0) / _SECANT_STEP
+            a_lin = a
+            bad = np.zeros((P, R), dtype=bool)
+            for _ in range(_DRAG_ITERATIONS):
+                vv = v0 + hv * (a0 + a)
+                drag, d_drag = resistances(vv, a, k)
+                r = m * a - tyre + drag + inp.grade_force_N + f0 + slope * (a - a_lin)
+                dr = m + d_drag * hv + slope
+                bad |= ~(dr > 1e-3 * m)
+                a = np.where(bad, a, a - r / np.where(bad, 1.0, dr))
+            a = np.where(done, a_start, a)
+            r, f = residual(a)
+            res = np.abs(r)
+            done |= (res <= tol) & ~bad
+            if force.affine or not np.any(active & ~done):
+                break
+        if not force.affine:
+            # A blend can fold the force balance (dr/da < 0 somewhere): Newton cannot follow it,
+            # bisection over the plausible accelerations still finds a root.
+            need = active & ((res > tol) | bad)
+            if np.any(need):
+                lo = np.full((P, R), -_ACCEL_LIMIT)
+                hi = np.full((P, R), _ACCEL_LIMIT)
+                r_lo, _ = residual(lo)
+                r_hi, _ = residual(hi)
+                bracketed = need & (r_lo < 0) & (r_hi > 0)
+                for _ in range(_BISECTIONS):
+                    mid = 0.5 * (lo + hi)
+                    r_mid, _ = residual(mid)
+                    lo = np.where(r_mid < 0, mid, lo)
+                    hi = np.where(r_mid < 0, hi, mid)
+                a = np.where(bracketed, 0.5 * (lo + hi), a)
+                r, f = residual(a)
+                res = np.where(bracketed, 0.0, np.abs(r))  # a root to the bisection's width
+                bad = np.where(bracketed, False, bad)
+        return a, f, res, bad
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        speed0 = inp.signals["speed"][:, 0]
+        v = np.broadcast_to(speed0, (P, R)).copy()
+        x = np.zeros((P, R))
+        active = np.ones((P, R), dtype=bool)
+        stopped = np.zeros((P, R), dtype=bool)
+        zero_h = np.zeros(R)
+        a, f, res, bad = solve(v, x, np.zeros((P, R)), zero_h, 0, active)
+        reason[bad] = 2
+        unstable_at[bad] = np.broadcast_to(inp.time_s[:, 0], (P, R))[bad]
+        active &= ~bad
+        for k in range(n):
+            if k > 0:
+                h = np.where(k < inp.n_samples, inp.dt_s, 0.0)
+                a_new, f_new, res, bad = solve(v, x, a, h, k, active)
+                v_new = v + 0.5 * h[None, :] * (a + a_new)
+                # stop: speed crosses zero from above while the brakes hold the tractor
+                held = inp.braked[None, :, k]
+                crossing = (v > 0) & (v_new <= 0) & held & ~stopped
+                frac = np.where(crossing, v / np.where(crossing, v - v_new, 1.0), 1.0)
+                x_new = np.where(crossing, x + 0.5 * v * frac * h[None, :],
+                                 x + 0.5 * h[None, :] * (v + v_new))
+                stopped = (stopped & held) | crossing
+                if np.any(stopped):
+                    f_rest = force(np.zeros((P, R)), x_new, np.zeros((P, R)), k)
+                    a_new = np.where(stopped, 0.0, a_new)
+                    v_new = np.where(stopped, 0.0, v_new)
+                    f_new = np.where(stopped, f_rest, f_new)
+                    res = np.where(stopped, 0.0, res)
+                    bad = bad & ~stopped
+                diverged = ~(np.isfinite(v_new) & np.isfinite(a_new) & np.isfinite(x_new)
+                             & (np.abs(v_new) <= _SPEED_LIMIT) & (np.abs(a_new) <= _ACCEL_LIMIT))
+                failed = (res > tol) & ~diverged & ~bad & (not force.affine)
+                newly = active & (diverged | bad | failed)
+                reason[newly & diverged] = 1
+                reason[newly & bad & ~diverged] = 2
+                reason[newly & failed] = 3
+                unstable_at[newly] = inp.time_s[np.nonzero(newly)[1], k]
+                active &= ~newly
+                # frozen particles keep their last good state: nothing grows or overflows
+                v = np.where(active, v_new, v)
+                x = np.where(active, x_new, x)
+                a = np.where(active, a_new, a)
+                f = np.where(active, f_new, f)
+            max_res = np.where(active, np.maximum(max_res, res), max_res)
+            out_v[:, :, k], out_x[:, :, k], out_a[:, :, k], out_f[:, :, k] = v, x, a, f
+    return LoopResult(out_v, out_x, out_a, out_f, reason == 0, reason, unstable_at, max_res, inp)
+
+
+def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray) -> LoopResult:
+    """Run the closed loop of every particle of ``theta`` ``(P, n_params)`` over every run.
+
+    Parameters
+    ----------
+    inputs
+        From :func:`prepare_loop` with the same ``model``.
+    model
+        The hitch model (read through its class interface: its design columns, parameter
+        layout and F_zh source).
+    theta
+        Coefficients in the order of ``model.param_names``.
+
+    Returns
+    -------
+    LoopResult
+        ``(P, R, n)`` trajectories and the per-particle, per-run stability flags.
+    """
+    _check_model(model)
+    if (inputs.hitch_fz_N is None) != model.uses_load_transfer:
+        raise ValueError("the loop inputs were prepared for another F_zh source than the model's")
+    return _run_loop(_ModelForce(model, theta, inputs), inputs)
+
+
+def replay_measured(runs: Sequence[Run] | LoopInputs, **options) -> LoopResult:
+    """The loop driven by the runs' *measured* F_xh in place of a model (one particle).
+
+    With the recorded tyre forces and the recorded coupling force the loop should reproduce the
+    recorded speed and displacement: the consistency check of the simulator itself.
+    ``options`` as :func:`prepare_loop`.
+    """
+    inp = runs if isinstance(runs, LoopInputs) else prepare_loop(runs, None, **options)
+    if "hitch_fx" not in inp.signals:
+        raise ValueError("the loop inputs carry no measured hitch_fx")
+    return _run_loop(_MeasuredForce(inp), inp)
