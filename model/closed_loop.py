@@ -45,8 +45,9 @@ and everything else enter through the model's design columns, evaluated at two a
 Newton step (a secant, exact for a model affine in the acceleration, speed and displacement); the
 drag's curvature is resolved by inner Newton steps on that secant. A model found affine at set-up
 (probed at three accelerations on the runs' samples) needs one outer step: the solution is exact
-up to rounding. Otherwise (``two-mode``'s logistic blend) a few outer steps are taken and a
-particle whose residual does not converge is flagged.
+up to rounding. Otherwise (``two-mode``'s logistic blend) a few outer steps are taken; where a
+steep blend folds the force balance (``dr/da < 0`` near ``a = 0``, so Newton cannot follow it)
+bisection over the plausible accelerations finds a root, and a particle with none is flagged.
 
 At rest: when the speed crosses zero from above while the brake is applied (or the run has no
 brake channel), the tractor stops there (the crossing interpolated within the step, so the
