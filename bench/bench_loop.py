@@ -79,6 +79,9 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--threads", default="1")
     parser.add_argument("--models", default="velocity,two-mode")
+    parser.add_argument("--rates", default="40,1000", help="sample rates (Hz), comma-separated")
+    parser.add_argument("--subset-all", action="store_true",
+                        help="time the per-particle side on --subset particles at every rate")
     parser.add_argument("--consistency", action="store_true")
     args = parser.parse_args()
     if args.consistency:
@@ -88,14 +91,16 @@ def main() -> None:
           "measured F_zh, one BLAS thread\n")
     print("| model | rate | samples/run | swarm (s) | per particle (s) | ratio | note |")
     print("|---|---|---|---|---|---|---|")
-    for label, interval in (("40 Hz", 0.025), ("1 kHz", 0.001)):
+    rates = {"40": ("40 Hz", 0.025), "1000": ("1 kHz", 0.001)}
+    for label, interval in (rates[r] for r in args.rates.split(",")):
         runs = _runs(interval)
         for name in args.models.split(","):
             model = get_model(name)
             theta = _swarm(model, runs, args.particles)
             inp = prepare_loop(runs, model)
             t_swarm, res = best_time(lambda i=inp, m=model, t=theta: simulate_loop(i, m, t), args.repeat)
-            count = args.particles if interval >= 0.025 else min(args.subset, args.particles)
+            subset = args.subset_all or interval < 0.025
+            count = min(args.subset, args.particles) if subset else args.particles
 
             def one_by_one(count=count, theta=theta, model=model, inp=inp):
                 return [simulate_loop(inp, model, theta[p:p + 1]) for p in range(count)]
