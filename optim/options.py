@@ -368,6 +368,17 @@ def _check_params(model: HitchModel, options: FitOptions) -> None:
         if not np.isfinite(v):
             raise FitRequestError(f"fixed value of {k} must be finite, got {v}", field="fixed",
                                   kind="bounds")
+    by_name = {q.name: q for q in model.parameters}
+    for k, v in options.fixed.items():
+        if not by_name[k].in_domain(v):
+            raise FitRequestError(f"fixed value of {k} is {v:g}; model {model.name!r} is defined "
+                                  f"for {by_name[k].domain_text()} only", field="fixed",
+                                  kind="bounds")
+    for k, (lo, hi) in options.bounds.items():
+        if not (by_name[k].in_domain(lo) and by_name[k].in_domain(hi)):
+            raise FitRequestError(f"bounds of {k} are ({lo:g}, {hi:g}), beyond the values model "
+                                  f"{model.name!r} is defined for ({by_name[k].domain_text()})",
+                                  field="bounds", kind="bounds")
     limit = PARAM_MAGNITUDE_LIMIT
     for what, values in (("bounds", [(k, b) for k, lh in options.bounds.items() for b in lh]),
                          ("fixed", list(options.fixed.items()))):

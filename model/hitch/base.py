@@ -70,12 +70,32 @@ class Parameter:
         What the term stands for physically.
     linear
         Whether the prediction is linear in it.
+    domain
+        ``(low, high)``: the values the model is defined for, ``low`` included unless
+        ``domain_open_low`` (a lag's damping must be positive, its delay not negative). A fixed
+        value or a bound outside it is refused before the fit (:func:`optim.options.check`).
+    domain_open_low
+        Whether ``low`` itself is outside the domain.
     """
 
     name: str
     unit: str
     description: str
     linear: bool = True
+    domain: tuple[float, float] = (-math.inf, math.inf)
+    domain_open_low: bool = False
+
+    def in_domain(self, value: float) -> bool:
+        """Whether the model is defined at ``value`` of this parameter."""
+        low, high = self.domain
+        return (value > low if self.domain_open_low else value >= low) and value <= high
+
+    def domain_text(self) -> str:
+        """The domain in words, for messages."""
+        low, high = self.domain
+        parts = [f"{'>' if self.domain_open_low else '>='} {low:g}"] if math.isfinite(low) else []
+        parts += [f"<= {high:g}"] if math.isfinite(high) else []
+        return f"{self.name} {' and '.join(parts)}" if parts else f"{self.name} any finite value"
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -27,10 +28,10 @@ ZETA_BOUNDS = (0.1, 2.0)
 _LAG_PARAMS = (
     Parameter("tau", "s", "mean delay 2 zeta / wn of the second-order response lag; searched "
               "from 0, which is no lag at all (exactly the base model), to a tenth of the "
-              "shortest run", linear=False),
+              "shortest run", linear=False, domain=(0.0, math.inf)),
     Parameter("zeta", "1", "damping ratio of the second-order response lag; searched from 0.1 "
               "(lightly damped, ringing) to 2 (overdamped, nearly first order); immaterial at "
-              "tau = 0", linear=False),
+              "tau = 0", linear=False, domain=(0.0, math.inf), domain_open_low=True),
 )
 
 

@@ -15,7 +15,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import Phase, assume, given, settings
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from model.errors import RunFormatError
@@ -123,16 +123,13 @@ def test_plausible_runs_and_options_fit_or_raise_fit_input_error(case):
     _fit_or_input_error(*case)
 
 
-@pytest.mark.xfail(strict=False, reason="magnitudes are limited now (docs/limits.md), but the lag's "
-                   "wn/zeta domain is not checked yet (FOUND): a draw may still hit it")
-@settings(phases=[Phase.explicit, Phase.generate])  # no shrinking: the failures are known (FOUND)
 @given(case=cases(extreme=True))
 def test_extreme_but_finite_options_fit_or_raise_fit_input_error(case):
     _fit_or_input_error(*case)
 
 
-# --- what the properties found, as fixed inputs: each fails today, and passes once the engine
-# checks the input (strict: the mark must go when it does) ----------------------------------
+# --- what the properties found, as fixed inputs: each is now refused before the fit by
+# optim.options.check, naming the field (it ended in NaN costs, LinAlgError or a kernel ValueError)
 
 
 @pytest.fixture(scope="module")
@@ -145,17 +142,16 @@ def _quick(**kw) -> FitOptions:
                          "restarts": 1, **kw})
 
 
-FOUND = {
-    # lagged model: tau >= 0 and zeta > 0 are required by the kernel (model/hitch/lag.py,
-    # a ValueError), but fit_runs checks only that fixed values and bounds are finite
-    "fixed tau < 0": _quick(model="lagged", fixed={"tau": -0.5}),
-    "fixed zeta < 0": _quick(model="lagged", fixed={"zeta": -378.29}),
-    "bounds of zeta all negative": _quick(model="lagged", bounds={"zeta": (-2.0, -1e-83)},
-                                          method="full", search_space="box"),
-}
 
 # magnitudes: finite but absurd options, refused by optim.options.check (docs/limits.md)
 ABSURD = {
+    # the lag's domain: tau >= 0 and zeta > 0 (model.hitch.Parameter.domain); the kernel raised
+    # a ValueError for these before options.check knew the domain
+    "fixed tau < 0": (_quick(model="lagged", fixed={"tau": -0.5}), "fixed"),
+    "fixed zeta < 0": (_quick(model="lagged", fixed={"zeta": -378.29}), "fixed"),
+    "bounds of zeta all negative": (_quick(model="lagged", bounds={"zeta": (-2.0, -1e-83)},
+                                           method="full", search_space="box"), "bounds"),
+    "bounds of zeta from 0": (_quick(model="lagged", bounds={"zeta": (0.0, 1.0)}), "bounds"),
     "weight 1e300": (_quick(model="lagged", weights={"BR10060": 1e300}, method="full"), "weights"),
     "weight 1e-12": (_quick(weights={"BR10060": 1e-12}), "weights"),
     "fixed A21 -1e300": (_quick(model="lagged", fixed={"A21": -1e300},
@@ -173,10 +169,5 @@ def test_absurd_magnitudes_are_refused_naming_the_field(two_runs, case):
     with pytest.raises(FitRequestError) as info:
         fit_runs(two_runs, options)
     assert info.value.field == field
-    assert "docs/limits.md" in str(info.value)
-
-
-@pytest.mark.xfail(strict=True, reason="the engine does not check these inputs yet (see FOUND)")
-@pytest.mark.parametrize("case", sorted(FOUND))
-def test_found_inputs_fit_or_raise_fit_input_error(two_runs, case):
-    _fit_or_input_error(two_runs, FOUND[case])
+    message = str(info.value)
+    assert "docs/limits.md" in message or "is defined for" in message, message
