@@ -2,19 +2,24 @@
 
 A blob is named by the sha256 of its bytes (``<root>/ab/abcdef...``), written to a temporary file
 in the store and renamed into place, so a reader never sees a partial blob and a crash leaves at
-worst a temporary file that :meth:`BlobStore.sweep` removes. A read checks the bytes against the
+worst a temporary file that :meth:`BlobStore.sweep` removes once it is provably abandoned
+(:mod:`app.scratch`: several servers may share the store). A read checks the bytes against the
 name, so a blob changed on disk is an error rather than another run, and putting the same bytes
 again repairs it. Callers' file names never become paths: they are metadata in the database.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import re
 import tempfile
-from collections.abc import Iterable, Iterator
+import time
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+
+from app import scratch
 
 __all__ = ["BlobStore", "DamagedBlobError", "sha256_hex"]
 
@@ -50,10 +55,14 @@ class BlobStore:
         digest = sha256_hex(data)
         final = self.path(digest)
         if self._intact(final, digest):
+            # Young again: a sweep must not take it for an abandoned upload's before this
+            # upload's row references it.
+            with contextlib.suppress(FileNotFoundError):
+                os.utime(final)
             return digest
         final.parent.mkdir(parents=True, exist_ok=True)
         self._tmp.mkdir(exist_ok=True)  # the store may have been removed under a running server
-        fd, tmp_name = tempfile.mkstemp(dir=self._tmp, prefix="put-")
+        fd, tmp_name = tempfile.mkstemp(dir=self._tmp, prefix=f"put-{scratch.tag()}-")
         try:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
@@ -94,18 +103,32 @@ class BlobStore:
                     if _SHA256.match(f.name):
                         yield f.name
 
-    def sweep(self, referenced: Iterable[str]) -> list[str]:
-        """Remove temporary files and every blob not in ``referenced``; return what was removed.
+    def sweep(self, referenced: Callable[[], Iterable[str]], *, max_age_s: float) -> list[str]:
+        """Remove what interrupted uploads provably abandoned; return what was removed.
 
-        Only safe when nothing is uploading (the server calls it at start-up).
+        A temporary file goes when :func:`app.scratch.abandoned` says so (older than
+        ``max_age_s``, or its writer is gone from this host); a blob goes when no run
+        references it and it is older than ``max_age_s`` (an upload in progress elsewhere writes
+        its blobs before its row). ``referenced`` is called after the blobs are listed, so a
+        row committed meanwhile keeps its blobs.
         """
-        keep = set(referenced)
         removed = []
-        for f in self._tmp.iterdir():
-            f.unlink(missing_ok=True)
-            removed.append(f"tmp/{f.name}")
+        for f in list(self._tmp.iterdir()) if self._tmp.is_dir() else []:
+            if scratch.abandoned(f, max_age_s):
+                f.unlink(missing_ok=True)
+                removed.append(f"tmp/{f.name}")
+        now = time.time()
+        old = []
         for digest in list(self):
-            if digest not in keep:
-                self.delete(digest)
-                removed.append(digest)
+            try:
+                if now - self.path(digest).stat().st_mtime > max_age_s:
+                    old.append(digest)
+            except FileNotFoundError:
+                continue
+        if old:
+            keep = set(referenced())
+            for digest in old:
+                if digest not in keep:
+                    self.delete(digest)
+                    removed.append(digest)
         return removed

@@ -18,6 +18,7 @@ __all__ = [
     "NotFound",
     "OverCap",
     "RunBytesLost",
+    "StartupRefused",
     "UnknownChannel",
     "UnknownRuns",
     "UploadRejected",
@@ -43,6 +44,10 @@ class Conflict(AppError):
 
 class RunBytesLost(AppError):
     """A stored run's bytes are missing from or damaged in the data directory."""
+
+
+class StartupRefused(AppError):
+    """The server cannot start as configured (another server holds its SQLite database)."""
 
 
 class UploadRejected(AppError):

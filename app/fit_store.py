@@ -3,42 +3,54 @@
 A fit's life::
 
     create -> queued --claim--> running --finish_succeeded--> succeeded
-                 |                 |------finish_failed-----> failed
-                 |                 `------finish_cancelled--> cancelled   (cancel flag set)
-                 `--cancel------------------------------------> cancelled
+                 ^  |              |------finish_failed-----> failed
+                 |  |              |------finish_cancelled--> cancelled   (cancel flag set)
+                 |  |              `--reap (lease expired)--> failed      (owner lost too often)
+                 |  `--cancel--------------------------------> cancelled
+                 `------ release (graceful shutdown), reap (lease expired, attempts left)
 
 Each transition is one guarded ``UPDATE ... WHERE status = <expected>``, so whoever loses a race
-(a cancel against a claim, a restarted server against an orphaned worker) sees ``rowcount == 0``
-and does nothing. The functions that a worker calls take the fit id; they are where a lease or a
-fencing token would be checked.
+(a cancel against a claim, two replicas' reapers) sees ``rowcount == 0`` and does nothing.
 
-Crash recovery (choice: **fail, do not re-queue**): at start-up every row left ``running`` is
-marked ``failed`` with :data:`INTERRUPTED` saying the server stopped while it ran and that the
-same request can be sent again. Re-queuing would be friendlier for a plain restart, but a fit that
-brought the server down (memory, a native crash) would bring it down again on every start.
-``queued`` rows never started and simply run.
+Leases (several servers, "replicas", on one job table; docs/replicas.md): a claim
+(:func:`claim`, ``UPDATE ... WHERE id IN (SELECT ... FOR UPDATE SKIP LOCKED) RETURNING``) makes
+the claiming replica the fit's ``owner`` until ``lease_until`` and increments ``attempt``. The
+owner's heartbeat (:func:`renew`) pushes the lease forward. Every write from an execution
+(:func:`start`, :func:`record_progress`, the ``finish_*`` functions, :func:`release`) carries
+the attempt it was claimed with as a fencing token, ``WHERE attempt = <token>``: once a fit was
+re-claimed, a stale execution (its owner presumed dead) changes nothing, and learns so from the
+``False``/``running=False`` it gets back. Lease times are on the database's clock (PostgreSQL's
+``now()``; SQLite serves one host, whose clock it is).
+
+Recovery (:func:`reap`, run periodically by every replica): a running fit whose lease expired
+goes back to ``queued`` while its owner was lost fewer than ``max_attempts`` times, then fails
+with :data:`LOST`; a fit whose cancel was asked ends ``cancelled``. The limit is what keeps a fit
+that kills its server (memory, a native crash) from killing servers forever. A replica's start-up
+touches only what it provably owned (:func:`recover_at_start_up`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any, Literal
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import and_, delete, func, literal, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from app.errors import Conflict, IdempotencyKeyReused, NotFound
-from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, new_id, utcnow
+from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, UTCDateTime, new_id, utcnow
 
 __all__ = [
-    "INTERRUPTED",
+    "LOST",
     "ClaimedFit",
     "FitJob",
     "Progress",
     "active_fits_of_run",
     "cancel",
+    "claim",
     "claim_next",
     "count_queued",
     "create",
@@ -49,17 +61,20 @@ __all__ = [
     "forget_run",
     "get",
     "list_fits",
+    "reap",
     "record_progress",
-    "recover_interrupted",
+    "recover_at_start_up",
+    "release",
+    "renew",
     "replay",
     "request_shutdown",
     "start",
     "unclaim",
 ]
 
-INTERRUPTED = ("interrupted: the server stopped while this fit was running ({why}); nothing of "
-               "it was kept. Submit it again (POST /fits with the same body).")
-
+LOST = ("the fit was started {n} time(s) and each time the server running it was lost before "
+        "it finished (killed, out of memory, or cut off from the database); it is not retried "
+        "again. If it keeps happening, try fewer particles or runs, and see the servers' logs.")
 
 def _update(session: Session, *where, **values: Any) -> int:
     return session.execute(update(FitRow).where(*where).values(**values)
@@ -155,63 +170,182 @@ def create(factory: sessionmaker[Session], *, request: dict[str, Any], options: 
     return row
 
 
+# -- the database clock -----------------------------------------------------------------------
+
+def _postgres(session: Session) -> bool:
+    return session.get_bind().dialect.name == "postgresql"
+
+
+def _db_now(session: Session) -> Any:
+    """Now on the database's clock: PostgreSQL's ``now()``; SQLite is one host, whose clock is
+    this process's."""
+    if _postgres(session):
+        return func.now()
+    return literal(utcnow(), UTCDateTime())
+
+
+def _lease_end(session: Session, lease_s: float) -> Any:
+    if _postgres(session):
+        return func.now() + func.make_interval(0, 0, 0, 0, 0, 0, float(lease_s))
+    return literal(utcnow() + timedelta(seconds=lease_s), UTCDateTime())
+
+
+def _expired(session: Session) -> Any:
+    # No lease at all: left running by a server from before leases, presumed dead.
+    return or_(FitRow.lease_until.is_(None), FitRow.lease_until < _db_now(session))
+
+
 # -- the runner's transitions -----------------------------------------------------------------
 
 @dataclass(frozen=True)
 class ClaimedFit:
-    """A fit this server took to run (what an executor needs to start it)."""
+    """A fit a replica took to run: its id and the attempt (the fencing token of every write
+    from this execution)."""
 
     id: str
+    attempt: int
 
 
-def claim_next(factory: sessionmaker[Session]) -> ClaimedFit | None:
-    """Take the oldest queued fit (``queued`` -> ``running``), or ``None`` when none is left."""
+def _held(fit_id: str, attempt: int) -> tuple[Any, ...]:
+    """The fencing guard: the fit is still running under this claim."""
+    return (FitRow.id == fit_id, FitRow.status == "running", FitRow.attempt == attempt)
+
+
+def claim(factory: sessionmaker[Session], owner: str, *, lease_s: float,
+          limit: int = 1) -> list[ClaimedFit]:
+    """Take up to ``limit`` of the oldest queued fits for ``owner`` (``queued`` -> ``running``,
+    a lease of ``lease_s`` seconds, ``attempt + 1``).
+
+    One statement, ``WITH picked AS (SELECT ... FOR UPDATE SKIP LOCKED) UPDATE ... WHERE id IN
+    (SELECT id FROM picked) RETURNING``:
+    on PostgreSQL two replicas claiming at once lock disjoint rows instead of waiting on each
+    other, and never both take one fit (SQLite serialises writers, and ignores the lock clause).
+    """
+    if limit < 1:
+        return []
     with factory() as session:
-        candidates = list(session.scalars(
-            select(FitRow.id).where(FitRow.status == "queued", FitRow.cancel_requested.is_(False))
-            .order_by(FitRow.created_at, FitRow.id).limit(8)))
-        for fit_id in candidates:
-            now = utcnow()
-            if _update(session, FitRow.id == fit_id, FitRow.status == "queued",
-                       FitRow.cancel_requested.is_(False),
-                       status="running", started_at=now, updated_at=now):
-                session.commit()
-                return ClaimedFit(fit_id)
-            session.commit()
-    return None
-
-
-def unclaim(factory: sessionmaker[Session], fit_id: str) -> None:
-    """Give a claimed fit back to the queue (it could not be submitted)."""
-    with factory() as session:
-        _update(session, FitRow.id == fit_id, FitRow.status == "running",
-                status="queued", started_at=None)
+        # A CTE, not a plain sub-select: PostgreSQL may evaluate ``IN (SELECT ... LIMIT n)``
+        # once per candidate row and so claim more than n; a locking CTE runs once.
+        pick = (select(FitRow.id)
+                .where(FitRow.status == "queued", FitRow.cancel_requested.is_(False))
+                .order_by(FitRow.created_at, FitRow.id).limit(limit)
+                .with_for_update(skip_locked=True)).cte("picked")
+        now = utcnow()
+        rows = session.execute(
+            update(FitRow).where(FitRow.id.in_(select(pick.c.id)), FitRow.status == "queued")
+            .values(status="running", owner=owner, attempt=FitRow.attempt + 1,
+                    lease_until=_lease_end(session, lease_s), started_at=now, updated_at=now,
+                    worker_pid=None)
+            .returning(FitRow.id, FitRow.attempt, FitRow.created_at)
+            .execution_options(synchronize_session=False)).all()
         session.commit()
+    return [ClaimedFit(fid, attempt) for fid, attempt, _ in sorted(rows, key=lambda r: (r[2], r[0]))]
 
 
-def request_shutdown(factory: sessionmaker[Session], fit_ids: Sequence[str]) -> None:
-    """Ask running fits to stop because the server shuts down (they end failed, interrupted)."""
+def claim_next(factory: sessionmaker[Session], owner: str, *,
+               lease_s: float) -> ClaimedFit | None:
+    """:func:`claim` of one fit, or ``None`` when none is queued."""
+    claimed = claim(factory, owner, lease_s=lease_s, limit=1)
+    return claimed[0] if claimed else None
+
+
+def renew(factory: sessionmaker[Session], owner: str, claims: Sequence[ClaimedFit], *,
+          lease_s: float) -> set[ClaimedFit]:
+    """The heartbeat: extend ``owner``'s leases on ``claims``; returns those it still holds
+    (a claim missing from the answer was reaped: its execution is stale)."""
+    if not claims:
+        return set()
     with factory() as session:
-        _update(session, FitRow.id.in_(list(fit_ids)), FitRow.status == "running",
+        rows = session.execute(
+            update(FitRow).where(FitRow.owner == owner, FitRow.status == "running",
+                                 or_(*(and_(FitRow.id == c.id, FitRow.attempt == c.attempt)
+                                       for c in claims)))
+            .values(lease_until=_lease_end(session, lease_s))
+            .returning(FitRow.id, FitRow.attempt)
+            .execution_options(synchronize_session=False)).all()
+        session.commit()
+    return {ClaimedFit(fid, attempt) for fid, attempt in rows}
+
+
+def unclaim(factory: sessionmaker[Session], claimed: ClaimedFit) -> bool:
+    """Give a claimed fit back to the queue (it could not be submitted)."""
+    return release(factory, claimed.id, claimed.attempt)
+
+
+def request_shutdown(factory: sessionmaker[Session], claims: Sequence[ClaimedFit]) -> None:
+    """Ask running fits to stop because their server shuts down (they go back to the queue,
+    :func:`release`); a cancel their user asked for stays what it is."""
+    if not claims:
+        return
+    with factory() as session:
+        _update(session, FitRow.status == "running", FitRow.cancel_requested.is_(False),
+                or_(*(and_(FitRow.id == c.id, FitRow.attempt == c.attempt) for c in claims)),
                 cancel_requested=True, cancel_reason="shutdown")
         session.commit()
 
 
-def recover_interrupted(factory: sessionmaker[Session]) -> dict[str, int]:
-    """Start-up: fits a previous server left ``running`` become failed (see the module
-    docstring); queued fits whose cancel was asked become cancelled."""
+def reap(factory: sessionmaker[Session], *, max_attempts: int,
+         only_owner_gone: bool = False) -> dict[str, list[str]]:
+    """Recover running fits whose lease expired (their owner presumed dead).
+
+    A fit whose cancel its user asked ends ``cancelled``; one whose owner was now lost
+    ``max_attempts`` times ends ``failed`` (:data:`LOST`); any other goes back to ``queued``
+    for any replica to claim. ``only_owner_gone`` (start-up of the only server of a SQLite
+    database): every running fit counts as expired, whatever its lease says, because no other
+    process can hold it.
+
+    Returns
+    -------
+    dict
+        The fit ids ``requeued``, ``failed`` and ``cancelled``.
+    """
     now = utcnow()
     with factory() as session:
-        failed = _update(session, FitRow.status == "running", status="failed", finished_at=now,
-                         updated_at=now, error=INTERRUPTED.format(why="crash or restart"))
-        cancelled = _update(session, FitRow.status == "queued",
-                            FitRow.cancel_requested.is_(True),
-                            status="cancelled", finished_at=now, updated_at=now)
+        expired = (FitRow.status == "running",) if only_owner_gone else (
+            FitRow.status == "running", _expired(session))
+        released = dict(owner=None, lease_until=None, worker_pid=None, updated_at=now)
+
+        def ids(*where: Any, **values: Any) -> list[str]:
+            return list(session.scalars(
+                update(FitRow).where(*expired, *where).values(**released, **values)
+                .returning(FitRow.id).execution_options(synchronize_session=False)))
+
+        out = {
+            "cancelled": ids(FitRow.cancel_requested.is_(True), FitRow.cancel_reason == "user",
+                             status="cancelled", finished_at=now),
+            "failed": ids(FitRow.leases_lost + 1 >= max_attempts, status="failed",
+                          finished_at=now, leases_lost=FitRow.leases_lost + 1,
+                          error=LOST.format(n=max_attempts)),
+            "requeued": ids(status="queued", leases_lost=FitRow.leases_lost + 1,
+                            started_at=None, progress=0.0, best_cost_rms_N=None,
+                            progress_detail=None, cancel_requested=False, cancel_reason=None),
+        }
         session.commit()
-    return {"failed": failed, "cancelled": cancelled}
+    return out
 
 
-# -- the worker's transitions -----------------------------------------------------------------
+def recover_at_start_up(factory: sessionmaker[Session], *, sole_server: bool,
+                        max_attempts: int) -> dict[str, list[str]]:
+    """Start-up: touch only what this server provably owned.
+
+    A new process owns no lease, so with other replicas possible (``sole_server=False``,
+    PostgreSQL) no running fit is touched: the reapers recover those whose lease expires. The
+    only server of a SQLite database (it holds the database's lock, so the process that ran
+    any running fit is gone) reaps them at once (:func:`reap` with ``only_owner_gone``).
+    """
+    out = reap(factory, max_attempts=max_attempts, only_owner_gone=sole_server) if sole_server \
+        else {"requeued": [], "failed": [], "cancelled": []}
+    with factory() as session:
+        # A queued fit with its cancel flag set is cancelled whoever looks; no lease is involved.
+        out["cancelled"] += list(session.scalars(
+            update(FitRow).where(FitRow.status == "queued", FitRow.cancel_requested.is_(True))
+            .values(status="cancelled", finished_at=utcnow(), updated_at=utcnow())
+            .returning(FitRow.id).execution_options(synchronize_session=False)))
+        session.commit()
+    return out
+
+
+# -- the worker's transitions (each fenced by the claim's attempt) ----------------------------
 
 @dataclass
 class FitJob:
@@ -224,13 +358,16 @@ class FitJob:
     options: dict[str, Any] | None
     run_ids: list[str]
     runs: dict[str, RunRow]
+    attempt: int = 0
 
 
-def start(factory: sessionmaker[Session], fit_id: str, *, worker_pid: int) -> FitJob | None:
-    """The worker takes up a claimed fit: records where it runs and reads what it needs.
+def start(factory: sessionmaker[Session], fit_id: str, attempt: int, *,
+          worker_pid: int) -> FitJob | None:
+    """The worker takes up claim ``attempt`` of a fit: records where it runs and reads what it
+    needs.
 
     Returns ``None`` for a fit that does not exist; a :class:`FitJob` whose ``status`` is not
-    ``running`` is not the worker's to run.
+    ``running`` (or whose ``attempt`` is another) is not the worker's to run.
     """
     with factory() as session:
         row = session.get(FitRow, fit_id)
@@ -238,10 +375,12 @@ def start(factory: sessionmaker[Session], fit_id: str, *, worker_pid: int) -> Fi
             return None
         job = FitJob(id=fit_id, status=row.status, request=dict(row.request),
                      options=dict(row.options) if row.options is not None else None,
-                     run_ids=list(row.run_ids), runs={})
-        if row.status != "running":
+                     run_ids=list(row.run_ids), runs={}, attempt=row.attempt)
+        if not _update(session, *_held(fit_id, attempt), worker_pid=worker_pid,
+                       updated_at=utcnow()):
+            session.rollback()
+            job.status = "stale" if job.status == "running" else job.status
             return job
-        _update(session, FitRow.id == fit_id, worker_pid=worker_pid, updated_at=utcnow())
         session.commit()
         job.runs = {r.id: r for r in session.scalars(select(RunRow).where(
             RunRow.id.in_(job.run_ids)))}
@@ -250,19 +389,20 @@ def start(factory: sessionmaker[Session], fit_id: str, *, worker_pid: int) -> Fi
 
 @dataclass(frozen=True)
 class Progress:
-    """What :func:`record_progress` found: whether the fit is still this worker's, and whether
-    it is asked to stop (and why: ``user`` or ``shutdown``)."""
+    """What :func:`record_progress` found: whether the fit is still this execution's, and
+    whether it is asked to stop (and why: ``user`` or ``shutdown``)."""
 
     running: bool
     cancel_requested: bool
     cancel_reason: str | None
 
 
-def record_progress(factory: sessionmaker[Session], fit_id: str, *, fraction: float,
-                    best_cost_rms_N: float | None, detail: dict[str, Any]) -> Progress:
+def record_progress(factory: sessionmaker[Session], fit_id: str, attempt: int, *,
+                    fraction: float, best_cost_rms_N: float | None,
+                    detail: dict[str, Any]) -> Progress:
     """Write a running fit's progress and read its cancel flag back."""
     with factory() as session:
-        updated = _update(session, FitRow.id == fit_id, FitRow.status == "running",
+        updated = _update(session, *_held(fit_id, attempt),
                           progress=fraction, best_cost_rms_N=best_cost_rms_N,
                           progress_detail=detail, updated_at=utcnow())
         flag = session.execute(select(FitRow.cancel_requested, FitRow.cancel_reason)
@@ -272,35 +412,60 @@ def record_progress(factory: sessionmaker[Session], fit_id: str, *, fraction: fl
                     cancel_reason=(flag[1] if flag else None))
 
 
-def _finish(factory: sessionmaker[Session], fit_ids: Sequence[str], **values: Any) -> int:
+def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
+            publish: Callable[[], None] | None = None, **values: Any) -> int:
     now = utcnow()
     values.setdefault("finished_at", now)
-    values["updated_at"] = now
+    values.update(updated_at=now, owner=None, lease_until=None)
     with factory() as session:
-        done = _update(session, FitRow.id.in_(list(fit_ids)), FitRow.status == "running",
-                       **values)
+        done = 0
+        for fit_id, attempt in claims:
+            done += _update(session, *_held(fit_id, attempt), **values)
+        if done and publish is not None:
+            # Between the fenced UPDATE and its commit the row is locked (SQLite: the whole
+            # database), so only the execution that holds the claim puts its files in place.
+            try:
+                publish()
+            except BaseException:
+                session.rollback()
+                raise
         session.commit()
     return done
 
 
-def finish_succeeded(factory: sessionmaker[Session], fit_id: str, *, report: dict[str, Any],
-                     artifacts: list[str], best_cost_rms_N: float | None) -> bool:
-    """Record a running fit's report; ``False`` if it was not running any more (the caller then
-    drops its files)."""
-    return _finish(factory, [fit_id], status="succeeded", progress=1.0, report=report,
-                   artifacts=artifacts, best_cost_rms_N=best_cost_rms_N, error=None) == 1
+def finish_succeeded(factory: sessionmaker[Session], fit_id: str, attempt: int, *,
+                     report: dict[str, Any], artifacts: list[str],
+                     best_cost_rms_N: float | None,
+                     publish: Callable[[], None] | None = None) -> bool:
+    """Record a running fit's report; ``False`` if the claim is not this execution's any more
+    (then ``publish``, which puts the report's files in place, is not called)."""
+    return _finish(factory, [(fit_id, attempt)], publish, status="succeeded", progress=1.0,
+                   report=report, artifacts=artifacts, best_cost_rms_N=best_cost_rms_N,
+                   error=None) == 1
 
 
-def finish_failed(factory: sessionmaker[Session], fit_ids: str | Sequence[str],
+def finish_failed(factory: sessionmaker[Session], claims: ClaimedFit | Sequence[ClaimedFit],
                   error: str) -> int:
-    """Fail running fit(s) with ``error``; returns how many were still running."""
-    ids = [fit_ids] if isinstance(fit_ids, str) else list(fit_ids)
-    return _finish(factory, ids, status="failed", error=error)
+    """Fail running fit(s) with ``error``; returns how many were still held by these claims."""
+    items = [claims] if isinstance(claims, ClaimedFit) else list(claims)
+    return _finish(factory, [(c.id, c.attempt) for c in items], status="failed", error=error)
 
 
-def finish_cancelled(factory: sessionmaker[Session], fit_id: str) -> bool:
+def finish_cancelled(factory: sessionmaker[Session], fit_id: str, attempt: int) -> bool:
     """A running fit stopped on its user's cancel request."""
-    return _finish(factory, [fit_id], status="cancelled", error=None) == 1
+    return _finish(factory, [(fit_id, attempt)], status="cancelled", error=None) == 1
+
+
+def release(factory: sessionmaker[Session], fit_id: str, attempt: int) -> bool:
+    """Give a running fit back to the queue (its server shuts down, or could not start it):
+    nothing of it is kept, and no lost owner is counted."""
+    with factory() as session:
+        done = _update(session, *_held(fit_id, attempt), status="queued", owner=None,
+                       lease_until=None, worker_pid=None, started_at=None, progress=0.0,
+                       best_cost_rms_N=None, progress_detail=None, cancel_requested=False,
+                       cancel_reason=None, updated_at=utcnow())
+        session.commit()
+    return done == 1
 
 
 # -- the client's cancel ----------------------------------------------------------------------

@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import IO, Any
 
 from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -28,7 +28,7 @@ from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
 from app.routers import analysis, fits, health, models, runs
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
-from app.startup import clean_up
+from app.startup import clean_up, hold_sqlite, sweep
 from app.worker import WorkerConfig
 
 __all__ = ["create_app"]
@@ -57,24 +57,39 @@ TAGS = [
 ]
 
 
-def _prepare(settings: Settings) -> Services:
-    """Blocking start-up work (database, recovery, sweep), done off the event loop."""
+def _prepare(settings: Settings) -> tuple[Services, IO[bytes] | None]:
+    """Blocking start-up work (database, recovery, sweep), done off the event loop; returns
+    the services and the SQLite database's lock (held while the server runs)."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     url = settings.resolved_database_url
-    engine = make_engine(url)
-    upgrade_database(engine)
-    factory = make_sessionmaker(engine)
-    blobs = BlobStore(settings.blob_dir)
-    clean_up(factory, settings.fits_dir, analyses_dir=settings.analyses_dir, blobs=blobs)
+    # Before anything is touched: a second server on one SQLite database is refused.
+    sqlite_lock = hold_sqlite(url)
+    try:
+        engine = make_engine(url)
+        upgrade_database(engine)
+        factory = make_sessionmaker(engine)
+        blobs = BlobStore(settings.blob_dir)
+        clean_up(factory, settings.fits_dir, analyses_dir=settings.analyses_dir, blobs=blobs,
+                 sole_server=sqlite_lock is not None, max_attempts=settings.max_attempts,
+                 max_age_s=settings.abandoned_after_s)
+    except BaseException:
+        if sqlite_lock is not None:
+            sqlite_lock.close()
+        raise
     config = WorkerConfig(database_url=url, data_dir=str(settings.data_dir.resolve()),
                           progress_interval_s=settings.progress_interval_s,
                           fit_time_budget_s=settings.fit_time_budget_s)
-    runner = JobRunner(factory, LocalExecutor(config, settings.workers,
-                                              warm=settings.warm_workers))
-    log.info("hitchfit %s: database %s, data in %s, %d worker(s)", __version__,
-             redacted_url(url), settings.data_dir.resolve(), settings.workers)
+    runner = JobRunner(
+        factory, LocalExecutor(config, settings.workers, warm=settings.warm_workers),
+        lease_s=settings.lease_s, heartbeat_s=settings.heartbeat_s,
+        max_attempts=settings.max_attempts,
+        sweep=lambda: sweep(factory, settings.fits_dir, analyses_dir=settings.analyses_dir,
+                            blobs=blobs, max_age_s=settings.abandoned_after_s),
+        sweep_interval_s=max(60.0, settings.abandoned_after_s / 4))
+    log.info("hitchfit %s: database %s, data in %s, %d worker(s), replica %s", __version__,
+             redacted_url(url), settings.data_dir.resolve(), settings.workers, runner.owner)
     return Services(settings=settings, engine=engine, factory=factory, blobs=blobs,
-                    runner=runner)
+                    runner=runner), sqlite_lock
 
 
 def _problem_openapi(app: FastAPI) -> dict[str, Any]:
@@ -119,7 +134,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        services = await asyncio.to_thread(_prepare, settings)
+        services, sqlite_lock = await asyncio.to_thread(_prepare, settings)
         await services.runner.start()
         app.state.services = services
         try:
@@ -128,6 +143,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.services = None
             await services.runner.stop()
             services.engine.dispose()
+            if sqlite_lock is not None:
+                sqlite_lock.close()
 
     app = FastAPI(title="hitchfit", version=__version__, description=DESCRIPTION,
                   openapi_tags=TAGS, lifespan=lifespan)

@@ -1,15 +1,24 @@
-"""The runner in the server process: claims queued fits and hands them to an executor.
+"""The runner in the server process: claims queued fits, holds their leases, hands them to an
+executor, and reaps the leases of dead servers.
 
-The job table is the truth. :class:`JobRunner` (owned by the app's lifespan) runs a dispatcher
-task that, while the executor has room, claims the oldest ``queued`` fit
-(:func:`app.fit_store.claim_next`, an atomic ``UPDATE ... WHERE status = 'queued'``) and submits
-it as a :class:`~app.executors.WorkUnit`; the worker writes the fit's outcome itself
-(:mod:`app.worker`). The runner records only what the worker cannot: its process died, or the
-executor could not start it.
+The job table is the truth, shared by every server ("replica") on the database. :class:`JobRunner`
+(owned by the app's lifespan) runs two tasks:
 
-On a graceful shutdown running fits are cancelled with reason ``shutdown`` and end ``failed``
-with the "interrupted" message (:data:`app.fit_store.INTERRUPTED`); crash recovery at start-up is
-:mod:`app.startup`'s.
+- the dispatcher: while the executor has room, it claims the oldest ``queued`` fits for this
+  replica (:func:`app.fit_store.claim`, a lease of ``lease_s``) and submits each as a
+  :class:`~app.executors.WorkUnit` carrying the claim's attempt; the worker writes the fit's
+  outcome itself (:mod:`app.worker`). The runner records only what the worker cannot: its
+  process died, or the executor could not start it.
+- the heartbeat, every ``heartbeat_s``: renews this replica's leases
+  (:func:`app.fit_store.renew`) and reaps expired ones, of any replica
+  (:func:`app.fit_store.reap`, on the database's clock): a dead server's fits go back to the
+  queue and another replica finishes them, up to ``max_attempts``.
+
+The database failing (unreachable, disk full) makes both back off with a growing pause, logging
+once when it starts failing and once when it works again rather than on every retry.
+
+On a graceful shutdown running fits are asked to stop (cancel reason ``shutdown``) and go back
+to the queue (:func:`app.fit_store.release`), for another replica or the next start.
 """
 
 from __future__ import annotations
@@ -18,39 +27,90 @@ import asyncio
 import concurrent.futures
 import contextlib
 import logging
+import os
+import socket
 import threading
 import time
+import uuid
+from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
 
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import fit_store
 from app.executors import Executor, ExecutorUnavailable, WorkUnit
+from app.fit_store import ClaimedFit
 
-__all__ = ["JobRunner"]
+__all__ = ["JobRunner", "replica_name"]
 
 log = logging.getLogger("hitchfit.jobs")
+
+
+def replica_name() -> str:
+    """A name for this server process that no other replica, past or present, has."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+class _Backoff:
+    """A growing pause after database errors, logged once per change of state."""
+
+    def __init__(self, what: str, base_s: float, cap_s: float = 30.0):
+        self.what = what
+        self.base_s = base_s
+        self.cap_s = cap_s
+        self.failures = 0
+
+    def ok(self) -> float:
+        if self.failures:
+            log.warning("%s works again after %d failed attempt(s)", self.what, self.failures)
+        self.failures = 0
+        return self.base_s
+
+    def failed(self, exc: BaseException) -> float:
+        self.failures += 1
+        if self.failures == 1:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            log.error("%s failed (%s: %s); retrying with a growing pause, quietly until it "
+                      "works again", self.what, type(exc).__name__, first[:300])
+        return min(self.cap_s, self.base_s * 2.0 ** self.failures)
 
 
 class JobRunner:
     """Claims queued fits and runs them on ``executor``; see the module docstring."""
 
     def __init__(self, factory: sessionmaker[Session], executor: Executor,
-                 *, poll_interval_s: float = 1.0, shutdown_grace_s: float = 10.0):
+                 *, owner: str | None = None, lease_s: float = 30.0, heartbeat_s: float = 5.0,
+                 max_attempts: int = 3, poll_interval_s: float = 1.0,
+                 shutdown_grace_s: float = 10.0,
+                 sweep: Callable[[], Any] | None = None, sweep_interval_s: float = 3600.0):
         self.factory = factory
         self.executor = executor
+        self.owner = owner or replica_name()
+        self.lease_s = lease_s
+        self.heartbeat_s = heartbeat_s
+        self.max_attempts = max_attempts
         self.poll_interval_s = poll_interval_s
         self.shutdown_grace_s = shutdown_grace_s
-        self._inflight: dict[str, Future] = {}
+        self.sweep = sweep
+        self.sweep_interval_s = sweep_interval_s
+        # Every claim this replica holds (the heartbeat renews them all), with its future once
+        # submitted: submitting can take seconds (a pool's first processes start), longer than
+        # a short lease.
+        self._inflight: dict[ClaimedFit, Future | None] = {}
         self._lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
-        self._task: asyncio.Task | None = None
+        self._tasks: list[asyncio.Task] = []
         self._state = "stopped"
         self._failures = 0
         self._retry_at = 0.0
         self._dispatching = threading.Lock()
+        self._beating = threading.Lock()
+        self._dispatch_backoff = _Backoff("job dispatch (database)", poll_interval_s)
+        self._heartbeat_backoff = _Backoff("lease heartbeat (database)", heartbeat_s)
+        self._next_sweep = time.monotonic() + sweep_interval_s
 
     @property
     def workers(self) -> int:
@@ -62,33 +122,43 @@ class JobRunner:
         self._wake = asyncio.Event()
         self.executor.start()
         self._state = "ok"
-        self._task = asyncio.create_task(self._dispatch_loop(), name="hitchfit-dispatcher")
+        self._tasks = [asyncio.create_task(self._dispatch_loop(), name="hitchfit-dispatcher"),
+                       asyncio.create_task(self._heartbeat_loop(), name="hitchfit-heartbeat")]
 
     async def stop(self) -> None:
         self._state = "stopping"
-        if self._task is not None:
-            self._task.cancel()
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+                await task
         await asyncio.to_thread(self._shutdown)
         self._state = "stopped"
 
     def _shutdown(self) -> None:
-        # A dispatch pass may still be running in its thread (cancelling the task does not stop
-        # it): let it finish before the executor and the database go away.
-        with self._dispatching:
+        # A dispatch pass or a heartbeat may still be running in its thread (cancelling the
+        # task does not stop it): let it finish before the executor and the database go away.
+        with self._dispatching, self._beating:
             pass
         with self._lock:
-            inflight = dict(self._inflight)
+            inflight = {c: f for c, f in self._inflight.items() if f is not None}
         if inflight:
-            fit_store.request_shutdown(self.factory, list(inflight))
+            with contextlib.suppress(SQLAlchemyError):
+                fit_store.request_shutdown(self.factory, list(inflight))
             concurrent.futures.wait(list(inflight.values()), timeout=self.shutdown_grace_s)
         # Fits that ignored the cancel flag past the grace period are stopped.
         self.executor.shutdown(terminate=any(not f.done() for f in inflight.values()))
-        leftovers = [jid for jid, fut in inflight.items() if not fut.done()]
-        if leftovers:
-            fit_store.finish_failed(self.factory, leftovers,
-                                    fit_store.INTERRUPTED.format(why="server shut down"))
+        # Fenced: a fit whose worker recorded its outcome (or gave it back) is not touched.
+        for claimed in inflight:
+            self._release(claimed)
+
+    def _release(self, claimed: ClaimedFit) -> None:
+        try:
+            fit_store.release(self.factory, claimed.id, claimed.attempt)
+        except SQLAlchemyError:
+            # Its lease expires and a reaper re-queues it.
+            log.warning("could not give fit %s back to the queue; its lease will expire",
+                        claimed.id)
 
     # dispatch
     def wake(self) -> None:
@@ -102,10 +172,17 @@ class JobRunner:
         while True:
             try:
                 await asyncio.to_thread(self._dispatch_once)
+                pause = self._dispatch_backoff.ok()
+            except SQLAlchemyError as exc:
+                pause = self._dispatch_backoff.failed(exc)
             except Exception:
                 log.exception("job dispatch failed; retrying")
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), timeout=self.poll_interval_s)
+                pause = self.poll_interval_s
+            if self._dispatch_backoff.failures:
+                await asyncio.sleep(pause)  # a wake-up must not turn the backoff into a spin
+            else:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._wake.wait(), timeout=pause)
             self._wake.clear()
 
     def _dispatch_once(self) -> None:
@@ -120,24 +197,34 @@ class JobRunner:
             log.warning("worker pool broken; starting a new one")
             self.executor.restart()
             self._state = "ok"
-        while True:
-            with self._lock:
-                if len(self._inflight) >= self.executor.capacity:
-                    return
-            claimed = fit_store.claim_next(self.factory)
-            if claimed is None:
-                return
+        with self._lock:
+            room = self.executor.capacity - len(self._inflight)
+        if room < 1:
+            return
+        with self._lock:
+            claims = fit_store.claim(self.factory, self.owner, lease_s=self.lease_s, limit=room)
+            self._inflight.update(dict.fromkeys(claims))
+        for claimed in claims:
+            if self._state != "ok":
+                self._forget(claimed)
+                self._release(claimed)
+                continue
             try:
-                fut = self.executor.submit(WorkUnit(claimed.id))
+                fut = self.executor.submit(WorkUnit(claimed.id, claimed.attempt))
             except ExecutorUnavailable as exc:
-                self._submit_failed(claimed.id, exc)
-                return
+                self._forget(claimed)
+                self._submit_failed(claimed, exc)
+                continue
             self._failures = 0
             with self._lock:
-                self._inflight[claimed.id] = fut
-            fut.add_done_callback(lambda f, jid=claimed.id: self._done(jid, f))
+                self._inflight[claimed] = fut
+            fut.add_done_callback(lambda f, c=claimed: self._done(c, f))
 
-    def _submit_failed(self, job_id: str, exc: BaseException) -> None:
+    def _forget(self, claimed: ClaimedFit) -> None:
+        with self._lock:
+            self._inflight.pop(claimed, None)
+
+    def _submit_failed(self, claimed: ClaimedFit, exc: BaseException) -> None:
         """The executor cannot take work: retry later with a growing pause, give up after a
         few."""
         self._state = "broken"
@@ -145,38 +232,77 @@ class JobRunner:
         self._retry_at = time.monotonic() + min(30.0, 2.0 ** self._failures)
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if self._failures >= 3:
-            log.error("worker pool cannot start (%s); fit %s failed", first_line, job_id)
-            fit_store.finish_failed(self.factory, job_id, f"the fit could not start: the worker "
+            log.error("worker pool cannot start (%s); fit %s failed", first_line, claimed.id)
+            fit_store.finish_failed(self.factory, claimed, "the fit could not start: the worker "
                                     f"processes cannot be started ({first_line}); see the "
                                     "server log")
             return
-        log.warning("could not submit fit %s (%s); it stays queued", job_id, first_line)
-        fit_store.unclaim(self.factory, job_id)
+        log.warning("could not submit fit %s (%s); it stays queued", claimed.id, first_line)
+        fit_store.unclaim(self.factory, claimed)
 
-    def _done(self, job_id: str, fut: Future) -> None:
+    def _done(self, claimed: ClaimedFit, fut: Future) -> None:
         with self._lock:
-            self._inflight.pop(job_id, None)
-        exc = None if fut.cancelled() else fut.exception()
-        if fut.cancelled():
-            exc = RuntimeError("the server shut down before the fit started")
+            self._inflight.pop(claimed, None)
+        if self._state in ("stopping", "stopped") and (
+                fut.cancelled() or self.executor.broken(fut.exception())):
+            return  # stopped by the shutdown, which gives the fit back to the queue
+        exc = RuntimeError("the server shut down before the fit started") if fut.cancelled() \
+            else fut.exception()
         if exc is not None:
-            if self.executor.broken(exc) and self._state in ("stopping", "stopped"):
-                why = None
-            elif self.executor.broken(exc):
+            if self.executor.broken(exc):
                 if self._state == "ok":
                     self._state = "broken"
                 why = ("its worker process died (out of memory or killed?); try fewer particles "
                        "or runs")
             else:
                 why = f"{type(exc).__name__}: {exc}"
-            message = (fit_store.INTERRUPTED.format(why="server shut down") if why is None
-                       else f"the fit failed: {why}")
-            log.error("fit %s did not finish: %s", job_id, message)
+            log.error("fit %s did not finish: %s", claimed.id, why)
             try:
-                fit_store.finish_failed(self.factory, job_id, message)
+                fit_store.finish_failed(self.factory, claimed, f"the fit failed: {why}")
             except Exception:
-                log.exception("could not record the failure of fit %s", job_id)
+                log.exception("could not record the failure of fit %s", claimed.id)
         self.wake()
+
+    # leases
+    async def _heartbeat_loop(self) -> None:
+        while True:
+            try:
+                await asyncio.to_thread(self._heartbeat_once)
+                pause = self._heartbeat_backoff.ok()
+            except SQLAlchemyError as exc:
+                pause = self._heartbeat_backoff.failed(exc)
+            except Exception:
+                log.exception("lease heartbeat failed; retrying")
+                pause = self.heartbeat_s
+            await asyncio.sleep(pause)
+
+    def _heartbeat_once(self) -> None:
+        with self._beating:
+            if self._state in ("ok", "broken"):
+                self.heartbeat()
+
+    def heartbeat(self) -> None:
+        """Renew this replica's leases, reap expired ones (any replica's), and now and then
+        sweep the data directory of abandoned temporary files."""
+        with self._lock:
+            mine = list(self._inflight)
+        held = fit_store.renew(self.factory, self.owner, mine, lease_s=self.lease_s)
+        for lost in set(mine) - held:
+            if lost in self._inflight:
+                # Its worker learns on its next fenced write and stops; nothing it writes counts.
+                log.warning("lost the lease on fit %s (attempt %d): another replica took it",
+                            lost.id, lost.attempt)
+        reaped = fit_store.reap(self.factory, max_attempts=self.max_attempts)
+        for what, ids in reaped.items():
+            if ids:
+                log.warning("fit(s) %s: their server stopped renewing its lease; %s", ", ".join(ids),
+                            {"requeued": "queued again", "failed": "failed (attempts used up)",
+                             "cancelled": "cancelled as asked"}[what])
+        if reaped["requeued"]:
+            self.wake()
+        if self.sweep is not None and time.monotonic() >= self._next_sweep:
+            self._next_sweep = time.monotonic() + self.sweep_interval_s
+            self.sweep()
 
     # status
     def status(self) -> dict[str, Any]:

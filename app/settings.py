@@ -14,7 +14,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["Settings", "get_settings"]
@@ -67,6 +67,27 @@ class Settings(BaseSettings):
         0.25, gt=0, description="Fit progress is written to (and the cancel flag read from) the "
         "database at most this often, in seconds."
     )
+    lease_s: float = Field(
+        30.0, gt=0, le=3600,
+        description="How long a server's claim on a running fit lasts without a heartbeat, in "
+        "seconds: a fit whose server died is taken up by another server (or this one, restarted "
+        "on PostgreSQL) this long after its last heartbeat.",
+    )
+    heartbeat_s: float = Field(
+        5.0, gt=0,
+        description="How often a server renews the leases of its running fits and looks for "
+        "expired ones, in seconds (less than `HITCHFIT_LEASE_S`).",
+    )
+    max_attempts: int = Field(
+        3, ge=1, le=100,
+        description="How many times a fit is started before, its server having been lost each "
+        "time, it is failed instead of queued again.",
+    )
+    abandoned_after_s: float = Field(
+        3600.0, gt=0,
+        description="Temporary files and unreferenced blobs in the data directory older than "
+        "this (seconds) are removed as abandoned, whoever wrote them.",
+    )
     warm_workers: bool = Field(
         True, description="Start the worker processes at start-up (else at the first fit)."
     )
@@ -76,6 +97,14 @@ class Settings(BaseSettings):
     )
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
         "info", description="uvicorn log level for `hitchfit serve`.")
+
+    @model_validator(mode="after")
+    def _heartbeat_within_lease(self) -> Settings:
+        if self.heartbeat_s >= self.lease_s:
+            raise ValueError(f"HITCHFIT_HEARTBEAT_S ({self.heartbeat_s:g}) must be less than "
+                             f"HITCHFIT_LEASE_S ({self.lease_s:g}), or leases expire between "
+                             "heartbeats")
+        return self
 
     @field_validator("cors_origins", mode="before")
     @classmethod

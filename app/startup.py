@@ -1,64 +1,134 @@
-"""The one start-up clean-up: what a crash or a hard stop of the previous server left behind.
+"""Start-up and the periodic sweep: what a dead server left behind, touching nothing a live
+neighbour (another server on the same database or data directory) may still be using.
 
-- fits left ``running`` become ``failed`` as interrupted, and queued fits whose cancel was asked
-  become ``cancelled`` (:func:`app.fit_store.recover_interrupted`, which says why they are not
-  re-queued);
-- half-written report directories (``<fits>/<id>.partial-<pid>``) and half-written analyses
-  (``<analyses>/<id>.partial-*``) are removed: they are derived data, and their writer is gone;
-- blob files that no run references (an upload interrupted between its bytes and its row) are
-  removed.
+- :func:`hold_sqlite` makes sure a SQLite database has one server: the second is refused with
+  a message saying why (several servers need PostgreSQL, docs/replicas.md);
+- fits: :func:`app.fit_store.recover_at_start_up` touches only what this server provably owned
+  (on SQLite, as the only server, every fit left ``running``; on PostgreSQL nothing: the reapers
+  recover fits whose lease expired);
+- half-written report directories (``<fits>/<id>.partial-<tag>``), half-written analyses and
+  temporary blob files are removed once provably abandoned (:mod:`app.scratch`: older than
+  ``HITCHFIT_ABANDONED_AFTER_S``, or written by a process that no longer exists on this host);
+  blob files that no run references, once older than that age.
 
-It runs before the runner starts, so no worker of this server can be writing any of these.
+:func:`sweep` is the file part alone; the runner's heartbeat calls it now and then.
 """
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import shutil
 from pathlib import Path
+from typing import IO
 
-from sqlalchemy import select
+from sqlalchemy import make_url, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app import fit_store
+from app import fit_store, scratch
 from app.blobs import BlobStore
+from app.errors import StartupRefused
 from app.tables import RunFileRow
 
-__all__ = ["clean_up"]
+__all__ = ["clean_up", "hold_sqlite", "sweep"]
 
 log = logging.getLogger("hitchfit.app")
 
 
-def _remove_partials(directory: Path | None) -> int:
+def hold_sqlite(url: str) -> IO[bytes] | None:
+    """Lock the SQLite database of ``url`` for this process (held until the returned file is
+    closed or the process ends, however it ends); ``None`` for other databases.
+
+    Raises
+    ------
+    StartupRefused
+        Another live process holds it.
+    """
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite" or not parsed.database \
+            or parsed.database == ":memory:":
+        return None
+    path = Path(parsed.database).resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = (path.parent / f"{path.name}.server-lock").open("a+b")
+    try:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().decode(errors="replace").strip() or "another process"
+        lock.close()
+        raise StartupRefused(
+            f"another hitchfit server ({holder}) is running on the SQLite database {path}. "
+            "SQLite serves one server process on one host: stop the other server, give this "
+            "one its own HITCHFIT_DATA_DIR, or run several servers on one PostgreSQL database "
+            "(HITCHFIT_DATABASE_URL=postgresql+psycopg://...)", database=str(path)) from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"pid {os.getpid()}".encode())
+    lock.flush()
+    return lock
+
+
+def _remove_partials(directory: Path | None, max_age_s: float) -> int:
     if directory is None or not directory.is_dir():
         return 0
-    partials = [d for d in directory.iterdir() if ".partial-" in d.name]
-    for d in partials:
-        shutil.rmtree(d, ignore_errors=True)
-    return len(partials)
+    removed = 0
+    for d in list(directory.iterdir()):
+        if ".partial-" in d.name and scratch.abandoned(d, max_age_s):
+            shutil.rmtree(d, ignore_errors=True)
+            removed += 1
+    return removed
 
 
-def clean_up(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Path | None = None,
-             blobs: BlobStore | None = None) -> dict[str, int]:
-    """Recover from the previous server's end (see the module docstring).
+def sweep(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Path | None = None,
+          blobs: BlobStore | None = None, max_age_s: float) -> dict[str, int]:
+    """Remove the provably abandoned files of the data directory (see the module docstring).
 
     Returns
     -------
     dict
-        How many fits were ``failed`` and ``cancelled``, partial directories removed
-        (``partials``) and stray blobs removed (``blobs``).
+        How many partial directories (``partials``) and blob or temporary files (``blobs``)
+        were removed.
     """
-    counts = fit_store.recover_interrupted(factory)
-    if counts["failed"]:
-        log.warning("%d fit(s) were running when the server stopped; marked failed",
-                    counts["failed"])
-    counts["partials"] = _remove_partials(fits_dir) + _remove_partials(analyses_dir)
-    counts["blobs"] = 0
+    counts = {"partials": _remove_partials(fits_dir, max_age_s)
+              + _remove_partials(analyses_dir, max_age_s), "blobs": 0}
     if blobs is not None:
-        with factory() as session:
-            referenced = set(session.scalars(select(RunFileRow.sha256)))
-        swept = blobs.sweep(referenced)
+        def referenced() -> set[str]:
+            with factory() as session:
+                return set(session.scalars(select(RunFileRow.sha256)))
+
+        swept = blobs.sweep(referenced, max_age_s=max_age_s)
         counts["blobs"] = len(swept)
         if swept:
-            log.info("removed %d stray blob file(s) left by an interrupted upload", len(swept))
+            log.info("removed %d abandoned blob or temporary file(s) of interrupted uploads",
+                     len(swept))
+    return counts
+
+
+def clean_up(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Path | None = None,
+             blobs: BlobStore | None = None, sole_server: bool = True, max_attempts: int = 3,
+             max_age_s: float = 3600.0) -> dict[str, int]:
+    """Recover from the previous server's end (see the module docstring).
+
+    Parameters
+    ----------
+    sole_server
+        No other server can be using the database (SQLite, whose lock this process holds).
+
+    Returns
+    -------
+    dict
+        How many fits were ``requeued``, ``failed`` and ``cancelled``, partial directories
+        removed (``partials``) and blob or temporary files removed (``blobs``).
+    """
+    fits = fit_store.recover_at_start_up(factory, sole_server=sole_server,
+                                         max_attempts=max_attempts)
+    counts = {what: len(ids) for what, ids in fits.items()}
+    if counts["requeued"] or counts["failed"]:
+        log.warning("%d fit(s) were running when the previous server stopped: %d queued again, "
+                    "%d failed (attempts used up)", counts["requeued"] + counts["failed"],
+                    counts["requeued"], counts["failed"])
+    counts.update(sweep(factory, fits_dir, analyses_dir=analyses_dir, blobs=blobs,
+                        max_age_s=max_age_s))
     return counts

@@ -112,7 +112,8 @@ class FitRow(Base):
     """One fit job."""
 
     __tablename__ = "fits"
-    __table_args__ = (Index("ix_fits_status_created", "status", "created_at"),)
+    __table_args__ = (Index("ix_fits_status_created", "status", "created_at"),
+                      Index("ix_fits_status_lease", "status", "lease_until"))
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
     status: Mapped[str] = mapped_column(String(16), default="queued")
@@ -136,6 +137,13 @@ class FitRow(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     updated_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     worker_pid: Mapped[int | None] = mapped_column(Integer)
+    # The lease (app.fit_store): which replica runs the fit and until when (database clock) ...
+    owner: Mapped[str | None] = mapped_column(String(128))
+    lease_until: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    # ... how many times it was claimed (the fencing token of every write from an execution) ...
+    attempt: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # ... and how many of its leases expired with the fit running (its owner presumed dead).
+    leases_lost: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     report: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     artifacts: Mapped[list[Any] | None] = mapped_column(JSON)
 

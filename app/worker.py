@@ -5,11 +5,14 @@ the worker reads the stored options and the runs' bytes from the database and bl
 so nothing of the user's is pickled. It runs the fitting engine with a progress callback that
 writes progress to the row (throttled to ``progress_interval_s``) and reads the cancel flag back;
 when the flag is set the callback returns ``True`` and the engine raises ``FitCancelled`` within
-one PSO iteration. The worker writes the terminal state itself, through :mod:`app.fit_store`.
+one PSO iteration. The worker writes the terminal state itself, through :mod:`app.fit_store`,
+every write fenced by the claim's attempt: a write of an execution whose claim was taken over
+changes nothing and tells the worker to stop.
 
-A worker whose server died (SIGKILL) notices on its next progress call (the server's process is
-gone, or its row is no longer ``running``), records the fit as interrupted and exits with the
-pool's other processes.
+A worker whose server died (SIGKILL) notices on its next progress call and stops without writing
+anything: the fit's lease, no longer renewed, expires and a reaper puts the fit back in the
+queue (:func:`app.fit_store.reap`). Its pool's processes then exit. On a graceful shutdown the
+fit goes back to the queue at once (:func:`app.fit_store.release`).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app import fit_store
+from app import fit_store, scratch
 from app.blobs import BlobStore
 from app.db import make_engine, make_sessionmaker
 from app.errors import RunBytesLost
@@ -135,9 +138,11 @@ def _server_gone() -> bool:
 class _ProgressWriter:
     """The fit's progress callback: throttled writes of progress, reads of the cancel flag."""
 
-    def __init__(self, factory: sessionmaker[Session], job_id: str, interval_s: float):
+    def __init__(self, factory: sessionmaker[Session], job_id: str, attempt: int,
+                 interval_s: float):
         self.factory = factory
         self.job_id = job_id
+        self.attempt = attempt
         self.interval_s = interval_s
         self._last = 0.0
         self._stop = False
@@ -154,12 +159,12 @@ class _ProgressWriter:
             self._stop, self.reason = True, "orphaned"
             return True
         state = fit_store.record_progress(
-            self.factory, self.job_id,
+            self.factory, self.job_id, self.attempt,
             fraction=min(1.0, max(0.0, float(getattr(progress, "fraction", 0.0) or 0.0))),
             best_cost_rms_N=json_safe(getattr(progress, "best_cost_rms_N", None)),
             detail=progress.to_dict() if hasattr(progress, "to_dict") else {})
         if not state.running:
-            # Not ours any more (a restarted server marked it failed): stop quietly.
+            # Not this execution's any more (reaped and claimed again): stop quietly.
             self._stop, self.reason = True, "not-running"
         elif state.cancel_requested:
             self._stop, self.reason = True, state.cancel_reason or "user"
@@ -179,29 +184,40 @@ def _options(job: fit_store.FitJob, runs, time_budget_s: float | None):
     return dataclasses.replace(options, time_budget_s=time_budget_s)
 
 
-def execute_fit(job_id: str, config: WorkerConfig) -> str:
-    """Run fit ``job_id`` in this (worker) process and record its outcome; returns the status."""
+def execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
+    """Run claim ``attempt`` of fit ``job_id`` in this (worker) process and record its outcome.
+
+    Returns
+    -------
+    str
+        The status written (``succeeded``, ``failed``, ``cancelled``, ``queued`` when given
+        back on shutdown), ``stale`` when the claim was not (or no longer) this execution's,
+        ``abandoned`` when the server died (nothing written), ``missing`` for no such fit.
+    """
     _WORKER["busy"] = True
     try:
-        return _execute_fit(job_id, config)
+        return _execute_fit(job_id, attempt, config)
     finally:
         _WORKER["busy"] = False
 
 
-def _execute_fit(job_id: str, config: WorkerConfig) -> str:
+def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
     from app.run_store import rebuild_run
     from model.errors import RunFormatError
     from optim.fit import FitCancelled, FitInputError, fit_runs
     from optim.options import RunMeta, check
 
     factory, blobs = _worker_db(config)
-    job = fit_store.start(factory, job_id, worker_pid=os.getpid())
-    if job is None or job.status != "running":
-        return job.status if job is not None else "missing"
+    job = fit_store.start(factory, job_id, attempt, worker_pid=os.getpid())
+    if job is None:
+        return "missing"
+    if job.status != "running":
+        return "stale" if job.status in ("running", "stale") else job.status
 
-    writer = _ProgressWriter(factory, job_id, config.progress_interval_s)
+    claim = fit_store.ClaimedFit(job_id, attempt)
+    writer = _ProgressWriter(factory, job_id, attempt, config.progress_interval_s)
     out_root = Path(config.data_dir) / "fits"
-    partial = out_root / f"{job_id}.partial-{os.getpid()}"
+    partial = out_root / f"{job_id}.partial-{scratch.tag()}"
     try:
         missing = [i for i in job.run_ids if i not in job.runs]
         if missing:
@@ -212,45 +228,53 @@ def _execute_fit(job_id: str, config: WorkerConfig) -> str:
                                                                      strict=True)])
         report = fit_runs(runs, options, callback=writer)
         report_dict = report.to_dict()
-        artifacts = _write_artifacts(report, runs, partial, out_root / job_id)
+        artifacts = _write_artifacts(report, runs, partial)
     except FitCancelled:
         shutil.rmtree(partial, ignore_errors=True)
-        if writer.reason in ("shutdown", "orphaned"):
-            why = "server shut down" if writer.reason == "shutdown" else "server process died"
-            fit_store.finish_failed(factory, job_id, fit_store.INTERRUPTED.format(why=why))
-            return "failed"
+        if writer.reason == "shutdown":
+            fit_store.release(factory, job_id, attempt)
+            return "queued"
+        if writer.reason == "orphaned":
+            return "abandoned"
         if writer.reason == "not-running":
-            return "gone"
-        fit_store.finish_cancelled(factory, job_id)
-        return "cancelled"
+            return "stale"
+        return "cancelled" if fit_store.finish_cancelled(factory, job_id, attempt) else "stale"
     except (FitInputError, RunFormatError, RunBytesLost) as exc:
         # RunBytesLost: a run's stored bytes are gone (its message says which and what to do).
         shutil.rmtree(partial, ignore_errors=True)
-        fit_store.finish_failed(factory, job_id, f"the fit could not run: {exc}")
-        return "failed"
+        return _failed(factory, claim, f"the fit could not run: {exc}")
     except Exception as exc:
         shutil.rmtree(partial, ignore_errors=True)
         log.error("fit %s failed:\n%s", job_id, traceback.format_exc())
-        fit_store.finish_failed(
-            factory, job_id, f"internal error during the fit ({type(exc).__name__}: {exc}); "
-            "this is a bug in hitchfit, please report it with the fit id")
-        return "failed"
-    ok = fit_store.finish_succeeded(factory, job_id, report=report_dict, artifacts=artifacts,
-                                    best_cost_rms_N=pooled_cost_rms_N(report_dict))
-    if not ok:
-        shutil.rmtree(out_root / job_id, ignore_errors=True)
-        return "gone"
-    return "succeeded"
+        return _failed(factory, claim,
+                       f"internal error during the fit ({type(exc).__name__}: {exc}); this is a "
+                       "bug in hitchfit, please report it with the fit id")
+
+    def publish() -> None:
+        final = out_root / job_id
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(partial, final)
+
+    try:
+        ok = fit_store.finish_succeeded(factory, job_id, attempt, report=report_dict,
+                                        artifacts=artifacts,
+                                        best_cost_rms_N=pooled_cost_rms_N(report_dict),
+                                        publish=publish)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)  # still there unless published
+    return "succeeded" if ok else "stale"
 
 
-def _write_artifacts(report, runs, partial: Path, final: Path) -> list[str]:
-    """report.json, .md, .html, runs.csv and plots/, written aside and renamed into place."""
+def _failed(factory: sessionmaker[Session], claim: fit_store.ClaimedFit, error: str) -> str:
+    return "failed" if fit_store.finish_failed(factory, claim, error) else "stale"
+
+
+def _write_artifacts(report, runs, partial: Path) -> list[str]:
+    """report.json, .md, .html, runs.csv and plots/, written aside in ``partial`` (renamed into
+    place only under the claim, by ``finish_succeeded``'s ``publish``)."""
     from optim.report import write_report
 
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     written = write_report(report, runs, partial, plots=True)
-    names = sorted(str(Path(p).resolve().relative_to(partial.resolve())) for p in written.values())
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(partial, final)
-    return names
+    return sorted(str(Path(p).resolve().relative_to(partial.resolve())) for p in written.values())

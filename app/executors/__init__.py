@@ -6,7 +6,9 @@ an :class:`Executor` decides *where*. A unit is one fit today (:class:`WorkUnit`
 so that an executor that spreads a fit's load cases over machines can take them one by one. The
 worker side of a unit is :func:`app.worker.execute_fit`; it reports progress and reads the cancel
 flag through the fit store, so cancelling needs nothing from the executor but, past a grace
-period, :meth:`Executor.shutdown` with ``terminate=True``.
+period, :meth:`Executor.shutdown` with ``terminate=True``. The runner, not the executor, holds
+the unit's lease (its heartbeat renews it); the unit carries the claim's ``attempt``, so a unit
+that outlives its claim (its server presumed dead, the fit claimed again) writes nothing.
 
 A second executor (a Dask cluster, say) is one new module here implementing :class:`Executor`
 (docs/app-modules.md follows one fit through the runner, the executor and the worker).
@@ -23,9 +25,11 @@ __all__ = ["Executor", "ExecutorUnavailable", "WorkUnit"]
 
 @dataclass(frozen=True)
 class WorkUnit:
-    """One piece of work: fit ``fit_id``, or only its load case ``load_case``."""
+    """One piece of work: fit ``fit_id``, or only its load case ``load_case``, under claim
+    ``attempt`` (the fencing token the worker passes with every write it makes)."""
 
     fit_id: str
+    attempt: int
     load_case: int | None = None
 
 

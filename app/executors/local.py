@@ -70,7 +70,7 @@ class LocalExecutor:
         if unit.load_case is not None:
             raise ValueError("the local executor runs whole fits")
         try:
-            return self._pool.submit(execute_fit, unit.fit_id, self.config)
+            return self._pool.submit(execute_fit, unit.fit_id, unit.attempt, self.config)
         except (BrokenProcessPool, RuntimeError, OSError) as exc:
             raise ExecutorUnavailable(str(exc).strip() or type(exc).__name__) from exc
 

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import time
+from pathlib import Path
 
 import pytest
 
+from app import scratch
 from app.blobs import BlobStore, DamagedBlobError
 
 
@@ -28,14 +32,46 @@ def test_paths_only_from_digests(tmp_path):
             store.path(bad)
 
 
-def test_sweep_removes_temporaries_and_unreferenced_blobs(tmp_path):
+def _age(path, seconds: float) -> None:
+    then = time.time() - seconds
+    os.utime(path, (then, then))
+
+
+def test_sweep_removes_only_what_is_provably_abandoned(tmp_path):
     store = BlobStore(tmp_path)
-    keep, drop = store.put(b"keep"), store.put(b"drop")
-    (tmp_path / "tmp" / "put-half-written").write_bytes(b"partial")
-    removed = store.sweep({keep})
-    assert drop in removed and "tmp/put-half-written" in removed
-    assert list(store) == [keep]
-    assert not store.exists(drop)
+    keep, drop, young = store.put(b"keep"), store.put(b"drop"), store.put(b"young")
+    for digest in (keep, drop):
+        _age(store.path(digest), 7200)
+    tmp = tmp_path / "tmp"
+    host = scratch.tag().split("@")[1]
+    pid_max = int(Path("/proc/sys/kernel/pid_max").read_text())
+    dead = next(p for p in range(pid_max - 1, 1, -1) if not Path(f"/proc/{p}").exists())
+    (tmp / f"put-{dead}.7@{host}-abc").write_bytes(b"its writer is gone")
+    (tmp / f"put-{scratch.tag()}-abc").write_bytes(b"being written by this process")
+    (tmp / f"put-{dead}.7@another_host-abc").write_bytes(b"another host's: age only")
+    (tmp / "put-old").write_bytes(b"no tag, old")
+    _age(tmp / "put-old", 7200)
+    asked = []
+
+    def referenced():
+        asked.append(True)
+        return {keep}
+
+    removed = store.sweep(referenced, max_age_s=3600)
+    assert sorted(removed) == sorted([drop, f"tmp/put-{dead}.7@{host}-abc", "tmp/put-old"])
+    assert set(store) == {keep, young} and asked == [True]
+    assert sorted(p.name for p in tmp.iterdir()) == sorted(
+        [f"put-{scratch.tag()}-abc", f"put-{dead}.7@another_host-abc"])
+
+
+def test_putting_existing_bytes_again_makes_the_blob_young(tmp_path):
+    # An upload of bytes an abandoned upload left must not lose them to a sweep before its row.
+    store = BlobStore(tmp_path)
+    digest = store.put(b"left by a crash")
+    _age(store.path(digest), 7200)
+    assert store.put(b"left by a crash") == digest
+    assert store.sweep(set, max_age_s=3600) == []
+    assert store.exists(digest)
 
 
 def test_delete_is_idempotent(tmp_path):

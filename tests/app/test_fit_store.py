@@ -11,6 +11,8 @@ from app.errors import Conflict, IdempotencyKeyReused, NotFound
 from app.tables import FitRow, RunRow, utcnow
 from optim.options import FitOptions
 
+OWNER = "test-replica"
+
 
 @pytest.fixture
 def factory(database_url):
@@ -41,24 +43,24 @@ def _row(factory, fit_id) -> FitRow:
 def test_a_fit_from_queued_to_succeeded(factory):
     row = _create(factory)
     assert row.status == "queued" and fit_store.count_queued(factory) == 1
-    claimed = fit_store.claim_next(factory)
-    assert claimed.id == row.id and fit_store.claim_next(factory) is None
-    job = fit_store.start(factory, row.id, worker_pid=4242)
+    claimed = fit_store.claim_next(factory, OWNER, lease_s=60)
+    assert claimed.id == row.id and fit_store.claim_next(factory, OWNER, lease_s=60) is None
+    job = fit_store.start(factory, row.id, 1, worker_pid=4242)
     assert job.status == "running" and list(job.runs) == ["r1"] and job.runs["r1"].files == []
     assert FitOptions.from_dict(job.options) == FitOptions(compare=())
-    state = fit_store.record_progress(factory, row.id, fraction=0.5, best_cost_rms_N=12.0,
+    state = fit_store.record_progress(factory, row.id, 1, fraction=0.5, best_cost_rms_N=12.0,
                                       detail={"stage": "fit"})
     assert state == fit_store.Progress(running=True, cancel_requested=False, cancel_reason=None)
-    assert fit_store.finish_succeeded(factory, row.id, report={"load_cases": []},
+    assert fit_store.finish_succeeded(factory, row.id, 1, report={"load_cases": []},
                                       artifacts=["report.json"], best_cost_rms_N=11.0)
     done = _row(factory, row.id)
     assert (done.status, done.progress, done.worker_pid, done.artifacts) == (
         "succeeded", 1.0, 4242, ["report.json"])
     # Finished: the worker's later writes find nothing to change.
-    assert not fit_store.finish_succeeded(factory, row.id, report={}, artifacts=[],
+    assert not fit_store.finish_succeeded(factory, row.id, 1, report={}, artifacts=[],
                                           best_cost_rms_N=None)
-    assert fit_store.finish_failed(factory, row.id, "late") == 0
-    assert not fit_store.record_progress(factory, row.id, fraction=0.9, best_cost_rms_N=None,
+    assert fit_store.finish_failed(factory, claimed, "late") == 0
+    assert not fit_store.record_progress(factory, row.id, 1, fraction=0.9, best_cost_rms_N=None,
                                          detail={}).running
     with pytest.raises(Conflict, match="already succeeded") as info:
         fit_store.cancel(factory, row.id)
@@ -69,40 +71,52 @@ def test_cancel_a_queued_and_a_running_fit(factory):
     queued = _create(factory)
     row, outcome = fit_store.cancel(factory, queued.id)
     assert (row.status, outcome) == ("cancelled", "cancelled")
-    assert fit_store.claim_next(factory) is None
+    assert fit_store.claim_next(factory, OWNER, lease_s=60) is None
     assert fit_store.cancel(factory, queued.id)[1] == "cancelled"  # again: the same answer
 
     running = _create(factory)
-    assert fit_store.claim_next(factory).id == running.id
+    assert fit_store.claim_next(factory, OWNER, lease_s=60).id == running.id
     row, outcome = fit_store.cancel(factory, running.id)
     assert (row.status, outcome, row.cancel_requested) == ("running", "cancelling", True)
-    state = fit_store.record_progress(factory, running.id, fraction=0.1, best_cost_rms_N=None,
+    state = fit_store.record_progress(factory, running.id, 1, fraction=0.1, best_cost_rms_N=None,
                                       detail={})
     assert state.cancel_requested and state.cancel_reason == "user"
-    assert fit_store.finish_cancelled(factory, running.id)
+    assert fit_store.finish_cancelled(factory, running.id, 1)
     assert _row(factory, running.id).status == "cancelled"
     with pytest.raises(NotFound, match="no fit nope"):
         fit_store.cancel(factory, "nope")
 
 
-def test_unclaim_shutdown_and_recovery(factory):
+def test_unclaim_shutdown_release_and_start_up_recovery(factory):
     a, b, c = _create(factory), _create(factory), _create(factory)
-    assert fit_store.claim_next(factory).id == a.id  # oldest first
-    fit_store.unclaim(factory, a.id)
+    first = fit_store.claim_next(factory, OWNER, lease_s=60)
+    assert (first.id, first.attempt) == (a.id, 1)  # oldest first
+    assert fit_store.unclaim(factory, first)
     assert _row(factory, a.id).status == "queued" and _row(factory, a.id).started_at is None
-    assert fit_store.claim_next(factory).id == a.id
-    assert fit_store.claim_next(factory).id == b.id
-    fit_store.request_shutdown(factory, [a.id])
-    assert fit_store.record_progress(factory, a.id, fraction=0.0, best_cost_rms_N=None,
+    again = fit_store.claim_next(factory, OWNER, lease_s=60)
+    assert (again.id, again.attempt) == (a.id, 2)  # every claim is a new fencing token
+    assert fit_store.claim_next(factory, OWNER, lease_s=60) == fit_store.ClaimedFit(b.id, 1)
+    fit_store.request_shutdown(factory, [again])
+    assert fit_store.record_progress(factory, a.id, 2, fraction=0.0, best_cost_rms_N=None,
                                      detail={}).cancel_reason == "shutdown"
+    assert fit_store.release(factory, a.id, 2)  # a graceful stop gives it back, no loss counted
+    row = _row(factory, a.id)
+    assert (row.status, row.owner, row.cancel_requested, row.leases_lost) == (
+        "queued", None, False, 0)
     with factory() as session:  # a cancel asked of a queued fit that a crash left unrecorded
         session.get(FitRow, c.id).cancel_requested = True
         session.commit()
-    assert fit_store.recover_interrupted(factory) == {"failed": 2, "cancelled": 1}
-    assert _row(factory, b.id).error == fit_store.INTERRUPTED.format(why="crash or restart")
-    assert _row(factory, c.id).status == "cancelled"
-    assert fit_store.start(factory, b.id, worker_pid=1).status == "failed"  # not the worker's
-    assert fit_store.start(factory, "missing", worker_pid=1) is None
+    # Another replica may be running b: a start-up that cannot know leaves it alone.
+    assert fit_store.recover_at_start_up(factory, sole_server=False, max_attempts=3) == {
+        "requeued": [], "failed": [], "cancelled": [c.id]}
+    assert _row(factory, b.id).status == "running"
+    # The only server of its database owned every running fit: b goes back to the queue.
+    assert fit_store.recover_at_start_up(factory, sole_server=True, max_attempts=3)[
+        "requeued"] == [b.id]
+    row = _row(factory, b.id)
+    assert (row.status, row.leases_lost, row.attempt, row.lease_until) == ("queued", 1, 1, None)
+    assert fit_store.start(factory, b.id, 1, worker_pid=1).status == "queued"  # not the worker's
+    assert fit_store.start(factory, "missing", 1, worker_pid=1) is None
 
 
 def test_idempotency_and_a_run_deleted_meanwhile(factory):

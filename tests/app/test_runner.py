@@ -39,7 +39,7 @@ class ThreadExecutor:
             self.refuse -= 1
             raise ExecutorUnavailable("no threads today")
         self.units.append(unit)
-        return self._pool.submit(execute_fit, unit.fit_id, self.config)
+        return self._pool.submit(execute_fit, unit.fit_id, unit.attempt, self.config)
 
     def broken(self, exc: BaseException) -> bool:
         return False
@@ -92,6 +92,8 @@ def test_a_runner_on_another_executor_runs_queued_fits(make_client, run_files, d
     assert (first, second) == ("succeeded", "succeeded")
     assert [u.fit_id for u in executor.units] == [fit["id"], refused["id"]]
     assert all(u.load_case is None for u in executor.units)
+    # The refused submission gave its claim back: the fit ran under its second claim.
+    assert [u.attempt for u in executor.units] == [2, 1]
     assert status == {"ok": True, "configured": 1, "running": 0, "queued": 0, "pool": "ok"}
     body = client.get(f"/fits/{fit['id']}").json()
     assert body["request"]["run_ids"] == ids  # the client's request, echoed as sent

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
+import time
 
 import pytest
 from service_helpers import CASE_NAMES, bad_cases, stray_files, synthetic_run, upload
@@ -272,13 +274,18 @@ def test_interrupted_upload_leaves_no_stray_file_after_restart(make_client, data
     from app.blobs import BlobStore
 
     # A crash between writing a blob and committing its row leaves an unreferenced blob and a
-    # temporary file; the next start sweeps both.
+    # temporary file; the next start sweeps both once older than HITCHFIT_ABANDONED_AFTER_S
+    # (younger ones may be a neighbour's upload in progress: they stay).
     store = BlobStore(data_dir / "blobs")
-    store.put(b"orphan bytes")
+    orphan = store.put(b"orphan bytes")
+    young = store.put(b"maybe a neighbour's upload")
     (data_dir / "blobs" / "tmp" / "put-xyz").write_bytes(b"half")
-    assert len(stray_files(data_dir)) == 2
-    make_client()
-    assert stray_files(data_dir) == []
+    two_hours_ago = time.time() - 7200
+    for path in (store.path(orphan), data_dir / "blobs" / "tmp" / "put-xyz"):
+        os.utime(path, (two_hours_ago, two_hours_ago))
+    assert len(stray_files(data_dir)) == 3
+    make_client(abandoned_after_s=3600)
+    assert stray_files(data_dir) == [f"{young[:2]}/{young}"]
 
 
 # -- stored bytes lost from the data directory: a 409 saying what to do, never a 500 ----------
