@@ -20,6 +20,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
 
+from app import scratch
 from app.dependencies import ServicesDep, SessionDep, SettingsDep, require_json
 from app.fit_request import check_run_count
 from app.problems import (
@@ -57,7 +58,7 @@ def _compute(services, session, run_ids: list[str], out: FsPath) -> None:
 
     # (half-written analyses a crash left are removed at start-up: app.startup)
     runs = [rebuild_run(row, services.blobs) for row in get_rows(session, run_ids)]
-    partial = out.with_name(f"{out.name}.partial-{os.getpid()}-{id(runs)}")
+    partial = out.with_name(f"{out.name}.partial-{scratch.tag()}-{id(runs)}")
     shutil.rmtree(partial, ignore_errors=True)
     try:
         analysis = analyze_runs(runs)

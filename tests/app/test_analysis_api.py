@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from service_helpers import upload
+
+from app import scratch
 
 
 def _runs(client, run_files):
@@ -63,7 +67,12 @@ def test_analysis_files_lost_from_the_data_dir_are_computed_again(client, run_fi
 
 
 def test_a_half_written_analysis_is_swept_at_start_up(make_client, data_dir):
-    partial = data_dir / "analyses" / ("0" * 32 + ".partial-123-456")
+    # Its writer is gone from this host (no such pid): abandoned, however young.
+    pid = int(Path("/proc/sys/kernel/pid_max").read_text()) - 1
+    while Path(f"/proc/{pid}").exists():
+        pid -= 1
+    host = scratch.tag().split("@")[1]
+    partial = data_dir / "analyses" / ("0" * 32 + f".partial-{pid}.1@{host}-456")
     (partial / "plots").mkdir(parents=True)
     (partial / "analysis.json").write_text("{")
     make_client()
