@@ -19,6 +19,7 @@ __all__ = [
     "OverCap",
     "RunBytesLost",
     "StartupRefused",
+    "StoreUnavailable",
     "UnknownChannel",
     "UnknownRuns",
     "UploadRejected",
@@ -48,6 +49,11 @@ class RunBytesLost(AppError):
 
 class StartupRefused(AppError):
     """The server cannot start as configured (another server holds its SQLite database)."""
+
+
+class StoreUnavailable(AppError):
+    """The database refused a write the request needs (unreachable, full, read-only): nothing
+    was recorded, and retrying later may work."""
 
 
 class UploadRejected(AppError):

@@ -37,10 +37,10 @@ from datetime import timedelta
 from typing import Any, Literal
 
 from sqlalchemy import and_, delete, func, literal, or_, select, update
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
-from app.errors import Conflict, IdempotencyKeyReused, NotFound
+from app.errors import Conflict, IdempotencyKeyReused, NotFound, StoreUnavailable
 from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, UTCDateTime, new_id, utcnow
 
 __all__ = [
@@ -147,6 +147,8 @@ def create(factory: sessionmaker[Session], *, request: dict[str, Any], options: 
         A run was deleted meanwhile.
     IdempotencyKeyReused
         The same key won a race with another request.
+    StoreUnavailable
+        The database refused the write (unreachable, disk full, read-only).
     """
     now = utcnow()
     row = FitRow(id=new_id(), status="queued", request=request, options=options,
@@ -159,6 +161,14 @@ def create(factory: sessionmaker[Session], *, request: dict[str, Any], options: 
             session.flush()  # the fits row first: fit_runs rows reference it
             session.add_all([FitRunRow(fit_id=row.id, run_id=i) for i in run_ids])
             session.commit()
+        except OperationalError as exc:
+            session.rollback()
+            # Never a 202 for a fit that will not run.
+            first = (str(exc.orig or exc).strip().splitlines() or ["?"])[0]
+            raise StoreUnavailable(
+                f"the fit could not be recorded: the database refused the write ({first[:200]}); "
+                "nothing was queued. Retry when the database is reachable and has space (see "
+                "GET /health)") from None
         except IntegrityError:
             session.rollback()
             existing = find_by_idempotency_key(session, idempotency_key) if idempotency_key \

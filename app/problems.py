@@ -127,6 +127,7 @@ _DOMAIN: list[tuple[type[Exception], int, str, str | None]] = [
     (errors.UnknownRuns, 422, "unknown-run", None),
     (errors.OverCap, 422, "request-cap", "Request over a cap"),
     (errors.IdempotencyKeyReused, 422, "idempotency-key-reused", None),
+    (errors.StoreUnavailable, 503, "unavailable", "Cannot record"),
 ]
 
 
