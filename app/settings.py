@@ -14,7 +14,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["Settings", "get_settings"]
@@ -98,13 +98,14 @@ class Settings(BaseSettings):
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
         "info", description="uvicorn log level for `hitchfit serve`.")
 
-    @model_validator(mode="after")
-    def _heartbeat_within_lease(self) -> Settings:
-        if self.heartbeat_s >= self.lease_s:
-            raise ValueError(f"HITCHFIT_HEARTBEAT_S ({self.heartbeat_s:g}) must be less than "
-                             f"HITCHFIT_LEASE_S ({self.lease_s:g}), or leases expire between "
-                             "heartbeats")
-        return self
+    @field_validator("heartbeat_s")
+    @classmethod
+    def _heartbeat_within_lease(cls, value: float, info: ValidationInfo) -> float:
+        lease = info.data.get("lease_s")
+        if lease is not None and value >= lease:
+            raise ValueError(f"must be less than HITCHFIT_LEASE_S ({lease:g}), or leases "
+                             "expire between heartbeats")
+        return value
 
     @field_validator("cors_origins", mode="before")
     @classmethod

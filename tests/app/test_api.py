@@ -110,8 +110,10 @@ def test_every_operation_shows_an_example_of_its_body_and_answers(openapi):
                         assert has_example(content), f"{method} {path} {status} {media}"
 
 
-def test_the_api_key_guards_every_documented_route_but_health(make_client, openapi):
+def test_the_api_key_guards_every_documented_route_but_health(make_client):
+    # One app only: a second server on one SQLite database is refused.
     client = make_client(api_key="s3cret")
+    openapi = client.get("/openapi.json").json()
     for path, item in openapi["paths"].items():
         url = path.format(run_id="x", fit_id="x", analysis_id="x", name="a.png")
         for method in item:

@@ -215,3 +215,12 @@ def test_a_second_server_on_one_sqlite_database_is_refused(database_url, data_di
     # Its holder gone, the database is free again.
     hold_sqlite(database_url).close()
     assert hold_sqlite("postgresql+psycopg://u@h/db") is None
+
+
+def test_lease_settings_defaults_and_a_heartbeat_longer_than_the_lease_refused():
+    settings = Settings()
+    assert (settings.lease_s, settings.heartbeat_s, settings.max_attempts,
+            settings.abandoned_after_s) == (30.0, 5.0, 3, 3600.0)
+    with pytest.raises(ValueError, match="must be less than HITCHFIT_LEASE_S") as info:
+        Settings(lease_s=2, heartbeat_s=2)
+    assert info.value.errors()[0]["loc"] == ("heartbeat_s",)
