@@ -18,6 +18,8 @@ __all__ = [
     "NotFound",
     "OverCap",
     "RunBytesLost",
+    "StartupRefused",
+    "StoreUnavailable",
     "UnknownChannel",
     "UnknownRuns",
     "UploadRejected",
@@ -43,6 +45,15 @@ class Conflict(AppError):
 
 class RunBytesLost(AppError):
     """A stored run's bytes are missing from or damaged in the data directory."""
+
+
+class StartupRefused(AppError):
+    """The server cannot start as configured (another server holds its SQLite database)."""
+
+
+class StoreUnavailable(AppError):
+    """The database refused a write the request needs (unreachable, full, read-only): nothing
+    was recorded, and retrying later may work."""
 
 
 class UploadRejected(AppError):

@@ -312,7 +312,7 @@ class WorkerHealth(BaseModel):
 class Health(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "status": "ok", "version": "0.1.0",
-        "database": {"ok": True, "backend": "sqlite", "revision": "0002", "error": None},
+        "database": {"ok": True, "backend": "sqlite", "revision": "0003", "error": None},
         "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
     }]})
 

@@ -14,7 +14,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["Settings", "get_settings"]
@@ -70,6 +70,27 @@ class Settings(BaseSettings):
         0.25, gt=0, description="Fit progress is written to (and the cancel flag read from) the "
         "database at most this often, in seconds."
     )
+    lease_s: float = Field(
+        30.0, gt=0, le=3600,
+        description="How long a server's claim on a running fit lasts without a heartbeat, in "
+        "seconds: a fit whose server died is taken up by another server (or this one, restarted "
+        "on PostgreSQL) this long after its last heartbeat.",
+    )
+    heartbeat_s: float = Field(
+        5.0, gt=0,
+        description="How often a server renews the leases of its running fits and looks for "
+        "expired ones, in seconds (less than `HITCHFIT_LEASE_S`).",
+    )
+    max_attempts: int = Field(
+        3, ge=1, le=100,
+        description="How many times a fit is started before, its server having been lost each "
+        "time, it is failed instead of queued again.",
+    )
+    abandoned_after_s: float = Field(
+        3600.0, gt=0,
+        description="Temporary files and unreferenced blobs in the data directory older than "
+        "this (seconds) are removed as abandoned, whoever wrote them.",
+    )
     warm_workers: bool = Field(
         True, description="Start the worker processes at start-up (else at the first fit)."
     )
@@ -97,6 +118,15 @@ class Settings(BaseSettings):
         "KiB; a longer one is refused with 400.")
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
         "info", description="uvicorn log level for `hitchfit serve`.")
+
+    @field_validator("heartbeat_s")
+    @classmethod
+    def _heartbeat_within_lease(cls, value: float, info: ValidationInfo) -> float:
+        lease = info.data.get("lease_s")
+        if lease is not None and value >= lease:
+            raise ValueError(f"must be less than HITCHFIT_LEASE_S ({lease:g}), or leases "
+                             "expire between heartbeats")
+        return value
 
     @field_validator("cors_origins", mode="before")
     @classmethod
