@@ -18,8 +18,10 @@ from fastapi.testclient import TestClient
 from service_helpers import run_files_in
 from sqlalchemy import create_engine, make_url, text
 
+from app.db import make_engine, make_sessionmaker, upgrade_database
 from app.main import create_app
 from app.settings import Settings
+from app.tables import RunRow, utcnow
 
 DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 _pg_state: dict[str, object] = {}
@@ -75,6 +77,22 @@ def database_url(request, tmp_path: Path) -> Iterator[str]:
         yield f"sqlite:///{tmp_path / 'db' / 'hitchfit.db'}"
     else:
         yield from _postgres_schema_url()
+
+
+@pytest.fixture
+def factory(database_url: str):
+    """A session factory on a migrated database holding one run, ``r1`` (the fit store's tests)."""
+    engine = make_engine(database_url)
+    upgrade_database(engine)
+    made = make_sessionmaker(engine)
+    with made() as session:
+        session.add(RunRow(id="r1", upload_key="k1", sha256="0" * 64, name="BR10060",
+                           format="csv-native", payload_kg=10000.0, speed_kmh=60.0, n_samples=10,
+                           build_options={}, channels_used={}, summary={}, warnings=[],
+                           created_at=utcnow()))
+        session.commit()
+    yield made
+    engine.dispose()
 
 
 @pytest.fixture

@@ -6,27 +6,13 @@ from __future__ import annotations
 import pytest
 
 from app import fit_store
-from app.db import make_engine, make_sessionmaker, upgrade_database
 from app.errors import Conflict, IdempotencyKeyReused, NotFound
-from app.tables import FitRow, RunRow, utcnow
+from app.tables import FitRow
 from optim.options import FitOptions
 
 OWNER = "test-replica"
 
 
-@pytest.fixture
-def factory(database_url):
-    engine = make_engine(database_url)
-    upgrade_database(engine)
-    factory = make_sessionmaker(engine)
-    with factory() as session:
-        session.add(RunRow(id="r1", upload_key="k1", sha256="0" * 64, name="BR10060",
-                           format="csv-native", payload_kg=10000.0, speed_kmh=60.0, n_samples=10,
-                           build_options={}, channels_used={}, summary={}, warnings=[],
-                           created_at=utcnow()))
-        session.commit()
-    yield factory
-    engine.dispose()
 
 
 def _create(factory, key=None, digest="d" * 64) -> FitRow:

@@ -11,29 +11,14 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select, text, update
 
 from app import fit_store
-from app.db import make_engine, make_sessionmaker, upgrade_database
+from app.db import make_engine, make_sessionmaker
 from app.errors import StartupRefused
 from app.fit_store import ClaimedFit
 from app.main import create_app
 from app.settings import Settings
 from app.startup import hold_sqlite
-from app.tables import FitRow, RunRow, utcnow
+from app.tables import FitRow, utcnow
 from optim.options import FitOptions
-
-
-@pytest.fixture
-def factory(database_url):
-    engine = make_engine(database_url)
-    upgrade_database(engine)
-    factory = make_sessionmaker(engine)
-    with factory() as session:
-        session.add(RunRow(id="r1", upload_key="k1", sha256="0" * 64, name="BR10060",
-                           format="csv-native", payload_kg=10000.0, speed_kmh=60.0, n_samples=10,
-                           build_options={}, channels_used={}, summary={}, warnings=[],
-                           created_at=utcnow()))
-        session.commit()
-    yield factory
-    engine.dispose()
 
 
 def _create(factory) -> str:

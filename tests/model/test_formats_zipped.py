@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import io
-import json
 import stat
-import uuid
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from zip_helpers import generate_formats, results_zip
 
 from model.errors import RunFormatError
 from model.formats import read_run
@@ -21,46 +20,12 @@ from model.formats.zipped import (
     is_zip,
     read_zip,
 )
-from model.reference import generate_dataset
-
-FORMATS = {"csv": 10000.0, "erd": 20000.0, "vs": 30000.0}  # one load case per format
 
 
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory) -> dict[str, Path]:
     """``hitchfit generate`` output in each format (three speeds of one payload each)."""
-    out = {}
-    for fmt, payload in FORMATS.items():
-        d = tmp_path_factory.mktemp(fmt)
-        generate_dataset(d, fmt=fmt, payloads_kg=[payload], interval_s=0.05)
-        out[fmt] = d
-    return out
-
-
-def results_zip(generated: dict[str, Path], *, manifest: bool = True, extra=()) -> tuple[bytes, dict]:
-    """A ``Results`` folder: each run in ``Results/Run_<uuid>/LastRun.*`` with a ``.par`` beside
-    it; the manifest keys the payload and speed by paths in the zip. Returns the bytes and
-    {zip path of the run: (payload_kg, speed_kmh, thesis name)}."""
-    buf = io.BytesIO()
-    runs = {}
-    entries = []
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-        for d in generated.values():
-            for entry in json.loads((d / "manifest.json").read_text())["runs"]:
-                folder = f"Results/Run_{uuid.UUID(int=len(runs) * 7919 + 1)}"
-                for file in entry["files"]:
-                    zf.write(d / file, f"{folder}/LastRun{Path(file).suffix}")
-                primary = f"{folder}/LastRun{Path(entry['file']).suffix}"
-                zf.writestr(f"{folder}/LastRun.par", "PARSFILE\nEND\n")
-                runs[primary] = (entry["payload_kg"], entry["speed_kmh"], entry["name"])
-                entries.append({"file": primary, "payload_kg": entry["payload_kg"],
-                                "speed_kmh": entry["speed_kmh"]})
-        zf.writestr("Results/picture.png", b"\x89PNG\r\n\x1a\n" + bytes(64))
-        if manifest:
-            zf.writestr("manifest.json", json.dumps({"runs": entries}))
-        for name, data in extra:
-            zf.writestr(name, data)
-    return buf.getvalue(), runs
+    return generate_formats(tmp_path_factory.mktemp("generated"))
 
 
 def test_a_results_folder_reads_every_run_and_lists_the_rest(generated):

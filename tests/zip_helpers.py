@@ -1,4 +1,5 @@
-"""Zips laid out like a TruckSim ``Results`` folder, built from ``hitchfit generate`` output."""
+"""Zips laid out like a TruckSim ``Results`` folder, built from ``hitchfit generate`` output
+(for the zip reader's tests in tests/model and the upload's in tests/app and tests/e2e)."""
 
 from __future__ import annotations
 
