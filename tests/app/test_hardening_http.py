@@ -129,13 +129,15 @@ def test_405_lists_every_method_of_the_path(client, method, path, allowed):
 
 
 def test_openapi_declares_the_api_key_only_when_the_server_has_one(make_client):
-    open_doc = make_client().get("/openapi.json").json()
+    plain = make_client()
+    open_doc = plain.get("/openapi.json").json()
     assert "securitySchemes" not in open_doc.get("components", {})
     for item in open_doc["paths"].values():
         for op in item.values():
             assert "security" not in op and "401" not in op["responses"]
     assert "X-API-Key" not in open_doc["info"]["description"]
 
+    make_client.close(plain)  # one server per SQLite database: stop it before the keyed one
     keyed = make_client(api_key="s3cret").get("/openapi.json",
                                                headers={"X-API-Key": "s3cret"}).json()
     schemes = keyed["components"]["securitySchemes"]

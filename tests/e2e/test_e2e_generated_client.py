@@ -53,7 +53,7 @@ def test_the_generated_client_runs_the_walk_through(generated, reference_dir):
         "upload_run", "list_runs", "get_run", "get_run_data", "delete_run", "create_fit",
         "list_fits", "get_fit", "cancel_fit", "get_fit_report", "get_fit_plot",
         "create_analysis", "get_analysis", "get_analysis_plot", "list_models", "get_health",
-        "get_report_schema"])
+        "get_report_schema", "predict_runs", "export_fit_model"])
 
     models = importlib.import_module("hitchfit_client.models")
     File = importlib.import_module("hitchfit_client.types").File
