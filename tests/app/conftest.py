@@ -8,66 +8,17 @@ tests never see each other's rows. Unreachable server: the PostgreSQL variants s
 
 from __future__ import annotations
 
-import os
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from service_helpers import run_files_in
-from sqlalchemy import create_engine, make_url, text
+from service_helpers import postgres_schema_url, run_files_in
 
 from app.db import make_engine, make_sessionmaker, upgrade_database
 from app.main import create_app
 from app.settings import Settings
 from app.tables import RunRow, utcnow
-
-DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-_pg_state: dict[str, object] = {}
-
-
-def postgres_base_url() -> str:
-    return os.environ.get("HITCHFIT_TEST_POSTGRES_URL", DEFAULT_PG)
-
-
-def postgres_available() -> tuple[bool, str]:
-    if "ok" not in _pg_state:
-        url = make_url(postgres_base_url()).update_query_dict({"connect_timeout": "3"})
-        try:
-            engine = create_engine(url)
-            with engine.connect() as conn:
-                conn.execute(text("SELECT 1"))
-            engine.dispose()
-            _pg_state.update(ok=True, why="")
-        except Exception as exc:  # any failure to connect means "not reachable"
-            _pg_state.update(ok=False, why=f"{type(exc).__name__}: {exc}")
-    return bool(_pg_state["ok"]), str(_pg_state["why"])
-
-
-def require_postgres() -> None:
-    ok, why = postgres_available()
-    if ok:
-        return
-    if os.environ.get("HITCHFIT_REQUIRE_POSTGRES") == "1":
-        pytest.fail(f"PostgreSQL at {postgres_base_url()} is required but unreachable: {why}")
-    pytest.skip(f"PostgreSQL at {postgres_base_url()} unreachable: {why}")
-
-
-def _postgres_schema_url() -> Iterator[str]:
-    require_postgres()
-    schema = f"hitchfit_test_{uuid.uuid4().hex[:12]}"
-    base = make_url(postgres_base_url())
-    admin = create_engine(base)
-    with admin.begin() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    try:
-        yield base.update_query_dict({"options": f"-csearch_path={schema}"}).render_as_string(
-            hide_password=False)
-    finally:
-        with admin.begin() as conn:
-            conn.execute(text(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE'))
-        admin.dispose()
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -76,7 +27,7 @@ def database_url(request, tmp_path: Path) -> Iterator[str]:
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'db' / 'hitchfit.db'}"
     else:
-        yield from _postgres_schema_url()
+        yield from postgres_schema_url()
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 """Helpers of the service tests: runs in real TruckSim formats, uploads, the blob store, the
-console script.
+console script, PostgreSQL schemas and the outside tools some tests need.
 
 Imported by ``tests/app`` and ``tests/e2e`` (a module name of its own, so it never collides with
 another directory's ``conftest``).
@@ -7,18 +7,80 @@ another directory's ``conftest``).
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from report_check import assert_valid_report
+from sqlalchemy import create_engine, make_url, text
 
 from model.formats import write_run
 from model.run import RawRun, run_from_arrays
+
+DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+_pg_state: dict[str, object] = {}
+
+
+def postgres_base_url() -> str:
+    return os.environ.get("HITCHFIT_TEST_POSTGRES_URL", DEFAULT_PG)
+
+
+def postgres_available() -> tuple[bool, str]:
+    if "ok" not in _pg_state:
+        url = make_url(postgres_base_url()).update_query_dict({"connect_timeout": "3"})
+        try:
+            engine = create_engine(url)
+            with engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+            engine.dispose()
+            _pg_state.update(ok=True, why="")
+        except Exception as exc:  # any failure to connect means "not reachable"
+            _pg_state.update(ok=False, why=f"{type(exc).__name__}: {exc}")
+    return bool(_pg_state["ok"]), str(_pg_state["why"])
+
+
+def require_postgres() -> None:
+    ok, why = postgres_available()
+    if ok:
+        return
+    if os.environ.get("HITCHFIT_REQUIRE_POSTGRES") == "1":
+        pytest.fail(f"PostgreSQL at {postgres_base_url()} is required but unreachable: {why}")
+    pytest.skip(f"PostgreSQL at {postgres_base_url()} unreachable: {why}")
+
+
+def postgres_schema_url(prefix: str = "hitchfit_test") -> Iterator[str]:
+    """A fresh schema of the PostgreSQL server as a URL (``search_path``), dropped afterwards."""
+    require_postgres()
+    schema = f"{prefix}_{uuid.uuid4().hex[:12]}"
+    base = make_url(postgres_base_url())
+    admin = create_engine(base)
+    with admin.begin() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    try:
+        yield base.update_query_dict({"options": f"-csearch_path={schema}"}).render_as_string(
+            hide_password=False)
+    finally:
+        with admin.begin() as conn:
+            conn.execute(text(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE'))
+        admin.dispose()
+
+
+def require_tool(names: tuple[str, ...], why_missing: str, require_var: str) -> str:
+    """The path of the first of ``names`` on PATH; else skip, or fail when ``require_var`` is 1
+    (CI installs the tool and sets it, so those tests cannot silently skip there)."""
+    for name in names:
+        found = shutil.which(name)
+        if found:
+            return found
+    if os.environ.get(require_var) == "1":
+        pytest.fail(f"{why_missing}, and {require_var}=1 requires it")
+    pytest.skip(why_missing)
 
 
 def hitchfit_exe() -> str:

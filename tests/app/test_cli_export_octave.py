@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import subprocess
 
 import numpy as np
 import pytest
-from service_helpers import hitchfit_exe
+from service_helpers import hitchfit_exe, require_tool
 
 from app.cli.fit import load_runs
 from model.hitch import MODELS, get_model
@@ -32,13 +31,8 @@ CASES = [(name, {}) for name in sorted(MODELS)] + [("lagged", {"base": "two-mode
 
 
 def _octave() -> str:
-    found = shutil.which("octave-cli") or shutil.which("octave")
-    if found:
-        return found
-    why = "GNU Octave (Debian package octave) is not installed"
-    if os.environ.get("HITCHFIT_REQUIRE_OCTAVE") == "1":
-        pytest.fail(f"{why}, and HITCHFIT_REQUIRE_OCTAVE=1 requires it")
-    pytest.skip(why)
+    return require_tool(("octave-cli", "octave"), "GNU Octave (Debian package octave) is not "
+                        "installed", "HITCHFIT_REQUIRE_OCTAVE")
 
 
 def _hitchfit(*args, cwd=None) -> subprocess.CompletedProcess:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import html.parser
 import os
-import shutil
 import signal
 import subprocess
 from pathlib import Path
@@ -19,7 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 from cdp import BLOCKED_NETWORK, Browser
-from service_helpers import wait_for_fit
+from service_helpers import require_tool, wait_for_fit
 
 from app.docs_pages import ASSETS, ASSETS_URL, assets_dir
 
@@ -29,13 +28,8 @@ METHODS = {"get", "put", "post", "delete", "patch", "head", "options"}
 
 
 def chromium() -> str:
-    found = shutil.which("chromium") or shutil.which("chromium-browser")
-    if found:
-        return found
-    why = "headless Chromium (Debian package 'chromium') is not installed"
-    if os.environ.get("HITCHFIT_REQUIRE_BROWSER") == "1":
-        pytest.fail(f"{why}, and HITCHFIT_REQUIRE_BROWSER=1 requires it")
-    pytest.skip(why)
+    return require_tool(("chromium", "chromium-browser"), "headless Chromium (Debian package "
+                        "'chromium') is not installed", "HITCHFIT_REQUIRE_BROWSER")
 
 
 def render(url: str, profile: Path, timeout_s: float = 120.0) -> str:

@@ -8,20 +8,24 @@ budget of a few seconds, so a re-run finishes on its own.
 
 from __future__ import annotations
 
-import os
 import subprocess
 import time
-import uuid
 from pathlib import Path
 
 import pytest
 from live_server import free_port, server_env
-from service_helpers import LONG_FIT, hitchfit_exe, upload, wait_for_fit, write_synthetic
-from sqlalchemy import create_engine, make_url, text
+from service_helpers import (
+    LONG_FIT,
+    hitchfit_exe,
+    postgres_schema_url,
+    upload,
+    wait_for_fit,
+    write_synthetic,
+)
+from sqlalchemy import create_engine, text
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 LEASES = {"HITCHFIT_LEASE_S": "2", "HITCHFIT_HEARTBEAT_S": "0.3",
           "HITCHFIT_FIT_TIME_BUDGET_S": "6", "HITCHFIT_PROGRESS_INTERVAL_S": "0.1",
           "HITCHFIT_WARM_WORKERS": "false"}
@@ -31,26 +35,7 @@ LEASES = {"HITCHFIT_LEASE_S": "2", "HITCHFIT_HEARTBEAT_S": "0.3",
 def pg_url():
     """A PostgreSQL schema of its own (skipped without a server, failed with
     ``HITCHFIT_REQUIRE_POSTGRES=1``)."""
-    base = make_url(os.environ.get("HITCHFIT_TEST_POSTGRES_URL", DEFAULT_PG))
-    admin = create_engine(base.update_query_dict({"connect_timeout": "3"}))
-    try:
-        with admin.connect() as conn:
-            conn.execute(text("SELECT 1"))
-    except Exception as exc:
-        admin.dispose()
-        if os.environ.get("HITCHFIT_REQUIRE_POSTGRES") == "1":
-            pytest.fail(f"PostgreSQL at {base} is required but unreachable: {exc}")
-        pytest.skip(f"PostgreSQL at {base} unreachable: {exc}")
-    schema = f"hitchfit_e2e_{uuid.uuid4().hex[:12]}"
-    with admin.begin() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    try:
-        yield base.update_query_dict({"options": f"-csearch_path={schema}"}).render_as_string(
-            hide_password=False)
-    finally:
-        with admin.begin() as conn:
-            conn.execute(text(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE'))
-        admin.dispose()
+    yield from postgres_schema_url("hitchfit_e2e")
 
 
 @pytest.fixture
