@@ -18,7 +18,10 @@ For each load case (the runs of one payload, all speeds together):
 5. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
    procedure for each ``compare`` model on the same runs.
 
-Steps 1-4 for one model and one set of runs are :func:`optim.solve.solve`; the time budget and
+A job is one unit per load case (steps 1-5 on its runs): :func:`plan_fit` decides the units,
+:func:`fit_unit` runs one, :func:`assemble_report` puts their results together, so units can run
+in one process (:func:`fit_runs`) or spread over several. Steps 1-4 for one model and one set of
+runs are :func:`optim.solve.solve`; the time budget and
 progress of the whole job are :mod:`optim.budget`. What a model contributes to the report beyond
 its fit (identified combinations of parameters, hints on ill-conditioning) comes from the model
 class, so nothing here depends on which model is fitted.
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
@@ -65,11 +69,16 @@ __all__ = [
     "FitCancelled",
     "FitInputError",
     "FitOptions",
+    "FitPlan",
     "FitProgress",
     "FitReport",
+    "UnitResult",
+    "assemble_report",
     "fit_load_case",
     "fit_runs",
+    "fit_unit",
     "group_by_payload",
+    "plan_fit",
 ]
 
 ORACLE_GAP_WARN_PCT = 0.1
@@ -361,13 +370,200 @@ def _versions() -> tuple[str, dict[str, str]]:
     return own, {"hitchfit": own, "numpy": np.__version__, "scipy": v("scipy"), "pyswarms": v("pyswarms")}
 
 
+@dataclass
+class FitPlan:
+    """What a fit job will do, decided before any swarm runs (:func:`plan_fit`).
+
+    A job is one *unit* per load case: its primary fit, the compared models and the
+    cross-validation folds of both on its runs (:func:`fit_unit`); the units are independent,
+    so they may run in any order, in one process or spread over several
+    (:func:`assemble_report` puts their results together in load-case order).
+    """
+
+    runs: list[Run]
+    options: FitOptions
+    model: HitchModel
+    groups: list[tuple[float | None, list[Run]]]
+    """The load cases: payload (kg, ``None`` for a single group) and its runs."""
+    compared: list[tuple[HitchModel, FitOptions]]
+    """Each compared model with the options it is fitted with."""
+    warnings: list[str]
+    """The report's warnings known before fitting (compared-model notes, the runs' own)."""
+
+    @property
+    def n_units(self) -> int:
+        return len(self.groups)
+
+    def unit_work(self, index: int) -> tuple[int, float]:
+        """Swarms of unit ``index`` and their budget weight (:mod:`optim.budget`)."""
+        n_speeds = len(speed_groups(self.groups[index][1]))
+        n_folds = n_speeds if self.options.cross_validate and n_speeds >= 2 else 0
+        k = len(self.compared)
+        # The compared models are cross-validated on the same folds, for the model choice.
+        return 1 + k + n_folds * (1 + k), PRIMARY_BUDGET_WEIGHT + k + n_folds * (1 + k)
+
+    def job(self, callback: ProgressCallback | None, t0: float,
+            units: Sequence[int] | None = None) -> _Job:
+        """The progress and time budget of ``units`` (default all), started at ``t0``."""
+        units = range(self.n_units) if units is None else units
+        work = [self.unit_work(i) for i in units]
+        return _Job(callback, sum(n for n, _ in work), self.options, self.n_units, t0,
+                    total_weight=sum(w for _, w in work))
+
+    def n_free(self) -> dict[str, int]:
+        """Free parameters of the primary and each compared model (for the model choice)."""
+        out = {self.model.name: self.model.n_params - len(self.options.fixed)}
+        for cm, copt in self.compared:
+            out[cm.name] = cm.n_params - len(copt.fixed)
+        return out
+
+
+@dataclass
+class UnitResult:
+    """What one unit of a job (one load case) produced; plain data, so it can travel."""
+
+    index: int
+    fit: LoadCaseFit
+    comparison: ModelComparison
+    held_out: dict[str, list[tuple[str, float]]]
+    """Per model, each cross-validation fold's label and held-out RMS error (N)."""
+
+
+def plan_fit(runs: Sequence[Run], options: FitOptions = FitOptions()) -> FitPlan:  # noqa: B008
+    """Check a fit request against its runs and decide its load cases and compared models.
+
+    Raises
+    ------
+    FitInputError, model.errors.RunFormatError
+        As :func:`fit_runs`.
+    """
+    runs = list(runs)
+    # Channels are checked below as the runs are read (naming the file's channel), not here.
+    model = check(options, [RunMeta.of_run(r, with_roles=False) for r in runs])
+    groups = group_by_payload(runs, single_group=options.single_group)
+    compared: list[tuple[HitchModel, FitOptions]] = []
+    warnings: list[str] = []
+    for name in dict.fromkeys(options.compare):
+        if name == options.model:
+            continue
+        cm, note = compare_model(name, options.model_options)
+        if note:
+            warnings.append(note)
+        # Bounds and fixed values name the primary's parameters; keep those the compared model shares.
+        copt = FitOptions(**{
+            **{f: getattr(options, f) for f in options.__dataclass_fields__},
+            "bounds": {k: v for k, v in options.bounds.items() if k in cm.param_names},
+            "fixed": {k: v for k, v in options.fixed.items() if k in cm.param_names},
+            "cross_validate": False,
+        })
+        compared.append((cm, copt))
+    for run in runs:
+        run.require("hitch_fx", *model.required_roles())
+        for cm, _ in compared:
+            run.require(*cm.required_roles())
+        for w in run.metadata.get("warnings", []) or []:
+            warnings.append(f"{run.name}: {w}")
+    return FitPlan(runs, options, model, groups, compared, warnings)
+
+
+def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
+    """Fit unit ``index`` of ``plan``: its load case's primary fit, compared models and folds.
+
+    Raises
+    ------
+    FitCancelled
+        When the progress callback returned ``True``.
+    """
+    model, payload, members = plan.model, *plan.groups[index]
+    fit = fit_load_case(model, members, plan.options, payload_kg=payload, load_case=index,
+                        progress=progress)
+    where = "all runs" if payload is None else f"{payload:g} kg"
+    held_out = {model.name: [(f"{where}: {f.held_out}", f.rmse_N) for f in fit.cross_validation]}
+    costs = {model.name: fit.cost_rms_N}
+    params: dict[str, dict[str, float]] = {}
+    built: dict[str, dict[str, Any]] = {}
+    nrmse = {model.name: {p.name: p.nrmse_pct for p in fit.per_run}}
+    thesis = {model.name: {p.name: p.rms_error_pct for p in fit.per_run}}
+    for cm, copt in plan.compared:
+        slot = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
+                              model=cm.name)
+        s = solve(cm, members, copt, slot, polish=copt.polish)
+        costs[cm.name] = s.cost_rms_N
+        params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
+        built[cm.name] = {k: json_safe(v) for k, v in cm.options().items()}
+        preds = s.evaluator.predict_runs(s.theta)
+        nrmse[cm.name], thesis[cm.name] = {}, {}
+        for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
+            ref = s.sim.y[sl]
+            nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, ref)
+            thesis[cm.name][run.name] = metrics.rms_error_pct(pred, ref)
+        held_out[cm.name] = []
+        if fit.cross_validation:
+            held_out[cm.name] = [
+                (f"{where}: {label}", rmse)
+                for label, rmse in _held_out_errors(cm, members, copt, progress, index, payload)]
+    improvement = {
+        name: ((c - fit.cost_rms_N) / c * 100.0 if c > 0 else 0.0)
+        for name, c in costs.items() if name != model.name
+    }
+    comparison = ModelComparison(
+        payload_kg=payload, model=model.name, cost_rms_N=costs, improvement_pct=improvement,
+        parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
+    )
+    return UnitResult(index, fit, comparison, held_out)
+
+
+def assemble_report(plan: FitPlan, units: Sequence[UnitResult], *, elapsed_s: float,
+                    warnings: Sequence[str] = ()) -> FitReport:
+    """The report of ``plan`` from its units' results (any order; one per load case).
+
+    ``warnings`` are added after the plan's (for example the time budget's).
+    """
+    by_index = {u.index: u for u in units}
+    missing = [i for i in range(plan.n_units) if i not in by_index]
+    if missing or len(by_index) != len(units):
+        raise ValueError(f"one result per load case expected; missing {missing}, "
+                         f"got {sorted(u.index for u in units)}")
+    ordered = [by_index[i] for i in range(plan.n_units)]
+    options, model, runs = plan.options, plan.model, plan.runs
+    held_out: dict[str, list[tuple[str, float]]] = {model.name: []}
+    for cm, _ in plan.compared:
+        held_out[cm.name] = []
+    for u in ordered:
+        for name, folds in u.held_out.items():
+            held_out[name] += folds
+    choice = model_choice(held_out, plan.n_free()) if options.cross_validate else None
+    version, software = _versions()
+    return FitReport(
+        model=model.name,
+        settings=options.to_dict(),
+        load_cases=[u.fit for u in ordered],
+        comparison=[u.comparison for u in ordered],
+        version=version,
+        software=software,
+        inputs=[{
+            "name": r.name, "sha256": r.sha256, "format": r.format, "source": r.raw.source,
+            "payload_kg": r.payload_kg, "speed_kmh": r.speed_kmh, "n_samples": r.n_samples,
+            "dt_s": r.dt_s,
+        } for r in runs],
+        input_sha256={r.name: r.sha256 for r in runs},
+        model_options={k: json_safe(v) for k, v in model.options().items()},
+        elapsed_s=elapsed_s,
+        warnings=[*plan.warnings, *warnings],
+        model_choice=choice,
+    )
+
+
 def fit_runs(
     runs: Sequence[Run],
     options: FitOptions = FitOptions(),  # noqa: B008 - frozen, so a shared default is safe
     *,
     callback: ProgressCallback | None = None,
 ) -> FitReport:
-    """Fit ``options.model`` to ``runs``, one fit per load case (payload).
+    """Fit ``options.model`` to ``runs``, one fit per load case (payload), in this process.
+
+    :func:`plan_fit`, then :func:`fit_unit` for each load case in turn, then
+    :func:`assemble_report`.
 
     Parameters
     ----------
@@ -395,111 +591,10 @@ def fit_runs(
         A run lacks a channel the model needs (the message names it).
     """
     t0 = time.perf_counter()
-    runs = list(runs)
-    # Channels are checked below as the runs are read (naming the file's channel), not here.
-    model = check(options, [RunMeta.of_run(r, with_roles=False) for r in runs])
-    groups = group_by_payload(runs, single_group=options.single_group)
-    compared: list[tuple[HitchModel, FitOptions]] = []
-    report_warnings: list[str] = []
-    for name in dict.fromkeys(options.compare):
-        if name == options.model:
-            continue
-        cm, note = compare_model(name, options.model_options)
-        if note:
-            report_warnings.append(note)
-        # Bounds and fixed values name the primary's parameters; keep those the compared model shares.
-        copt = FitOptions(**{
-            **{f: getattr(options, f) for f in options.__dataclass_fields__},
-            "bounds": {k: v for k, v in options.bounds.items() if k in cm.param_names},
-            "fixed": {k: v for k, v in options.fixed.items() if k in cm.param_names},
-            "cross_validate": False,
-        })
-        compared.append((cm, copt))
-    for run in runs:
-        run.require("hitch_fx", *model.required_roles())
-        for cm, _ in compared:
-            run.require(*cm.required_roles())
-        for w in run.metadata.get("warnings", []) or []:
-            report_warnings.append(f"{run.name}: {w}")
-
-    n_swarms = 0
-    weight = 0.0
-    for _, members in groups:
-        n_speeds = len(speed_groups(members))
-        n_folds = n_speeds if options.cross_validate and n_speeds >= 2 else 0
-        # The compared models are cross-validated on the same folds, for the model choice.
-        n_swarms += 1 + len(compared) + n_folds * (1 + len(compared))
-        weight += PRIMARY_BUDGET_WEIGHT + len(compared) + n_folds * (1 + len(compared))
-    progress = _Job(callback, n_swarms, options, len(groups), t0, total_weight=weight)
-
-    load_cases: list[LoadCaseFit] = []
-    comparison: list[ModelComparison] = []
-    held_out: dict[str, list[tuple[str, float]]] = {model.name: []}
-    n_free = {model.name: model.n_params - len(options.fixed)}
-    for cm, copt in compared:
-        held_out[cm.name] = []
-        n_free[cm.name] = cm.n_params - len(copt.fixed)
-    for index, (payload, members) in enumerate(groups):
-        fit = fit_load_case(model, members, options, payload_kg=payload, load_case=index,
-                               progress=progress)
-        load_cases.append(fit)
-        where = "all runs" if payload is None else f"{payload:g} kg"
-        held_out[model.name] += [(f"{where}: {f.held_out}", f.rmse_N)
-                                 for f in fit.cross_validation]
-        costs = {model.name: fit.cost_rms_N}
-        params: dict[str, dict[str, float]] = {}
-        built: dict[str, dict[str, Any]] = {}
-        nrmse = {model.name: {p.name: p.nrmse_pct for p in fit.per_run}}
-        thesis = {model.name: {p.name: p.rms_error_pct for p in fit.per_run}}
-        for cm, copt in compared:
-            slot = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
-                                  model=cm.name)
-            s = solve(cm, members, copt, slot, polish=copt.polish)
-            costs[cm.name] = s.cost_rms_N
-            params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
-            built[cm.name] = {k: json_safe(v) for k, v in cm.options().items()}
-            preds = s.evaluator.predict_runs(s.theta)
-            nrmse[cm.name], thesis[cm.name] = {}, {}
-            for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
-                ref = s.sim.y[sl]
-                nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, ref)
-                thesis[cm.name][run.name] = metrics.rms_error_pct(pred, ref)
-            if fit.cross_validation:
-                held_out[cm.name] += [
-                    (f"{where}: {label}", rmse)
-                    for label, rmse in _held_out_errors(cm, members, copt, progress, index,
-                                                        payload)]
-        improvement = {
-            name: ((c - fit.cost_rms_N) / c * 100.0 if c > 0 else 0.0)
-            for name, c in costs.items() if name != model.name
-        }
-        comparison.append(ModelComparison(
-            payload_kg=payload, model=model.name, cost_rms_N=costs, improvement_pct=improvement,
-            parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
-        ))
-
-    choice = model_choice(held_out, n_free) if options.cross_validate else None
-    elapsed = time.perf_counter() - t0
-    note = progress.budget_warning(elapsed)
-    if note:
-        report_warnings.append(note)
-    progress.complete(load_cases[-1].cost_rms_N if load_cases else None)
-    version, software = _versions()
-    return FitReport(
-        model=model.name,
-        settings=options.to_dict(),
-        load_cases=load_cases,
-        comparison=comparison,
-        version=version,
-        software=software,
-        inputs=[{
-            "name": r.name, "sha256": r.sha256, "format": r.format, "source": r.raw.source,
-            "payload_kg": r.payload_kg, "speed_kmh": r.speed_kmh, "n_samples": r.n_samples,
-            "dt_s": r.dt_s,
-        } for r in runs],
-        input_sha256={r.name: r.sha256 for r in runs},
-        model_options={k: json_safe(v) for k, v in model.options().items()},
-        elapsed_s=time.perf_counter() - t0,
-        warnings=report_warnings,
-        model_choice=choice,
-    )
+    plan = plan_fit(runs, options)
+    progress = plan.job(callback, t0)
+    units = [fit_unit(plan, i, progress) for i in range(plan.n_units)]
+    note = progress.budget_warning(time.perf_counter() - t0)
+    progress.complete(units[-1].fit.cost_rms_N if units else None)
+    return assemble_report(plan, units, elapsed_s=time.perf_counter() - t0,
+                           warnings=[note] if note else [])
