@@ -19,6 +19,7 @@ __all__ = [
     "OverCap",
     "RunBytesLost",
     "StartupRefused",
+    "StorageFull",
     "StoreUnavailable",
     "UnknownChannel",
     "UnknownRuns",
@@ -54,6 +55,11 @@ class StartupRefused(AppError):
 class StoreUnavailable(AppError):
     """The database refused a write the request needs (unreachable, full, read-only): nothing
     was recorded, and retrying later may work."""
+
+
+class StorageFull(AppError):
+    """A write refused by the disk (full, over quota, read-only): nothing was stored, and the
+    storage, not the request, must change (``directory``, ``free_bytes``)."""
 
 
 class UploadRejected(AppError):

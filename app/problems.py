@@ -130,6 +130,7 @@ _DOMAIN: list[tuple[type[Exception], int, str, str | None]] = [
     (errors.OverCap, 422, "request-cap", "Request over a cap"),
     (errors.IdempotencyKeyReused, 422, "idempotency-key-reused", None),
     (errors.StoreUnavailable, 503, "unavailable", "Cannot record"),
+    (errors.StorageFull, 507, "insufficient-storage", "Insufficient storage"),
 ]
 
 
@@ -264,6 +265,8 @@ _DESCRIPTIONS = {
     415: "Wrong content type.",
     422: "The request cannot be used as sent; `detail` says what to change.",
     503: "A dependency (the database) is unavailable.",
+    507: "The data directory's (or the SQLite database's) disk is full or read-only: nothing "
+         "was stored; `directory` names it, `free_bytes` is its free space.",
 }
 
 _EXAMPLES: dict[int, dict[str, Any]] = {
@@ -285,6 +288,12 @@ _EXAMPLES: dict[int, dict[str, Any]] = {
           "detail": "BR10060.csv, line 7: ragged row: 12 values where the header names 14 columns",
           "file": "BR10060.csv", "location": "line 7"},
     503: {"detail": "the database is not reachable"},
+    507: {"type": f"{TYPE_PREFIX}insufficient-storage", "title": "Insufficient storage",
+          "detail": "the run's file could not be written to /srv/hitchfit-data/blobs: the disk "
+                    "is full (No space left on device); nothing was stored. Free space on the "
+                    "file system of /srv/hitchfit-data/blobs (or move the data directory, "
+                    "HITCHFIT_DATA_DIR, to a larger one), then retry",
+          "directory": "/srv/hitchfit-data/blobs", "free_bytes": 0},
 }
 
 JSON_BODY_EXAMPLES: dict[int, dict[str, Any]] = {

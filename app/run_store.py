@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import fit_store
 from app.blobs import BlobStore, DamagedBlobError
 from app.errors import NotFound, RunBytesLost, UnknownChannel, UnknownRuns, UploadRejected
+from app.storage import NO_SPACE_ERRNOS, storage_full, storage_full_from_db
 from app.tables import RunFileRow, RunRow, new_id, utcnow
 from model.errors import RunFormatError
 from model.formats.zipped import ZipLimits, is_zip, read_zip
@@ -221,6 +222,19 @@ def _forget_created(created: Sequence[StoredUpload], factory: sessionmaker[Sessi
     delete_run_blobs(factory, blobs, digests)
 
 
+def _put_all(blobs: BlobStore, named: dict[str, bytes], order: Sequence[str],
+             digests: list[str]) -> None:
+    """Put each file's bytes, appending its digest to ``digests`` (so a failure part way leaves
+    the caller the list of what to remove); a full or read-only disk is :class:`StorageFull`."""
+    for n in order:
+        try:
+            digests.append(blobs.put(named[n]))
+        except OSError as exc:
+            if exc.errno in NO_SPACE_ERRNOS:
+                raise storage_full(exc, blobs.root, f"the run's file {n}") from None
+            raise
+
+
 def _store_run(factory: sessionmaker[Session], blobs: BlobStore, run: Run,
                named: dict[str, bytes], build: dict[str, Any]) -> StoredUpload:
     """Store one validated run (blobs, then its row); an identical upload returns the first."""
@@ -235,14 +249,12 @@ def _store_run(factory: sessionmaker[Session], blobs: BlobStore, run: Run,
     with factory() as session:
         existing = session.scalar(select(RunRow).where(RunRow.upload_key == upload_key))
     if existing is not None:
-        for n in order:
-            blobs.put(named[n])  # puts back bytes lost from (or damaged in) the data directory
+        _put_all(blobs, named, order, [])  # puts back bytes lost from (or damaged in) the store
         return StoredUpload(existing, created=False)
 
     digests: list[str] = []
     try:
-        for n in order:
-            digests.append(blobs.put(named[n]))
+        _put_all(blobs, named, order, digests)
         row = RunRow(
             id=new_id(),
             upload_key=upload_key,
@@ -264,6 +276,12 @@ def _store_run(factory: sessionmaker[Session], blobs: BlobStore, run: Run,
             session.add(row)
             try:
                 session.commit()
+            except OperationalError as exc:
+                session.rollback()
+                full = storage_full_from_db(exc, session.get_bind(), f"run {run.name}")
+                if full is not None:
+                    raise full from None
+                raise
             except IntegrityError:
                 # The same upload raced us in; theirs won and shares our blobs.
                 session.rollback()

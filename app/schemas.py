@@ -309,14 +309,36 @@ class WorkerHealth(BaseModel):
     pool: str = Field(..., description="ok, broken (being restarted) or stopped")
 
 
+class DirectoryHealth(BaseModel):
+    path: str
+    writable: bool = Field(..., description="One byte could be written, synced and removed.")
+    free_bytes: int | None = Field(None, description="Free space of its file system.")
+    error: str | None = Field(None, description="Why it cannot be written, and what to do.")
+
+
+class StorageHealth(BaseModel):
+    ok: bool = Field(..., description="Every directory below is writable.")
+    data_dir: DirectoryHealth
+    database_dir: DirectoryHealth | None = Field(
+        None, description="The SQLite database's directory, when it is not the data directory "
+        "(absent for PostgreSQL, whose disk is the database server's).")
+
+
 class Health(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "status": "ok", "version": "0.1.0",
         "database": {"ok": True, "backend": "sqlite", "revision": "0003", "error": None},
         "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
+        "storage": {"ok": True, "data_dir": {"path": "/srv/hitchfit-data", "writable": True,
+                                             "free_bytes": 52613349376, "error": None},
+                    "database_dir": None},
     }]})
 
-    status: Literal["ok", "degraded"]
+    status: Literal["ok", "degraded"] = Field(
+        ..., description="`degraded` with HTTP 503 when the database does not answer or the "
+        "workers are down; `degraded` with HTTP 200 when only the storage cannot take writes "
+        "(a full or read-only disk: restarting the server would not help).")
     version: str
     database: DatabaseHealth
     workers: WorkerHealth
+    storage: StorageHealth

@@ -1,6 +1,8 @@
-"""``GET /health``: liveness, database and workers (no API key needed)."""
+"""``GET /health``: liveness, database, workers and storage (no API key needed)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
@@ -10,6 +12,7 @@ from app import __version__
 from app.db import current_revision
 from app.dependencies import ServicesDep
 from app.schemas import Health
+from app.storage import database_file, probe
 
 router = APIRouter(tags=["health"])
 
@@ -17,12 +20,14 @@ router = APIRouter(tags=["health"])
 @router.get(
     "/health",
     response_model=Health,
-    summary="Liveness, database and worker status",
+    summary="Liveness, database, worker and storage status",
     responses={503: {"model": Health, "description": "The database is unreachable or the worker "
                      "pool is down."}},
 )
 def health(services: ServicesDep) -> JSONResponse:
-    """`status` is `ok` when the database answers and the worker pool runs; 503 otherwise."""
+    """`status` is `ok` when the database answers, the worker pool runs and the storage takes
+    writes. A database that does not answer or a pool that is down is a 503; storage that cannot
+    take writes (full or read-only disk) is `degraded` with a 200 and its free space."""
     engine = services.engine
     database = {"ok": True, "backend": engine.dialect.name, "revision": None, "error": None}
     try:
@@ -36,7 +41,20 @@ def health(services: ServicesDep) -> JSONResponse:
     except Exception:
         workers = {"ok": False, "configured": services.runner.workers, "running": 0, "queued": 0,
                    "pool": "stopped"}
+    storage = _storage(services)
     ok = database["ok"] and workers["ok"]
-    body = Health(status="ok" if ok else "degraded", version=__version__, database=database,
-                  workers=workers)
+    body = Health(status="ok" if ok and storage["ok"] else "degraded", version=__version__,
+                  database=database, workers=workers, storage=storage)
+    # A full or read-only disk is degraded but alive: an orchestrator restarting the server
+    # for it would only lose the fits it is running.
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)
+
+
+def _storage(services) -> dict:
+    data_dir = Path(services.settings.data_dir).resolve()
+    out = {"data_dir": probe(data_dir), "database_dir": None}
+    db_file = database_file(services.engine)
+    if db_file is not None and db_file.resolve().parent != data_dir:
+        out["database_dir"] = probe(db_file.resolve().parent)
+    out["ok"] = all(d["writable"] for d in (out["data_dir"], out["database_dir"]) if d)
+    return out

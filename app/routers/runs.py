@@ -147,7 +147,7 @@ _UPLOAD_EXAMPLES = {
               "headers": {"Location": {"description": "/runs/{id} (not for a zip)",
                                        "schema": {"type": "string"}}},
               "content": {"application/json": {"examples": _UPLOAD_EXAMPLES}}},
-        **problem_responses(400, 401, 413, 415, 422),
+        **problem_responses(400, 401, 413, 415, 422, 507),
     },
 )
 async def upload_run(

@@ -68,3 +68,89 @@ def test_post_fits_on_a_full_disk_is_a_503_and_works_again_with_space(make_clien
     for r in refused:
         if r.status_code == 202:  # recorded before the disk filled up: it runs
             assert wait_for_fit(client, r.json()["id"])["status"] == "succeeded"
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_upload_on_a_full_disk_is_a_507_naming_the_data_directory(make_client, run_files,
+                                                                  small_disk):
+    data = small_disk / "data"
+    client = make_client(data_dir=data, database_url=f"sqlite:///{small_disk / 'hitchfit.db'}")
+    healthy = client.get("/health")
+    assert healthy.status_code == 200 and healthy.json()["status"] == "ok", healthy.text
+    assert healthy.json()["storage"]["data_dir"]["writable"] is True
+    filler = _fill(small_disk)
+    before = client.get("/runs").json()
+
+    refused = upload(client, run_files("BR10060", 10000, 60))
+    assert refused.status_code == 507, refused.text
+    assert refused.headers["content-type"] == "application/problem+json"
+    problem = refused.json()
+    assert problem["type"].endswith("insufficient-storage")
+    assert str(data / "blobs") in problem["detail"]
+    assert "the disk is full" in problem["detail"] and "nothing was stored" in problem["detail"]
+    assert problem["directory"] == str(data / "blobs")
+    assert problem["free_bytes"] == 0
+    assert client.get("/runs").json() == before  # nothing half-stored
+    assert not [p for p in (data / "blobs").rglob("*") if p.is_file()]
+
+    # Degraded, not dead: HTTP 200, so an orchestrator does not restart it for nothing.
+    health = client.get("/health")
+    assert health.status_code == 200, health.text
+    body = health.json()
+    assert body["status"] == "degraded"
+    assert body["storage"]["ok"] is False
+    assert body["storage"]["data_dir"]["writable"] is False
+    assert body["storage"]["data_dir"]["free_bytes"] == 0
+    assert "No space left on device" in body["storage"]["data_dir"]["error"]
+
+    filler.unlink()
+    again = upload(client, run_files("BR10060", 10000, 60))
+    assert again.status_code == 201, again.text
+    assert client.get("/health").json()["status"] == "ok"
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_upload_on_a_read_only_disk_is_a_507_and_health_says_remount(make_client, run_files,
+                                                                     small_disk):
+    data = small_disk / "data"
+    client = make_client(data_dir=data, database_url=f"sqlite:///{small_disk / 'hitchfit.db'}")
+    assert upload(client, run_files("BR10060", 10000, 60)).status_code == 201
+    # A read-only bind mount of the data directory over itself: what the server opens from now
+    # on is read-only, while the files it holds open (SQLite's, its lock) keep the mount busy
+    # for a plain remount.
+    subprocess.run(["mount", "--bind", str(data), str(data)], check=True)
+    subprocess.run(["mount", "-o", "remount,bind,ro", str(data)], check=True)
+    try:
+        refused = upload(client, run_files("BR10080", 10000, 80))
+        assert refused.status_code == 507, refused.text
+        assert "read-only" in refused.json()["detail"]
+        assert "remount it read-write" in refused.json()["detail"]
+        health = client.get("/health")
+        assert health.status_code == 200 and health.json()["status"] == "degraded"
+        assert "remount" in health.json()["storage"]["data_dir"]["error"]
+    finally:
+        subprocess.run(["umount", str(data)], check=True)
+    assert upload(client, run_files("BR10080", 10000, 80)).status_code == 201
+    assert client.get("/health").json()["status"] == "ok"
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_upload_with_the_sqlite_disk_full_is_a_507_naming_the_database(make_client, run_files,
+                                                                       small_disk, tmp_path):
+    data = tmp_path / "roomy-data"
+    db = small_disk / "hitchfit.db"
+    client = make_client(data_dir=data, database_url=f"sqlite:///{db}")
+    filler = _fill(small_disk)
+    refused = upload(client, run_files("BR10060", 10000, 60))
+    assert refused.status_code == 507, refused.text
+    assert f"the SQLite database {db}" in refused.json()["detail"]
+    assert "its disk is full" in refused.json()["detail"]
+    # The blobs written before the row was refused are gone again.
+    assert not [p for p in (data / "blobs").rglob("*") if p.is_file() and p.parent.name != "tmp"]
+    health = client.get("/health").json()
+    assert health["status"] == "degraded"
+    assert health["storage"]["data_dir"]["writable"] is True
+    assert health["storage"]["database_dir"]["path"] == str(small_disk)
+    assert health["storage"]["database_dir"]["writable"] is False
+    filler.unlink()
+    assert upload(client, run_files("BR10060", 10000, 60)).status_code == 201
