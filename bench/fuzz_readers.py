@@ -1,6 +1,6 @@
 """Coverage-guided fuzzing of every run reader with atheris (libFuzzer), time-boxed per reader.
 
-    .venv/bin/python bench/fuzz_readers.py --minutes 2 [--reader csv|erd|vs|mat ...] [--out DIR]
+    .venv/bin/python bench/fuzz_readers.py --minutes 2 [--reader csv|erd|vs|mat|mf4 ...] [--out DIR]
 
 Needs the ``fuzz`` extra (``pip install -e ".[fuzz]"``). Not part of pytest: it runs for as long
 as it is told and prints a table: per reader the seconds run, the executions, the corpus size and
@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SAMPLES = ROOT.parent / "shared" / "samples"
-READERS = ("csv", "erd", "vs", "mat")
+READERS = ("csv", "erd", "vs", "mat", "mf4")
 _PAIR = {"erd": (".erd", ".bin"), "vs": (".vs", ".vsb")}
 
 
@@ -66,8 +66,8 @@ def seed_corpus(reader: str, directory: Path, n_random: int = 24) -> int:
     from model.run import DEFAULT_CHANNELS, RawRun
 
     formats = {"csv": ["csv-native", "csv-converted"], "erd": ["erd"], "vs": ["vs32", "vs64"],
-               "mat": ["mat"]}[reader]
-    suffix = {"csv": ".csv", "erd": ".erd", "vs": ".vs", "mat": ".mat"}[reader]
+               "mat": ["mat"], "mf4": ["mdf4"]}[reader]
+    suffix = {"csv": ".csv", "erd": ".erd", "vs": ".vs", "mat": ".mat", "mf4": ".mf4"}[reader]
     rng = np.random.default_rng(18)
     units = ["km/h", "g", "N", "kN", "MPa", "m", None]
     seeds: list[bytes] = []
@@ -79,8 +79,8 @@ def seed_corpus(reader: str, directory: Path, n_random: int = 24) -> int:
             else:
                 names = tuple(f"C{j}_{k}" for j in range(int(rng.integers(1, 6))))
             n = int(rng.integers(2, 40))
-            unit = tuple(units[int(rng.integers(len(units)))] if reader in _PAIR else None
-                         for _ in names)
+            unit = tuple(units[int(rng.integers(len(units)))] if reader in (*_PAIR, "mf4")
+                         else None for _ in names)
             scale = 10.0 ** rng.integers(-3, 6, size=len(names))
             raw = RawRun("seed", "memory", names, unit, rng.normal(size=(n, len(names))) * scale,
                          float(rng.integers(0, 3)) + np.arange(n) * 0.025, title=f"seed {k}")

@@ -23,6 +23,7 @@ it ends rather than with a parser's ``struct`` error.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import struct
@@ -70,11 +71,21 @@ def mdf_version(data: bytes) -> str:
     return "mdf3" if version.startswith(("2", "3")) else "mdf4"
 
 
-def _check_blocks(data: bytes, source: str) -> None:
+MAX_DECODED_BYTES = 1 << 30
+"""The most record bytes an MDF4 file's compressed data blocks may expand to (1 GiB): a real
+logger file of that size is far beyond any braking run, and a small file claiming more is a
+decompression bomb."""
+
+
+def _check_blocks(data: bytes, source: str) -> int:
     """Walk every block an MDF4 file links to and refuse one that runs past the end of the file.
 
     An MDF4 block is ``##XX``, 4 reserved bytes, its length (uint64), its link count (uint64),
     then the links (uint64 offsets, 0 for none) and its data. The header block is at byte 64.
+
+    Returns the record bytes the file's data blocks hold: a ``##DT`` block's data as stored, a
+    ``##DZ`` block's as it says it expands (its ``org_data_length``), at most
+    :data:`MAX_DECODED_BYTES`. No channel group can hold more records than fit in them.
     """
     size = len(data)
     if size < 64 + 24:
@@ -82,6 +93,7 @@ def _check_blocks(data: bytes, source: str) -> None:
                              "and header blocks (88 bytes)", source=source)
     todo: list[tuple[int, str]] = [(64, "file header")]
     seen: set[int] = set()
+    record_bytes = 0
     while todo:
         offset, origin = todo.pop()
         if offset in seen:
@@ -105,6 +117,19 @@ def _check_blocks(data: bytes, source: str) -> None:
                 source=source, location=f"byte {offset}")
         links = struct.unpack_from(f"<{n_links}Q", data, offset + 24)
         todo.extend((link, f"block {name} at byte {offset}") for link in links if link)
+        body = offset + 24 + 8 * n_links
+        if name in ("##DT", "##DV", "##DI"):
+            record_bytes += length - 24 - 8 * n_links
+        elif name == "##DZ" and body + 16 <= offset + length:
+            # org_block_type (2), zip_type (1), reserved (1), zip_parameter (4), org_data_length
+            record_bytes += struct.unpack_from("<Q", data, body + 8)[0]
+            if record_bytes > MAX_DECODED_BYTES:
+                raise RunFormatError(
+                    f"the MDF file's compressed data blocks expand to more than "
+                    f"{MAX_DECODED_BYTES >> 20} MiB (block DZ at byte {offset} alone claims "
+                    f"{struct.unpack_from('<Q', data, body + 8)[0]} bytes): far beyond a braking "
+                    "run; split the recording", source=source, location=f"byte {offset}")
+    return record_bytes
 
 
 def _plain(text: str | None) -> str:
@@ -297,17 +322,23 @@ def parse_mdf(data: bytes, source: str) -> RawRun:
     from asammdf import MDF  # imported here: it is large, and only MDF files need it
 
     fmt = mdf_version(data)
-    if fmt == "mdf4":
-        _check_blocks(data, source)
+    # An MDF3 file's data are stored as they are: no group can hold more bytes than the file.
+    record_bytes = _check_blocks(data, source) if fmt == "mdf4" else len(data)
     try:
         mdf = MDF(io.BytesIO(data))
     except Exception as exc:  # asammdf raises struct.error, MdfException, ... for damaged files
         raise RunFormatError(f"cannot read the MDF file ({type(exc).__name__}: {exc}); it may be "
                              "truncated or damaged", source=source) from None
     try:
-        groups, title = _read_groups(mdf, source)
+        groups, title = _read_groups(mdf, source, record_bytes)
+    except RunFormatError:
+        raise
+    except Exception as exc:  # asammdf's own errors on a damaged file whose blocks all link up
+        raise RunFormatError(f"cannot read the MDF file's channels ({type(exc).__name__}: "
+                             f"{str(exc)[:200]}); it may be damaged", source=source) from None
     finally:
-        mdf.close()
+        with contextlib.suppress(Exception):  # a half-built reader cannot always close
+            mdf.close()
     names = [n for g in groups for n in g.names]
     twice = first_duplicate(names)  # case matters, as in the other formats (Vx and vx are two)
     if twice is not None:
@@ -322,16 +353,25 @@ def parse_mdf(data: bytes, source: str) -> RawRun:
     return base.on_time_base(DEFAULT_CHANNELS["hitch_fx"])
 
 
-def _read_groups(mdf, source: str) -> tuple[list[MdfGroup], str]:
+def _read_groups(mdf, source: str, record_bytes: int) -> tuple[list[MdfGroup], str]:
     groups: list[MdfGroup] = []
     for gi, group in enumerate(mdf.groups):
-        cycles = int(getattr(group.channel_group, "cycles_nr", 0) or 0)
-        comment = _plain(getattr(group.channel_group, "comment", ""))
+        cg = group.channel_group
+        cycles = int(getattr(cg, "cycles_nr", 0) or 0)
+        comment = _plain(getattr(cg, "comment", ""))
         label = f"channel group {gi}" + (f" {comment!r}" if comment else "")
         master_index = mdf.masters_db.get(gi)
         others = [ci for ci in range(len(group.channels)) if ci != master_index]
         if cycles == 0 or not others:
             continue
+        size = (int(getattr(cg, "samples_byte_nr", 0) or 0)
+                + int(getattr(cg, "invalidation_bytes_nr", 0) or 0))
+        # Checked before asammdf allocates the group's arrays from its cycle count.
+        if cycles * max(size, 1) > record_bytes:
+            raise RunFormatError(
+                f"the group claims {cycles} records of {size} bytes ({cycles * size} bytes), but "
+                f"the file's data blocks hold {record_bytes} bytes: its cycle count is damaged",
+                source=source, location=label)
         signals = mdf.select([(None, gi, ci) for ci in others], validate=True)
         numeric = [s for s in signals if s.samples.ndim == 1 and s.samples.dtype.kind in "biuf"]
         if not numeric:

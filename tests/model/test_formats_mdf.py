@@ -222,6 +222,20 @@ def test_a_truncated_file_is_refused_with_where_it_ends(raws, tmp_path, fraction
     assert err.value.source == "log.mf4"
 
 
+@pytest.mark.parametrize("cycles", [10**6, 2**40, 2**63])
+def test_a_damaged_cycle_count_is_refused_before_anything_is_allocated(raws, tmp_path, cycles):
+    # Found by bench/fuzz_readers.py: a 1 kB file whose group claimed 1.3e9 records made the
+    # reader allocate 9.5 GiB. A group cannot hold more records than the data blocks' bytes.
+    data = bytearray(write_logger_file(raws[0], tmp_path / "log.mf4").read_bytes())
+    at = data.index(b"##CG")
+    n_links = struct.unpack_from("<Q", data, at + 16)[0]
+    struct.pack_into("<Q", data, at + 24 + 8 * n_links + 8, cycles)  # after record_id
+    with pytest.raises(RunFormatError, match=rf"channel group 0 'CAN': the group claims {cycles} "
+                                             r"records of \d+ bytes .* but the file's data "
+                                             r"blocks hold \d+ bytes: its cycle count is damaged"):
+        read_run_files({"log.mf4": bytes(data)}, channel_map=LOGGER_MAP)
+
+
 def test_a_channel_group_without_time_is_refused(raws, tmp_path):
     data = write_logger_file(raws[0], tmp_path / "log.mf4").read_bytes()
     with pytest.raises(RunFormatError, match=r"channel group 0 'CAN': no time channel \(no master "
