@@ -132,6 +132,59 @@ def _check_blocks(data: bytes, source: str) -> int:
     return record_bytes
 
 
+# Where the lists asammdf follows to their end are linked: (link size, the header's link to the
+# first data group; in a data group its next and its first channel group; in a channel group
+# its next and its first channel; in a channel its next). asammdf follows them by offset,
+# whatever block is found there.
+_LISTS = {
+    "mdf4": (8, 88, (24, 32), (24, 32), 24),
+    "mdf3": (4, 68, (4, 8), (4, 8), 4),
+}
+
+
+def _check_lists(data: bytes, source: str) -> None:
+    """Follow the lists of data groups, channel groups and channels as asammdf does, and refuse
+    a link out of the file or a list that comes back on itself (asammdf would follow it for
+    ever). The version is the header block's at byte 64 (``##HD`` MDF4, ``HD`` MDF3), as asammdf
+    decides it."""
+    size = len(data)
+    head = data[64:68]
+    kind = "mdf4" if head == b"##HD" else "mdf3" if head[:2] == b"HD" else None
+    if kind is None:
+        raise RunFormatError(f"damaged MDF file: no header block at byte 64 (found {head!r})",
+                             source=source, location="byte 64")
+    width, first_dg, dg_links, cg_links, cn_next = _LISTS[kind]
+    fmt = "<Q" if width == 8 else "<I"
+
+    def link(offset: int, at: int, what: str) -> int:
+        if offset + at + width > size:
+            raise RunFormatError(f"truncated MDF file: the {what} at byte {offset} runs past the "
+                                 f"end of the file (byte {size})", source=source,
+                                 location=f"byte {offset}")
+        target = struct.unpack_from(fmt, data, offset + at)[0]
+        if target >= size:
+            raise RunFormatError(f"truncated MDF file: the {what} at byte {offset} links to byte "
+                                 f"{target}, but the file ends at byte {size}", source=source,
+                                 location=f"byte {offset}")
+        return target
+
+    def follow(first: int, next_at: int, what: str) -> list[int]:
+        seen: dict[int, None] = {}
+        at = first
+        while at:
+            if at in seen:
+                raise RunFormatError(f"damaged MDF file: the list of {what}s loops back to the "
+                                     f"block at byte {at}", source=source, location=f"byte {at}")
+            seen[at] = None
+            at = link(at, next_at, what)
+        return list(seen)
+
+    for dg in follow(link(0, first_dg, "file header"), dg_links[0], "data group"):
+        for cg in follow(link(dg, dg_links[1], "data group"), cg_links[0], "channel group"):
+            follow(link(cg, cg_links[1], "channel group"), cn_next, "channel")
+
+
+
 def _plain(text: str | None) -> str:
     """A comment as text: MDF4 comments may be XML (``<HDcomment><TX>...</TX>``)."""
     text = (text or "").strip()
@@ -324,6 +377,7 @@ def parse_mdf(data: bytes, source: str) -> RawRun:
     fmt = mdf_version(data)
     # An MDF3 file's data are stored as they are: no group can hold more bytes than the file.
     record_bytes = _check_blocks(data, source) if fmt == "mdf4" else len(data)
+    _check_lists(data, source)
     try:
         mdf = MDF(io.BytesIO(data))
     except Exception as exc:  # asammdf raises struct.error, MdfException, ... for damaged files

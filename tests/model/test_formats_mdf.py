@@ -236,6 +236,24 @@ def test_a_damaged_cycle_count_is_refused_before_anything_is_allocated(raws, tmp
         read_run_files({"log.mf4": bytes(data)}, channel_map=LOGGER_MAP)
 
 
+@pytest.mark.parametrize("version", ["4.10", "3.30"])
+def test_a_list_of_blocks_that_loops_back_is_refused_not_followed_for_ever(raws, tmp_path,
+                                                                          version):
+    # Found by bench/fuzz_readers.py: asammdf follows the data-group list to its end.
+    path = tmp_path / ("log.mf4" if version.startswith("4") else "log.mdf")
+    write_mdf_groups(logger_groups(raws[0]), path, version=version)
+    data = bytearray(path.read_bytes())
+    if version.startswith("4"):
+        first = struct.unpack_from("<Q", data, 88)[0]
+        struct.pack_into("<Q", data, first + 24, first)
+    else:
+        first = struct.unpack_from("<I", data, 68)[0]
+        struct.pack_into("<I", data, first + 4, first)
+    with pytest.raises(RunFormatError, match=rf"the list of data groups loops back to the block "
+                                             rf"at byte {first}"):
+        read_run_files({"log.mf4": bytes(data)}, channel_map=LOGGER_MAP)
+
+
 def test_a_channel_group_without_time_is_refused(raws, tmp_path):
     data = write_logger_file(raws[0], tmp_path / "log.mf4").read_bytes()
     with pytest.raises(RunFormatError, match=r"channel group 0 'CAN': no time channel \(no master "
