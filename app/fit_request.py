@@ -92,6 +92,7 @@ def fit_options_from_request(request: Mapping[str, Any], run_names: Mapping[str,
         kw["weights"] = {run_names[k]: float(v) for k, v in request["weights"].items()}
     kw["single_group"] = bool(request.get("single_group", False))
     kw["cross_validate"] = bool(request.get("cross_validate", True))
+    kw["payload_model"] = str(request.get("payload_model", "per-load-case"))
     if time_budget_s is not None:
         kw["time_budget_s"] = float(time_budget_s)
     return FitOptions(**kw)

@@ -171,7 +171,13 @@ class FitRequest(_Strict):
                                       "samples (default 1).")
     single_group: bool = Field(False, description="Fit all runs as one group even without "
                                "payloads.")
-    cross_validate: bool = Field(True, description="Leave-one-speed-out cross-validation.")
+    cross_validate: bool = Field(True, description="Leave-one-speed-out cross-validation "
+                                 "(and, with payload_model linear, leave-one-payload-out).")
+    payload_model: Literal["per-load-case", "linear"] = Field(
+        "per-load-case", description="`linear`: besides the per-load-case fits, one model across "
+        "payloads whose every coefficient is a line in the semitrailer mass (tare + payload), "
+        "fitted over all load cases and validated leave-one-payload-out; predictions of runs "
+        "at payloads not fitted use it.")
 
     @field_validator("run_ids")
     @classmethod

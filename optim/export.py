@@ -3,10 +3,12 @@
 - :func:`export_json`: the model, its equation, parameter names, units and descriptions, the
   values and standard errors of every load case, the input units and sign conventions, and for
   a model with output dynamics the discrete filter of each load case;
-- :func:`export_csv`: one row per load case, one column per parameter and its standard error;
+- :func:`export_csv`: one row per load case, one column per parameter and its standard error
+  (and a row for the model across payloads, with a column per line intercept and slope);
 - :func:`export_matlab`: one ``.m`` file defining ``Fxh = hitchfit_<model>(v, a, x, Fzh, Sbr,
   m2)`` with the coefficients as constants inside it. ``m2`` (semitrailer mass, kg) selects the
-  load case whose semitrailer mass (tare + payload) is nearest, as a comment in the file says.
+  load case whose semitrailer mass (tare + payload) is nearest, as a comment in the file says;
+  a fit with a model across payloads evaluates its lines at ``m2`` instead.
   Static models work on vectors or sample by sample (a MATLAB Function block in Simulink); a
   model with output dynamics (``lagged``) runs the same recursion as hitchfit along the vectors
   of one run, from :func:`model.hitch.realization.discrete_filter` of the model's own kernel.
@@ -26,7 +28,10 @@ import textwrap
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from model.hitch import HitchModel, LaggedModel, LegacyModel, TwoModeModel, VelocityModel
+from model.hitch.across_payload import line_names
 from model.hitch.realization import DiscreteFilter, discrete_filter
 from model.vehicle import semitrailer_mass_kg
 from optim.predict import FittedModel, ReportError
@@ -176,9 +181,18 @@ def _report_dt(fitted: FittedModel, dt_s: float | None) -> float | None:
 
 
 def _filters(fitted: FittedModel, dt_s: float | None) -> list[DiscreteFilter | None]:
+    """The filter of each load case, and last that of the model across payloads (if any)."""
     model = fitted.model
+    cases = list(fitted.report.load_cases)
+    thetas = [fitted.theta(lc) for lc in cases]
+    if fitted.across_model is not None:
+        # The lines share the nonlinear parameters: the base model's order of them is theirs.
+        across = fitted.report.across_payload.fit
+        base_at = fitted.across_model.coefficients_at(
+            [across.parameters[n] for n in fitted.across_model.param_names], 0.0)
+        thetas.append(np.array([base_at[n] for n in model.param_names]))
     if not model.n_dynamic:
-        return [None] * len(fitted.report.load_cases)
+        return [None] * len(thetas)
     dt = _report_dt(fitted, dt_s)
     if dt is None:
         raise ExportError(
@@ -187,8 +201,7 @@ def _filters(fitted: FittedModel, dt_s: float | None) -> list[DiscreteFilter | N
             "written before hitchfit recorded it): give it (CLI --dt, REST ?dt_s=)")
     n = max([int(i.get("n_samples") or 0) for i in fitted.report.inputs] + [1])
     out = []
-    for lc in fitted.report.load_cases:
-        theta = fitted.theta(lc)
+    for theta in thetas:
         theta_dyn = theta[model.nonlinear_index][: model.n_dynamic]
         try:
             out.append(discrete_filter(model, theta_dyn, dt, n))
@@ -229,6 +242,23 @@ def export_json(report: Mapping[str, Any], *, dt_s: float | None = None) -> dict
     fitted = FittedModel(report)
     model = fitted.model
     filters = _filters(fitted, dt_s)
+    across = None
+    ap = fitted.report.across_payload
+    if ap is not None:
+        lines = fitted.across_model
+        across = {
+            "form": "theta(m2) = theta_0 + theta_m2 * m2 for every linear coefficient theta; the "
+                    "nonlinear parameters are shared",
+            "payloads_kg": ap.payloads_kg,
+            "semitrailer_masses_kg": ap.semitrailer_masses_kg,
+            "runs": ap.fit.runs,
+            "parameters": [{"name": p.name, "unit": p.unit, "description": p.description,
+                            "linear": p.linear} for p in lines.parameters],
+            "values": {n: ap.fit.parameters[n] for n in lines.param_names},
+            "std_errors": {n: ap.fit.std_errors.get(n) for n in lines.param_names},
+            "cost_rms_N": ap.fit.cost_rms_N,
+            "filter": _filter_dict(filters[-1]),
+        }
     return json_safe({
         "format": "hitchfit-model",
         "export_version": EXPORT_VERSION,
@@ -251,9 +281,11 @@ def export_json(report: Mapping[str, Any], *, dt_s: float | None = None) -> dict
             "std_errors": {n: lc.std_errors.get(n) for n in model.param_names},
             "cost_rms_N": lc.cost_rms_N,
             "filter": _filter_dict(f),
-        } for lc, f in zip(fitted.report.load_cases, filters, strict=True)],
-        "across_payload": None,
-        "selection": "per load case: the load case whose semitrailer mass is nearest m2",
+        } for lc, f in zip(fitted.report.load_cases, filters[:len(fitted.report.load_cases)],
+                           strict=True)],
+        "across_payload": across,
+        "selection": ("across payloads: the lines evaluated at m2" if across is not None else
+                      "per load case: the load case whose semitrailer mass is nearest m2"),
     })
 
 
@@ -261,18 +293,31 @@ def export_csv(report: Mapping[str, Any]) -> str:
     """One row per load case: payload, semitrailer mass, each parameter and its standard error."""
     fitted = FittedModel(report)
     names = fitted.model.param_names
+    lines = () if fitted.across_model is None else tuple(
+        n for n in fitted.across_model.param_names if n not in names)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["model", "payload_kg", "semitrailer_mass_kg",
-                *[c for n in names for c in (n, f"{n}_std_error")]])
+    w.writerow(["model", "kind", "payload_kg", "semitrailer_mass_kg",
+                *[c for n in (*names, *lines) for c in (n, f"{n}_std_error")]])
+
+    def cells(lc: LoadCaseFit, which) -> list[str]:
+        out = []
+        for n in which:
+            if n not in lc.parameters:
+                out += ["", ""]
+                continue
+            se = lc.std_errors.get(n)
+            out += [_num(lc.parameters[n]), "" if se is None else _num(se)]
+        return out
+
     for lc in fitted.report.load_cases:
         m2 = _m2(fitted, lc)
-        row = [fitted.model.name, "" if lc.payload_kg is None else _num(lc.payload_kg),
-               "" if m2 is None else _num(m2)]
-        for n in names:
-            se = lc.std_errors.get(n)
-            row += [_num(lc.parameters[n]), "" if se is None else _num(se)]
-        w.writerow(row)
+        w.writerow([fitted.model.name, "load-case",
+                    "" if lc.payload_kg is None else _num(lc.payload_kg),
+                    "" if m2 is None else _num(m2), *cells(lc, names), *[""] * (2 * len(lines))])
+    if fitted.report.across_payload is not None:
+        w.writerow([fitted.model.name, "across-payload", "", "",
+                    *cells(fitted.report.across_payload.fit, (*names, *lines))])
     return buf.getvalue()
 
 
@@ -304,6 +349,7 @@ def export_matlab(report: Mapping[str, Any], *, dt_s: float | None = None) -> st
     m2s = [_m2(fitted, lc) for lc in cases]
     lin_idx = [model.param_names.index(n) for n in lin_names]
     P = [[float(fitted.theta(lc)[i]) for i in lin_idx] for lc in cases]
+    ap = fitted.report.across_payload
 
     doc = [
         f"function Fxh = {fname}(v, a, x, Fzh, Sbr, m2)",
@@ -327,7 +373,13 @@ def export_matlab(report: Mapping[str, Any], *, dt_s: float | None = None) -> st
     doc += [f"%     {k:<4} {u:<6} {d}" for k, (u, d) in INPUTS.items()]
     doc += ["%   Output:", "%     Fxh  N      longitudinal hitch force on the semitrailer",
             *[f"%   {line}" for line in textwrap.wrap(SIGN_CONVENTIONS, 88)], "%"]
-    if len(cases) == 1 and m2s[0] is None:
+    if ap is not None:
+        doc += ["%   One model across payloads: every coefficient is a line in the semitrailer mass,",
+                "%   p(m2) = P0 + Pm2 * m2, fitted over the payloads (semitrailer masses)",
+                *[f"%     {p:g} kg ({m:.0f} kg)" for p, m in zip(ap.payloads_kg,
+                                                             ap.semitrailer_masses_kg, strict=True)],
+                "%   Outside that range the lines are extrapolated."]
+    elif len(cases) == 1 and m2s[0] is None:
         doc += ["%   One coefficient set (the fit grouped all runs); m2 is not used."]
     else:
         doc += ["%   Coefficients per load case (semitrailer mass = tare "
@@ -338,18 +390,31 @@ def export_matlab(report: Mapping[str, Any], *, dt_s: float | None = None) -> st
     doc += [f"%   Generated by hitchfit {fitted.report.version or ''} from its fit report; "
             f"parameters {', '.join(lin_names)}."]
 
-    body = [
-        "",
-        f"M2 = [{' '.join(_num(m) for m in m2s if m is not None)}];  % semitrailer mass of each load case (kg)",
-        f"% one row per load case: {' '.join(lin_names)}",
-        f"P = {_matlab_matrix(P)};",
-    ]
-    if len(cases) == 1:
-        body.append("k = 1;")
+    if ap is not None:
+        p0 = [ap.fit.parameters[line_names(n)[0]] for n in lin_names]
+        pm2 = [ap.fit.parameters[line_names(n)[1]] for n in lin_names]
+        body = [
+            "",
+            f"% the lines of {' '.join(lin_names)}: p(m2) = P0 + Pm2 * m2",
+            f"P0 = {_matlab_matrix([p0])};",
+            f"Pm2 = {_matlab_matrix([pm2])};",
+            "p = P0 + Pm2 * m2;",
+            "k = 1;",
+        ]
+        filters = filters[-1:]
     else:
-        body.append("[~, k] = min(abs(M2 - m2));  % the nearest load case")
+        body = [
+            "",
+            f"M2 = [{' '.join(_num(m) for m in m2s if m is not None)}];  % semitrailer mass of each load case (kg)",
+            f"% one row per load case: {' '.join(lin_names)}",
+            f"P = {_matlab_matrix(P)};",
+        ]
+        if len(cases) == 1:
+            body.append("k = 1;")
+        else:
+            body.append("[~, k] = min(abs(M2 - m2));  % the nearest load case")
+        body.append("p = P(k, :);")
     body += [
-        "p = P(k, :);",
         "n = numel(v);",
         "if numel(a) ~= n || numel(x) ~= n || numel(Fzh) ~= n || numel(Sbr) ~= n",
         f"  error('{fname}: v, a, x, Fzh and Sbr must have the same number of samples');",

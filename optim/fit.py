@@ -31,16 +31,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import metadata
 from typing import Any
 
 import numpy as np
 
 from model.hitch import HitchModel
+from model.hitch.across_payload import AcrossPayloadModel
 from model.jsonsafe import json_safe
 from model.run import Run
-from optim import certify, metrics, oracle
+from optim import across_payload, certify, metrics, oracle
 from optim import polish as polish_mod
 from optim.budget import PRIMARY_BUDGET_WEIGHT, ProgressCallback
 from optim.budget import Job as _Job
@@ -54,6 +55,7 @@ from optim.options import (
     group_by_payload,
 )
 from optim.result import (
+    AcrossPayloadFit,
     CrossValidationFold,
     FitCancelled,
     FitInputError,
@@ -391,11 +393,26 @@ class FitPlan:
     """The report's warnings known before fitting (compared-model notes, the runs' own)."""
 
     @property
+    def across(self) -> bool:
+        """Whether the job fits one model across payloads too (``payload_model="linear"``): its
+        unit is the last, after one per load case, and it reads every load case's runs."""
+        return self.options.payload_model == "linear"
+
+    @property
     def n_units(self) -> int:
-        return len(self.groups)
+        return len(self.groups) + (1 if self.across else 0)
+
+    def unit_runs(self, index: int) -> list[Run]:
+        """The runs unit ``index`` reads."""
+        if index == len(self.groups):
+            return [r for _, members in self.groups for r in members]
+        return list(self.groups[index][1])
 
     def unit_work(self, index: int) -> tuple[int, float]:
         """Swarms of unit ``index`` and their budget weight (:mod:`optim.budget`)."""
+        if index == len(self.groups):
+            n = across_payload.n_swarms(len(self.groups), self.options)
+            return n, PRIMARY_BUDGET_WEIGHT + n - 1
         n_speeds = len(speed_groups(self.groups[index][1]))
         n_folds = n_speeds if self.options.cross_validate and n_speeds >= 2 else 0
         k = len(self.compared)
@@ -420,13 +437,15 @@ class FitPlan:
 
 @dataclass
 class UnitResult:
-    """What one unit of a job (one load case) produced; plain data, so it can travel."""
+    """What one unit of a job produced; plain data, so it can travel. A load case's unit has
+    ``fit`` and ``comparison``; the across-payload unit has ``across`` only."""
 
     index: int
-    fit: LoadCaseFit
-    comparison: ModelComparison
+    fit: LoadCaseFit | None
+    comparison: ModelComparison | None
     held_out: dict[str, list[tuple[str, float]]]
     """Per model, each cross-validation fold's label and held-out RMS error (N)."""
+    across: AcrossPayloadFit | None = None
 
 
 def plan_fit(runs: Sequence[Run], options: FitOptions = FitOptions()) -> FitPlan:  # noqa: B008
@@ -474,6 +493,8 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     FitCancelled
         When the progress callback returned ``True``.
     """
+    if index == len(plan.groups):
+        return _fit_across_unit(plan, index, progress)
     model, payload, members = plan.model, *plan.groups[index]
     fit = fit_load_case(model, members, plan.options, payload_kg=payload, load_case=index,
                         progress=progress)
@@ -513,6 +534,17 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     return UnitResult(index, fit, comparison, held_out)
 
 
+def _fit_across_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
+    """The across-payload unit: the joint fit over every load case, then its folds by payload."""
+    model = AcrossPayloadModel(plan.model)
+    aopt, notes = across_payload.across_options(plan.options, plan.model)
+    fit = fit_load_case(model, plan.unit_runs(index), replace(aopt, cross_validate=False),
+                        payload_kg=None, load_case=index, progress=progress)
+    across = across_payload.across_payload_fit(model, plan.groups, aopt, fit, progress,
+                                               load_case=index, notes=notes)
+    return UnitResult(index, None, None, {}, across=across)
+
+
 def assemble_report(plan: FitPlan, units: Sequence[UnitResult], *, elapsed_s: float,
                     warnings: Sequence[str] = ()) -> FitReport:
     """The report of ``plan`` from its units' results (any order; one per load case).
@@ -524,7 +556,8 @@ def assemble_report(plan: FitPlan, units: Sequence[UnitResult], *, elapsed_s: fl
     if missing or len(by_index) != len(units):
         raise ValueError(f"one result per load case expected; missing {missing}, "
                          f"got {sorted(u.index for u in units)}")
-    ordered = [by_index[i] for i in range(plan.n_units)]
+    ordered = [by_index[i] for i in range(len(plan.groups))]
+    across = by_index[len(plan.groups)].across if plan.across else None
     options, model, runs = plan.options, plan.model, plan.runs
     held_out: dict[str, list[tuple[str, float]]] = {model.name: []}
     for cm, _ in plan.compared:
@@ -551,7 +584,14 @@ def assemble_report(plan: FitPlan, units: Sequence[UnitResult], *, elapsed_s: fl
         elapsed_s=elapsed_s,
         warnings=[*plan.warnings, *warnings],
         model_choice=choice,
+        across_payload=None if across is None else _compared(across, [u.fit for u in ordered]),
     )
+
+
+def _compared(across: AcrossPayloadFit, load_cases: Sequence[LoadCaseFit]) -> AcrossPayloadFit:
+    rows = across_payload.compare_with_load_cases(across, load_cases)
+    return replace(across, comparison=rows,
+                   warnings=[*across.warnings, *across_payload.comparison_warnings(rows)])
 
 
 def fit_runs(
@@ -595,6 +635,7 @@ def fit_runs(
     progress = plan.job(callback, t0)
     units = [fit_unit(plan, i, progress) for i in range(plan.n_units)]
     note = progress.budget_warning(time.perf_counter() - t0)
-    progress.complete(units[-1].fit.cost_rms_N if units else None)
+    last = next((u.fit for u in reversed(units) if u.fit is not None), None)
+    progress.complete(last.cost_rms_N if last is not None else None)
     return assemble_report(plan, units, elapsed_s=time.perf_counter() - t0,
                            warnings=[note] if note else [])

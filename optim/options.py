@@ -173,6 +173,11 @@ class FitOptions:
         ``"whitened"`` (linear coefficients rotated and scaled by the data's normal matrix,
         nonlinear ones box-scaled; see :func:`optim.pso.whitened_space`) or ``"box"`` (every
         bound mapped to [-1, 1]).
+    payload_model
+        ``"per-load-case"``: one fit per payload. ``"linear"``: besides those, one model across
+        payloads whose every linear coefficient is a line in the semitrailer mass
+        (:class:`model.hitch.across_payload.AcrossPayloadModel`), fitted jointly over every load
+        case and validated leave-one-payload-out (:mod:`optim.across_payload`).
     """
 
     model: str = DEFAULT_MODEL
@@ -194,6 +199,7 @@ class FitOptions:
     polish: bool = True
     method: str = "auto"
     search_space: str = "whitened"
+    payload_model: str = "per-load-case"
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe settings (for the report, and to store a request; see :meth:`from_dict`)."""
@@ -219,6 +225,7 @@ class FitOptions:
             "polish": self.polish,
             "method": self.method,
             "search_space": self.search_space,
+            "payload_model": self.payload_model,
             "pso_constants": dict(pso.CLERC),
             "bh_strategy": "intermediate",
         }
@@ -461,8 +468,36 @@ def check(options: FitOptions, runs: Sequence[RunMeta]) -> HitchModel:
     _check_weights(options, [r.name for r in runs])
     _check_params(model, options)
     _check_payloads(runs, options.single_group)
+    _check_payload_model(options, model, runs)
     _check_roles(runs, [model, *compared])
     return model
+
+
+PAYLOAD_MODELS = ("per-load-case", "linear")
+"""The values of :attr:`FitOptions.payload_model`."""
+
+
+def _check_payload_model(options: FitOptions, model: HitchModel, runs: Sequence[RunMeta]) -> None:
+    if options.payload_model not in PAYLOAD_MODELS:
+        raise FitRequestError(f"unknown payload_model {options.payload_model!r}; expected "
+                              f"{' or '.join(PAYLOAD_MODELS)}", field="payload_model",
+                              kind="options")
+    if options.payload_model == "per-load-case":
+        return
+    if options.single_group:
+        raise FitRequestError("payload_model 'linear' fits a line across the payloads of the "
+                              "runs; it cannot be combined with single_group", field="payload_model",
+                              kind="options")
+    if model.n_static_nonlinear:
+        raise FitRequestError(f"payload_model 'linear' needs a model whose design columns do not "
+                              f"depend on nonlinear parameters; {model.name!r} has some",
+                              field="payload_model", kind="options")
+    payloads = sorted({round(float(r.payload_kg), 6) for r in runs if r.payload_kg is not None})
+    if len(payloads) < 2:
+        raise FitRequestError(
+            f"payload_model 'linear' needs runs of at least two payloads to fit a line through "
+            f"them; these runs have {', '.join(f'{p:g} kg' for p in payloads) or 'none'}",
+            field="payload_model", kind="options")
 
 
 def group_by_payload(runs: Sequence[Run], *, single_group: bool = False) -> list[tuple[float | None, list[Run]]]:

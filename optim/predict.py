@@ -3,9 +3,11 @@
 :class:`FittedModel` is read from a fit's report (``report.json`` or the dict a service stores),
 checked for what a prediction needs (the model, its options, one coefficient set per load case
 whose names are the model's parameters), and rebuilt with :func:`model.hitch.get_model`. A run
-gets the coefficients of the load case of its payload; a run whose payload is not a fitted load
-case, or that lacks a channel the model needs, is refused with a :class:`PredictionError` naming
-the fitted payloads or the channel.
+gets the coefficients of the load case of its payload; a run of another payload gets the fit's
+model across payloads when it has one (``payload_model="linear"``: the coefficients on their
+lines at the run's semitrailer mass, with a warning outside the fitted range), and is otherwise
+refused with a :class:`PredictionError` naming the fitted payloads; a run that lacks a channel
+the model needs is refused naming the channel.
 
 A prediction covers the whole run (a lag starts at its first sample). Its scores are those of the
 report (:func:`optim.metrics.per_run_metrics`) over the fit's window (``settings.window_s``), and
@@ -25,6 +27,7 @@ import numpy as np
 
 from model.errors import RunFormatError
 from model.hitch import HitchModel, StepKernel, get_model
+from model.hitch.across_payload import AcrossPayloadModel
 from model.run import DEFAULT_CHANNELS, Run
 from model.vehicle import semitrailer_mass_kg
 from optim import metrics
@@ -87,13 +90,16 @@ class RunPrediction:
     name, payload_kg, speed_kmh
         The run.
     load_case_payload_kg
-        The load case whose coefficients predicted it.
+        The load case whose coefficients predicted it (``None`` for the model across payloads).
+    predicted_by
+        ``"load-case"`` or ``"across-payload"``.
     semitrailer_mass_kg
         Tare + the run's payload (``None`` without a payload).
     fitted
         Whether the run is one of those the load case was fitted on (same name and bytes).
     parameters
-        The coefficients used.
+        The coefficients used (for the model across payloads: the base model's, on their lines
+        at the run's semitrailer mass).
     time_s, measured_N, predicted_N
         The whole run: sample times, measured F_xh (``None`` where the run has none), the
         prediction.
@@ -118,6 +124,7 @@ class RunPrediction:
     metrics: PerRunMetrics | None
     window_s: tuple[float | None, float | None] | None
     warnings: list[str] = field(default_factory=list)
+    predicted_by: str = "load-case"
 
     @property
     def residual_N(self) -> np.ndarray | None:
@@ -133,6 +140,7 @@ class RunPrediction:
             "payload_kg": self.payload_kg,
             "speed_kmh": self.speed_kmh,
             "load_case_payload_kg": self.load_case_payload_kg,
+            "predicted_by": self.predicted_by,
             "semitrailer_mass_kg": self.semitrailer_mass_kg,
             "fitted": self.fitted,
             "parameters": self.parameters,
@@ -209,6 +217,14 @@ class FittedModel:
         self.weights: dict[str, float] = {str(k): float(v)
                                           for k, v in (settings.get("weights") or {}).items()}
         self._inputs = {str(i.get("name")): i for i in self.report.inputs}
+        self.across_model: AcrossPayloadModel | None = None
+        if self.report.across_payload is not None:
+            self.across_model = AcrossPayloadModel(self.model)
+            have = tuple(self.report.across_payload.fit.parameters)
+            if set(have) != set(self.across_model.param_names):
+                raise ReportError(
+                    f"the report's model across payloads has parameters {', '.join(have)} but "
+                    f"now has {', '.join(self.across_model.param_names)}: fit the runs again")
 
     @classmethod
     def from_report(cls, report: Mapping[str, Any]) -> FittedModel:
@@ -251,6 +267,8 @@ class FittedModel:
         for lc in cases:
             if lc.payload_kg is not None and abs(lc.payload_kg - run.payload_kg) < 1e-6:
                 return lc
+        if self.report.across_payload is not None:
+            return self.report.across_payload.fit
         raise PredictionError(
             f"run {run.name!r} has a payload of {run.payload_kg:g} kg, which is not a load case "
             f"of this fit (fitted payloads: {fitted}) and the fit has no across-payload model; "
@@ -298,9 +316,28 @@ class FittedModel:
         """
         lc = self.load_case_for(run)
         self._check_channels(run)
-        fitted = self.is_fitted_run(run, lc)
-        theta = self.theta(lc)[None, :]
-        model = self.model
+        across = self.report.across_payload is not None and lc is self.report.across_payload.fit
+        warnings: list[str] = []
+        if across:
+            model: HitchModel = self.across_model
+            fitted = False
+            theta = np.array([lc.parameters[n] for n in model.param_names])[None, :]
+            m2 = self.across_model.semitrailer_mass_kg(run)
+            parameters = self.across_model.coefficients_at(theta[0], m2)
+            masses = self.report.across_payload.semitrailer_masses_kg
+            payloads = self.report.across_payload.payloads_kg
+            warnings.append(f"payload {run.payload_kg:g} kg is not a fitted load case: predicted "
+                            "by the model across payloads")
+            if not min(masses) - 1e-6 <= m2 <= max(masses) + 1e-6:
+                warnings.append(
+                    f"payload {run.payload_kg:g} kg (semitrailer mass {m2:g} kg) is outside the "
+                    f"fitted payloads {min(payloads):g}-{max(payloads):g} kg (semitrailer "
+                    f"{min(masses):g}-{max(masses):g} kg): the lines are extrapolated")
+        else:
+            model = self.model
+            fitted = self.is_fitted_run(run, lc)
+            theta = self.theta(lc)[None, :]
+            parameters = dict(lc.parameters)
         inputs = model.prepare(run)
         kernel = None
         if model.n_dynamic:
@@ -308,7 +345,6 @@ class FittedModel:
             kernel = StepKernel(model.response_kernel(theta_dyn, inputs.dt_s,
                                                       self._kernel_length(run, lc, fitted)))
         predicted = model.predict_inputs(theta, inputs, kernel=kernel)[0]
-        warnings: list[str] = []
         scores = None
         measured = run.hitch_fx_N
         if measured is not None:
@@ -325,12 +361,13 @@ class FittedModel:
             warnings.append("the run has no measured F_xh: no scores")
         return RunPrediction(
             name=run.name, payload_kg=run.payload_kg, speed_kmh=run.speed_kmh,
-            load_case_payload_kg=lc.payload_kg,
+            load_case_payload_kg=None if across else lc.payload_kg,
             semitrailer_mass_kg=(None if run.payload_kg is None
                                  else semitrailer_mass_kg(run.payload_kg, model.trailer_tare_kg)),
-            fitted=fitted, parameters=dict(lc.parameters), time_s=np.asarray(run.time_s),
+            fitted=fitted, parameters=parameters, time_s=np.asarray(run.time_s),
             measured_N=None if measured is None else np.asarray(measured),
-            predicted_N=predicted, metrics=scores, window_s=self.window_s, warnings=warnings)
+            predicted_N=predicted, metrics=scores, window_s=self.window_s, warnings=warnings,
+            predicted_by="across-payload" if across else "load-case")
 
     def predict(self, runs: Sequence[Run]) -> list[RunPrediction]:
         """:meth:`predict_run` of each run; every run is checked before any is predicted."""
@@ -355,6 +392,7 @@ def predictions_document(fitted: FittedModel, predictions: Sequence[RunPredictio
         "model": fitted.model.name,
         "model_options": fitted.report.model_options,
         "fitted_payloads_kg": fitted.fitted_payloads_kg,
+        "across_payload": fitted.report.across_payload is not None,
         "window_s": None if fitted.window_s is None else list(fitted.window_s),
         "predictions": items,
     }

@@ -47,7 +47,7 @@ from optim.document import (
     fmt_sci,
     fmt_speed,
 )
-from optim.result import FitReport, LoadCaseFit, ModelComparison
+from optim.result import AcrossPayloadFit, FitReport, LoadCaseFit, ModelComparison
 
 __all__ = [
     "fit_report",
@@ -408,6 +408,53 @@ def fit_report(lc: LoadCaseFit, comp: ModelComparison | None = None) -> str:
     return blocks_to_markdown(load_case_blocks(lc, comp, level=1))
 
 
+def across_payload_blocks(ap: AcrossPayloadFit, *, level: int = 2) -> list[Block]:
+    """The model across payloads: its lines, their fit, leave-one-payload-out, and how it
+    compares with the per-load-case fits."""
+    fit = ap.fit
+    masses = ", ".join(f"{p:g} kg ({m:g} kg)" for p, m in zip(ap.payloads_kg,
+                                                               ap.semitrailer_masses_kg, strict=True))
+    blocks: list[Block] = [
+        Heading(level, "One model across payloads"),
+        Paragraph(
+            "Every coefficient of the model as a line in the semitrailer mass m2 (tare "
+            f"{ap.trailer_tare_kg:g} kg + payload): theta(m2) = theta_0 + theta_m2 * m2, fitted "
+            f"jointly over every load case's runs; payloads (semitrailer masses): {masses}. "
+            f"Cost (RMS residual) {fmt_sci(fit.cost_rms_N)} N over {fit.n_samples} samples."),
+    ]
+    notes = [*ap.warnings, *fit.warnings]
+    if notes:
+        blocks.append(Bullets(tuple(notes), kind="warning"))
+    blocks.append(_coefficients(fit))
+    if ap.leave_one_payload_out:
+        blocks += [
+            Heading(level + 1, "Leave one payload out"),
+            Paragraph("Fitted without each payload in turn and scored on the payload left out: "
+                      "how well the lines predict a load that was not simulated."),
+            Table(("held out", "semitrailer mass", "NRMSE (%)", "RMSE (N)", "runs"),
+                  tuple((fmt_payload(f.payload_kg), f"{f.semitrailer_mass_kg:g} kg",
+                         fmt_fix(f.nrmse_pct), fmt_sci(f.rmse_N),
+                         ", ".join(p.name for p in f.per_run))
+                        for f in ap.leave_one_payload_out), "lrrrl"),
+        ]
+    if ap.comparison:
+        blocks += [
+            Heading(level + 1, "Against the per-load-case fits"),
+            Paragraph("NRMSE (%) per payload, over its runs: the lines with the payload left out "
+                      "and fitted on it, beside the payload's own fit and its leave-one-speed-out "
+                      "cross-validation."),
+            Table(("payload", "lines, payload left out", "lines, fitted", "own fit",
+                   "own fit, speed left out"),
+                  tuple((fmt_payload(c["payload_kg"]),
+                         fmt_fix(c["leave_one_payload_out_nrmse_pct"]),
+                         fmt_fix(c["across_payload_nrmse_pct"]),
+                         fmt_fix(c["per_load_case_nrmse_pct"]),
+                         fmt_fix(c["per_load_case_cv_nrmse_pct"])) for c in ap.comparison),
+                  "lrrrr"),
+        ]
+    return blocks
+
+
 def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping | None = None,
                   plots: Mapping[str, str] | None = None) -> list[Block]:
     """Everything of the report as blocks (see the module docstring)."""
@@ -470,6 +517,9 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
 
     for lc in report.load_cases:
         blocks += load_case_blocks(lc, comparisons.get(lc.payload_kg), plots=plots)
+
+    if report.across_payload is not None:
+        blocks += across_payload_blocks(report.across_payload)
 
     if analysis is not None:
         blocks += analysis_blocks(analysis, level=2, plots=plots)

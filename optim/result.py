@@ -39,6 +39,7 @@ from model.jsonsafe import json_safe
 
 __all__ = [
     "REPORT_SCHEMA_VERSION",
+    "AcrossPayloadFit",
     "CrossValidationFold",
     "FitCancelled",
     "FitInputError",
@@ -47,6 +48,7 @@ __all__ = [
     "LoadCaseFit",
     "ModelComparison",
     "PSOInfo",
+    "PayloadFold",
     "PerRunMetrics",
     "PolishInfo",
 ]
@@ -528,6 +530,98 @@ class ModelComparison:
 
 
 @dataclass
+class PayloadFold:
+    """Leave-one-payload-out: the across-payload model fitted without one payload, scored on it.
+
+    Attributes
+    ----------
+    payload_kg, semitrailer_mass_kg
+        The held-out load case.
+    per_run
+        Its runs' scores with the coefficients fitted on the other payloads.
+    nrmse_pct, rmse_N
+        Over all its runs' samples together.
+    parameters
+        The coefficients fitted without it.
+    """
+
+    payload_kg: float
+    semitrailer_mass_kg: float
+    per_run: list[PerRunMetrics]
+    nrmse_pct: float
+    rmse_N: float
+    parameters: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PayloadFold:
+        return cls(
+            payload_kg=float(d["payload_kg"]),
+            semitrailer_mass_kg=float(d["semitrailer_mass_kg"]),
+            per_run=[PerRunMetrics.from_dict(p) for p in d.get("per_run", [])],
+            nrmse_pct=_nan_if_none(d["nrmse_pct"]),
+            rmse_N=_nan_if_none(d["rmse_N"]),
+            parameters={k: _nan_if_none(v) for k, v in d.get("parameters", {}).items()},
+        )
+
+
+@dataclass
+class AcrossPayloadFit:
+    """One model across payloads (fit option ``payload_model="linear"``).
+
+    Every linear coefficient of the base model is ``theta_k(m2) = theta_k_0 + theta_k_m2 m2``
+    with ``m2`` the semitrailer mass (tare + payload); the nonlinear ones are shared.
+
+    Attributes
+    ----------
+    fit
+        The joint fit over every load case's runs (parameters ``A21_0``, ``A21_m2``, ...; its
+        ``payload_kg`` is ``None``).
+    trailer_tare_kg
+        The tare ``m2`` is formed with.
+    payloads_kg, semitrailer_masses_kg
+        The fitted load cases; predictions outside their range carry a warning.
+    leave_one_payload_out
+        One fold per payload (none with fewer than three payloads: a line fitted to one payload
+        is not determined).
+    comparison
+        Per payload: ``payload_kg``, ``leave_one_payload_out_nrmse_pct`` (this model, the
+        payload unseen), ``per_load_case_cv_nrmse_pct`` (the mean of that load case's own
+        leave-one-speed-out folds, ``None`` without them), ``per_load_case_nrmse_pct`` and
+        ``across_payload_nrmse_pct`` (fitted on it: the per-load-case fit's and this model's).
+    warnings
+        About this fit.
+    """
+
+    fit: LoadCaseFit
+    trailer_tare_kg: float
+    payloads_kg: list[float]
+    semitrailer_masses_kg: list[float]
+    leave_one_payload_out: list[PayloadFold] = field(default_factory=list)
+    comparison: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return json_safe(d)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> AcrossPayloadFit:
+        return cls(
+            fit=LoadCaseFit.from_dict(d["fit"]),
+            trailer_tare_kg=float(d["trailer_tare_kg"]),
+            payloads_kg=[float(p) for p in d["payloads_kg"]],
+            semitrailer_masses_kg=[float(m) for m in d["semitrailer_masses_kg"]],
+            leave_one_payload_out=[PayloadFold.from_dict(f)
+                                   for f in d.get("leave_one_payload_out", [])],
+            comparison=[dict(c) for c in d.get("comparison", [])],
+            warnings=[str(w) for w in d.get("warnings", [])],
+        )
+
+
+@dataclass
 class FitReport:
     """Everything a fit produced, one :class:`LoadCaseFit` per load case.
 
@@ -560,6 +654,8 @@ class FitReport:
         and compared models ranked by leave-one-speed-out error, paired differences with
         standard errors, and whether extra parameters pay for themselves; ``None`` without
         cross-validation or without a compared model.
+    across_payload
+        The one model across payloads (``payload_model="linear"``), else ``None``.
     """
 
     model: str
@@ -574,6 +670,7 @@ class FitReport:
     elapsed_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
     model_choice: dict[str, Any] | None = None
+    across_payload: AcrossPayloadFit | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -594,6 +691,8 @@ class FitReport:
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             warnings=[str(w) for w in d.get("warnings", [])],
             model_choice=None if d.get("model_choice") is None else dict(d["model_choice"]),
+            across_payload=(None if d.get("across_payload") is None
+                            else AcrossPayloadFit.from_dict(d["across_payload"])),
         )
 
     def load_case(self, payload_kg: float | None) -> LoadCaseFit:

@@ -194,7 +194,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--single-group", action="store_true",
                         help="fit all runs together, payload or not")
     parser.add_argument("--no-cross-validation", action="store_true",
-                        help="skip leave-one-speed-out cross-validation")
+                        help="skip leave-one-speed-out (and leave-one-payload-out) "
+                        "cross-validation")
+    parser.add_argument("--payload-model", choices=("per-load-case", "linear"),
+                        default="per-load-case",
+                        help="linear: also one model across payloads, every coefficient a line "
+                        "in the semitrailer mass (predicts payloads not fitted)")
     parser.add_argument("--time-budget", type=float_arg, metavar="S",
                         help="wall-time budget of the whole job: load cases, restarts, compared models, cross-validation (s)")
     parser.add_argument("--embed-plots", action="store_true",
@@ -219,6 +224,7 @@ def _fit_options(args: argparse.Namespace):
     kw["weights"] = dict(args.weight)
     kw["single_group"] = args.single_group
     kw["cross_validate"] = not args.no_cross_validation
+    kw["payload_model"] = args.payload_model
     if args.time_budget is not None:
         kw["time_budget_s"] = args.time_budget
     return FitOptions(**kw)

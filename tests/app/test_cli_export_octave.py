@@ -135,3 +135,57 @@ def test_predict_and_export_on_the_command_line(reference_dir, tmp_path):
     r = _hitchfit("export", report, "--format", "json", "--out", tmp_path / "model.json")
     assert r.returncode == 0
     assert json.loads((tmp_path / "model.json").read_text())["model"] == "velocity"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["velocity", "lagged"])
+def test_the_model_across_payloads_in_octave_predicts_an_unfitted_payload_as_hitchfit(
+        name, reference_dir, tmp_path):
+    """Fit 10/20/30 t with one model across payloads, predict a 25 t run nobody fitted, and get
+    the same force from the exported function at m2 = 8 730 + 25 000 kg."""
+    octave = _octave()
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    for p in ("10080", "20080", "30080"):
+        shutil.copy(reference_dir / f"BR{p}.csv", runs / f"BR{p}.csv")
+    r = _hitchfit("fit", runs, "--out", tmp_path / "fit", "--model", name,
+                  "--payload-model", "linear", *FAST)
+    assert r.returncode == 0, r.stderr
+    report = tmp_path / "fit" / "report.json"
+    assert json.loads(report.read_text())["across_payload"]["payloads_kg"] == [10000, 20000, 30000]
+    r = _hitchfit("generate", tmp_path / "new", "--payloads", "25000", "--speeds", "80")
+    assert r.returncode == 0, r.stderr
+    run_file = tmp_path / "new" / "BR25080.csv"
+    r = _hitchfit("predict", report, run_file, "--out", tmp_path / "pred", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["predictions"][0]["predicted_by"] == "across-payload"
+    with open(tmp_path / "pred" / "BR25080.csv", newline="") as fh:
+        predicted = np.array([float(row["predicted_N"]) for row in csv.DictReader(fh)])
+
+    r = _hitchfit("export", report, "--format", "matlab", "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    fname = "hitchfit_" + name
+    text = (tmp_path / f"{fname}.m").read_text()
+    assert "p = P0 + Pm2 * m2;" in text
+    (run,) = load_runs([run_file])
+    inputs = np.column_stack([run.speed_mps, run.accel_mps2, run.displacement_m, run.hitch_fz_N,
+                              run.brake_MPa])
+    np.savetxt(tmp_path / "inputs.csv", inputs, delimiter=",", fmt="%.17g")
+    script = (f"d = dlmread('inputs.csv', ','); "
+              f"F = {fname}(d(:,1), d(:,2), d(:,3), d(:,4), d(:,5), 33730); "
+              "fid = fopen('out.txt', 'w'); fprintf(fid, '%.17g\\n', F); fclose(fid);")
+    o = subprocess.run([octave, "--no-gui", "--norc", "--quiet", "--eval", script],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert o.returncode == 0, o.stderr
+    got = np.loadtxt(tmp_path / "out.txt")
+    rel = float(np.max(np.abs(got - predicted)) / np.max(np.abs(predicted)))
+    print(f"\noctave vs hitchfit predict, {name} across payloads at 25 t: largest relative "
+          f"difference {rel:.3g}")
+    assert rel <= TOLERANCE["dynamic" if name == "lagged" else "static"]
+
+    r = _hitchfit("export", report, "--format", "csv", "--out", tmp_path / "model.csv")
+    assert r.returncode == 0, r.stderr
+    with open(tmp_path / "model.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [row["kind"] for row in rows] == ["load-case"] * 3 + ["across-payload"]
+    assert rows[-1]["A22_m2"] and not rows[0]["A22_m2"]
