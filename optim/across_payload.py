@@ -161,9 +161,10 @@ def comparison_warnings(rows: Sequence[dict[str, Any]]) -> list[str]:
         return []
     listed = ", ".join(f"{p:g} kg {a:.3g} % against {b:.3g} %" for p, a, b in bad)
     return [f"leave-one-payload-out errors far above the load cases' own cross-validation "
-            f"({listed}): with a payload left out, the lines through the others are poorly "
-            "determined (each load case's coefficients are correlated), so predictions at "
-            "payloads not fitted may be off by this much; fit more payloads"]
+            f"({listed}): the lines through the payloads left in are poorly determined (each "
+            "load case's coefficients are correlated), and the lines through all of them rest "
+            "on one payload more; check predictions at a payload not fitted against a run "
+            "simulated there, and fit more payloads to narrow it"]
 
 
 def compare_with_load_cases(across: AcrossPayloadFit,

@@ -50,6 +50,8 @@ from optim.document import (
 from optim.result import AcrossPayloadFit, FitReport, LoadCaseFit, ModelComparison
 
 __all__ = [
+    "across_payload_blocks",
+    "across_payload_text",
     "fit_report",
     "load_case_blocks",
     "per_run_csv",
@@ -406,6 +408,22 @@ def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, le
 def fit_report(lc: LoadCaseFit, comp: ModelComparison | None = None) -> str:
     """One load case's report as Markdown text (see :func:`load_case_blocks`)."""
     return blocks_to_markdown(load_case_blocks(lc, comp, level=1))
+
+
+def across_payload_text(report: FitReport) -> str:
+    """The model across payloads in a few lines for a terminal ('' without one)."""
+    ap = report.across_payload
+    if ap is None:
+        return ""
+    lines = [f"one model across payloads ({', '.join(f'{p / 1e3:g} t' for p in ap.payloads_kg)}): "
+             f"cost {fmt_sci(ap.fit.cost_rms_N)} N"]
+    for c in ap.comparison:
+        lines.append(
+            f"  {fmt_payload(c['payload_kg'])}: NRMSE {fmt_fix(c['across_payload_nrmse_pct'])} % "
+            f"fitted, {fmt_fix(c['leave_one_payload_out_nrmse_pct'])} % with the payload left "
+            f"out (own fit {fmt_fix(c['per_load_case_nrmse_pct'])} %)")
+    lines += [f"  warning: {w}" for w in ap.warnings]
+    return "\n".join(lines) + "\n"
 
 
 def across_payload_blocks(ap: AcrossPayloadFit, *, level: int = 2) -> list[Block]:

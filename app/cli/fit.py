@@ -233,7 +233,7 @@ def _fit_options(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     from optim.fit import fit_runs
     from optim.options import check
-    from optim.report import table3_text, write_report
+    from optim.report import across_payload_text, table3_text, write_report
     from optim.result import FitInputError
 
     try:
@@ -253,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         return write_error("fit", exc, args.out)
     sys.stdout.write(table3_text(report))
+    sys.stdout.write(across_payload_text(report))
     print(f"\nwrote report.json, report.md, report.html, runs.csv and {plots_written(written)} "
           f"plots to {args.out}")
     return 0

@@ -96,12 +96,15 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"model {fitted.model.name}; fitted payloads "
           + ", ".join("all" if p is None else f"{p:g} kg" for p in fitted.fitted_payloads_kg)
+          + ("; one model across payloads (lines in the semitrailer mass)"
+             if fitted.across_model is not None else "")
           + ("" if fitted.window_s is None else f"; scores over {fitted.window_s} s after brake onset"))
     print(f"{'run':<16} {'load case':>10} {'fitted':>6} {'RMS model N':>12} {'RMS meas. N':>12} "
           f"{'NRMSE %':>8} {'R2':>8}")
     for p in predictions:
         m = p.metrics
-        case = "all" if p.load_case_payload_kg is None else f"{p.load_case_payload_kg / 1e3:g} t"
+        case = ("lines" if p.predicted_by == "across-payload" else "all"
+                if p.load_case_payload_kg is None else f"{p.load_case_payload_kg / 1e3:g} t")
         print(f"{p.name:<16} {case:>10} {'yes' if p.fitted else 'no':>6} "
               f"{_fmt(m and m.rms_model_N, '12.4g')} {_fmt(m and m.rms_reference_N, '12.4g')} "
               f"{_fmt(m and m.nrmse_pct, '8.3f')} {_fmt(m and m.r2, '8.4f')}")

@@ -52,3 +52,29 @@ def test_the_walkthrough_works_from_an_unconfigured_server(tmp_path):
         assert not (work / "report.log").exists()
     finally:
         server.stop()
+
+
+def test_the_fitted_model_section_predicts_25_t_and_octave_agrees(tmp_path):
+    """The README's "Use the fitted model" commands as pasted, then its check.m in Octave."""
+    from service_helpers import require_tool
+
+    text = README.read_text()
+    start = text.index("## Use the fitted model")
+    section = text[start:text.index("\n## ", start + 10)]
+    (sh,) = re.findall(r"```sh\n(.*?)```", section, flags=re.S)
+    (matlab,) = re.findall(r"```matlab\n(.*?)```", section, flags=re.S)
+    octave = require_tool(("octave-cli", "octave"), "GNU Octave (Debian package octave) is not "
+                          "installed", "HITCHFIT_REQUIRE_OCTAVE")
+    env = {**os.environ, "PATH": f"{Path(hitchfit_exe()).parent}:{os.environ['PATH']}"}
+    done = subprocess.run(["bash", "-euo", "pipefail", "-c", sh], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=900, check=False)
+    assert done.returncode == 0, f"{sh}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
+    assert "across" in done.stdout + done.stderr  # predict says the lines predicted it
+    (tmp_path / "check.m").write_text(matlab)
+    done = subprocess.run([octave, "--no-gui", "--norc", "--quiet", "check.m"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    difference = float(re.findall(r"ans\s*=\s*(\S+)", done.stdout)[-1])
+    peak = max(abs(float(line.split(",")[2]))
+               for line in (tmp_path / "pred" / "BR25080.csv").read_text().splitlines()[1:])
+    assert difference <= 1e-9 * peak, (difference, peak)
