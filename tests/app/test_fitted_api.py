@@ -125,3 +125,33 @@ def test_bad_export_and_prediction_requests_are_problems(client, run_files):
     assert wait_for_fit(client, running, timeout_s=30)["status"] == "cancelled"
     r = client.get(f"/fits/{running}/export")
     assert r.status_code == 409 and "cancelled" in r.json()["detail"]
+
+
+@pytest.mark.slow
+def test_payload_model_linear_over_rest_predicts_a_payload_not_fitted(client, run_files):
+    ids = [_upload(client, run_files, p, s) for p in (10000, 20000, 30000) for s in (60, 100)]
+    r = client.post("/fits", json={"run_ids": ids, **QUICK, "payload_model": "linear"})
+    assert r.status_code == 202, r.text
+    assert r.json()["request"]["payload_model"] == "linear"
+    fit = wait_for_fit(client, r.json()["id"])
+    assert fit["status"] == "succeeded", fit["error"]
+    across = fit["report"]["across_payload"]
+    assert across["payloads_kg"] == [10000, 20000, 30000] and len(across["fit"]["runs"]) == 6
+    new = _upload(client, run_files, 25000, 80)
+    r = client.post(f"/fits/{fit['id']}/predictions", json={"run_ids": [new]})
+    assert r.status_code == 200, r.text
+    (pred,) = r.json()["predictions"]
+    assert pred["predicted_by"] == "across-payload" and pred["load_case_payload_kg"] is None
+    assert pred["metrics"]["nrmse_pct"] > 0
+    e = client.get(f"/fits/{fit['id']}/export", params={"format": "csv"})
+    assert e.status_code == 200 and e.text.splitlines()[-1].startswith("velocity,across-payload")
+
+
+def test_a_bad_payload_model_is_a_422_naming_the_field(client, run_files):
+    ids = [_upload(client, run_files, 10000, s) for s in (60, 100)]
+    r = client.post("/fits", json={"run_ids": ids, **QUICK, "payload_model": "linear"})
+    assert r.status_code == 422, r.text
+    assert "at least two payloads" in r.json()["detail"]
+    assert r.json()["field"] == "payload_model"
+    r = client.post("/fits", json={"run_ids": ids, **QUICK, "payload_model": "cubic"})
+    assert r.status_code == 422
