@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from model import csvsafe
+from model.hitch.across_payload import SLOPE_SUFFIX, AcrossPayloadModel
 from model.run import Run
 from optim import plots as plotting
 from optim.analysis import LoadTransferAnalysis, analyze_runs
@@ -189,6 +190,8 @@ def _parameter_descriptions(lc: LoadCaseFit) -> dict[str, str]:
         from model.hitch import get_model
 
         model = get_model(lc.model, **dict(lc.model_options or {}))
+        if lc.payload_kg is None and any(n.endswith(SLOPE_SUFFIX) for n in lc.parameters):
+            model = AcrossPayloadModel(model)  # the lines of a model across payloads
     except Exception:  # noqa: BLE001 - a report from another version must still render
         return {}
     return {p.name: p.description for p in model.parameters}
