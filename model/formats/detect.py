@@ -177,7 +177,7 @@ def _pair(files: Mapping[str, bytes]) -> tuple[str, str, str | None]:
         listed = ", ".join(_name(n) for n in primaries)
         raise RunFormatError(
             f"mismatched files: {listed} are each a run of their own; give one run at a time "
-            "(one CSV or MAT file, an .erd with its .bin, or a .vs with its .vsb)",
+            "(one CSV, MAT or MDF file, an .erd with its .bin, or a .vs with its .vsb)",
             source=_name(primaries[0]),
         )
     if not primaries:
@@ -238,7 +238,7 @@ def _pair(files: Mapping[str, bytes]) -> tuple[str, str, str | None]:
 def detect_format(files: Mapping[str, bytes]) -> str:
     """The format of an upload (one of :data:`FORMATS`), by content.
 
-    ``files`` maps file names to bytes: one CSV or MAT file, or an ``.erd`` with its ``.bin``, or a
+    ``files`` maps file names to bytes: one CSV, MAT or MDF file, or an ``.erd`` with its ``.bin``, or a
     ``.vs`` with its ``.vsb`` (whose header says whether it is ``vs32`` or ``vs64``).
     """
     kind, _, sibling = _pair(files)
