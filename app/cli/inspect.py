@@ -15,7 +15,7 @@ from app.cli._args import float_arg, key_value
 from app.cli._zips import is_zip_path, zip_runs
 from model.errors import RunFormatError
 from model.formats import expand_inputs, read_raw
-from model.run import DEFAULT_CHANNELS, ROLE_QUANTITIES, Run, build_run
+from model.run import ROLE_QUANTITIES, Run, build_run
 from model.summary import summarize
 
 HELP = "show format, samples, channels, load case and braking figures of run files"
@@ -78,7 +78,7 @@ def _record(one: Run) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     channel_map = dict(args.channel)
-    unknown = sorted(set(channel_map) - set(DEFAULT_CHANNELS))
+    unknown = sorted(set(channel_map) - set(ROLE_QUANTITIES))
     if unknown:
         print(f"hitchfit: error: unknown channel role(s) {', '.join(map(repr, unknown))}; "
               f"expected some of {', '.join(ROLE_QUANTITIES)}", file=sys.stderr)

@@ -81,6 +81,16 @@ def test_options_override_name_and_channels(runs_dir):
     assert "disagrees with the speed channel" in proc.stderr  # 65 given, 60 at brake onset
 
 
+def test_every_role_can_be_mapped_the_tyre_forces_too(runs_dir):
+    # tyre_fx has no single default channel (it sums the tractor's wheels), so it is not in
+    # DEFAULT_CHANNELS; it is a role all the same.
+    proc = _run("--json", "--channel", "tyre_fx=Fx_H2", runs_dir / "BR10060.csv")
+    assert proc.returncode == 0, proc.stderr
+    proc = _run("--channel", "tyre_fx=Nope", runs_dir / "BR10060.csv")
+    assert proc.returncode != 0 and "unknown channel role" not in proc.stderr
+    assert "Nope" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_table_for_humans_on_the_samples(samples_dir):
     proc = _run(samples_dir / "vs-trucksim2020" / "Road_e1aa556b.vs",
                 samples_dir / "csv-trucksim-excerpts" / "truck-trailer-2022_first-row.csv")
