@@ -44,15 +44,17 @@ def _advice(path: Path, *, read_only: bool) -> str:
             "HITCHFIT_DATA_DIR, to a larger one)")
 
 
-def storage_full(exc: OSError, directory: Path, what: str) -> StorageFull:
-    """The error for ``exc``, an :data:`NO_SPACE_ERRNOS` failure writing ``what`` under ``directory``."""
+def storage_full(exc: OSError, directory: Path, what: str, *,
+                 outcome: str = "nothing was stored", retry: str = "retry") -> StorageFull:
+    """The error for ``exc``, an :data:`NO_SPACE_ERRNOS` failure writing ``what`` under
+    ``directory``: what became of the request (``outcome``) and what to do again (``retry``)."""
     read_only = exc.errno == errno.EROFS
     free = _free_bytes(directory)
     cause = "the file system is read-only" if read_only else (
         "the disk is full" if exc.errno == errno.ENOSPC else "the disk quota is exhausted")
     return StorageFull(
         f"{what} could not be written to {directory}: {cause} ({os.strerror(exc.errno or 0)}); "
-        f"nothing was stored. {_advice(directory, read_only=read_only).capitalize()}, then retry",
+        f"{outcome}. {_advice(directory, read_only=read_only).capitalize()}, then {retry}",
         directory=str(directory), free_bytes=free)
 
 

@@ -37,6 +37,7 @@ from app import fit_store, scratch
 from app.blobs import BlobStore
 from app.db import make_engine, make_sessionmaker
 from app.errors import RunBytesLost
+from app.storage import NO_SPACE_ERRNOS, storage_full
 from model.jsonsafe import json_safe
 
 __all__ = ["WorkerConfig", "execute_fit", "init_worker", "pooled_cost_rms_N", "warm_worker"]
@@ -246,6 +247,16 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
         # RunBytesLost: a run's stored bytes are gone (its message says which and what to do).
         shutil.rmtree(partial, ignore_errors=True)
         return _failed(factory, claim, f"the fit could not run: {exc}")
+    except OSError as exc:
+        shutil.rmtree(partial, ignore_errors=True)
+        if exc.errno not in NO_SPACE_ERRNOS:
+            log.error("fit %s failed:\n%s", job_id, traceback.format_exc())
+            return _failed(factory, claim, f"internal error during the fit ({type(exc).__name__}: "
+                           f"{exc}); this is a bug in hitchfit, please report it with the fit id")
+        # A full or read-only disk is the storage's condition, not a bug: say where and what to do.
+        return _failed(factory, claim, storage_full(
+            exc, out_root, "the fit's report", outcome="the fit's result was not kept",
+            retry="start the fit again").message)
     except Exception as exc:
         shutil.rmtree(partial, ignore_errors=True)
         log.error("fit %s failed:\n%s", job_id, traceback.format_exc())

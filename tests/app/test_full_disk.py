@@ -154,3 +154,22 @@ def test_upload_with_the_sqlite_disk_full_is_a_507_naming_the_database(make_clie
     assert health["storage"]["database_dir"]["writable"] is False
     filler.unlink()
     assert upload(client, run_files("BR10060", 10000, 60)).status_code == 201
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_a_fit_whose_report_finds_the_disk_full_fails_saying_so(make_client, run_files,
+                                                               small_disk, tmp_path):
+    data = small_disk / "data"
+    client = make_client(data_dir=data, database_url=f"sqlite:///{tmp_path / 'hitchfit.db'}")
+    ids = [upload(client, run_files(f"BR10{s:03d}", 10000, s)).json()["id"] for s in (60, 80)]
+    filler = _fill(small_disk)
+    r = client.post("/fits", json={"run_ids": ids, **QUICK})
+    assert r.status_code == 202, r.text  # the database has room: the fit is recorded and runs
+    fit = wait_for_fit(client, r.json()["id"])
+    assert fit["status"] == "failed"
+    assert "could not be written to" in fit["error"] and str(data / "fits") in fit["error"]
+    assert "the disk is full" in fit["error"] and "start the fit again" in fit["error"]
+    assert "bug" not in fit["error"]
+    filler.unlink()
+    again = client.post("/fits", json={"run_ids": ids, **QUICK})
+    assert wait_for_fit(client, again.json()["id"])["status"] == "succeeded"
