@@ -40,6 +40,22 @@ def _hitchfit(*args, cwd=None) -> subprocess.CompletedProcess:
                           cwd=cwd, timeout=600)
 
 
+def _in_octave(octave: str, fname: str, run_file, m2_kg: float, cwd) -> np.ndarray:
+    """The exported function ``fname`` (an .m file in ``cwd``) on ``run_file``'s SI inputs at
+    semitrailer mass ``m2_kg``, run in Octave."""
+    (run,) = load_runs([run_file])
+    inputs = np.column_stack([run.speed_mps, run.accel_mps2, run.displacement_m, run.hitch_fz_N,
+                              run.brake_MPa])
+    np.savetxt(cwd / "inputs.csv", inputs, delimiter=",", fmt="%.17g")
+    script = (f"d = dlmread('inputs.csv', ','); "
+              f"F = {fname}(d(:,1), d(:,2), d(:,3), d(:,4), d(:,5), {m2_kg:.17g}); "
+              "fid = fopen('out.txt', 'w'); fprintf(fid, '%.17g\\n', F); fclose(fid);")
+    o = subprocess.run([octave, "--no-gui", "--norc", "--quiet", "--eval", script],
+                       cwd=cwd, capture_output=True, text=True, timeout=300)
+    assert o.returncode == 0, o.stderr
+    return np.loadtxt(cwd / "out.txt")
+
+
 @pytest.fixture(scope="module")
 def reports(reference_dir, tmp_path_factory):
     """(model, options) index -> report.json of a quick fit of two reference runs (10 t and 20 t
@@ -76,17 +92,7 @@ def test_the_exported_matlab_function_reproduces_hitchfit_predict_in_octave(
     fname = "hitchfit_" + name.replace("-", "_")
     assert (tmp_path / f"{fname}.m").is_file()
 
-    (run,) = load_runs([run_file])
-    inputs = np.column_stack([run.speed_mps, run.accel_mps2, run.displacement_m, run.hitch_fz_N,
-                              run.brake_MPa])
-    np.savetxt(tmp_path / "inputs.csv", inputs, delimiter=",", fmt="%.17g")
-    script = (f"d = dlmread('inputs.csv', ','); "
-              f"F = {fname}(d(:,1), d(:,2), d(:,3), d(:,4), d(:,5), 28730); "
-              "fid = fopen('out.txt', 'w'); fprintf(fid, '%.17g\\n', F); fclose(fid);")
-    o = subprocess.run([octave, "--no-gui", "--norc", "--quiet", "--eval", script],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert o.returncode == 0, o.stderr
-    got = np.loadtxt(tmp_path / "out.txt")
+    got = _in_octave(octave, fname, run_file, 28730, tmp_path)
     assert got.shape == predicted.shape
     rel = float(np.max(np.abs(got - predicted)) / np.max(np.abs(predicted)))
     kind = "dynamic" if get_model(name, **options).n_dynamic else "static"
@@ -94,11 +100,8 @@ def test_the_exported_matlab_function_reproduces_hitchfit_predict_in_octave(
           f"{rel:.3g}")
     assert rel <= TOLERANCE[kind]
     # m2 chose the 20 t load case (28 730 kg): another load case's coefficients differ clearly
-    o = subprocess.run([octave, "--no-gui", "--norc", "--quiet", "--eval",
-                        script.replace("28730", "18730")],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert o.returncode == 0, o.stderr
-    assert np.max(np.abs(np.loadtxt(tmp_path / "out.txt") - predicted)) > 1e-3 * np.max(
+    other = _in_octave(octave, fname, run_file, 18730, tmp_path)
+    assert np.max(np.abs(other - predicted)) > 1e-3 * np.max(
         np.abs(predicted))
 
 
@@ -167,17 +170,7 @@ def test_the_model_across_payloads_in_octave_predicts_an_unfitted_payload_as_hit
     fname = "hitchfit_" + name
     text = (tmp_path / f"{fname}.m").read_text()
     assert "p = P0 + Pm2 * m2;" in text
-    (run,) = load_runs([run_file])
-    inputs = np.column_stack([run.speed_mps, run.accel_mps2, run.displacement_m, run.hitch_fz_N,
-                              run.brake_MPa])
-    np.savetxt(tmp_path / "inputs.csv", inputs, delimiter=",", fmt="%.17g")
-    script = (f"d = dlmread('inputs.csv', ','); "
-              f"F = {fname}(d(:,1), d(:,2), d(:,3), d(:,4), d(:,5), 33730); "
-              "fid = fopen('out.txt', 'w'); fprintf(fid, '%.17g\\n', F); fclose(fid);")
-    o = subprocess.run([octave, "--no-gui", "--norc", "--quiet", "--eval", script],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert o.returncode == 0, o.stderr
-    got = np.loadtxt(tmp_path / "out.txt")
+    got = _in_octave(octave, fname, run_file, 8730 + 25000, tmp_path)
     rel = float(np.max(np.abs(got - predicted)) / np.max(np.abs(predicted)))
     print(f"\noctave vs hitchfit predict, {name} across payloads at 25 t: largest relative "
           f"difference {rel:.3g}")
