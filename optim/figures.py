@@ -18,8 +18,10 @@ Agg buffer by :func:`png_bytes`.
 
 from __future__ import annotations
 
+import io
 import math
 import struct
+import threading
 import zlib
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -34,7 +36,9 @@ from matplotlib.transforms import blended_transform_factory
 
 __all__ = [
     "DPI",
+    "PLOT_FORMATS",
     "PixelColumns",
+    "figure_bytes",
     "grid",
     "mark_reusable",
     "new_figure",
@@ -348,21 +352,51 @@ def ready_to_save(fig: Figure):
         yield
 
 
-def save_figure(fig: Figure, out_dir: str | Path, name: str) -> tuple[Path, Path]:
-    """Write ``fig`` as ``<out_dir>/<name>.png`` and ``.svg``; returns both paths.
+PLOT_FORMATS = ("png", "svg")
+"""The file formats a figure can be written in."""
+
+_SVG_SALT_LOCK = threading.Lock()
+# matplotlib reads the SVG id salt from its global rcParams while it writes, and rc_context
+# puts the old value back when it ends: two threads saving SVGs at once could restore the
+# random salt under the other's feet. Saves of SVGs therefore take turns.
+
+
+def figure_bytes(fig: Figure, formats: Sequence[str] = PLOT_FORMATS) -> dict[str, bytes]:
+    """The files of ``fig`` in ``formats`` (of :data:`PLOT_FORMATS`), as format -> bytes.
 
     One Agg draw gives the PNG (encoded by :func:`png_bytes`), one SVG draw the SVG; the tick
-    positions and labels and the decimated data are shared by the two.
+    positions and labels and the decimated data are shared by the two. Only the formats asked
+    for are drawn. Safe to call from several threads at once on different figures.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    png, svg = out / f"{name}.png", out / f"{name}.svg"
+    unknown = [f for f in formats if f not in PLOT_FORMATS]
+    if unknown:
+        raise ValueError(f"unknown plot format(s) {', '.join(map(repr, unknown))}; expected "
+                         f"{' or '.join(PLOT_FORMATS)}")
     if not isinstance(fig.canvas, FigureCanvasAgg):
         FigureCanvasAgg(fig)
     fig.set_dpi(DPI)
+    out: dict[str, bytes] = {}
     with ready_to_save(fig):
-        fig.canvas.draw()
-        png.write_bytes(png_bytes(np.asarray(fig.canvas.buffer_rgba()), DPI))
-        with matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
-            fig.savefig(svg, format="svg", metadata={"Date": None})
-    return png, svg
+        if "png" in formats:
+            fig.canvas.draw()
+            out["png"] = png_bytes(np.asarray(fig.canvas.buffer_rgba()), DPI)
+        if "svg" in formats:
+            buf = io.BytesIO()
+            with _SVG_SALT_LOCK, matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
+                fig.savefig(buf, format="svg", metadata={"Date": None})
+            out["svg"] = buf.getvalue()
+    return {f: out[f] for f in formats}
+
+
+def save_figure(fig: Figure, out_dir: str | Path, name: str,
+                formats: Sequence[str] = PLOT_FORMATS) -> tuple[Path, ...]:
+    """Write ``fig`` as ``<out_dir>/<name>.<format>`` for each of ``formats`` (default PNG and
+    SVG); returns the paths in the order of ``formats``. See :func:`figure_bytes`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fmt, content in figure_bytes(fig, formats).items():
+        path = out / f"{name}.{fmt}"
+        path.write_bytes(content)
+        paths.append(path)
+    return tuple(paths)

@@ -5,7 +5,7 @@ imported, so no global figure state leaks between calls (or threads) and no disp
 SVG files carry no date and use a fixed hash salt for their element ids, so the same data give
 byte-identical files.
 
-File names (without extension; each plot is written as ``<name>.png`` and ``<name>.svg``) are
+Plot names (each plot is written as ``<name>.png``, ``<name>.svg`` or both) are
 deterministic, so a service can serve ``plots/{name}.png``:
 
 ============================  =================================================================
@@ -27,16 +27,29 @@ name another plot of the same report already took gets ``-2``, ``-3`` and so on.
 ``<payload>`` is the payload in kg as an integer when it is one (``20000``), else with ``.``
 replaced by ``p``.
 
-How the figures are drawn and saved fast: :mod:`optim.figures`.
+A report's plots can be named without drawing any: :func:`plot_data` gathers what each is
+drawn from (:class:`PlotData`, saved beside the report as :data:`PLOT_DATA_FILE`), its
+:attr:`PlotData.names` are the plots, :func:`draw_plot` draws one of them (a server draws each
+when it is first asked for) and :func:`write_plots` all (the command line).
+
+How the figures are drawn and saved fast: :mod:`optim.figures`. Every figure has its own
+canvas and nothing global is changed while drawing (the SVG id salt is set under a lock), so
+threads may draw different figures at once.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
+import zipfile
 from collections.abc import Iterable, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -45,7 +58,9 @@ from model.hitch import get_model
 from model.run import Run
 from optim.figures import (
     DPI,
+    PLOT_FORMATS,
     PixelColumns,
+    figure_bytes,
     grid,
     mark_reusable,
     new_figure,
@@ -60,20 +75,29 @@ __all__ = [
     "COEFFICIENTS",
     "DPI",
     "PEAKS_VS_SPEED",
+    "PLOT_DATA_FILE",
+    "PLOT_FORMATS",
     "PixelColumns",
+    "PlotData",
+    "PlotDataError",
     "coefficients_figure",
     "convergence_figure",
     "convergence_plot_name",
+    "draw_plot",
+    "figure_bytes",
     "fit_figure",
     "fit_plot_name",
     "load_transfer_figure",
     "load_transfer_plot_name",
     "peaks_vs_speed_figure",
+    "plot_data",
+    "read_plot_names",
     "png_bytes",
     "safe_name",
     "save_figure",
     "write_analysis_plots",
     "write_fit_plots",
+    "write_plots",
 ]
 
 COEFFICIENTS = "coefficients"
@@ -350,53 +374,6 @@ def _window_mask(run: Run, settings: Mapping) -> np.ndarray | None:
     return run.window(w[0], w[1])
 
 
-def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path
-                    ) -> dict[str, tuple[Path, Path]]:
-    """Write every fit plot of ``report`` (fit per run, convergence per load case, coefficients).
-
-    Returns
-    -------
-    dict
-        Plot name -> (png path, svg path).
-    """
-    written: dict[str, tuple[Path, Path]] = {}
-    by_name = {r.name: r for r in runs}
-    predictions = fit_predictions(report, runs)
-    used: set[str] = set()
-    fit_fig = conv_fig = None  # one figure of each kind, redrawn for every plot of that kind
-    for lc in report.load_cases:
-        for name in lc.runs:
-            run, preds = by_name.get(name), predictions.get(name)
-            if run is None or not preds or run.hitch_fx_N is None:
-                continue
-            model_pred = preds[lc.model]
-            others = {k: v for k, v in preds.items() if k != lc.model}
-            metrics = lc.per_run_by_name().get(name)
-            subtitle = ""
-            if metrics is not None:
-                subtitle = (f": NRMSE {metrics.nrmse_pct:.2f} %, R² {metrics.r2:.4f}, "
-                            f"thesis metric {metrics.rms_error_pct:.3g} %")
-            fit_fig = fit_figure(run.time_s, run.hitch_fx_N, model_pred,
-                                 title=f"{name} ({_payload_label(lc.payload_kg)}){subtitle}",
-                                 model=lc.model, others=others,
-                                 window=_window_mask(run, report.settings),
-                                 onset_s=run.brake_onset_s, reuse=fit_fig)
-            plot = _unique(fit_plot_name(name), used)
-            written[plot] = save_figure(fit_fig, out_dir, plot)
-        if lc.pso.history:
-            conv_fig = convergence_figure(
-                lc.pso.history, best_restart=lc.pso.best_restart,
-                oracle_cost_N=lc.oracle_cost_rms_N,
-                title=f"PSO convergence, {lc.model}, {_payload_label(lc.payload_kg)}",
-                reuse=conv_fig)
-            plot = _unique(convergence_plot_name(lc.payload_kg), used)
-            written[plot] = save_figure(conv_fig, out_dir, plot)
-    if report.load_cases:
-        fig = coefficients_figure(report.load_cases, title=f"{report.model}: fitted coefficients")
-        written[COEFFICIENTS] = save_figure(fig, out_dir, COEFFICIENTS)
-    return written
-
-
 def _unique(name: str, used: set[str]) -> str:
     """``name``, or ``name-2``, ``name-3``... if another plot already took it."""
     candidate, k = name, 2
@@ -410,18 +387,22 @@ def _unique(name: str, used: set[str]) -> str:
 
 def peaks_vs_speed_figure(analysis, *, title: str = "") -> Figure:
     """Peak |F_xh|, RMS F_xh (thesis Table 3's measure) and peak |dW_T2| against initial speed,
-    per payload, with trend lines."""
+    per payload, with trend lines.
+
+    ``analysis`` is a :class:`optim.analysis.LoadTransferAnalysis`, or anything with its
+    ``trends`` (objects with the fields of :class:`optim.analysis.SpeedTrend`).
+    """
     fig = new_figure(14.0, 4.4)
     axes = grid(fig, 1, 3, left_in=1.0, right_in=0.15, top_in=0.4, wgap_in=1.1)
     quantities = (("peak_abs_hitch_fx_N", "peak |F_xh| (kN)"),
                   ("rms_hitch_fx_N", "RMS F_xh, 9 s after brake onset (kN)"),
                   ("peak_abs_load_transfer_N", "peak |load transfer| (kN)"))
-    payloads = analysis.payloads_kg
+    trends = {(t.payload_kg, t.quantity): t for t in reversed(analysis.trends)}  # first wins
+    payloads = list(dict.fromkeys(t.payload_kg for t in analysis.trends))
     for ax, (quantity, ylabel) in zip(axes, quantities, strict=True):
         for i, payload in enumerate(payloads):
-            try:
-                trend = analysis.trend(payload, quantity)
-            except KeyError:
+            trend = trends.get((payload, quantity))
+            if trend is None:
                 continue
             color = f"C{i % 10}"
             x = np.array(trend.speeds_kmh)
@@ -483,20 +464,379 @@ def load_transfer_figure(run_lt, *, title: str = "", reuse: Figure | None = None
     return fig
 
 
-def write_analysis_plots(analysis, out_dir: str | Path,
-                         run_names: Iterable[str] | None = None) -> dict[str, tuple[Path, Path]]:
-    """Write ``peaks_vs_speed`` and one ``load_transfer_<run>`` per run (or per ``run_names``)."""
-    written: dict[str, tuple[Path, Path]] = {}
+
+
+# -- the plots of a report: named without drawing, drawn one at a time ----------------------------
+
+PLOT_DATA_FILE = "plot-data.npz"
+"""The name :func:`optim.report.write_report` gives a report's :class:`PlotData` file."""
+
+PLOT_DATA_VERSION = 1
+"""Layout of a plot-data file; a file of another version is refused (:class:`PlotDataError`)."""
+
+
+class PlotDataError(ValueError):
+    """A plot-data file that cannot be read: missing, damaged, not one, or of another version."""
+
+
+@dataclass(frozen=True, eq=False)
+class _Plot:
+    kind: str
+    args: dict[str, Any]  # text and numbers, JSON
+    arrays: dict[str, np.ndarray]  # the series; an optional one that is missing is absent
+
+
+class PlotData:
+    """What every plot of a report is drawn from, by plot name, in the report's order.
+
+    Made by :func:`plot_data` from the report, its runs and their load-transfer analysis:
+    the predictions of the fitted models, the measured series, titles, PSO histories and
+    coefficients, so drawing needs neither the runs nor the models again. :attr:`names` are
+    the plots that can be drawn (``<name>`` of ``plots/<name>.png``), :func:`draw_plot` draws
+    one, :func:`write_plots` writes them all.
+
+    :meth:`save` writes one ``.npz`` file: every series as the float64 array it was (stored
+    once when two plots share it), the rest as JSON, no pickles. A plot drawn from a loaded
+    file is, byte for byte, the plot drawn from the runs.
+    """
+
+    def __init__(self, plots: Mapping[str, _Plot] | None = None) -> None:
+        self._plots = dict(plots or {})
+
+    @property
+    def names(self) -> list[str]:
+        """Every plot that can be drawn, in the order the report shows them."""
+        return list(self._plots)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._plots
+
+    def __len__(self) -> int:
+        return len(self._plots)
+
+    def kind(self, name: str) -> str:
+        """``fit``, ``convergence``, ``coefficients``, ``peaks_vs_speed`` or ``load_transfer``."""
+        return self._plot(name).kind
+
+    def _plot(self, name: str) -> _Plot:
+        try:
+            return self._plots[name]
+        except KeyError:
+            raise KeyError(f"no plot {name!r}; the plots are: "
+                           f"{', '.join(self._plots) or 'none'}") from None
+
+    def save(self, path: str | Path) -> Path:
+        """Write the data to ``path`` (an ``.npz`` file); returns the path."""
+        arrays: dict[str, np.ndarray] = {}
+        keys: dict[int, str] = {}  # id(array) -> key: the time axis of a run is stored once
+        index = []
+        for name, plot in self._plots.items():
+            refs = {}
+            for field_name, array in plot.arrays.items():
+                key = keys.get(id(array))
+                if key is None:
+                    key = keys[id(array)] = f"a{len(keys)}"
+                    arrays[key] = array
+                refs[field_name] = key
+            index.append({"name": name, "kind": plot.kind, "args": plot.args, "arrays": refs})
+        doc = json.dumps({"version": PLOT_DATA_VERSION, "plots": index}, default=_json_scalar)
+        arrays["index"] = np.frombuffer(doc.encode("utf-8"), dtype=np.uint8)
+        path = Path(path)
+        with path.open("wb") as fh:
+            np.savez(fh, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, names: Iterable[str] | None = None) -> PlotData:
+        """Read a file :meth:`save` wrote.
+
+        Parameters
+        ----------
+        names
+            Read only these plots (the others are left out of the result: their series are
+            not read at all); default every plot.
+
+        Raises
+        ------
+        PlotDataError
+            The file is missing, damaged or not a plot-data file (the message names it).
+        KeyError
+            A name in ``names`` that the file has no plot of.
+        """
+        path = Path(path)
+        with _opened(path) as npz:
+            entries = _index(npz, path)
+            wanted = list(entries) if names is None else list(names)
+            unknown = [n for n in wanted if n not in entries]
+            if unknown:
+                raise KeyError(f"{path} has no plot {', '.join(map(repr, unknown))}; it has: "
+                               f"{', '.join(entries) or 'none'}")
+            read: dict[str, np.ndarray] = {}
+            plots = {}
+            for name in wanted:
+                entry = entries[name]
+                arrays = {}
+                for field_name, key in entry["arrays"].items():
+                    if key not in read:
+                        read[key] = npz[key]
+                    arrays[field_name] = read[key]
+                plots[name] = _Plot(entry["kind"], entry["args"], arrays)
+        return cls(plots)
+
+
+def read_plot_names(path: str | Path) -> list[str]:
+    """The plots a file :meth:`PlotData.save` wrote can draw, without reading their series.
+
+    Raises
+    ------
+    PlotDataError
+        As :meth:`PlotData.load`.
+    """
+    path = Path(path)
+    with _opened(path) as npz:
+        return list(_index(npz, path))
+
+
+@contextmanager
+def _opened(path: Path):
+    """The ``.npz`` at ``path``, every way it can fail to read a :class:`PlotDataError`."""
+    try:
+        # The file is opened here: np.load leaves its own handle open when the zip is damaged.
+        with path.open("rb") as fh, np.load(fh, allow_pickle=False) as npz:
+            yield npz
+    except (PlotDataError, KeyError):
+        raise
+    except FileNotFoundError:
+        raise PlotDataError(f"{path}: no such plot-data file") from None
+    except (OSError, ValueError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
+        raise PlotDataError(f"{path}: not a readable plot-data file "
+                            f"({type(exc).__name__}: {exc})") from None
+
+
+def _index(npz, path: Path) -> dict[str, dict[str, Any]]:
+    """Plot name -> its entry (kind, args, array keys), checked."""
+    if "index" not in npz.files:
+        raise PlotDataError(f"{path}: not a plot-data file (no index)")
+    doc = json.loads(npz["index"].tobytes().decode("utf-8"))
+    version = doc.get("version") if isinstance(doc, dict) else None
+    if version != PLOT_DATA_VERSION:
+        raise PlotDataError(f"{path}: plot-data version {version!r}, expected "
+                            f"{PLOT_DATA_VERSION}")
+    entries = {}
+    try:
+        for entry in doc["plots"]:
+            name, kind, args, arrays = (entry["name"], entry["kind"], entry["args"],
+                                        entry["arrays"])
+            if kind not in _DRAWERS or not isinstance(args, dict):
+                raise PlotDataError(f"{path}: plot {name!r} is of unknown kind {kind!r}")
+            missing = [k for k in arrays.values() if k not in npz.files]
+            if missing:
+                raise PlotDataError(f"{path}: plot {name!r} lacks its series "
+                                    f"{', '.join(map(str, missing))}")
+            entries[name] = entry
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise PlotDataError(f"{path}: a malformed plot-data index ({type(exc).__name__}: "
+                            f"{exc})") from None
+    return entries
+
+
+def _json_scalar(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON")
+
+
+def _float_array(values) -> np.ndarray:
+    return np.asarray(values, dtype=float)
+
+
+def _fit_plots(report, runs: Sequence[Run]) -> dict[str, _Plot]:
+    """Fit per run, convergence per load case, coefficients (names as :func:`_unique` gives)."""
+    plots: dict[str, _Plot] = {}
+    by_name = {r.name: r for r in runs}
+    predictions = fit_predictions(report, runs)
+    used: set[str] = set()
+    for lc in report.load_cases:
+        for name in lc.runs:
+            run, preds = by_name.get(name), predictions.get(name)
+            if run is None or not preds or run.hitch_fx_N is None:
+                continue
+            others = [k for k in preds if k != lc.model]
+            metrics = lc.per_run_by_name().get(name)
+            subtitle = ""
+            if metrics is not None:
+                subtitle = (f": NRMSE {metrics.nrmse_pct:.2f} %, R² {metrics.r2:.4f}, "
+                            f"thesis metric {metrics.rms_error_pct:.3g} %")
+            arrays = {"time_s": run.time_s, "measured_N": run.hitch_fx_N,
+                      "fitted_N": preds[lc.model]}
+            arrays.update({f"other_{i}": preds[k] for i, k in enumerate(others)})
+            window = _window_mask(run, report.settings)
+            if window is not None:
+                arrays["window"] = window
+            plots[_unique(fit_plot_name(name), used)] = _Plot("fit", {
+                "title": f"{name} ({_payload_label(lc.payload_kg)}){subtitle}",
+                "model": lc.model, "others": others, "onset_s": run.brake_onset_s,
+            }, arrays)
+        if lc.pso.history:
+            plots[_unique(convergence_plot_name(lc.payload_kg), used)] = _Plot("convergence", {
+                "title": f"PSO convergence, {lc.model}, {_payload_label(lc.payload_kg)}",
+                "best_restart": lc.pso.best_restart, "oracle_cost_N": lc.oracle_cost_rms_N,
+                "restarts": len(lc.pso.history),
+            }, {f"restart_{i}": _float_array(h) for i, h in enumerate(lc.pso.history)})
+    if report.load_cases:
+        plots[COEFFICIENTS] = _Plot("coefficients", {
+            "title": f"{report.model}: fitted coefficients",
+            "load_cases": [{"payload_kg": lc.payload_kg, "parameters": dict(lc.parameters),
+                            "std_errors": dict(lc.std_errors), "units": dict(lc.units),
+                            "oracle_parameters": dict(lc.oracle_parameters or {}) or None,
+                            "fixed": dict(lc.fixed or {}) or None}
+                           for lc in report.load_cases],
+        }, {})
+    return plots
+
+
+_LOAD_TRANSFER_SERIES = ("time_s", "hitch_fz_model_N", "hitch_fz_measured_N",
+                         "axle_load_model_N", "axle_load_measured_N", "load_transfer_N")
+_TREND_FIELDS = ("payload_kg", "quantity", "runs", "speeds_kmh", "values", "slope_per_kmh",
+                 "intercept", "r2")
+
+
+def _analysis_plots(analysis, run_names: Iterable[str] | None = None) -> dict[str, _Plot]:
+    """``peaks_vs_speed`` and one ``load_transfer_<run>`` per run (or per ``run_names``)."""
+    plots: dict[str, _Plot] = {}
     used: set[str] = set()
     if analysis.trends:
         used.add(PEAKS_VS_SPEED)
-        written[PEAKS_VS_SPEED] = save_figure(peaks_vs_speed_figure(analysis), out_dir, PEAKS_VS_SPEED)
+        plots[PEAKS_VS_SPEED] = _Plot("peaks_vs_speed", {
+            "trends": [{f: getattr(t, f) for f in _TREND_FIELDS} for t in analysis.trends],
+        }, {})
     wanted = None if run_names is None else set(run_names)
-    fig = None
     for r in analysis.runs:
         if wanted is not None and r.name not in wanted:
             continue
-        plot = _unique(load_transfer_plot_name(r.name), used)
-        fig = load_transfer_figure(r, reuse=fig)
-        written[plot] = save_figure(fig, out_dir, plot)
+        arrays = {f: getattr(r, f) for f in _LOAD_TRANSFER_SERIES if getattr(r, f) is not None}
+        plots[_unique(load_transfer_plot_name(r.name), used)] = _Plot("load_transfer", {
+            "name": r.name, "payload_kg": r.payload_kg, "speed_kmh": r.speed_kmh,
+            "accel_source": r.accel_source, "axle_load_channel": r.axle_load_channel,
+        }, arrays)
+    return plots
+
+
+def plot_data(report=None, runs: Sequence[Run] = (), analysis=None) -> PlotData:
+    """Everything the plots of a report are drawn from, nothing drawn yet.
+
+    Parameters
+    ----------
+    report
+        A :class:`optim.result.FitReport` (its fit, convergence and coefficient plots), or
+        ``None``.
+    runs
+        The runs it fitted: a fit plot per run given (measured against the fitted models'
+        predictions, computed here).
+    analysis
+        Their :class:`optim.analysis.LoadTransferAnalysis` (its plots), or ``None``.
+
+    Returns
+    -------
+    PlotData
+        Its :attr:`~PlotData.names` are the plots of the report, in order: names as in the
+        module docstring.
+    """
+    plots = _fit_plots(report, runs) if report is not None else {}
+    if analysis is not None:
+        plots.update(_analysis_plots(analysis))
+    return PlotData(plots)
+
+
+def _draw_fit(plot: _Plot, reuse: Figure | None) -> Figure:
+    a, args = plot.arrays, plot.args
+    return fit_figure(a["time_s"], a["measured_N"], a["fitted_N"], title=args["title"],
+                      model=args["model"],
+                      others={k: a[f"other_{i}"] for i, k in enumerate(args["others"])},
+                      window=a.get("window"), onset_s=args["onset_s"], reuse=reuse)
+
+
+def _draw_convergence(plot: _Plot, reuse: Figure | None) -> Figure:
+    args = plot.args
+    return convergence_figure([plot.arrays[f"restart_{i}"] for i in range(args["restarts"])],
+                              title=args["title"], best_restart=args["best_restart"],
+                              oracle_cost_N=args["oracle_cost_N"], reuse=reuse)
+
+
+def _draw_coefficients(plot: _Plot, reuse: Figure | None) -> Figure:
+    return coefficients_figure([SimpleNamespace(**lc) for lc in plot.args["load_cases"]],
+                               title=plot.args["title"])
+
+
+def _draw_peaks_vs_speed(plot: _Plot, reuse: Figure | None) -> Figure:
+    return peaks_vs_speed_figure(SimpleNamespace(
+        trends=[SimpleNamespace(**t) for t in plot.args["trends"]]))
+
+
+def _draw_load_transfer(plot: _Plot, reuse: Figure | None) -> Figure:
+    series = {f: plot.arrays.get(f) for f in _LOAD_TRANSFER_SERIES}
+    return load_transfer_figure(SimpleNamespace(**plot.args, **series), reuse=reuse)
+
+
+_DRAWERS = {"fit": _draw_fit, "convergence": _draw_convergence,
+            "coefficients": _draw_coefficients, "peaks_vs_speed": _draw_peaks_vs_speed,
+            "load_transfer": _draw_load_transfer}
+
+
+def draw_plot(data: PlotData, name: str, *, reuse: Figure | None = None) -> Figure:
+    """The figure of plot ``name`` of ``data`` (save it with :func:`optim.figures.figure_bytes`
+    or :func:`save_figure`).
+
+    ``reuse``: a figure an earlier call returned and that is no longer needed; a figure of the
+    same kind is redrawn (faster, same files), any other is ignored.
+
+    Raises
+    ------
+    KeyError
+        ``data`` has no plot ``name`` (the message lists those it has).
+    PlotDataError
+        Its entry lacks a field (a damaged file).
+    """
+    plot = data._plot(name)
+    try:
+        return _DRAWERS[plot.kind](plot, reuse)
+    except KeyError as exc:  # a loaded file whose entry lacks a field of its kind
+        raise PlotDataError(f"plot {name!r}: its data lacks {exc}") from None
+
+
+def write_plots(data: PlotData, out_dir: str | Path, formats: Sequence[str] = PLOT_FORMATS,
+                names: Iterable[str] | None = None) -> dict[str, tuple[Path, ...]]:
+    """Write every plot of ``data`` (or those of ``names``) as ``<out_dir>/<name>.<format>``.
+
+    One figure of each kind is kept and redrawn for the next plot of that kind.
+
+    Returns
+    -------
+    dict
+        Plot name -> the paths written, in the order of ``formats``.
+    """
+    written: dict[str, tuple[Path, ...]] = {}
+    figures: dict[str, Figure] = {}
+    for name in data.names if names is None else names:
+        kind = data.kind(name)
+        figures[kind] = fig = draw_plot(data, name, reuse=figures.get(kind))
+        written[name] = save_figure(fig, out_dir, name, formats)
     return written
+
+
+def write_fit_plots(report, runs: Sequence[Run], out_dir: str | Path,
+                    formats: Sequence[str] = PLOT_FORMATS) -> dict[str, tuple[Path, ...]]:
+    """Write every fit plot of ``report`` (fit per run, convergence per load case, coefficients).
+
+    Returns
+    -------
+    dict
+        Plot name -> (png path, svg path) (the paths of ``formats``, in their order).
+    """
+    return write_plots(PlotData(_fit_plots(report, runs)), out_dir, formats)
+
+
+def write_analysis_plots(analysis, out_dir: str | Path, run_names: Iterable[str] | None = None,
+                         formats: Sequence[str] = PLOT_FORMATS) -> dict[str, tuple[Path, ...]]:
+    """Write ``peaks_vs_speed`` and one ``load_transfer_<run>`` per run (or per ``run_names``)."""
+    return write_plots(PlotData(_analysis_plots(analysis, run_names)), out_dir, formats)

@@ -13,7 +13,9 @@ metrics (RMSE, NRMSE, R^2, largest error); the load-transfer analysis; the input
 The report is a list of blocks (:mod:`optim.document`, which renders them as Markdown and HTML);
 the load-transfer section comes from :mod:`optim.analysis_report`; one load case's part is
 :func:`load_case_blocks` (or :func:`fit_report`, as text). Plots are linked relatively
-(``plots/<name>.png``) or embedded as data URIs.
+(``plots/<name>.png``) or embedded as data URIs; :func:`write_report` draws them at once (the
+command line) or writes what they are drawn from, ``plot-data.npz``, for a server to draw each
+when it is first asked for (:func:`optim.plots.draw_plot`).
 """
 
 from __future__ import annotations
@@ -517,9 +519,10 @@ def write_report(
     runs: Sequence[Run],
     out_dir: str | Path,
     *,
-    plots: bool = True,
+    plots: bool | Sequence[str] = True,
     analysis: LoadTransferAnalysis | None = None,
     embed_plots: bool = False,
+    plot_data: bool = False,
 ) -> dict[str, Path]:
     """Write the report's files into ``out_dir``.
 
@@ -531,40 +534,54 @@ def write_report(
         The runs fitted (for the plots of measured vs fitted F_xh and the load-transfer
         analysis); may be empty, which leaves both out.
     plots
-        Also write ``plots/<name>.png`` and ``.svg`` (names in :mod:`optim.plots`).
+        The formats to draw every plot in now, as ``plots/<name>.<format>`` (names in
+        :mod:`optim.plots`): ``("png",)``, ``("png", "svg")``, ``True`` for both, ``False`` or
+        ``()`` for none.
     analysis
         A load-transfer analysis of ``runs`` already made; default: made here.
     embed_plots
         Put the PNGs into ``report.html`` as data URIs (a single file to mail around) rather than
-        linking ``plots/<name>.png``.
+        linking ``plots/<name>.png``; needs ``"png"`` in ``plots``.
+    plot_data
+        Also write ``plot-data.npz`` (:data:`optim.plots.PLOT_DATA_FILE`): everything the plots
+        are drawn from, for :func:`optim.plots.draw_plot` to draw any of them later; the
+        reports then link every plot (``plots/<name>.png``) whether drawn now or not.
 
     Returns
     -------
     dict
-        ``"report.json"``, ``"report.md"``, ``"report.html"``, ``"runs.csv"`` and
-        ``"plots/<file>"`` -> path written.
+        ``"report.json"``, ``"report.md"``, ``"report.html"``, ``"runs.csv"``,
+        ``"plot-data.npz"`` (with ``plot_data``) and ``"plots/<file>"`` -> path written.
 
     Notes
     -----
     ``report.json`` is :meth:`FitReport.to_dict` plus a ``"load_transfer"`` key holding the
     analysis's ``to_dict()`` (``FitReport.from_dict`` ignores it).
     """
+    formats = tuple(plotting.PLOT_FORMATS if plots is True else () if plots is False else plots)
+    unknown = [f for f in formats if f not in plotting.PLOT_FORMATS]
+    if unknown:
+        raise ValueError(f"unknown plot format(s) {', '.join(map(repr, unknown))}; expected "
+                         f"{' or '.join(plotting.PLOT_FORMATS)}")
+    if embed_plots and formats and "png" not in formats:
+        raise ValueError("embed_plots embeds the PNGs: plots must include 'png'")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if analysis is None and runs:
         analysis = analyze_runs(runs)
     written: dict[str, Path] = {}
-    plot_files: dict[str, tuple[Path, Path]] = {}
-    if plots:
-        plot_dir = out / "plots"
-        if runs or report.load_cases:
-            plot_files.update(plotting.write_fit_plots(report, runs, plot_dir))
-        if analysis is not None:
-            plot_files.update(plotting.write_analysis_plots(analysis, plot_dir))
-        for png, svg in plot_files.values():
-            written[f"plots/{png.name}"] = png
-            written[f"plots/{svg.name}"] = svg
-    relative = {name: f"plots/{png.name}" for name, (png, _svg) in plot_files.items()}
+    data = plotting.plot_data(report, runs, analysis)
+    drawn: dict[str, tuple[Path, ...]] = {}
+    if formats:
+        drawn = plotting.write_plots(data, out / "plots", formats)
+        for paths in drawn.values():
+            for path in paths:
+                written[f"plots/{path.name}"] = path
+    if plot_data:
+        written[plotting.PLOT_DATA_FILE] = data.save(out / plotting.PLOT_DATA_FILE)
+    # The reports link the PNGs: drawn now, or drawn from the plot data when asked for.
+    link = "png" if plot_data or "png" in formats else "svg" if formats else None
+    relative = {name: f"plots/{name}.{link}" for name in data.names} if link else {}
 
     d = report.to_dict()
     if analysis is not None:
@@ -577,7 +594,7 @@ def write_report(
     path.write_text(render_markdown(report, analysis=analysis, plots=relative), encoding="utf-8")
     written["report.md"] = path
 
-    html_plots = ({name: _data_uri(png) for name, (png, _svg) in plot_files.items()}
+    html_plots = ({name: _data_uri(out / "plots" / f"{name}.png") for name in drawn}
                   if embed_plots else relative)
     path = out / "report.html"
     path.write_text(render_html(report, analysis=analysis, plots=html_plots), encoding="utf-8")

@@ -387,3 +387,99 @@ def test_margins_grow_for_wide_tick_labels_and_only_then():
     for lc in cases:
         lc.parameters["A23"] = -123456.7 * lc.parameters["A23"]  # "-600000"-wide labels
     assert_labels_readable(plots.coefficients_figure(cases), "coefficients")
+
+
+# -- plots named without drawing, drawn one at a time ---------------------------------------------
+
+def small_report_data():
+    """A report of two load cases (two runs each, a window, compared models) and its analysis."""
+    theta = list(THETA.values())
+    runs = [velocity_run(f"BR{p:02d}{s:03d}", p * 1000, s, theta) for p in (10, 20) for s in (60, 80)]
+    cases = [load_case(p * 1000.0, [r for r in runs if r.name.startswith(f"BR{p:02d}")])
+             for p in (10, 20)]
+    cases[1].fixed = {"O_ff": 500.0}
+    report = FitReport(model="velocity", settings={"window_s": [0.0, 5.0]}, load_cases=cases)
+    return report, runs, analyze_runs(runs)
+
+
+def test_plot_data_names_every_plot_the_writers_draw(tmp_path):
+    report, runs, analysis = small_report_data()
+    data = plots.plot_data(report, runs, analysis)
+    written = plots.write_fit_plots(report, runs, tmp_path)
+    written.update(plots.write_analysis_plots(analysis, tmp_path))
+    assert data.names == list(written)
+    assert data.names[:3] == ["fit_BR10060", "fit_BR10080", "convergence_10000kg"]
+    assert {data.kind(n) for n in data.names} == {"fit", "convergence", "coefficients",
+                                                  "peaks_vs_speed", "load_transfer"}
+    assert plots.plot_data(report).names == ["convergence_10000kg", "convergence_20000kg",
+                                             "coefficients"]  # no runs: no run plots
+
+
+def test_a_plot_drawn_from_its_saved_data_is_the_plot_the_writer_drew(tmp_path):
+    report, runs, analysis = small_report_data()
+    data = plots.plot_data(report, runs, analysis)
+    written = plots.write_plots(data, tmp_path / "all")  # PNG and SVG, figures reused
+    path = data.save(tmp_path / plots.PLOT_DATA_FILE)
+    assert plots.read_plot_names(path) == data.names
+    for name in data.names:
+        one = plots.PlotData.load(path, names=[name])
+        assert one.names == [name]
+        files = figures.figure_bytes(plots.draw_plot(one, name))
+        assert files["png"] == written[name][0].read_bytes(), name
+        assert files["svg"] == written[name][1].read_bytes(), name
+        # one format alone is the same file as when both are drawn
+        assert figures.figure_bytes(plots.draw_plot(one, name), ("svg",)) == {"svg": files["svg"]}
+
+
+def test_the_saved_data_holds_a_shared_series_once(tmp_path):
+    report, runs, analysis = small_report_data()
+    data = plots.plot_data(report, runs, analysis)
+    path = data.save(tmp_path / "d.npz")
+    with np.load(path) as npz:
+        stored = [k for k in npz.files if k != "index"]
+        n_series = sum(npz[k].size for k in stored)
+    # a fit plot: time, measured, fitted, window; a load-transfer plot: five series and the
+    # time axis it shares with the run; histories: a few points each
+    n = runs[0].n_samples
+    assert n_series < 4 * (4 + 5) * n + 100
+
+
+def test_unreadable_plot_data_is_a_clear_error(tmp_path):
+    report, runs, analysis = small_report_data()
+    path = plots.plot_data(report, runs, analysis).save(tmp_path / "d.npz")
+    with np.testing.assert_raises(KeyError) as caught:
+        plots.PlotData.load(path, names=["fit_nope"])
+    assert "fit_nope" in str(caught.exception) and "fit_BR10060" in str(caught.exception)
+    data = plots.PlotData.load(path)
+    with np.testing.assert_raises(KeyError):
+        plots.draw_plot(data, "fit_nope")
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    not_npz = tmp_path / "text.npz"
+    not_npz.write_text("no plot data here")
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.arange(3))
+    future = tmp_path / "future.npz"
+    np.savez(future, index=np.frombuffer(b'{"version": 99, "plots": []}', dtype=np.uint8))
+    cases = {truncated: "not a readable", not_npz: "not a readable", other: "no index",
+             future: "version 99", tmp_path / "missing.npz": "no such"}
+    for bad, words in cases.items():
+        for read in (plots.PlotData.load, plots.read_plot_names):
+            try:
+                read(bad)
+            except plots.PlotDataError as exc:
+                assert str(bad) in str(exc) and words in str(exc), exc
+            else:
+                raise AssertionError(f"{bad} was read")
+
+
+def test_threads_draw_different_plots_at_once_and_get_the_same_files(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    report, runs, analysis = small_report_data()
+    data = plots.plot_data(report, runs, analysis)
+    alone = {n: figures.figure_bytes(plots.draw_plot(data, n)) for n in data.names}
+    with ThreadPoolExecutor(4) as pool:
+        together = dict(zip(data.names, pool.map(
+            lambda n: figures.figure_bytes(plots.draw_plot(data, n)), data.names), strict=True))
+    assert together == alone

@@ -8,6 +8,7 @@ import io
 import json
 import re
 from html.parser import HTMLParser
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -416,3 +417,27 @@ def test_a_lag_shows_its_natural_frequency_after_the_coefficients_and_the_log_sc
     md = render_markdown(lsq_report([braking_run("BR20060", 20000, 60, seed=1),
                                      braking_run("BR20080", 20000, 80, seed=2)]))
     assert "Derived quantities" not in md and "logarithm" not in md
+
+
+def test_write_report_with_plot_data_links_every_plot_and_draws_none(tmp_path, report, runs):
+    from optim.plots import PLOT_DATA_FILE, plot_data, read_plot_names
+
+    written = write_report(report, runs, tmp_path, plots=False, plot_data=True)
+    assert sorted(written) == [PLOT_DATA_FILE, "report.html", "report.json", "report.md",
+                               "runs.csv"]
+    assert not (tmp_path / "plots").exists()
+    names = read_plot_names(tmp_path / PLOT_DATA_FILE)
+    assert names == plot_data(report, runs, analyze_runs(runs)).names
+    linked = re.findall(r'src="plots/([^"]+)\.png"', (tmp_path / "report.html").read_text())
+    assert sorted(linked) == sorted(names)
+    md = (tmp_path / "report.md").read_text()
+    assert sorted(re.findall(r"\]\(plots/([^)]+)\.png\)", md)) == sorted(names)
+
+
+def test_write_report_draws_the_formats_asked_for(tmp_path, report, runs):
+    pngs = write_report(report, runs[:2], tmp_path / "png", plots=("png",))
+    assert {Path(k).suffix for k in pngs if k.startswith("plots/")} == {".png"}
+    assert not list((tmp_path / "png" / "plots").glob("*.svg"))
+    for bad, words in ((("gif",), "'gif'"), (("svg",), "include 'png'")):
+        with pytest.raises(ValueError, match=words):
+            write_report(report, runs[:2], tmp_path / "bad", plots=bad, embed_plots=True)
