@@ -38,6 +38,7 @@ __all__ = [
     "DPI",
     "PLOT_FORMATS",
     "PixelColumns",
+    "drawing",
     "figure_bytes",
     "grid",
     "mark_reusable",
@@ -355,10 +356,22 @@ def ready_to_save(fig: Figure):
 PLOT_FORMATS = ("png", "svg")
 """The file formats a figure can be written in."""
 
-_SVG_SALT_LOCK = threading.Lock()
-# matplotlib reads the SVG id salt from its global rcParams while it writes, and rc_context
-# puts the old value back when it ends: two threads saving SVGs at once could restore the
-# random salt under the other's feet. Saves of SVGs therefore take turns.
+_DRAWING = threading.RLock()
+
+
+@contextmanager
+def drawing():
+    """Held while a figure is built and saved, so that threads take turns.
+
+    Figures have canvases of their own, but matplotlib keeps some state per process: one
+    parser for math text (the ``10^4`` tick labels of a log scale), which two threads parsing
+    at once break (``ParseException``), and the SVG id salt in the global rcParams, which
+    :func:`figure_bytes` sets and puts back (four threads drawing 40 log-scale figures without
+    it: 14 failed). Most of a draw is Python holding the GIL, so taking turns costs threads
+    little throughput. Re-entrant; uncontended (the command line) it costs nothing measurable.
+    """
+    with _DRAWING:
+        yield
 
 
 def figure_bytes(fig: Figure, formats: Sequence[str] = PLOT_FORMATS) -> dict[str, bytes]:
@@ -366,7 +379,7 @@ def figure_bytes(fig: Figure, formats: Sequence[str] = PLOT_FORMATS) -> dict[str
 
     One Agg draw gives the PNG (encoded by :func:`png_bytes`), one SVG draw the SVG; the tick
     positions and labels and the decimated data are shared by the two. Only the formats asked
-    for are drawn. Safe to call from several threads at once on different figures.
+    for are drawn. From several threads, build and save each figure under :func:`drawing`.
     """
     unknown = [f for f in formats if f not in PLOT_FORMATS]
     if unknown:
@@ -382,7 +395,7 @@ def figure_bytes(fig: Figure, formats: Sequence[str] = PLOT_FORMATS) -> dict[str
             out["png"] = png_bytes(np.asarray(fig.canvas.buffer_rgba()), DPI)
         if "svg" in formats:
             buf = io.BytesIO()
-            with _SVG_SALT_LOCK, matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
+            with matplotlib.rc_context({"svg.hashsalt": SVG_HASH_SALT}):
                 fig.savefig(buf, format="svg", metadata={"Date": None})
             out["svg"] = buf.getvalue()
     return {f: out[f] for f in formats}

@@ -33,8 +33,9 @@ drawn from (:class:`PlotData`, saved beside the report as :data:`PLOT_DATA_FILE`
 when it is first asked for) and :func:`write_plots` all (the command line).
 
 How the figures are drawn and saved fast: :mod:`optim.figures`. Every figure has its own
-canvas and nothing global is changed while drawing (the SVG id salt is set under a lock), so
-threads may draw different figures at once.
+canvas and pyplot is never used, but matplotlib keeps some state per process (its math-text
+parser), so threads take turns: :func:`write_plots` draws each plot under
+:func:`optim.figures.drawing`, and so must a caller of :func:`draw_plot` in a threaded server.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ from optim.figures import (
     DPI,
     PLOT_FORMATS,
     PixelColumns,
+    drawing,
     figure_bytes,
     grid,
     mark_reusable,
@@ -785,7 +787,7 @@ _DRAWERS = {"fit": _draw_fit, "convergence": _draw_convergence,
 
 def draw_plot(data: PlotData, name: str, *, reuse: Figure | None = None) -> Figure:
     """The figure of plot ``name`` of ``data`` (save it with :func:`optim.figures.figure_bytes`
-    or :func:`save_figure`).
+    or :func:`save_figure`; from threads, both under :func:`optim.figures.drawing`).
 
     ``reuse``: a figure an earlier call returned and that is no longer needed; a figure of the
     same kind is redrawn (faster, same files), any other is ignored.
@@ -819,8 +821,9 @@ def write_plots(data: PlotData, out_dir: str | Path, formats: Sequence[str] = PL
     figures: dict[str, Figure] = {}
     for name in data.names if names is None else names:
         kind = data.kind(name)
-        figures[kind] = fig = draw_plot(data, name, reuse=figures.get(kind))
-        written[name] = save_figure(fig, out_dir, name, formats)
+        with drawing():  # per plot: another thread's single plot need not wait for them all
+            figures[kind] = fig = draw_plot(data, name, reuse=figures.get(kind))
+            written[name] = save_figure(fig, out_dir, name, formats)
     return written
 
 

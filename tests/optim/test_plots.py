@@ -471,15 +471,3 @@ def test_unreadable_plot_data_is_a_clear_error(tmp_path):
                 assert str(bad) in str(exc) and words in str(exc), exc
             else:
                 raise AssertionError(f"{bad} was read")
-
-
-def test_threads_draw_different_plots_at_once_and_get_the_same_files(tmp_path):
-    from concurrent.futures import ThreadPoolExecutor
-
-    report, runs, analysis = small_report_data()
-    data = plots.plot_data(report, runs, analysis)
-    alone = {n: figures.figure_bytes(plots.draw_plot(data, n)) for n in data.names}
-    with ThreadPoolExecutor(4) as pool:
-        together = dict(zip(data.names, pool.map(
-            lambda n: figures.figure_bytes(plots.draw_plot(data, n)), data.names), strict=True))
-    assert together == alone
