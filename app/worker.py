@@ -273,11 +273,20 @@ def _failed(factory: sessionmaker[Session], claim: fit_store.ClaimedFit, error: 
 
 
 def _write_artifacts(report, runs, partial: Path) -> list[str]:
-    """report.json, .md, .html, runs.csv and plots/, written aside in ``partial`` (renamed into
-    place only under the claim, by ``finish_succeeded``'s ``publish``)."""
+    """report.json, .md, .html, runs.csv and plot-data.npz, written aside in ``partial`` (renamed
+    into place only under the claim, by ``finish_succeeded``'s ``publish``).
+
+    No plot is drawn here: drawing took most of a fit job's time, and a report is read long
+    before, if ever, all its plots are looked at. The artifacts list every plot as
+    ``plots/<name>.png`` and ``.svg`` all the same: each is drawn from plot-data.npz when it is
+    first asked for (:mod:`app.plot_cache`), and the reports link them.
+    """
+    from optim.plots import PLOT_DATA_FILE, PLOT_FORMATS, read_plot_names
     from optim.report import write_report
 
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
-    written = write_report(report, runs, partial, plots=True)
-    return sorted(str(Path(p).resolve().relative_to(partial.resolve())) for p in written.values())
+    written = write_report(report, runs, partial, plots=False, plot_data=True)
+    files = [str(Path(p).resolve().relative_to(partial.resolve())) for p in written.values()]
+    names = read_plot_names(partial / PLOT_DATA_FILE)
+    return sorted(files + [f"plots/{name}.{fmt}" for name in names for fmt in PLOT_FORMATS])

@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.responses import FileResponse, JSONResponse
 
-from app import fit_request, fit_store, run_store
+from app import fit_request, fit_store, plot_cache, run_store
 from app.dependencies import (
     PageLimit,
     PageOffset,
@@ -242,6 +242,9 @@ def get_report(
 @router.get(
     "/{fit_id}/plots/{name}",
     summary="A plot of a fit's report (PNG or SVG)",
+    description="Every plot in the fit's `links.plots` can be fetched; each is drawn when it is "
+    "first asked for (a request for a plot being drawn waits for it) and kept. The response to "
+    "the request that drew it has a `Server-Timing: draw;dur=<ms>` header.",
     response_class=Response,
     responses={200: {"description": "The plot.", "content": {"image/png": {"schema": BINARY},
                                                             "image/svg+xml": {"schema": BINARY}}},
@@ -249,20 +252,28 @@ def get_report(
 )
 def get_plot(
     fit_id: FitId,
-    session: SessionDep,
+    services: ServicesDep,
     settings: SettingsDep,
     name: Annotated[str, Path(description="File name from the fit's `links.plots`, e.g. "
                               "`fit_20000kg.png`; `.svg` for the vector version.",
                               max_length=200, examples=["fit_20000kg.png"])],
 ) -> Response:
-    row = fit_store.get(session, fit_id)
-    _require_succeeded(row)
-    path = _artifact_path(settings, row, f"plots/{name}") if _PLOT_NAME.match(name) else None
-    if path is None:
-        have = [n.removeprefix("plots/") for n in row.artifacts or [] if n.startswith("plots/")]
+    # A plain function: FastAPI runs it in its thread pool, so a draw never blocks the event
+    # loop. The session is closed before drawing, holding no database connection meanwhile.
+    with services.factory() as session:
+        row = fit_store.get(session, fit_id)
+        _require_succeeded(row)
+        artifacts = set(row.artifacts or [])
+    if not _PLOT_NAME.match(name) or f"plots/{name}" not in artifacts:
+        have = [n.removeprefix("plots/") for n in artifacts if n.startswith("plots/")]
         raise ProblemError(404, f"fit {fit_id} has no plot {name!r}; it has: "
                            f"{', '.join(sorted(have)) or 'none'}", kind="not-found")
+    plot = plot_cache.plot_file(settings.fits_dir / row.id, name,
+                                abandoned_after_s=settings.abandoned_after_s)
     media = "image/svg+xml" if name.endswith(".svg") else "image/png"
-    return FileResponse(path, media_type=media, headers={
-        "Content-Disposition": content_disposition(f"hitchfit-{row.id}-{name}")})
-
+    headers = {"Content-Disposition": content_disposition(f"hitchfit-{row.id}-{name}")}
+    if plot.drawn_s is not None:
+        headers["Server-Timing"] = f"draw;dur={plot.drawn_s * 1e3:.1f}"
+    if plot.path is None:
+        return Response(plot.content, media_type=media, headers=headers)
+    return FileResponse(plot.path, media_type=media, headers=headers)

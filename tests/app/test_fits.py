@@ -157,7 +157,7 @@ def test_idempotency_key_returns_the_first_fit(client, run_files):
 # -- fits in worker processes ------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_fit_runs_in_a_worker_and_reports(client, run_files):
+def test_fit_runs_in_a_worker_and_reports(client, run_files, data_dir):
     ids = load_case(client, run_files) + load_case(client, run_files, 20000)
     r = client.post("/fits", json={"run_ids": ids, **QUICK})
     assert r.status_code == 202
@@ -187,16 +187,23 @@ def test_fit_runs_in_a_worker_and_reports(client, run_files):
         assert resp.status_code == 200, fmt
         assert resp.headers["content-type"].startswith(media)
         assert marker in resp.text
+    # No plot is drawn when the fit succeeds: each is drawn from plot-data.npz when asked for.
+    assert (data_dir / "fits" / fit_id / "plot-data.npz").is_file()
+    assert not (data_dir / "fits" / fit_id / "plots").exists()
     # The HTML report's relative image links resolve to the fit's plot routes.
     html = client.get(f"/fits/{fit_id}/report", params={"format": "html"}).text
     sources = re.findall(r'src="([^"]+)"', html)
     assert sources
     for src in sources:
-        assert client.get(urljoin(f"/fits/{fit_id}/report", src)).status_code == 200, src
+        resp = client.get(urljoin(f"/fits/{fit_id}/report", src))
+        assert resp.status_code == 200, src
+        assert resp.headers["server-timing"].startswith("draw;dur=")  # drawn by this request
     assert fit["links"]["plots"]
     for url in fit["links"]["plots"]:
         resp = client.get(url)
         assert resp.status_code == 200
+        # the PNGs the report showed come from the cache; the SVGs are drawn now
+        assert ("server-timing" in resp.headers) == url.endswith(".svg")
         if url.endswith(".png"):
             assert resp.content.startswith(b"\x89PNG") and resp.headers["content-type"] == "image/png"
         else:

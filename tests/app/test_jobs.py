@@ -17,6 +17,7 @@ from app.startup import clean_up
 from app.tables import FitRow, FitRunRow, utcnow
 from app.worker import WorkerConfig, execute_fit, pooled_cost_rms_N
 from optim.fit import FitOptions
+from optim.plots import read_plot_names
 
 QUICK_REQUEST = {"model": "velocity", "compare": [], "cross_validate": False,
                  "pso": {"particles": 10, "iterations": 15, "restarts": 1, "seed": 1}}
@@ -130,9 +131,16 @@ def test_execute_fit_in_process_writes_report_and_artifacts(client, run_files, d
     row = _status(factory, "d" * 32)
     assert row.status == "succeeded" and row.progress == 1.0
     assert row.report["load_cases"][0]["payload_kg"] == 10000
-    assert {"report.json", "report.md", "report.html", "runs.csv"} <= set(row.artifacts)
-    for name in row.artifacts:
-        assert (data_dir / "fits" / ("d" * 32) / name).is_file()
+    assert {"report.json", "report.md", "report.html", "runs.csv",
+            "plot-data.npz"} <= set(row.artifacts)
+    fit_dir = data_dir / "fits" / ("d" * 32)
+    # Plots are listed, in both formats, but drawn only when first asked for.
+    plots = {name for name in row.artifacts if name.startswith("plots/")}
+    drawable = read_plot_names(fit_dir / "plot-data.npz")
+    assert plots == {f"plots/{n}.{fmt}" for n in drawable for fmt in ("png", "svg")}
+    assert "plots/fit_BR10060.png" in plots and not (fit_dir / "plots").exists()
+    for name in set(row.artifacts) - plots:
+        assert (fit_dir / name).is_file()
     assert not list((data_dir / "fits").glob("*.partial-*"))
     assert row.progress_detail is not None and row.progress_detail["model"] == "velocity"
 

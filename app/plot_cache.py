@@ -1,0 +1,148 @@
+"""A finished fit's plots: drawn when first asked for, then kept in the fit's directory.
+
+A fit's worker draws no plot (:mod:`app.worker`): it writes ``plot-data.npz``, what every plot
+is drawn from, and lists each plot among the fit's artifacts. :func:`plot_file` answers a plot
+request with ``<fits>/<id>/plots/<name>.<png|svg>``, drawing it first when it is not there:
+
+- one draw per file per server: the request that finds the file missing takes a lock of that
+  fit's file; a second request for it waits on the lock and then serves what the first drew.
+  Requests for other plots draw in turn: matplotlib's math-text parser is one per process and
+  breaks when two threads use it at once, so every draw of the process holds
+  :func:`optim.figures.drawing` (most of a draw holds the GIL anyway);
+- several servers on one data directory (docs/replicas.md) may draw the same plot at once:
+  each writes its bytes under a scratch name that says who wrote it (:mod:`app.scratch`) and
+  renames it into place, so a reader sees a whole file or none, and the second rename puts
+  the same bytes in place of the first's;
+- a plot file that is lost (deleted, a cleaned cache) is drawn again on its next request; a
+  fit whose ``plot-data.npz`` is lost can draw nothing more (:class:`app.errors.NotFound`);
+- the cache is the fit's directory, so whatever removes a fit's directory removes its plots.
+
+Drawing happens in the request's thread: the plot route is a plain function, which FastAPI
+runs in its thread pool, off the event loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from app import scratch
+from app.errors import NotFound
+
+__all__ = ["Plot", "plot_file"]
+
+log = logging.getLogger("hitchfit.app")
+
+_SCRATCH = ".partial-"
+
+
+@dataclass(frozen=True)
+class Plot:
+    """A plot ready to serve: its file, or its bytes when the file could not be written.
+
+    ``drawn_s`` is how long this request spent drawing it (``None``: it was there already, or
+    another request drew it while this one waited).
+    """
+
+    path: Path | None
+    content: bytes | None = None
+    drawn_s: float | None = None
+
+
+class _KeyedLocks:
+    """One lock per key, forgotten once nobody holds or waits for it."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[str, list] = {}  # key -> [lock, holders and waiters]
+
+    @contextmanager
+    def hold(self, key: str) -> Iterator[None]:
+        with self._guard:
+            entry = self._locks.setdefault(key, [threading.Lock(), 0])
+            entry[1] += 1
+        try:
+            with entry[0]:
+                yield
+        finally:
+            with self._guard:
+                entry[1] -= 1
+                if entry[1] == 0:
+                    del self._locks[key]
+
+    def __len__(self) -> int:
+        with self._guard:
+            return len(self._locks)
+
+
+_LOCKS = _KeyedLocks()
+"""Per process, so per server: every app of a process shares it (keys are absolute paths)."""
+
+
+def plot_file(fit_dir: Path, file_name: str, *, abandoned_after_s: float = 3600.0) -> Plot:
+    """Plot ``file_name`` (``<name>.png`` or ``<name>.svg``) of the fit in ``fit_dir``, drawn
+    from its ``plot-data.npz`` if it is not in ``fit_dir/plots`` yet.
+
+    ``abandoned_after_s``: scratch files of draws that did not finish (a server killed while
+    drawing) older than this are removed when the fit's next plot is drawn.
+
+    Raises
+    ------
+    NotFound
+        The plot is not drawn and the fit's plot data is gone or unreadable.
+    """
+    target = fit_dir / "plots" / file_name
+    if target.is_file():
+        return Plot(target)
+    with _LOCKS.hold(str(target.resolve())):
+        if target.is_file():  # drawn by the request this one waited for
+            return Plot(target)
+        t0 = time.perf_counter()
+        content = _draw(fit_dir, file_name)
+        drawn_s = time.perf_counter() - t0
+        log.info("drew plot %s of fit %s in %.2f s", file_name, fit_dir.name, drawn_s)
+        try:
+            _store(target, content, abandoned_after_s)
+        except OSError as exc:
+            # The plot is right; only keeping it failed (a full or read-only disk): serve it,
+            # and the next request draws it again.
+            log.warning("cannot keep plot %s of fit %s: %s", file_name, fit_dir.name, exc)
+            return Plot(None, content, drawn_s)
+        return Plot(target, None, drawn_s)
+
+
+def _draw(fit_dir: Path, file_name: str) -> bytes:
+    from optim.figures import drawing, figure_bytes
+    from optim.plots import PLOT_DATA_FILE, PlotData, PlotDataError, draw_plot
+
+    name, _, fmt = file_name.rpartition(".")
+    source = fit_dir / PLOT_DATA_FILE
+    try:
+        data = PlotData.load(source, names=[name])
+        with drawing():  # matplotlib's math-text parser is one per process: threads take turns
+            return figure_bytes(draw_plot(data, name), (fmt,))[fmt]
+    except (PlotDataError, KeyError) as exc:
+        reason = ("its plot data is gone from the data directory" if not source.exists()
+                  else f"its plot data cannot be read ({exc})")
+        raise NotFound(f"fit {fit_dir.name}'s plot {file_name} is not drawn yet and cannot be: "
+                       f"{reason}; fit again") from None
+
+
+def _store(target: Path, content: bytes, abandoned_after_s: float) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    for other in target.parent.iterdir():
+        if _SCRATCH in other.name and scratch.abandoned(other, abandoned_after_s):
+            other.unlink(missing_ok=True)
+    # Unique per server: within one, the lock lets one thread at a time write this file.
+    part = target.with_name(f"{target.name}{_SCRATCH}{scratch.tag()}")
+    try:
+        part.write_bytes(content)
+        os.replace(part, target)
+    finally:
+        part.unlink(missing_ok=True)
