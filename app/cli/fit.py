@@ -51,6 +51,19 @@ def window_arg(text: str) -> tuple[float | None, float | None]:
     return a, b
 
 
+PLOT_FORMATS = ("png", "svg")
+
+
+def plot_formats_arg(text: str) -> tuple[str, ...]:
+    """``png``, ``svg`` or both, comma-separated (``png,svg``)."""
+    formats = tuple(dict.fromkeys(f.strip().lower() for f in text.split(",") if f.strip()))
+    unknown = [f for f in formats if f not in PLOT_FORMATS]
+    if not formats or unknown:
+        raise argparse.ArgumentTypeError(
+            f"expected png, svg or png,svg, got {text!r}")
+    return formats
+
+
 def _json_or_text(value: str) -> Any:
     try:
         return json.loads(value)
@@ -162,8 +175,8 @@ def write_error(command: str, exc: OSError, out: Path) -> int:
 
 
 def plots_written(written: dict[str, Path]) -> int:
-    """How many plots (PNG; each has an SVG twin) a report writer wrote."""
-    return sum(1 for k in written if k.startswith("plots/") and k.endswith(".png"))
+    """How many plots a report writer wrote (a plot in two formats counts once)."""
+    return len({Path(k).stem for k in written if k.startswith("plots/")})
 
 
 # -- the command -----------------------------------------------------------------------------
@@ -197,6 +210,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip leave-one-speed-out cross-validation")
     parser.add_argument("--time-budget", type=float_arg, metavar="S",
                         help="wall-time budget of the whole job: load cases, restarts, compared models, cross-validation (s)")
+    parser.add_argument("--plots", type=plot_formats_arg, metavar="FORMATS",
+                        help="formats of the plots written to plots/: png (default), svg or "
+                             "png,svg")
     parser.add_argument("--embed-plots", action="store_true",
                         help="embed the PNGs into report.html instead of linking plots/")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -230,6 +246,12 @@ def run(args: argparse.Namespace) -> int:
     from optim.report import table3_text, write_report
     from optim.result import FitInputError
 
+    if args.no_plots and args.plots is not None:
+        return error("fit", "--no-plots and --plots contradict each other: give one")
+    formats = () if args.no_plots else args.plots or ("png",)
+    if args.embed_plots and formats and "png" not in formats:
+        return error("fit", "--embed-plots embeds the PNGs: add png to --plots "
+                     "(e.g. --plots png,svg)")
     try:
         options = _fit_options(args)
         runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel))
@@ -240,7 +262,8 @@ def run(args: argparse.Namespace) -> int:
             report = fit_runs(runs, options, callback=callback)
         finally:
             close()
-        written = write_report(report, runs, args.out, plots=not args.no_plots,
+        written = write_report(report, runs, args.out,
+                               plots=formats,
                                embed_plots=args.embed_plots)
     except (RunFormatError, FitInputError, CliError) as exc:
         return error("fit", str(exc))

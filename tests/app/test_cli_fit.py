@@ -124,10 +124,46 @@ def test_fit_writes_the_report_and_prints_the_table(fitted):
     md = (out / "report.md").read_text()
     assert "## Load-transfer analysis" in md and "| BR20080 |" in md
     assert (out / "report.html").read_text().startswith("<!DOCTYPE html>")
+    # PNGs by default, no SVGs (--plots png,svg asks for both)
     for plot in ("fit_BR20060", "fit_BR20100", "convergence_20000kg", "coefficients",
                  "peaks_vs_speed", "load_transfer_BR20080"):
-        assert (out / "plots" / f"{plot}.png").is_file() and (out / "plots" / f"{plot}.svg").is_file()
-    assert "wrote report.json, report.md, report.html, runs.csv and" in proc.stdout
+        assert (out / "plots" / f"{plot}.png").read_bytes().startswith(b"\x89PNG")
+    assert not list((out / "plots").glob("*.svg"))
+    assert not (out / "plot-data.npz").exists()
+    n_plots = len(list((out / "plots").iterdir()))
+    assert f"wrote report.json, report.md, report.html, runs.csv and {n_plots} plots" in proc.stdout
+    assert 'src="plots/fit_BR20080.png"' in (out / "report.html").read_text()
+
+
+@pytest.mark.parametrize("flags, formats", [(["--plots", "png,svg"], {".png", ".svg"}),
+                                            (["--plots", "svg"], {".svg"})])
+def test_plots_in_the_formats_asked_for(runs_dir, tmp_path, flags, formats):
+    out = tmp_path / "out"
+    proc = hitchfit("fit", runs_dir / "BR20060.csv", runs_dir / "BR20080.erd", "--out", out,
+                    *flags, "--no-cross-validation", "--compare", "none", *FAST)
+    assert proc.returncode == 0, proc.stderr
+    files = list((out / "plots").iterdir())
+    names = {p.stem for p in files}
+    assert {p.suffix for p in files} == formats
+    # every plot in every format asked for: fit per run, convergence, coefficients, analysis
+    assert names == {"fit_BR20060", "fit_BR20080", "convergence_20000kg", "coefficients",
+                     "peaks_vs_speed", "load_transfer_BR20060", "load_transfer_BR20080"}
+    assert len(files) == len(names) * len(formats)
+    assert f"and {len(names)} plots to" in proc.stdout
+    link = ".png" if ".png" in formats else ".svg"
+    assert f'src="plots/fit_BR20080{link}"' in (out / "report.html").read_text()
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--plots", "bmp"], ["argument --plots", "png, svg or png,svg", "bmp"]),
+    (["--plots", ""], ["argument --plots"]),
+    (["--no-plots", "--plots", "png"], ["--no-plots and --plots"]),
+    (["--embed-plots", "--plots", "svg"], ["--embed-plots", "add png to --plots"]),
+])
+def test_contradictory_or_unknown_plot_flags_exit_2(runs_dir, tmp_path, capsys, flags, words):
+    proc = hitchfit_inprocess(capsys, "fit", runs_dir, "--out", tmp_path / "out", *flags, *FAST)
+    assert_clean_error(proc, *words)
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow
