@@ -85,6 +85,10 @@ _LOCKS = _KeyedLocks()
 """Per process, so per server: every app of a process shares it (keys are absolute paths)."""
 
 
+_REUSABLE: dict[str, object] = {}
+"""Plot kind -> the figure last drawn of that kind; used only under optim.figures.drawing()."""
+
+
 def plot_file(fit_dir: Path, file_name: str, *, abandoned_after_s: float = 3600.0) -> Plot:
     """Plot ``file_name`` (``<name>.png`` or ``<name>.svg``) of the fit in ``fit_dir``, drawn
     from its ``plot-data.npz`` if it is not in ``fit_dir/plots`` yet.
@@ -126,7 +130,13 @@ def _draw(fit_dir: Path, file_name: str) -> bytes:
     try:
         data = PlotData.load(source, names=[name])
         with drawing():  # matplotlib's math-text parser is one per process: threads take turns
-            return figure_bytes(draw_plot(data, name), (fmt,))[fmt]
+            kind = data.kind(name)
+            # A figure of the kind drawn before is redrawn with these data (the same bytes as a
+            # new one, in two thirds of the time); taken out while in use, kept only when whole.
+            fig = draw_plot(data, name, reuse=_REUSABLE.pop(kind, None))
+            content = figure_bytes(fig, (fmt,))[fmt]
+            _REUSABLE[kind] = fig
+            return content
     except (PlotDataError, KeyError) as exc:
         reason = ("its plot data is gone from the data directory" if not source.exists()
                   else f"its plot data cannot be read ({exc})")
