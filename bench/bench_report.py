@@ -72,11 +72,41 @@ def old_plots_module() -> types.ModuleType | None:
     return module
 
 
+class _OldPlotData:
+    """What today's ``write_report`` asks of ``optim.plots.plot_data``, for the old module: the
+    old writers draw everything when ``write_plots`` is called."""
+
+    def __init__(self, module, report, runs, analysis):
+        self.module, self.report, self.runs, self.analysis = module, report, runs, analysis
+        self.names: list[str] = []
+
+
+def _with_todays_interface(module: types.ModuleType) -> None:
+    """Give the old module the ``plot_data``/``write_plots`` that ``write_report`` calls now."""
+    if hasattr(module, "write_plots"):
+        return
+
+    def plot_data(report=None, runs=(), analysis=None):
+        return _OldPlotData(module, report, runs, analysis)
+
+    def write_plots(data, out_dir, formats=("png", "svg")):
+        written = {}
+        if data.report is not None and (data.runs or data.report.load_cases):
+            written.update(module.write_fit_plots(data.report, data.runs, out_dir))
+        if data.analysis is not None:
+            written.update(module.write_analysis_plots(data.analysis, out_dir))
+        data.names = list(written)
+        return written
+
+    module.plot_data, module.write_plots, module.PLOT_FORMATS = plot_data, write_plots, ("png", "svg")
+
+
 @contextmanager
 def plots_as(module: types.ModuleType, clock: list[float]) -> Iterator[None]:
     """``module`` serves as ``optim.plots`` (also where the report modules bound it on import),
-    its two writers timed into ``clock[0]``."""
-    writers = {name: getattr(module, name) for name in ("write_fit_plots", "write_analysis_plots")}
+    its plot writer timed into ``clock[0]``."""
+    _with_todays_interface(module)
+    writers = {name: getattr(module, name) for name in ("write_plots",)}
 
     def timed(fn):
         def wrapper(*args, **kwargs):
