@@ -21,6 +21,8 @@ from typing import NamedTuple
 import numpy as np
 
 from model.hitch import HitchModel, RunInputs, StepKernel
+from model.hitch.lag import foh_realization
+from model.lag_statistics import LagRunStatistics, lagged_normal_equations
 from model.run import Run
 
 __all__ = ["LoadCaseSimulator", "NormalEquations"]
@@ -77,6 +79,11 @@ class LoadCaseSimulator:
     weights
         Per-run weights: a mapping run name -> weight (unlisted runs weigh 1) or a sequence in the
         order of ``runs``; ``None`` for equal weights.
+    exact
+        Form :meth:`normal_equations` of a lagged model by convolving every design column with
+        every particle's kernel (:meth:`normal_equations_exact`, the reference) instead of from
+        the run's statistics computed once (:mod:`model.lag_statistics`, the default; equal to it
+        to rounding).
 
     Attributes
     ----------
@@ -109,8 +116,10 @@ class LoadCaseSimulator:
         *,
         window_s: tuple[float | None, float | None] | None = None,
         weights: Mapping[str, float] | Sequence[float] | None = None,
+        exact: bool = False,
     ) -> None:
         self.model = model
+        self.exact = bool(exact)
         self.runs: tuple[Run, ...] = tuple(runs)
         if not self.runs:
             raise ValueError("a load case needs at least one run")
@@ -146,6 +155,11 @@ class LoadCaseSimulator:
             else:
                 groups.append((inp.dt_s, inp.n_samples, [i]))
         self._dt_groups = groups
+        # A response lag with a two-state realisation: its normal equations come from per-run
+        # statistics (built at the first call, so a simulator that only predicts never pays).
+        self._fast_lag = (not self.exact and model.n_dynamic > 0 and model.n_static_nonlinear == 0
+                          and callable(getattr(model, "response_lag", None)))
+        self._lag_stats: list[LagRunStatistics] | None = None
         # Without output dynamics a sample's prediction needs only that sample: evaluate the
         # windowed samples alone, through a fixed design (so not for static nonlinear
         # parameters, whose design depends on them).
@@ -307,6 +321,18 @@ class LoadCaseSimulator:
     def normal_equations(self, theta_nl=None) -> NormalEquations:
         """Weighted normal equations of the linear coefficients over the window.
 
+        For a model with a response lag (``lagged``), from the runs' statistics computed once
+        (:class:`model.lag_statistics.LagRunStatistics`): the cost per particle does not grow
+        with the run's length beyond the lag's memory. Otherwise, and with ``exact=True``,
+        :meth:`normal_equations_exact`.
+        """
+        if self._fast_lag and theta_nl is not None:
+            return self._normal_equations_lag(theta_nl)
+        return self.normal_equations_exact(theta_nl)
+
+    def normal_equations_exact(self, theta_nl=None) -> NormalEquations:
+        """:meth:`normal_equations` from the lagged design columns themselves (the reference).
+
         Accumulated run by run, so the stacked ``(P, N, k)`` design is never held at once.
         """
         gram = moment = None
@@ -316,5 +342,57 @@ class LoadCaseSimulator:
             m = w * np.einsum("...sk,s->...k", X, target)
             gram = g if gram is None else gram + g
             moment = m if moment is None else moment + m
+        yy = float(np.dot(self.sample_weights, self.y**2))
+        return NormalEquations(gram, moment, yy, self._weight_sum)
+
+    def _lag_statistics(self) -> list[LagRunStatistics]:
+        if self._lag_stats is None:
+            stats = []
+            for inp, run, sp in zip(self.inputs, self.runs, self._spans, strict=True):
+                cols = (inp.design0 if inp.design_k2 is None
+                        else np.concatenate([inp.design0, inp.design_k2], axis=1))
+                stats.append(LagRunStatistics(cols, run.hitch_fx_N, sp))
+            self._lag_stats = stats
+        return self._lag_stats
+
+    def _normal_equations_lag(self, theta_nl) -> NormalEquations:
+        theta_nl = np.atleast_2d(np.asarray(theta_nl, dtype=np.float64))
+        theta_dyn, k2 = self.model.split_nonlinear(theta_nl)
+        tau, zeta = self.model.response_lag(theta_dyn)
+        P = tau.size
+        lagging = tau > 0
+        idx = np.flatnonzero(lagging)
+        stats = self._lag_statistics()
+        lagged: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        if idx.size:
+            wn = 2.0 * zeta[idx] / tau[idx]
+            for dt, _, members in self._dt_groups:
+                members = [i for i in members if self.run_weights[i] != 0]
+                if not members:
+                    continue
+                real = foh_realization(wn, zeta[idx], dt)
+                out = lagged_normal_equations([stats[i] for i in members], real, dt)
+                lagged.update(zip(members, out, strict=True))
+        k = self.model.linear_index.size
+        gram = np.zeros((P, k, k))
+        moment = np.zeros((P, k))
+        for i, (st, w) in enumerate(zip(stats, self.run_weights, strict=True)):
+            if w == 0:
+                continue
+            m = st.n_columns
+            if idx.size == P:
+                G, b = lagged[i]
+            else:
+                G = np.broadcast_to(st.static_gram, (P, m, m)).copy()
+                b = np.broadcast_to(st.static_moment, (P, m)).copy()
+                if idx.size:
+                    G[idx], b[idx] = lagged[i]
+            if k2 is not None:
+                # design = design0 + K2 design_k2: the gram of the stacked columns, folded
+                G = (G[:, :k, :k] + k2[:, None, None] * (G[:, :k, k:] + G[:, k:, :k])
+                     + (k2 * k2)[:, None, None] * G[:, k:, k:])
+                b = b[:, :k] + k2[:, None] * b[:, k:]
+            gram += w * G
+            moment += w * b
         yy = float(np.dot(self.sample_weights, self.y**2))
         return NormalEquations(gram, moment, yy, self._weight_sum)

@@ -7,15 +7,20 @@ at once, the FFT convolution that applies a kernel, and a plain sample-by-sample
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import scipy.fft
 import scipy.linalg
 
 __all__ = [
+    "FohRealization",
     "apply_response",
+    "foh_realization",
     "lag_kernel_from_delay",
     "naive_lag",
     "second_order_foh_kernel",
+    "second_order_modes",
     "second_order_step_response",
 ]
 
@@ -77,6 +82,168 @@ def _second_order_modes(wn: np.ndarray, z: np.ndarray, t: np.ndarray):
         s_far = (slow - fast) / (2.0 * np.where(rb > 0, rb, 1.0))
         s[over] = np.where(near, s_near, s_far)
     return c, s
+
+
+def second_order_modes(wn_radps, zeta, t_s) -> tuple[np.ndarray, np.ndarray]:
+    """The lag's two modal functions ``c(t)`` and ``wn s(t)`` at times ``t_s`` for a swarm.
+
+    ``c`` and ``s`` are those of :func:`_second_order_modes` (``e^{-zeta wn t} cos(wd t)`` and
+    ``e^{-zeta wn t} sin(wd t) / wd`` underdamped, their hyperbolic forms overdamped);
+    ``wn s`` is dimensionless like ``c``, so both are at most of order 1 for all ``t >= 0``.
+    Every free response of the lag is a combination of the two.
+
+    Parameters
+    ----------
+    wn_radps, zeta
+        ``(P,)`` natural frequencies (rad/s, > 0) and damping ratios (>= 0).
+    t_s
+        ``(m,)`` times (s, >= 0), or ``(P, m)`` per particle.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``c`` and ``wn s``, ``(P, m)`` each.
+    """
+    wn, z = _check_lag(wn_radps, zeta)
+    t = np.asarray(t_s, dtype=np.float64)
+    c, s = _second_order_modes(wn, z, t[None, :] if t.ndim == 1 else t)
+    return c, wn * s
+
+
+def _one_minus_c(wn: np.ndarray, z: np.ndarray, h: float) -> np.ndarray:
+    """``1 - c(h)`` without the cancellation of ``1 - c`` for ``wn h`` small; ``(P, 1)``."""
+    q = (z - 1.0) * (z + 1.0)
+    root = np.sqrt(np.abs(q))
+    under = q < 0
+    sigma = z * wn
+    wd = wn * root
+    out_under = -np.expm1(-sigma * h) + np.exp(-sigma * h) * 2.0 * np.sin(0.5 * wd * h) ** 2
+    slow = wn / (z + root)
+    fast = wn * (z + root)
+    out_over = -0.5 * (np.expm1(-slow * h) + np.expm1(-fast * h))
+    return np.where(under, out_under, out_over)
+
+
+class FohRealization(NamedTuple):
+    """The first-order-hold lag of a swarm as a two-state recursion, in modal terms.
+
+    With ``u`` an input that is 0 at the first sample, the lag's output is
+    ``v[k] = sum_{t <= k} g[k - t] u[t]`` (``g`` the differences of the step kernel of
+    :func:`second_order_foh_kernel`). A realisation of it is
+    ``v[k] = D u[k] + x_1[k]``, ``x[k + 1] = A x[k] + B u[k]``, ``x[0] = 0``, in the scaled
+    state ``x = (y, y' / wn)``, where ``A^m = c(m dt) I + wn s(m dt) J`` with
+    ``J = [[zeta, 1], [-1, -zeta]]`` (:func:`second_order_modes`). So every sequence below is
+    ``alpha c(m dt) + beta wn s(m dt)``::
+
+        g[0] = D,   g[m] = B_1 c((m-1) dt) + (J B)_1 wn s((m-1) dt)            (m >= 1)
+        rho[0] = D^2 + B'QB,   rho[l] = (C~ B) c((l-1) dt) + (C~ J B) wn s((l-1) dt)   (l >= 1)
+
+    with ``rho[l] = sum_s g[s] g[s + l]`` the autocorrelation of the impulse response, ``Q`` the
+    observability Gramian (``Q = A'QA + e_1 e_1'``: the energy of the free response from a state
+    is ``x'Qx``) and ``C~ = D e_1' + B'QA``.
+
+    Attributes
+    ----------
+    wn, zeta
+        ``(P,)``.
+    D
+        ``(P,)`` direct feedthrough (the step kernel's first value).
+    B, JB
+        ``(P, 2)``: the input vector and ``J B``; the state after inputs ``u[0..e-1]`` is
+        ``B sum_m u[e-1-m] c(m dt) + JB sum_m u[e-1-m] wn s(m dt)``.
+    Q
+        ``(P, 2, 2)`` observability Gramian of the output ``x_1``.
+    rho0, rho_c, rho_s
+        ``(P,)``: ``rho[0]`` and the coefficients of ``c`` and ``wn s`` in ``rho[l >= 1]``.
+    n_memory
+        ``(P,)`` samples after which ``c`` and ``wn s`` are below ``1e-17``: the lag's memory.
+    rate_max
+        ``(P,)`` the largest pole magnitude (rad/s): ``wn`` underdamped, the fast rate
+        overdamped; how fast ``c`` and ``wn s`` can change.
+    """
+
+    wn: np.ndarray
+    zeta: np.ndarray
+    D: np.ndarray
+    B: np.ndarray
+    JB: np.ndarray
+    Q: np.ndarray
+    rho0: np.ndarray
+    rho_c: np.ndarray
+    rho_s: np.ndarray
+    n_memory: np.ndarray
+    rate_max: np.ndarray
+
+
+_MEMORY_LOG_TOL = 39.2
+"""``-log`` of the relative size (about 1e-17) below which a lag's free response is forgotten."""
+
+
+def foh_realization(wn_radps, zeta, dt_s: float) -> FohRealization:
+    """The first-order-hold lag of a swarm as a two-state recursion (:class:`FohRealization`).
+
+    Everything is formed from ``c(dt)``, ``wn s(dt)`` and ``1 - c(dt)`` (computed without
+    cancellation), so a lag slow against the sample interval keeps its precision: the matrix
+    ``N = I - A`` and the Gramian, from ``N'Q + QN - N'QN = e_1 e_1'``, never take the
+    difference of two numbers close to 1.
+
+    Parameters
+    ----------
+    wn_radps, zeta
+        ``(P,)`` natural frequencies (rad/s, > 0) and damping ratios (> 0).
+    dt_s
+        Sample interval (s).
+    """
+    wn, z = _check_lag(wn_radps, zeta)
+    h = float(dt_s)
+    c_h, s_h = _second_order_modes(wn, z, np.array([[h]]))
+    f_h = (wn * s_h)[:, 0]
+    omc = _one_minus_c(wn, z, h)[:, 0]
+    w, zz = wn[:, 0], z[:, 0]
+    step_h = omc - zz * f_h                       # step response S(dt)
+    N = np.empty((w.size, 2, 2))
+    N[:, 0, 0], N[:, 0, 1] = step_h, -f_h
+    N[:, 1, 0], N[:, 1, 1] = f_h, omc + zz * f_h
+    wh = w * h
+    D = 1.0 - (2.0 * zz * omc - (2.0 * zz * zz - 1.0) * f_h) / wh
+    # Van Loan's hold terms in the scaled state: x[k+1] = A x[k] + G0 u[k] + G1 (u[k+1]-u[k]);
+    # shifting the state by G1 u[k] makes the recursion causal with feedthrough D.
+    G0 = np.stack([step_h, f_h], axis=1)
+    G1 = np.stack([D, step_h / wh], axis=1)
+    B = G0 - np.einsum("pij,pj->pi", N, G1)
+    J = np.zeros((w.size, 2, 2))
+    J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = zz, 1.0, -1.0, -zz
+    JB = np.einsum("pij,pj->pi", J, B)
+    # Lyapunov in N: the unknowns q00, q01, q11 of the symmetric Gramian.
+    basis = np.zeros((3, 2, 2))
+    basis[0, 0, 0] = 1.0
+    basis[1, 0, 1] = basis[1, 1, 0] = 1.0
+    basis[2, 1, 1] = 1.0
+    M = np.empty((w.size, 3, 3))
+    for col, E in enumerate(basis):
+        L = (np.einsum("pji,jk->pik", N, E) + np.einsum("ij,pjk->pik", E, N)
+             - np.einsum("pji,jk,pkl->pil", N, E, N))
+        M[:, 0, col], M[:, 1, col], M[:, 2, col] = L[:, 0, 0], L[:, 0, 1], L[:, 1, 1]
+    rhs = np.broadcast_to(np.array([1.0, 0.0, 0.0]), (w.size, 3))
+    q = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    Q = np.empty((w.size, 2, 2))
+    Q[:, 0, 0], Q[:, 0, 1], Q[:, 1, 0], Q[:, 1, 1] = q[:, 0], q[:, 1], q[:, 1], q[:, 2]
+    A = np.eye(2)[None] - N
+    QB = np.einsum("pij,pj->pi", Q, B)
+    c_tilde = np.einsum("pi,pij->pj", QB, A)
+    c_tilde[:, 0] += D
+    rho0 = D * D + np.einsum("pi,pi->p", B, QB)
+    rho_c = np.einsum("pi,pi->p", c_tilde, B)
+    rho_s = np.einsum("pi,pi->p", c_tilde, JB)
+    # Memory: where e^{-rate t} (1 + wn t), a bound on |c| and |wn s|, falls below the tolerance.
+    root = np.sqrt(np.abs((zz - 1.0) * (zz + 1.0)))
+    rate = np.where(zz < 1.0, zz * w, w / (zz + root))
+    t = _MEMORY_LOG_TOL / rate
+    for _ in range(4):
+        t = (_MEMORY_LOG_TOL + np.log1p(w * t)) / rate
+    n_memory = np.ceil(t / h) + 2.0
+    rate_max = np.where(zz < 1.0, w, w * (zz + root))
+    return FohRealization(w, zz, D, B, JB, Q, rho0, rho_c, rho_s, n_memory, rate_max)
 
 
 def second_order_step_response(wn_radps, zeta, dt_s: float, n: int) -> np.ndarray:

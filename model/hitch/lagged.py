@@ -102,6 +102,23 @@ class LaggedModel(HitchModel):
         theta_dyn = np.atleast_2d(theta_dyn)
         return lag_kernel_from_delay(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)
 
+    def response_lag(self, theta_dyn) -> tuple[np.ndarray, np.ndarray]:
+        """The lag of each particle as ``(tau, zeta)``, ``(P,)`` each, checked as
+        :func:`lag_kernel_from_delay` checks them (``tau = 0``: no lag).
+
+        :class:`model.simulate.LoadCaseSimulator` forms this model's normal equations from the
+        lag's two-state realisation (:func:`model.hitch.lag.foh_realization`) and these.
+        """
+        theta_dyn = np.atleast_2d(np.asarray(theta_dyn, dtype=np.float64))
+        tau, zeta = theta_dyn[:, 0].copy(), theta_dyn[:, 1].copy()
+        if not (np.all(np.isfinite(tau)) and np.all(tau >= 0)):
+            raise ValueError(f"lag delay tau must be finite and >= 0 s, got {tau}")
+        lagging = tau > 0
+        if not (np.all(np.isfinite(zeta[lagging])) and np.all(zeta[lagging] > 0)):
+            raise ValueError(f"lag damping ratio zeta must be finite and > 0 where the delay "
+                             f"tau > 0, got {zeta[lagging]}")
+        return tau, zeta
+
     def _dynamic_bounds(self, runs):
         duration = min(float(r.time_s[-1] - r.time_s[0]) for r in runs)
         tau_max = TAU_MAX_FRACTION * duration if duration > 0 else 1.0
