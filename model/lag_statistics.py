@@ -213,8 +213,34 @@ class LagRunStatistics:
         return gram, moment
 
 
+def _modes_on_grid(zeta: np.ndarray, c_a: np.ndarray, s_a: np.ndarray, c_b: np.ndarray,
+                   s_b: np.ndarray) -> np.ndarray:
+    """``[c; wn s]`` ``(2P, len(starts) * len(offsets))`` at the times ``start + offset``
+    (start-major), from the modes at the starts (``c_a``, ``s_a``, ``(P, n_starts)``) and at
+    the offsets (``c_b``, ``s_b``, ``(P, n_offsets)``) alone: the free response
+    over ``t + u`` is that over ``t`` followed by that over ``u``, so with
+    ``J^2 = (zeta^2 - 1) I``::
+
+        c(t + u) = c(t) c(u) + (zeta^2 - 1) wn s(t) wn s(u)
+        wn s(t + u) = c(t) wn s(u) + wn s(t) c(u)
+
+    (a product of two transcendental evaluations' worth instead of one per time; both terms
+    are of one sign or bounded, so nothing cancels).
+    """
+    q = ((zeta - 1.0) * (zeta + 1.0))[:, None, None]
+    P = zeta.size
+    out = np.empty((2, P, c_a.shape[1], c_b.shape[1]))
+    np.multiply(c_a[:, :, None], c_b[:, None, :], out=out[0])
+    out[0] += q * s_a[:, :, None] * s_b[:, None, :]
+    np.multiply(c_a[:, :, None], s_b[:, None, :], out=out[1])
+    out[1] += s_a[:, :, None] * c_b[:, None, :]
+    return out.reshape(2 * P, -1)
+
+
 def _prefix(F: np.ndarray, n: int) -> np.ndarray:
-    return F if n >= F.shape[1] else np.ascontiguousarray(F[:, :n])
+    out = F[:, :n] if n < F.shape[1] else F
+    # a strided operand would take numpy's slow product instead of BLAS
+    return out if out.flags.c_contiguous else np.ascontiguousarray(out)
 
 
 def lagged_normal_equations(stats: Sequence[LagRunStatistics], real: FohRealization,
@@ -249,21 +275,33 @@ def lagged_normal_equations(stats: Sequence[LagRunStatistics], real: FohRealizat
                         -np.ceil(np.log2(np.maximum(length, _MIN_BUCKET))).astype(np.int64))
     sums = [(np.empty((st.n_sequences, P)), np.empty((st.n_sequences, P))) for st in stats]
     nodes = np.cos(np.pi * (np.arange(_NODES) + 0.5) / _NODES)
+    plan = []
     for key in np.unique(size_key):
         idx = np.flatnonzero(size_key == key)
         if key < 0:
             n = int(length[idx].max())
-            t = np.arange(n, dtype=np.float64) * dt_s
+            nb = -(-n // _NODES)
+            starts = np.arange(nb) * (_NODES * dt_s)
+            offsets = np.arange(_NODES) * dt_s
         else:
-            size = int(key)
             nb = int(n_blocks[idx].max())
-            start = np.arange(nb, dtype=np.float64)[:, None] * size
-            t = ((start + 0.5 * (size - 1) * (1.0 + nodes[None, :])) * dt_s).ravel()
-        c, s = second_order_modes(real.wn[idx], real.zeta[idx], t)
-        F = np.concatenate([c, s], axis=0)
+            n = nb * _NODES
+            starts = np.arange(nb) * (int(key) * dt_s)
+            offsets = 0.5 * (int(key) - 1) * (1.0 + nodes) * dt_s
+        plan.append((int(key), idx, nb, n, np.concatenate([starts, offsets])))
+    # One evaluation of the modes for the whole swarm: each particle at its group's times.
+    times = np.zeros((P, max(t.size for *_, t in plan)))
+    for _, idx, _, _, t in plan:
+        times[idx, : t.size] = t
+    C, S = second_order_modes(real.wn, real.zeta, times)
+    for key, idx, nb, n, t in plan:
+        c, s = C[idx], S[idx]
+        F = _modes_on_grid(real.zeta[idx], c[:, :nb], s[:, :nb], c[:, nb: t.size],
+                           s[:, nb: t.size])[:, :n]
+        size = key
         for st, (Sc, Ss) in zip(stats, sums, strict=True):
             if key < 0:
-                m = min(t.size, st._HT.shape[0])
+                m = min(n, st._HT.shape[0])
                 out = _prefix(F, m) @ st._HT[:m]
             else:
                 nb_run = min(nb, st._HT.shape[0] // size)

@@ -52,8 +52,10 @@ def _second_order_modes(wn: np.ndarray, z: np.ndarray, t: np.ndarray):
     ``wn / (zeta + sqrt(zeta^2 - 1))`` and ``expm1`` where they nearly coincide. Both satisfy
     ``c' = -zeta wn c + wn^2 (zeta^2 - 1) s`` and ``s' = c - zeta wn s``.
 
-    ``wn``, ``z`` are ``(P, 1)``, ``t`` ``(1, m)``; returns two ``(P, m)`` arrays.
+    ``wn``, ``z`` are ``(P, 1)``, ``t`` ``(1, m)`` (or ``(P, m)``, per particle); returns two
+    ``(P, m)`` arrays.
     """
+    per_particle = t.shape[0] > 1
     c = np.empty((wn.shape[0], t.shape[1]))
     s = np.empty_like(c)
     q = (z - 1.0) * (z + 1.0)
@@ -61,24 +63,26 @@ def _second_order_modes(wn: np.ndarray, z: np.ndarray, t: np.ndarray):
     under = (q < 0).ravel()
     if under.any():
         w, zu = wn[under], z[under]
+        t_u = t[under] if per_particle else t
         wd = w * root[under]
-        decay = np.exp(-zu * w * t)
-        angle = wd * t
+        decay = np.exp(-zu * w * t_u)
+        angle = wd * t_u
         c[under] = decay * np.cos(angle)
         # sin(wd t) / wd, not zeta / sqrt(1 - zeta^2): no blow-up as zeta -> 1 (wd -> 0)
-        s[under] = decay * np.where(wd > 0, np.sin(angle) / np.where(wd > 0, wd, 1.0), t)
+        s[under] = decay * np.where(wd > 0, np.sin(angle) / np.where(wd > 0, wd, 1.0), t_u)
     over = ~under
     if over.any():
         w, zo, ro = wn[over], z[over], root[over]
+        t_o = t[over] if per_particle else t
         slow_rate = w / (zo + ro)          # = zeta wn - r, without the cancellation
         fast_rate = w * (zo + ro)          # = zeta wn + r
         rb = 0.5 * (fast_rate - slow_rate)
-        fast = np.exp(-fast_rate * t)
-        slow = np.exp(-slow_rate * t)
+        fast = np.exp(-fast_rate * t_o)
+        slow = np.exp(-slow_rate * t_o)
         c[over] = 0.5 * (slow + fast)
-        rt = rb * t
+        rt = rb * t_o
         near = rt < 0.5
-        s_near = fast * t * _expm1_over_x(2.0 * np.where(near, rt, 0.0))
+        s_near = fast * t_o * _expm1_over_x(2.0 * np.where(near, rt, 0.0))
         s_far = (slow - fast) / (2.0 * np.where(rb > 0, rb, 1.0))
         s[over] = np.where(near, s_near, s_far)
     return c, s
