@@ -220,6 +220,12 @@ class LoadCaseSimulator:
         return int(self.y.shape[0])
 
     @property
+    def fast_normal_equations(self) -> bool:
+        """Whether :meth:`normal_equations` of nonlinear parameters takes the lag's fast path
+        (a lagged model, ``exact=False``)."""
+        return self._fast_lag
+
+    @property
     def weight_sum(self) -> float:
         """``sum_r w_r n_r``, the normaliser of the cost."""
         return self._weight_sum

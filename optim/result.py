@@ -180,6 +180,11 @@ class PSOInfo:
         Wall time of the swarm(s).
     objective_s
         Of which spent evaluating the objective (the rest is pyswarms' bookkeeping).
+    fast_path_cost_error
+        Separable search of a lagged model only (``None`` otherwise): the relative difference
+        between the swarm's best cost, from the normal equations of the runs' statistics
+        (``docs/fitting.md``, "The lagged model's fast normal equations"), and the exact cost
+        at that point, from the simulator's predictions. The reported costs are the exact ones.
     """
 
     particles: int
@@ -199,6 +204,7 @@ class PSOInfo:
     options: dict[str, Any] = field(default_factory=dict)
     elapsed_s: float = 0.0
     objective_s: float = 0.0
+    fast_path_cost_error: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return json_safe(dataclasses.asdict(self))
@@ -223,6 +229,8 @@ class PSOInfo:
             options=dict(d.get("options", {})),
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             objective_s=float(d.get("objective_s", 0.0)),
+            fast_path_cost_error=(None if d.get("fast_path_cost_error") is None
+                                  else float(d["fast_path_cost_error"])),
         )
 
 

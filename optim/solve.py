@@ -108,6 +108,9 @@ class Solved:
     """The certificate's grid over the free nonlinear parameters (:func:`optim.certify.grid_scan`)."""
     from_grid: bool = False
     """Whether the fit was refined from the grid's best point (the search had missed it)."""
+    fast_path_cost_error: float | None = None
+    """Relative difference of the swarm's best cost (fast normal equations of a lag) from the
+    exact cost there (``None``: the swarm's costs were exact)."""
 
 
 class _NestedSlot:
@@ -328,8 +331,14 @@ def solve(
         seed_points=np.array([p.theta[search] for p in inside]) if inside else None,
     )
     slot.finish(swarm)
+    fast_error = None
     if isinstance(objective, SeparableObjective):
         theta_free = objective.assemble(swarm.x[None, :])[0]
+        if sim.fast_normal_equations:
+            # The swarm's costs came from the lag's fast normal equations: check its best
+            # against the exact evaluation (the costs reported are the evaluator's, exact).
+            exact = evaluator.cost_full(theta_free)
+            fast_error = float(abs(swarm.cost - exact) / exact) if exact > 0 else 0.0
     else:
         theta_free = swarm.x
     log_searched = search[space.log_mask]
@@ -384,7 +393,7 @@ def solve(
                     cost, theta_free, from_grid = c, start, True
     return Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
                   cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched, nested,
-                  fell_back, tuple(options.bounds), grid, from_grid)
+                  fell_back, tuple(options.bounds), grid, from_grid, fast_error)
 
 
 def speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:
@@ -419,6 +428,7 @@ def pso_info(s: Solved, options: SolveOptions) -> PSOInfo:
         options=dict(sw.options),
         elapsed_s=sw.elapsed_s,
         objective_s=sw.objective_s,
+        fast_path_cost_error=s.fast_path_cost_error,
     )
 
 

@@ -1,0 +1,112 @@
+"""The lagged model's fit before and after its fast normal equations, from the command line.
+
+Generates nine runs with ``hitchfit generate`` (VS files) at 40 Hz and at 1 kHz, then times, side
+by side in one run, ``hitchfit fit DIR --out OUT --no-plots`` of:
+
+========================================  ====================================================
+row                                       what runs
+========================================  ====================================================
+velocity, 40 Hz (the reference row)       ``--model velocity``
+lagged, 40 Hz, fast                       ``--model lagged`` (the default: normal equations from
+                                          the runs' statistics, ``model/lag_statistics.py``)
+lagged, 40 Hz, convolution                the same with every simulator built ``exact=True``
+                                          (every column convolved with every particle's kernel:
+                                          the code before the fast path)
+lagged, 1 kHz, fast                       ``--model lagged``
+lagged, 1 kHz, convolution                (minutes: ``--quick`` leaves it out)
+========================================  ====================================================
+
+Each row prints its wall time, the CPU time of the process (user + system; the machine is
+shared, so wall times carry other jobs' load and CPU times are the steadier figure) and both
+ratios to the reference row, plus the lagged fits' cost of each load case, which the fast and
+the convolution rows must share. One BLAS thread.
+
+Run: ``.venv/bin/python bench/bench_lag.py [--quick] [--keep DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+HITCHFIT = [str(Path(sys.executable).with_name("hitchfit"))]
+# The command line with every LoadCaseSimulator built exact=True: the convolution path.
+EXACT = [sys.executable, "-c",
+         "import sys, model.simulate as s; s.LoadCaseSimulator.__init__.__kwdefaults__['exact'] = True; "
+         "from app.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+
+def _run(command: list[str]) -> tuple[float, float]:
+    """(wall s, CPU s of the child) of one command."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(command)} failed ({proc.returncode}):\n{proc.stderr}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="leave out the 1 kHz convolution row (minutes)")
+    parser.add_argument("--keep", type=Path, help="generate into and keep this directory")
+    args = parser.parse_args()
+    work = args.keep or Path(tempfile.mkdtemp(prefix="hitchfit-bench-lag-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        dirs = {}
+        for label, interval in (("40 Hz", "0.025"), ("1 kHz", "0.001")):
+            dirs[label] = work / label.replace(" ", "")
+            if not dirs[label].is_dir():
+                _run(HITCHFIT + ["generate", str(dirs[label]), "--format", "vs",
+                                 "--interval", interval])
+        rows: list[tuple[str, float, float, list[float]]] = []
+
+        def fit(label: str, rate: str, model: str, exact: bool = False) -> None:
+            out = work / f"out-{len(rows)}"
+            command = (EXACT if exact else HITCHFIT) + [
+                "fit", str(dirs[rate]), "--out", str(out), "--no-plots", "--quiet",
+                "--model", model]
+            wall, cpu = _run(command)
+            report = json.loads((out / "report.json").read_text())
+            costs = [lc["cost_rms_N"] for lc in report["load_cases"]]
+            rows.append((label, wall, cpu, costs))
+            print(f"  {label}: {wall:.2f} s wall, {cpu:.2f} s CPU", flush=True)
+
+        fit("velocity, 40 Hz", "40 Hz", "velocity")
+        fit("lagged, 40 Hz, fast", "40 Hz", "lagged")
+        fit("lagged, 40 Hz, convolution", "40 Hz", "lagged", exact=True)
+        fit("lagged, 1 kHz, fast", "1 kHz", "lagged")
+        if not args.quick:
+            fit("lagged, 1 kHz, convolution", "1 kHz", "lagged", exact=True)
+
+        _, ref_wall, ref_cpu, _ = rows[0]
+        width = max(len(r[0]) for r in rows)
+        print(f"\n{'fit':<{width}}  {'wall s':>8}  {'ratio':>6}  {'CPU s':>8}  {'ratio':>6}  "
+              "cost per load case (N)")
+        for label, wall, cpu, costs in rows:
+            cost = ", ".join(f"{c:.6f}" for c in costs) if "lagged" in label else ""
+            print(f"{label:<{width}}  {wall:8.2f}  {wall / ref_wall:6.2f}  {cpu:8.2f}  "
+                  f"{cpu / ref_cpu:6.2f}  {cost}")
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
