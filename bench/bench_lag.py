@@ -22,6 +22,16 @@ ratios to the reference row, plus the lagged fits' cost of each load case, which
 the convolution rows must share. One BLAS thread.
 
 Run: ``.venv/bin/python bench/bench_lag.py [--quick] [--keep DIR]``
+
+Measured with that command on the shared two-core machine (load average about 5, so walls run
+2-3 times the CPU times)::
+
+    fit                           wall s   ratio     CPU s   ratio  cost per load case (N)
+    velocity, 40 Hz                 9.45    1.00      3.21    1.00
+    lagged, 40 Hz, fast            16.56    1.75      6.42    2.00  2238.048021, 3132.131365, 3256.214386
+    lagged, 40 Hz, convolution     42.43    4.49     17.47    5.45  2238.048021, 3132.131365, 3256.214386
+    lagged, 1 kHz, fast            30.42    3.22     12.87    4.01  2248.456283, 3220.199102, 3385.863958
+    lagged, 1 kHz, convolution   1090.63  115.39    478.36  149.20  2248.456283, 3220.199102, 3385.863958
 """
 
 from __future__ import annotations

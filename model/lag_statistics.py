@@ -21,9 +21,12 @@ from each edge), computed once by FFT, and a swarm needs one product of those se
 two modal functions per particle, over the lag's memory only (a fast lag forgets its input after
 a few hundred samples) or over the run for a slow one.
 
-The result is exact (no approximation beyond rounding: what is left out is below ``1e-17`` of
-the lag's response); ``docs/fitting.md`` ("The lagged model's fast normal equations") has the
-derivation and the measured agreement with the convolution.
+A long memory is summed by blocks of Chebyshev nodes rather than sample by sample (on a short
+enough block the modal functions are a polynomial of degree 63 to rounding, see
+:data:`_BLOCK_PHASE`). Nothing is approximated beyond rounding: what the memory leaves out is
+below ``1e-17`` of the lag's response, what the blocks leave out below ``1e-22``;
+``docs/fitting.md`` ("The lagged model's fast normal equations") has the derivation and the
+measured agreement with the convolution.
 """
 
 from __future__ import annotations
@@ -309,3 +312,4 @@ def lagged_normal_equations(stats: Sequence[LagRunStatistics], real: FohRealizat
             Sc[:, idx] = out[: idx.size].T
             Ss[:, idx] = out[idx.size:].T
     return [st._assemble(real, Sc, Ss) for st, (Sc, Ss) in zip(stats, sums, strict=True)]
+
