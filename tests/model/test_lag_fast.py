@@ -5,8 +5,8 @@ lag's two-state realisation (``model/lag_statistics.py``); ``normal_equations_ex
 ``exact=True``) convolves every design column with every particle's kernel. The requirement is
 the same cost within 0.01 %. Measured (``python -m pytest tests/model/test_lag_fast.py -s``
 prints the largest relative difference of each case): 1.4e-6 at 1 kHz and 4e-7 at 40 Hz, both at
-the slowest, lightly damped lag of the box (tau at its maximum, zeta 0.1), 1e-9 and below
-elsewhere. Those largest differences are the convolution's: least squares by QR on columns
+the slowest, lightly damped lag of the box (tau at its maximum, zeta 0.1); for tau below 0.3 s
+at most 3e-11 (the three 20 t reference stops at 40 Hz and two at 1 kHz). Those largest differences are the convolution's: least squares by QR on columns
 lagged sample by sample (``naive_lag``) agrees with the fast path to 2e-8 there and differs
 from the convolution by 1.5e-6 (its step kernel ``1 - (E_j - E_{j+1}) / dt`` loses digits as
 ``wn dt`` gets small); ``test_slowest_lag_against_the_recursion`` checks that at 40 Hz. The
