@@ -33,6 +33,7 @@ import numpy as np
 from model.hitch import HitchModel
 from model.run import Run
 from model.simulate import LoadCaseSimulator
+from optim.statistics import LinearStatistics, statistics_of_simulator
 
 __all__ = [
     "DEFAULT_NONLINEAR_METHOD",
@@ -204,8 +205,20 @@ class LinearObjective(_Base):
     """Exact cost from sufficient statistics, for layouts whose free parameters are all linear.
 
     Nonlinear parameters, if the model has any, must be fixed: the design is built at their fixed
-    values. Columns are scaled to unit norm before the statistics are formed, so the quadratic
-    form is well conditioned whatever the units.
+    values. Everything is computed from the per-run statistics of :mod:`optim.statistics` (the
+    triangular factor of each run's ``[X | y]``), never from the samples again: the swarm's cost,
+    :meth:`cost_full`, the polish's ``k``-row residual, the rounding bound, and through them the
+    oracle and the standard errors. Columns are scaled to unit norm before the quadratic form is
+    formed, so it is well conditioned whatever the units.
+
+    Parameters
+    ----------
+    model, sim, layout
+        The model, its simulator of the load case (``None`` when ``statistics`` are given) and
+        the layout.
+    statistics
+        The runs' :class:`optim.statistics.LinearStatistics` (weights applied); by default built
+        from ``sim`` (one pass over its samples).
 
     Raises
     ------
@@ -215,8 +228,11 @@ class LinearObjective(_Base):
 
     mode = "sufficient-statistics"
 
-    def __init__(self, model: HitchModel, sim: LoadCaseSimulator, layout: ParameterLayout):
-        super().__init__(model, sim, layout)
+    def __init__(self, model: HitchModel, sim: LoadCaseSimulator | None, layout: ParameterLayout,
+                 statistics: LinearStatistics | None = None):
+        self.model, self.sim, self.layout = model, sim, layout
+        if sim is not None:
+            self.sqrt_w = np.sqrt(sim.sample_weights / sim.weight_sum)
         lin, nl = model.linear_index, model.nonlinear_index
         free = set(layout.free.tolist())
         free_nl = sorted(free & set(nl.tolist()))
@@ -225,51 +241,71 @@ class LinearObjective(_Base):
                 "sufficient statistics need every free parameter linear; free nonlinear: "
                 + ", ".join(layout.names[i] for i in free_nl)
             )
-        X = sim.design_stack(layout.fixed_values[nl][None, :] if nl.size else None)
-        if X.ndim == 3:
-            X = X[0]
+        if statistics is None:
+            if sim is None:
+                raise ValueError("a linear objective needs a simulator or statistics")
+            statistics = statistics_of_simulator(
+                sim, layout.fixed_values[nl][None, :] if nl.size else None)
+        self.statistics = statistics
         lin_list = lin.tolist()
-        free_cols = [lin_list.index(i) for i in layout.free]
-        fixed_cols = [j for j, i in enumerate(lin_list) if i not in free]
-        y = sim.y
-        if fixed_cols:
-            y = y - X[:, fixed_cols] @ layout.fixed_values[lin[fixed_cols]]
-        A = X[:, free_cols] * self.sqrt_w[:, None]
-        t = y * self.sqrt_w
-        scale = np.sqrt(np.sum(A * A, axis=0))
+        self._free_cols = [lin_list.index(i) for i in layout.free]
+        self._fixed_cols = [j for j, i in enumerate(lin_list) if i not in free]
+        self._theta_fixed = layout.fixed_values[lin[self._fixed_cols]]
+        F = statistics.factor
+        target = F[:, -1] - F[:, self._fixed_cols] @ self._theta_fixed
+        # One factor of the free columns and the target net of the fixed terms:
+        # cost^2 = |R theta - r|^2 + rest^2.
+        reduced = np.linalg.qr(np.column_stack([F[:, self._free_cols], target]), mode="r")
+        k = len(self._free_cols)
+        full = np.zeros((k + 1, k + 1))
+        full[: reduced.shape[0]] = reduced
+        self._R = full[:k, :k]
+        self._qt = full[:k, k]
+        self.rest_sq = float(full[k, k] ** 2)
+        """The part of the cost^2 no coefficient explains (the target off the design's span)."""
+        scale = np.sqrt(np.sum(self._R * self._R, axis=0))
         self.column_scale = np.where(scale > 0, scale, 1.0)
-        As = A / self.column_scale
-        self.design_weighted = A
-        """``sqrt(w / W) X_free``: the (constant) Jacobian of :meth:`residual`."""
-        self.target_weighted = t
-        """``sqrt(w / W) (y - X_fixed theta_fixed)``."""
-        self.G = As.T @ As
-        self.b = As.T @ t
-        self.c = float(t @ t)
-        # ``A = Q R``: |A theta - t|^2 = |R theta - Q't|^2 + const, so the polish and the
-        # standard errors work on k rows instead of every sample (J'J = R'R).
-        Q, self._R = np.linalg.qr(A)
-        self._qt = Q.T @ t
-        # What the residual's rounding scales with, besides the free terms |A| |theta|.
-        y_abs = np.abs(sim.y)
-        if fixed_cols:
-            y_abs = y_abs + np.abs(X[:, fixed_cols]) @ np.abs(layout.fixed_values[lin[fixed_cols]])
-        self._abs_rest = y_abs * self.sqrt_w
-        self._abs_design = np.abs(A)
+        Rs = self._R / self.column_scale
+        self.G = Rs.T @ Rs
+        self.b = Rs.T @ self._qt
+        self.c = float(self._qt @ self._qt) + self.rest_sq
         self._n_terms = len(lin_list) + 1
 
+    @property
+    def n_samples(self) -> int:
+        """Windowed samples of the runs."""
+        return self.statistics.n_samples
+
+    @property
+    def reduced_design(self) -> np.ndarray:
+        """``(k, k)`` triangular ``R`` with ``R'R = A'A`` (``A = sqrt(w / W) X_free``): the
+        design on ``k`` rows."""
+        return self._R
+
+    @property
+    def reduced_target(self) -> np.ndarray:
+        """``(k,)`` target on those rows: ``|A theta - t|^2 = |R theta - r|^2 + rest_sq``."""
+        return self._qt
+
+    def linear_theta(self, theta_free: np.ndarray) -> np.ndarray:
+        """All linear coefficients (design-column order) from the free ones."""
+        out = np.empty(len(self._free_cols) + len(self._fixed_cols))
+        out[self._free_cols] = theta_free
+        out[self._fixed_cols] = self._theta_fixed
+        return out
+
     def cost_rounding_N(self, theta_free: np.ndarray) -> float:
-        """Bound on the rounding error of :meth:`cost_full` at ``theta_free`` (N).
+        """Bound on the rounding error of the cost computed from the samples at ``theta_free`` (N).
 
         Each residual sample is a dot product of ``k + 1`` terms, so its computed value is off
         by at most ``(k + 1) eps sum |terms|`` (Higham's bound); the cost, a 2-norm of those
-        samples, by at most the 2-norm of the bounds. Negligible for a well-posed fit, but with a
-        nearly collinear design the least-squares coefficients are huge and cancel, and two
-        costs closer than this are the same cost.
+        samples, by at most the 2-norm of the bounds, here from the runs' ``|Z|'|Z|``.
+        Negligible for a well-posed fit, but with a nearly collinear design the least-squares
+        coefficients are huge and cancel, and two costs closer than this are the same cost.
         """
-        theta_free = np.abs(np.asarray(theta_free, dtype=np.float64))
-        bound = self._abs_design @ theta_free + self._abs_rest
-        return float((self._n_terms + 1) * np.finfo(np.float64).eps * np.sqrt(bound @ bound))
+        u = np.append(np.abs(self.linear_theta(np.asarray(theta_free, dtype=np.float64))), 1.0)
+        bound_sq = max(self.statistics.abs_quadratic(u), 0.0)
+        return float((self._n_terms + 1) * np.finfo(np.float64).eps * np.sqrt(bound_sq))
 
     @property
     def gram(self) -> np.ndarray:
@@ -281,11 +317,53 @@ class LinearObjective(_Base):
         ms = self.c - 2.0 * z @ self.b + np.einsum("pk,pk->p", z @ self.G, z)
         return np.sqrt(np.maximum(ms, 0.0))
 
+    def cost_full(self, theta_free: np.ndarray) -> float:
+        """The cost (N) of one free vector from the factor, ``sqrt(|R theta - r|^2 + rest_sq)``:
+        the residual's 2-norm without the cancellation of the quadratic form."""
+        r = self.polish_residual(theta_free)
+        return float(np.sqrt(r @ r + self.rest_sq))
+
+    def lag1_autocorrelation(self, theta_free: np.ndarray) -> float:
+        """The residual's lag-1 autocorrelation (:meth:`LinearStatistics.lag1_autocorrelation`)."""
+        return self.statistics.lag1_autocorrelation(
+            self.linear_theta(np.asarray(theta_free, dtype=np.float64)))
+
+    def _sample_view(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.sim is None:
+            raise ValueError("this objective was built from statistics: it has no samples")
+        nl = self.model.nonlinear_index
+        X = self.sim.design_stack(self.layout.fixed_values[nl][None, :] if nl.size else None)
+        X = X[0] if X.ndim == 3 else X
+        y = self.sim.y - X[:, self._fixed_cols] @ self._theta_fixed
+        return X[:, self._free_cols] * self.sqrt_w[:, None], y * self.sqrt_w
+
+    @property
+    def design_weighted(self) -> np.ndarray:
+        """``sqrt(w / W) X_free`` over the samples (built on demand, for checks against the
+        samples; needs the simulator)."""
+        return self._sample_view()[0]
+
+    @property
+    def target_weighted(self) -> np.ndarray:
+        """``sqrt(w / W) (y - X_fixed theta_fixed)`` over the samples (as :attr:`design_weighted`)."""
+        return self._sample_view()[1]
+
     def residual(self, theta_free: np.ndarray) -> np.ndarray:
-        return self.design_weighted @ np.asarray(theta_free, dtype=np.float64) - self.target_weighted
+        A, t = self._sample_view()
+        return A @ np.asarray(theta_free, dtype=np.float64) - t
+
+    def residual_from_predictions(self, theta_free: np.ndarray) -> np.ndarray:
+        if self.sim is None:
+            raise ValueError("this objective was built from statistics: it has no samples")
+        return super().residual_from_predictions(theta_free)
+
+    def predict_runs(self, theta: np.ndarray) -> list[np.ndarray]:
+        if self.sim is None:
+            raise ValueError("this objective was built from statistics: it has no samples")
+        return super().predict_runs(theta)
 
     def jacobian(self, theta_free: np.ndarray) -> np.ndarray | None:
-        return self.design_weighted
+        return self.design_weighted if self.sim is not None else self._R
 
     def polish_residual(self, theta_free: np.ndarray) -> np.ndarray:
         return self._R @ np.asarray(theta_free, dtype=np.float64) - self._qt

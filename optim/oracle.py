@@ -11,7 +11,8 @@ makes ``B24 F_zh`` almost the offset column; condition numbers of 1e13 happen). 
 on a few thousand samples that is ~1e-12, so at a condition number of 1e13 a direction the data
 do determine (fitting it lowers the residual far more than rounding can explain) is thrown away,
 and the "optimum" ends up above what the polish reaches. Here the weighted design is decomposed
-once (SVD, columns scaled to unit norm); every truncation between that default rank and the
+once (SVD, columns scaled to unit norm; of its ``k``-row triangular factor from the runs'
+statistics, :mod:`optim.statistics`, which has the same singular values); every truncation between that default rank and the
 count of singular values above ``eps`` of the largest is solved (with one step of iterative
 refinement), each candidate's cost is recomputed from the full residual, and the lowest wins.
 A larger rank is taken only when it lowers the cost by more than the typical rounding of that
@@ -90,7 +91,7 @@ def least_squares_optimum(objective: LinearObjective, *, lower: np.ndarray | Non
         problem is solved by :func:`scipy.optimize.lsq_linear` (bounded-variable least squares).
     """
     free = _unbounded_optimum(objective)
-    n = objective.design_weighted.shape[1]
+    n = objective.reduced_design.shape[1]
     lo = np.full(n, -np.inf) if lower is None else np.asarray(lower, dtype=np.float64)
     hi = np.full(n, np.inf) if upper is None else np.asarray(upper, dtype=np.float64)
     if np.all(free.theta_free >= lo) and np.all(free.theta_free <= hi):
@@ -100,8 +101,9 @@ def least_squares_optimum(objective: LinearObjective, *, lower: np.ndarray | Non
 
 def _bounded_optimum(objective: LinearObjective, lo: np.ndarray, hi: np.ndarray,
                      singular_values: np.ndarray) -> OracleResult:
-    A = objective.design_weighted
-    t = objective.target_weighted
+    # The k-row factor has the design's normal matrix and the same minimiser.
+    A = objective.reduced_design
+    t = objective.reduced_target
     norms = np.sqrt(np.sum(A * A, axis=0))
     norms = np.where(norms > 0, norms, 1.0)
     # The bounds scale with the columns: x_scaled = x * norm.
@@ -119,15 +121,19 @@ def _bounded_optimum(objective: LinearObjective, lo: np.ndarray, hi: np.ndarray,
 
 
 def _unbounded_optimum(objective: LinearObjective) -> OracleResult:
-    A = objective.design_weighted
-    t = objective.target_weighted
+    # On the k-row factor R of the weighted design (R'R = A'A, R'r = A't): its singular values
+    # and right-singular vectors are the design's, so the rank decision and the solution are
+    # those of the samples' SVD at the cost of a k x k one.
+    A = objective.reduced_design
+    t = objective.reduced_target
+    n_rows = max(objective.n_samples, A.shape[0])
     norms = np.sqrt(np.sum(A * A, axis=0))
     norms = np.where(norms > 0, norms, 1.0)
     As = A / norms
     U, s, Vt = np.linalg.svd(As, full_matrices=False)
     eps = np.finfo(np.float64).eps
     s_max = s[0] if s.size and s[0] > 0 else 0.0
-    lowest = int(np.count_nonzero(s > s_max * eps * max(As.shape)))
+    lowest = int(np.count_nonzero(s > s_max * eps * max(n_rows, As.shape[1])))
     highest = int(np.count_nonzero(s > s_max * eps))
 
     def solve(k: int) -> np.ndarray:
@@ -143,7 +149,7 @@ def _unbounded_optimum(objective: LinearObjective) -> OracleResult:
     # The rounding bound is a worst case; the errors of the n residual samples are independent,
     # so the cost (their 2-norm) is typically off by the bound over sqrt(n): a direction that
     # lowers the cost by more than that is real.
-    typical = 1.0 / np.sqrt(max(As.shape[0], 1))
+    typical = 1.0 / np.sqrt(max(n_rows, 1))
     best = None
     for k in range(lowest, highest + 1):
         theta_free = solve(k) / norms

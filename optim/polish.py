@@ -226,19 +226,29 @@ def uncertainty(objective, theta_free: np.ndarray, jacobian: np.ndarray) -> Unce
     """Standard errors, correlation and conditioning at ``theta_free`` from ``jacobian``.
 
     ``jacobian`` is that of the weighted residual ``sqrt(w / W) (prediction - y)`` in native
-    units, so ``sum(residual^2)`` is the cost^2 and ``cov = SSE / (n - p) (J'J)^-1``.
+    units, so ``sum(residual^2)`` is the cost^2 and ``cov = SSE / (n - p) (J'J)^-1`` (any matrix
+    with that ``J'J``: a linear objective's ``k``-row factor). For a linear objective SSE and the
+    residual's autocorrelation come from its statistics, otherwise from the residual itself.
     """
     J = np.asarray(jacobian, dtype=np.float64)
     p = J.shape[1]
-    n = int(np.count_nonzero(objective.sim.sample_weights > 0))
-    r = objective.residual_from_predictions(theta_free)
-    sse = float(r @ r)
+    stats = getattr(objective, "statistics", None)
+    if stats is not None:
+        # A linear objective: the residual's sum of squares and its autocorrelation follow
+        # from the runs' statistics (optim.statistics), without a pass over the samples.
+        n = stats.n_weighted
+        sse = objective.cost_full(theta_free) ** 2
+    else:
+        n = int(np.count_nonzero(objective.sim.sample_weights > 0))
+        r = objective.residual_from_predictions(theta_free)
+        sse = float(r @ r)
     dof = max(n - p, 1)
     norms = np.sqrt(np.sum(J * J, axis=0))
     safe = np.where(norms > 0, norms, 1.0)
     _, s, vt = np.linalg.svd(J / safe, full_matrices=False)
     cond = float(s[0] / s[-1]) if s[-1] > 0 and np.all(norms > 0) else float("inf")
-    rho = _lag1(objective, theta_free)
+    rho = (objective.lag1_autocorrelation(theta_free) if stats is not None
+           else _lag1(objective, theta_free))
     rho = min(rho, 1.0 - 1e-9)
     inflation = (1.0 + rho) / (1.0 - rho) if rho > 0 else 1.0
     scale = (sse / dof) * inflation

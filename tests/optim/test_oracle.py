@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from model.hitch import get_model
-from optim.fit import FitOptions, fit_runs
+from optim.fit import ORACLE_BELOW_NOTE_PCT, FitOptions, fit_runs
 from optim.objective import LinearObjective, ParameterLayout, build_simulator
 from optim.oracle import least_squares_optimum, oracle_gap_pct
 
@@ -110,7 +110,9 @@ def test_oracle_is_the_minimum_of_a_nearly_collinear_design(load_case_runs, rel,
     assert lc.oracle_cost_rms_N == pytest.approx(o.cost_rms_N, rel=1e-12)
     assert lc.cost_rms_N >= lc.oracle_cost_rms_N - rounding, (lc.cost_rms_N, lc.oracle_cost_rms_N, rounding)
     assert lc.oracle_gap_pct >= -100 * rounding / lc.oracle_cost_rms_N
-    if lc.cost_rms_N < lc.oracle_cost_rms_N:
+    # Below it by more than the note's threshold (a few 1e-9 relative is the costs' own
+    # rounding, computed from the runs' factors), the report explains it.
+    if lc.oracle_gap_pct < -ORACLE_BELOW_NOTE_PCT:
         assert any("below the least-squares optimum" in w and "within their rounding" in w
                    for w in lc.warnings)
 
