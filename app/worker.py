@@ -223,11 +223,14 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
         missing = [i for i in job.run_ids if i not in job.runs]
         if missing:
             raise FitInputError(f"run(s) {', '.join(missing)} were deleted before the fit started")
+        t_read = time.perf_counter()
         runs = [rebuild_run(job.runs[i], blobs) for i in job.run_ids]
+        read_s = time.perf_counter() - t_read
         options = _options(job, runs, config.fit_time_budget_s)
         check(options, [RunMeta.of_run(r, source=i) for r, i in zip(runs, job.run_ids,
                                                                      strict=True)])
         report = fit_runs(runs, options, callback=writer)
+        report.set_timing("reading", read_s)
         artifacts = _write_artifacts(report, runs, partial)
         # The row stores the document report.json holds, so GET /fits/{id} and the report file
         # never differ (the file adds the load-transfer analysis of the runs to the engine's report).

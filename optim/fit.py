@@ -42,6 +42,7 @@ from model.jsonsafe import json_safe
 from model.run import Run
 from optim import certify, metrics, oracle
 from optim import polish as polish_mod
+from optim import statistics as stats_mod
 from optim.budget import PRIMARY_BUDGET_WEIGHT, ProgressCallback
 from optim.budget import Job as _Job
 from optim.choice import model_choice
@@ -63,7 +64,16 @@ from optim.result import (
     ModelComparison,
     PolishInfo,
 )
-from optim.solve import bound_warnings, nested_summary, pso_info, solve, speed_groups
+from optim.solve import (
+    Solved,
+    bound_warnings,
+    nested_summary,
+    pso_info,
+    solve,
+    speed_groups,
+    swarm_needed,
+)
+from optim.timings import Stopwatch, add_up
 
 __all__ = [
     "FitCancelled",
@@ -165,6 +175,8 @@ def fit_load_case(
     payload_kg: float | None = None,
     load_case: int = 0,
     progress: _Job | None = None,
+    cache: stats_mod.StatisticsCache | None = None,
+    clock: Stopwatch | None = None,
 ) -> LoadCaseFit:
     """Fit ``model`` to the runs of one load case (see the module docstring for the steps).
 
@@ -181,6 +193,9 @@ def fit_load_case(
     progress
         The job this fit is part of (:class:`optim.budget.Job`); default a job of this load
         case alone, without a callback.
+    cache, clock
+        The per-run statistics of the job's linear models (:mod:`optim.statistics`) and the
+        stopwatch of its stages (:mod:`optim.timings`); default new ones.
 
     Returns
     -------
@@ -189,11 +204,41 @@ def fit_load_case(
     t0 = time.perf_counter()
     if progress is None:
         n_speeds = len(speed_groups(runs))
-        n_folds = n_speeds if options.cross_validate and n_speeds >= 2 else 0
+        n_folds = (n_speeds if options.cross_validate and n_speeds >= 2
+                   and swarm_needed(model, options.polish) else 0)
         progress = _Job(None, 1 + n_folds, options, 1, t0,
                         total_weight=PRIMARY_BUDGET_WEIGHT + n_folds)
+    clock = clock or Stopwatch()
+    cache = cache if cache is not None else stats_mod.StatisticsCache(clock)
+    cache.prefer(model)
     slot = progress.swarm(stage="fit", load_case=load_case, payload_kg=payload_kg, model=model.name)
-    s = solve(model, runs, options, slot, polish=options.polish)
+    s = solve(model, runs, options, slot, polish=options.polish, cache=cache, clock=clock)
+    with clock.stage("polish"):
+        fit = _primary_fit(model, runs, options, payload_kg, s)
+    with clock.stage("metrics"):
+        fit.per_run = _per_run_metrics(s, runs, options)
+    if options.cross_validate:
+        if len(speed_groups(runs)) < 2:
+            fit.warnings.append("cross-validation skipped: the load case has runs of a single speed")
+        else:
+            with clock.stage("cross_validation"):
+                fit.cross_validation = [
+                    CrossValidationFold(
+                        held_out=label, speed_kmh=speed, nrmse_pct=sc["nrmse_pct"],
+                        rmse_N=sc["rmse_N"], rms_error_pct=sc["rms_error_pct"], r2=sc["r2"],
+                        parameters={n: float(v) for n, v in zip(model.param_names, theta,
+                                                                 strict=True)})
+                    for label, speed, theta, sc in _folds(model, runs, options, progress,
+                                                          load_case, payload_kg, cache, clock)]
+    fit.elapsed_s = time.perf_counter() - t0
+    fit.timings = clock.record(fit.elapsed_s)
+    return fit
+
+
+def _primary_fit(model: HitchModel, runs: Sequence[Run], options: FitOptions,
+                 payload_kg: float | None, s: Solved) -> LoadCaseFit:
+    """The report of the primary solve ``s`` (uncertainty, warnings, oracle, certificate); the
+    per-run scores and folds are added by the caller."""
     names = model.param_names
     free_names = s.layout.free_names
     warnings: list[str] = []
@@ -275,35 +320,6 @@ def fit_load_case(
                 f"({s.pso_cost_rms_N:.6g} N against {oracle_cost:.6g} N)"
                 + ("; the polish closed the gap" if oracle_gap <= ORACLE_GAP_WARN_PCT else "")
             )
-    per_run = []
-    preds = s.evaluator.predict_runs(s.theta)
-    for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
-        per_run.append(metrics.per_run_metrics(
-            run.name, run.speed_kmh, pred, s.sim.y[sl],
-            weight=float(options.weights.get(run.name, 1.0)),
-        ))
-
-    cv: list[CrossValidationFold] = []
-    if options.cross_validate:
-        groups = speed_groups(runs)
-        if len(groups) < 2:
-            warnings.append("cross-validation skipped: the load case has runs of a single speed")
-        else:
-            for label, speed, held in groups:
-                train = [r for r in runs if r not in held]
-                slot = progress.swarm(stage="cross-validation", load_case=load_case,
-                                      payload_kg=payload_kg, model=model.name)
-                fold = solve(model, train, options, slot, polish=options.polish)
-                held_sim = build_simulator(model, held, window_s=options.window_s)
-                pred = held_sim.predict_windowed(fold.theta[None, :])[0]
-                ref = held_sim.y
-                cv.append(CrossValidationFold(
-                    held_out=label, speed_kmh=speed,
-                    nrmse_pct=metrics.nrmse_pct(pred, ref), rmse_N=metrics.rmse(pred, ref),
-                    rms_error_pct=metrics.rms_error_pct(pred, ref), r2=metrics.r2(pred, ref),
-                    parameters={n: float(v) for n, v in zip(names, fold.theta, strict=True)},
-                ))
-
     fit = LoadCaseFit(
         payload_kg=payload_kg,
         runs=[r.name for r in runs],
@@ -315,8 +331,6 @@ def fit_load_case(
         oracle_cost_rms_N=oracle_cost,
         pso=pso_info(s, options),
         warnings=warnings,
-        cross_validation=cv,
-        per_run=per_run,
         model_options={k: json_safe(v) for k, v in model.options().items()},
         units=dict(zip(names, model.param_units, strict=True)),
         oracle_parameters=oracle_params,
@@ -330,8 +344,7 @@ def fit_load_case(
         bounds={n: [float(s.lower[i]), float(s.upper[i])] for i, n in enumerate(names)
                 if i in set(s.layout.free.tolist())},
         fixed={k: float(v) for k, v in options.fixed.items()},
-        n_samples=s.sim.n_windowed,
-        elapsed_s=time.perf_counter() - t0,
+        n_samples=s.n_samples,
         nested=nested,
         certificate=certify.certificate(s),
     )
@@ -340,22 +353,50 @@ def fit_load_case(
     return fit
 
 
-def _held_out_errors(model: HitchModel, runs: Sequence[Run], options: FitOptions, progress: _Job,
-                     load_case: int, payload_kg: float | None) -> list[tuple[str, float]]:
-    """Leave-one-speed-out folds of ``model``: per held-out speed, its label and the RMS error
-    (N) of the fit to the other speeds on it (the primary's folds, for a compared model)."""
+def _per_run_metrics(s: Solved, runs: Sequence[Run], options: FitOptions) -> list:
+    """The primary fit's per-run scores: its one pass over the samples after the statistics (the
+    largest error needs the residual itself)."""
+    sim = s.sim if s.sim is not None else build_simulator(
+        s.model, runs, window_s=options.window_s, weights=options.weights)
+    # Whole runs predicted, then windowed: as optim.predict predicts a run, to the last bit.
+    preds = [p[0][m] for p, m in zip(sim.predict(s.theta[None, :]), sim.masks, strict=True)]
+    return [metrics.per_run_metrics(run.name, run.speed_kmh, pred, sim.y[sl],
+                                    weight=float(options.weights.get(run.name, 1.0)))
+            for run, pred, sl in zip(sim.runs, preds, sim.slices, strict=True)]
+
+
+def _scores(model: HitchModel, runs: Sequence[Run], theta: np.ndarray, options: FitOptions,
+            cache: stats_mod.StatisticsCache) -> dict[str, float]:
+    """``nrmse_pct``, ``rmse_N``, ``rms_error_pct``, ``r2`` of ``theta`` on the pooled windowed
+    samples of ``runs`` (unweighted): from the runs' statistics for a linear model."""
+    if stats_mod.supports(model):
+        return stats_mod.scores([cache.run(model, r, options.window_s) for r in runs],
+                                theta[model.linear_index])
+    sim = build_simulator(model, runs, window_s=options.window_s)
+    pred, ref = sim.predict_windowed(theta[None, :])[0], sim.y
+    return {"nrmse_pct": metrics.nrmse_pct(pred, ref), "rmse_N": metrics.rmse(pred, ref),
+            "rms_error_pct": metrics.rms_error_pct(pred, ref), "r2": metrics.r2(pred, ref)}
+
+
+def _folds(model: HitchModel, runs: Sequence[Run], options: FitOptions, progress: _Job,
+           load_case: int, payload_kg: float | None, cache: stats_mod.StatisticsCache,
+           clock: Stopwatch) -> list[tuple[str, float | None, np.ndarray, dict[str, float]]]:
+    """Leave-one-speed-out folds of ``model`` on ``runs`` (none with a single speed): per
+    held-out speed its label, speed, the parameters fitted to the other speeds and their scores
+    on the held-out runs (:func:`_scores`). A linear model's fold is the load case's statistics
+    without the held-out runs' (:mod:`optim.statistics`)."""
     out = []
     groups = speed_groups(runs)
     if len(groups) < 2:
         return out
-    for label, _, held in groups:
+    searched = swarm_needed(model, options.polish)
+    for label, speed, held in groups:
         train = [r for r in runs if r not in held]
-        slot = progress.swarm(stage="cross-validation", load_case=load_case,
-                              payload_kg=payload_kg, model=model.name)
-        fold = solve(model, train, options, slot, polish=options.polish)
-        held_sim = build_simulator(model, held, window_s=options.window_s)
-        pred = held_sim.predict_windowed(fold.theta[None, :])[0]
-        out.append((label, metrics.rmse(pred, held_sim.y)))
+        slot = (progress.swarm(stage="cross-validation", load_case=load_case,
+                               payload_kg=payload_kg, model=model.name) if searched else None)
+        fold = solve(model, train, options, slot, polish=options.polish, cache=cache, clock=clock,
+                     use_swarm=searched)
+        out.append((label, speed, fold.theta, _scores(model, held, fold.theta, options, cache)))
     return out
 
 
@@ -399,8 +440,11 @@ class FitPlan:
         n_speeds = len(speed_groups(self.groups[index][1]))
         n_folds = n_speeds if self.options.cross_validate and n_speeds >= 2 else 0
         k = len(self.compared)
-        # The compared models are cross-validated on the same folds, for the model choice.
-        return 1 + k + n_folds * (1 + k), PRIMARY_BUDGET_WEIGHT + k + n_folds * (1 + k)
+        # The compared models are cross-validated on the same folds, for the model choice; a
+        # linear model's folds need no swarm (optim.solve.swarm_needed).
+        searched = sum(swarm_needed(m, self.options.polish)
+                       for m in (self.model, *(cm for cm, _ in self.compared)))
+        return 1 + k + n_folds * searched, PRIMARY_BUDGET_WEIGHT + k + n_folds * searched
 
     def job(self, callback: ProgressCallback | None, t0: float,
             units: Sequence[int] | None = None) -> _Job:
@@ -474,9 +518,15 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     FitCancelled
         When the progress callback returned ``True``.
     """
+    t0 = time.perf_counter()
     model, payload, members = plan.model, *plan.groups[index]
+    clock = Stopwatch()
+    cache = stats_mod.StatisticsCache(clock)
+    # The widest design first, so that narrower ones can be its sub-blocks.
+    for m in sorted([model, *(cm for cm, _ in plan.compared)], key=lambda m: -m.n_params):
+        cache.prefer(m)
     fit = fit_load_case(model, members, plan.options, payload_kg=payload, load_case=index,
-                        progress=progress)
+                        progress=progress, cache=cache, clock=clock)
     where = "all runs" if payload is None else f"{payload:g} kg"
     held_out = {model.name: [(f"{where}: {f.held_out}", f.rmse_N) for f in fit.cross_validation]}
     costs = {model.name: fit.cost_rms_N}
@@ -485,23 +535,30 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     nrmse = {model.name: {p.name: p.nrmse_pct for p in fit.per_run}}
     thesis = {model.name: {p.name: p.rms_error_pct for p in fit.per_run}}
     for cm, copt in plan.compared:
-        slot = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
-                              model=cm.name)
-        s = solve(cm, members, copt, slot, polish=copt.polish)
-        costs[cm.name] = s.cost_rms_N
-        params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
-        built[cm.name] = {k: json_safe(v) for k, v in cm.options().items()}
-        preds = s.evaluator.predict_runs(s.theta)
-        nrmse[cm.name], thesis[cm.name] = {}, {}
-        for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
-            ref = s.sim.y[sl]
-            nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, ref)
-            thesis[cm.name][run.name] = metrics.rms_error_pct(pred, ref)
-        held_out[cm.name] = []
-        if fit.cross_validation:
-            held_out[cm.name] = [
-                (f"{where}: {label}", rmse)
-                for label, rmse in _held_out_errors(cm, members, copt, progress, index, payload)]
+        with clock.stage("comparison"):
+            slot = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
+                                  model=cm.name)
+            s = solve(cm, members, copt, slot, polish=copt.polish, cache=cache, clock=clock)
+            costs[cm.name] = s.cost_rms_N
+            params[cm.name] = {n: float(v) for n, v in zip(cm.param_names, s.theta, strict=True)}
+            built[cm.name] = {k: json_safe(v) for k, v in cm.options().items()}
+            nrmse[cm.name], thesis[cm.name] = {}, {}
+            if s.sim is None:
+                for run in members:
+                    sc = _scores(cm, [run], s.theta, copt, cache)
+                    nrmse[cm.name][run.name] = sc["nrmse_pct"]
+                    thesis[cm.name][run.name] = sc["rms_error_pct"]
+            else:
+                preds = s.evaluator.predict_runs(s.theta)
+                for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
+                    nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, s.sim.y[sl])
+                    thesis[cm.name][run.name] = metrics.rms_error_pct(pred, s.sim.y[sl])
+            held_out[cm.name] = []
+            if fit.cross_validation:
+                held_out[cm.name] = [
+                    (f"{where}: {label}", sc["rmse_N"])
+                    for label, _, _, sc in _folds(cm, members, copt, progress, index, payload,
+                                                  cache, clock)]
     improvement = {
         name: ((c - fit.cost_rms_N) / c * 100.0 if c > 0 else 0.0)
         for name, c in costs.items() if name != model.name
@@ -510,6 +567,7 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
         payload_kg=payload, model=model.name, cost_rms_N=costs, improvement_pct=improvement,
         parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
     )
+    fit.timings = clock.record(time.perf_counter() - t0)
     return UnitResult(index, fit, comparison, held_out)
 
 
@@ -551,6 +609,7 @@ def assemble_report(plan: FitPlan, units: Sequence[UnitResult], *, elapsed_s: fl
         elapsed_s=elapsed_s,
         warnings=[*plan.warnings, *warnings],
         model_choice=choice,
+        timings=add_up([u.fit.timings for u in ordered], elapsed_s),
     )
 
 

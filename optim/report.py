@@ -21,6 +21,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,7 @@ from optim.document import (
     fmt_speed,
 )
 from optim.result import FitReport, LoadCaseFit, ModelComparison
+from optim.timings import STAGES as TIMING_STAGES
 
 __all__ = [
     "fit_report",
@@ -474,6 +476,8 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
     if analysis is not None:
         blocks += analysis_blocks(analysis, level=2, plots=plots)
 
+    blocks += _timing_blocks(report)
+
     if report.inputs or report.input_sha256:
         blocks.append(Heading(2, "Inputs"))
         inputs = report.inputs or [{"name": k, "sha256": v} for k, v in report.input_sha256.items()]
@@ -484,6 +488,41 @@ def report_blocks(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping
                    fmt_speed(i.get("speed_kmh")), str(i.get("n_samples", "")), str(i.get("sha256", "")))
                   for i in inputs), "lllrrrl"))
     return blocks
+
+
+TIMING_LABELS = {
+    "reading": "reading the run files", "statistics": "per-run statistics (samples)",
+    "swarms": "particle swarms", "polish": "polish, oracle, standard errors",
+    "metrics": "per-run scores (samples)", "cross_validation": "cross-validation (rest)",
+    "comparison": "compared models (rest)", "writing": "plots and analysis",
+    "other": "other", "total": "total",
+}
+"""What each stage of :mod:`optim.timings` is called in the report's table."""
+
+
+def _timing_blocks(report: FitReport) -> list[Block]:
+    """The "Where the time went" table: seconds per stage for the whole job and per load case."""
+    t = report.timings
+    if not t:
+        return []
+    stages = [k for k in (*TIMING_STAGES, "other", "total") if k in t]
+    stages += [k for k in t if k not in stages]
+    total = t.get("total") or 0.0
+    cases = report.load_cases if len(report.load_cases) <= 10 else []
+    headers = ("stage", "seconds", "share", *(fmt_payload(lc.payload_kg)
+                                              if lc.payload_kg is not None else "all runs"
+                                              for lc in cases))
+    rows = tuple(
+        (TIMING_LABELS.get(k, k), f"{t[k]:.3f}",
+         f"{t[k] / total * 100:.1f} %" if total > 0 and k != "total" else "",
+         *(f"{lc.timings[k]:.3f}" if k in lc.timings else "" for lc in cases))
+        for k in stages)
+    return [Heading(2, "Where the time went"),
+            Paragraph("Wall seconds per stage, each second counted once: a stage leaves out the "
+                      "stages inside it (the swarms of the cross-validation folds are under "
+                      "particle swarms). Only reading and the statistics touch every sample "
+                      "of a linear model."),
+            Table(headers, rows, "lrr" + "r" * len(cases))]
 
 
 def render_markdown(report: FitReport, *, analysis: LoadTransferAnalysis | Mapping | None = None,
@@ -547,8 +586,11 @@ def write_report(
     Notes
     -----
     ``report.json`` is :meth:`FitReport.to_dict` plus a ``"load_transfer"`` key holding the
-    analysis's ``to_dict()`` (``FitReport.from_dict`` ignores it).
+    analysis's ``to_dict()`` (``FitReport.from_dict`` ignores it). The report's ``writing``
+    timing is set here (:meth:`FitReport.set_timing`): the analysis and the plots, before the
+    text files.
     """
+    t0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if analysis is None and runs:
@@ -566,6 +608,8 @@ def write_report(
             written[f"plots/{svg.name}"] = svg
     relative = {name: f"plots/{png.name}" for name, (png, _svg) in plot_files.items()}
 
+    # The files below are quick and written after the record is made: they are not in it.
+    report.set_timing("writing", time.perf_counter() - t0)
     d = report.to_dict()
     if analysis is not None:
         d["load_transfer"] = analysis.to_dict()

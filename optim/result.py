@@ -387,6 +387,11 @@ class LoadCaseFit:
     certificate
         How far the nonlinear search can be trusted (``None`` for a fit with nothing nonlinear
         free): see :func:`optim.certify.certificate`.
+    timings
+        Where this load case's time went: wall seconds per stage (``statistics``, ``swarms``,
+        ``polish``, ``metrics``, ``cross_validation``, ``comparison``, ``other``) and ``total``,
+        each second counted in one stage (:mod:`optim.timings`); the compared models and their
+        folds on these runs included.
     """
 
     payload_kg: float | None
@@ -417,6 +422,7 @@ class LoadCaseFit:
     elapsed_s: float = 0.0
     nested: list[dict[str, Any]] = field(default_factory=list)
     certificate: dict[str, Any] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -464,6 +470,7 @@ class LoadCaseFit:
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             nested=[dict(n) for n in d.get("nested", [])],
             certificate=None if d.get("certificate") is None else dict(d["certificate"]),
+            timings={k: float(v) for k, v in d.get("timings", {}).items()},
         )
 
     def per_run_by_name(self) -> dict[str, PerRunMetrics]:
@@ -560,6 +567,12 @@ class FitReport:
         and compared models ranked by leave-one-speed-out error, paired differences with
         standard errors, and whether extra parameters pay for themselves; ``None`` without
         cross-validation or without a compared model.
+    timings
+        Where the job's time went: wall seconds per stage (:data:`optim.timings.STAGES`:
+        ``reading`` and ``writing`` added by whoever reads the runs and writes the report, the
+        others summed over the load cases), ``other`` and ``total`` (the fit's wall time plus
+        reading and writing). Load cases fitted in parallel can make the stages add up to more
+        than the total.
     """
 
     model: str
@@ -574,6 +587,15 @@ class FitReport:
     elapsed_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
     model_choice: dict[str, Any] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def set_timing(self, stage: str, seconds: float) -> None:
+        """Record the seconds of a stage outside the fit (``reading``, ``writing``) in
+        :attr:`timings`, its ``total`` following (setting it again replaces it)."""
+        t = self.timings
+        before = t.get(stage, 0.0)
+        t[stage] = float(seconds)
+        t["total"] = t.get("total", 0.0) - before + float(seconds)
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -594,6 +616,7 @@ class FitReport:
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             warnings=[str(w) for w in d.get("warnings", [])],
             model_choice=None if d.get("model_choice") is None else dict(d["model_choice"]),
+            timings={k: float(v) for k, v in d.get("timings", {}).items()},
         )
 
     def load_case(self, payload_kg: float | None) -> LoadCaseFit:

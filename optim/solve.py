@@ -19,6 +19,7 @@ from model.hitch import HitchModel
 from model.run import Run
 from optim import certify, oracle, pso
 from optim import polish as polish_mod
+from optim import statistics as stats_mod
 from optim.budget import Slot
 from optim.objective import (
     LinearObjective,
@@ -29,9 +30,10 @@ from optim.objective import (
     make_objective,
 )
 from optim.result import FitInputError, PSOInfo
+from optim.timings import Stopwatch
 
 __all__ = ["NestedPoint", "SolveOptions", "Solved", "bound_warnings", "nested_summary", "pso_info",
-           "solve", "speed_groups"]
+           "solve", "speed_groups", "swarm_needed"]
 
 
 class SolveOptions(Protocol):
@@ -91,7 +93,8 @@ class Solved:
     theta_free: np.ndarray
     cost_rms_N: float
     pso_cost_rms_N: float
-    swarm: pso.SwarmResult
+    swarm: pso.SwarmResult | None
+    """``None`` when the solve ran no swarm (``use_swarm=False``)."""
     lower: np.ndarray
     upper: np.ndarray
     polish: polish_mod.PolishOutcome | None
@@ -108,6 +111,14 @@ class Solved:
     """The certificate's grid over the free nonlinear parameters (:func:`optim.certify.grid_scan`)."""
     from_grid: bool = False
     """Whether the fit was refined from the grid's best point (the search had missed it)."""
+    statistics: stats_mod.LinearStatistics | None = None
+    """The runs' statistics when the model is linear (then ``sim`` is ``None``: nothing of the
+    solve touched the samples)."""
+
+    @property
+    def n_samples(self) -> int:
+        """Windowed samples of the runs."""
+        return self.statistics.n_samples if self.sim is None else self.sim.n_windowed
 
 
 class _NestedSlot:
@@ -126,7 +137,8 @@ class _NestedSlot:
 
 def _nested_points(model: HitchModel, runs: Sequence[Run], options: SolveOptions,
                    layout: ParameterLayout, evaluator, lo: np.ndarray, hi: np.ndarray,
-                   user_bounded: np.ndarray) -> list[NestedPoint]:
+                   user_bounded: np.ndarray,
+                   cache: stats_mod.StatisticsCache) -> list[NestedPoint]:
     """The optimum of each model ``model`` nests (:meth:`~model.hitch.HitchModel.nests`) on the
     same runs, embedded in ``model``'s parameters and costed by ``evaluator``.
 
@@ -145,17 +157,22 @@ def _nested_points(model: HitchModel, runs: Sequence[Run], options: SolveOptions
         nlayout = ParameterLayout.build(nm, shared_fixed)
         if not nlayout.free.size:
             continue
-        nsim = build_simulator(nm, runs, window_s=options.window_s, weights=options.weights)
-        nobj = make_objective(nm, nsim, nlayout, options.method)
+        if stats_mod.supports(nm):
+            nstats = cache.combined(nm, runs, options.window_s, options.weights)
+            nobj = LinearObjective(nm, None, nlayout, statistics=nstats)
+        else:
+            nsim = build_simulator(nm, runs, window_s=options.window_s, weights=options.weights)
+            nobj = make_objective(nm, nsim, nlayout, options.method)
         if isinstance(nobj, LinearObjective):
-            nlo, nhi = _bounds(nm, runs, shared_bounds)
+            nlo, nhi = (_bounds_of_statistics(nm, nobj.statistics, shared_bounds)
+                        if nobj.sim is None else _bounds(nm, runs, shared_bounds))
             bounded = _user_mask(nm, shared_bounds)
             orc = oracle.least_squares_optimum(
                 nobj, lower=np.where(bounded, nlo, -np.inf)[nlayout.free],
                 upper=np.where(bounded, nhi, np.inf)[nlayout.free])
             theta_n = orc.theta
         else:
-            theta_n = solve(nm, runs, nopt, _NestedSlot(), polish=True).theta
+            theta_n = solve(nm, runs, nopt, _NestedSlot(), polish=True, cache=cache).theta
         theta = nesting.embed(theta_n[None, :])[0]
         params = {n: float(v) for n, v in zip(nm.param_names, theta_n, strict=True)}
         why = None
@@ -199,7 +216,24 @@ def _user_mask(model: HitchModel, overrides: Mapping[str, tuple[float, float]]) 
 
 
 def _bounds(model: HitchModel, runs: Sequence[Run], overrides: Mapping[str, tuple[float, float]]):
-    lo, hi = model.default_bounds(runs)
+    return _with_overrides(model, *model.default_bounds(runs), overrides)
+
+
+def _bounds_of_statistics(model: HitchModel, stats: stats_mod.LinearStatistics,
+                          overrides: Mapping[str, tuple[float, float]]):
+    """:meth:`~model.hitch.HitchModel.default_bounds` of a linear model from its runs' whole-run
+    sums of squares (the scale rule ``10 rms(F_xh) / rms(x_j)``), without the samples."""
+    sq = np.sum([r.whole_sq for r in stats.runs], axis=0)
+    n = float(sum(r.whole_n for r in stats.runs))
+    y_rms = float(np.sqrt(sq[-1] / n)) or 1.0
+    x_rms = np.sqrt(sq[:-1] / n)
+    half = np.where(x_rms > 0, 10.0 * y_rms / np.where(x_rms > 0, x_rms, 1.0), 10.0 * y_rms)
+    lo, hi = np.empty(model.n_params), np.empty(model.n_params)
+    lo[model.linear_index], hi[model.linear_index] = -half, half
+    return _with_overrides(model, lo, hi, overrides)
+
+
+def _with_overrides(model: HitchModel, lo, hi, overrides: Mapping[str, tuple[float, float]]):
     lo, hi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
     for k, (a, b) in overrides.items():
         i = model.param_names.index(k)
@@ -224,7 +258,8 @@ def _oracle_std_errors(objective: LinearObjective, orc: oracle.OracleResult) -> 
     # A zero column (a regressor absent from these runs) makes the correlation 0/0; only the
     # errors are wanted here.
     with np.errstate(invalid="ignore", divide="ignore"):
-        unc = polish_mod.uncertainty(objective, orc.theta_free, objective.design_weighted)
+        unc = polish_mod.uncertainty(objective, orc.theta_free,
+                                     objective.polish_jacobian(orc.theta_free))
     return np.where(np.isfinite(unc.std_errors), unc.std_errors, 0.0)
 
 
@@ -290,22 +325,66 @@ def solve(
     slot: Slot,
     *,
     polish: bool,
+    cache: stats_mod.StatisticsCache | None = None,
+    clock: Stopwatch | None = None,
+    use_swarm: bool = True,
 ) -> Solved:
+    """Fit ``model`` to ``runs`` (see the module docstring).
+
+    A linear model is solved from its runs' statistics (:mod:`optim.statistics`), taken from
+    ``cache`` (computed there when missing: a fold or a compared model of a job shares them);
+    other models through their simulator. ``clock`` times the stages (:mod:`optim.timings`).
+    Without ``use_swarm`` (a linear model with ``polish`` only: :func:`swarm_needed`), the
+    polish starts from the least-squares optimum instead of a swarm's best, and ``slot`` is not
+    used (``Solved.swarm`` is ``None``).
+    """
+    if not use_swarm and swarm_needed(model, polish):
+        raise ValueError(f"model {model.name!r} needs its swarm (nonlinear, or no polish)")
+    clock = clock or Stopwatch()
+    cache = cache if cache is not None else stats_mod.StatisticsCache(clock)
+    layout = ParameterLayout.build(model, options.fixed)
+    user_bounded = _user_mask(model, options.bounds)
+    sim = stats = None
     try:
-        sim = build_simulator(model, runs, window_s=options.window_s, weights=options.weights)
+        with clock.stage("statistics"):
+            if stats_mod.supports(model):
+                stats = cache.combined(model, runs, options.window_s, options.weights)
+            else:
+                sim = build_simulator(model, runs, window_s=options.window_s,
+                                      weights=options.weights)
     except ValueError as exc:
         raise FitInputError(str(exc)) from None
-    layout = ParameterLayout.build(model, options.fixed)
-    lo, hi = _bounds(model, runs, options.bounds)
-    user_bounded = _user_mask(model, options.bounds)
-    objective = make_objective(model, sim, layout, options.method)
+    if stats is not None:
+        lo, hi = _bounds_of_statistics(model, stats, options.bounds)
+        objective = LinearObjective(model, None, layout, statistics=stats)
+    else:
+        lo, hi = _bounds(model, runs, options.bounds)
+        objective = make_objective(model, sim, layout, options.method)
     if isinstance(objective, SeparableObjective):
         search = objective.search_index
         evaluator = SimulatorObjective(model, sim, layout)
     else:
         search = layout.free
         evaluator = objective
-    nested = _nested_points(model, runs, options, layout, evaluator, lo, hi, user_bounded)
+    with clock.stage("polish"):
+        return _search(model, runs, options, slot, polish, cache, clock, sim, stats, layout,
+                       user_bounded, lo, hi, objective, search, evaluator, use_swarm)
+
+
+def swarm_needed(model: HitchModel, polish: bool) -> bool:
+    """Whether a fit whose swarm is not reported (a cross-validation fold) needs one.
+
+    A linear model's polish is Gauss-Newton on a quadratic, exact from any start: from the
+    least-squares optimum it ends where it would from any swarm's best, so such a fold needs
+    no swarm (``docs/fitting.md``, "Sufficient statistics of linear models")."""
+    return not (stats_mod.supports(model) and polish)
+
+
+def _search(model, runs, options, slot, polish, cache, clock, sim, stats, layout, user_bounded,
+            lo, hi, objective, search, evaluator, use_swarm=True) -> Solved:
+    """The rest of :func:`solve`: nested points, oracle, swarm, polish, certificate grid (timed
+    as ``polish`` but for the swarm)."""
+    nested = _nested_points(model, runs, options, layout, evaluator, lo, hi, user_bounded, cache)
     inside = [p for p in nested if p.theta is not None]
     orc = None
     if isinstance(objective, LinearObjective):
@@ -319,20 +398,25 @@ def solve(
         best = min(inside, key=lambda p: p.cost_rms_N)
         lo, hi = _follow_data(model, layout, lo, hi, user_bounded, best.theta,
                               np.zeros(model.n_params))
-    space = _search_space(objective, lo, hi, search, options.search_space, user_bounded)
-    swarm = pso.minimize(
-        objective, lo[search], hi[search], space=space,
-        particles=options.particles, iterations=options.iterations, restarts=options.restarts,
-        seed=options.seed, ftol=options.ftol, stall_iterations=options.stall_iterations,
-        time_budget_s=slot.begin(), callback=slot.on_iteration,
-        seed_points=np.array([p.theta[search] for p in inside]) if inside else None,
-    )
-    slot.finish(swarm)
-    if isinstance(objective, SeparableObjective):
-        theta_free = objective.assemble(swarm.x[None, :])[0]
+    if use_swarm:
+        space = _search_space(objective, lo, hi, search, options.search_space, user_bounded)
+        with clock.stage("swarms"):
+            swarm = pso.minimize(
+                objective, lo[search], hi[search], space=space,
+                particles=options.particles, iterations=options.iterations,
+                restarts=options.restarts, seed=options.seed, ftol=options.ftol,
+                stall_iterations=options.stall_iterations, time_budget_s=slot.begin(),
+                callback=slot.on_iteration,
+                seed_points=np.array([p.theta[search] for p in inside]) if inside else None,
+            )
+        slot.finish(swarm)
+        if isinstance(objective, SeparableObjective):
+            theta_free = objective.assemble(swarm.x[None, :])[0]
+        else:
+            theta_free = swarm.x
+        log_searched = search[space.log_mask]
     else:
-        theta_free = swarm.x
-    log_searched = search[space.log_mask]
+        swarm, theta_free, log_searched = None, orc.theta_free, np.zeros(0, dtype=int)
     bounded = np.isin(layout.free, model.nonlinear_index) | user_bounded[layout.free]
     # The polish refines by the logarithm what the swarm searched by it (bounded ones only:
     # a default linear box is a search aid, not a constraint, so its sign must stay free).
@@ -384,7 +468,7 @@ def solve(
                     cost, theta_free, from_grid = c, start, True
     return Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
                   cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched, nested,
-                  fell_back, tuple(options.bounds), grid, from_grid)
+                  fell_back, tuple(options.bounds), grid, from_grid, stats)
 
 
 def speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:

@@ -34,6 +34,7 @@ from model.hitch import HitchModel
 from model.jsonsafe import json_safe
 from model.run import Run
 from model.simulate import LoadCaseSimulator
+from optim.timings import Stopwatch
 
 __all__ = ["LinearStatistics", "RunStatistics", "StatisticsCache", "column_map", "scores",
            "statistics_of_simulator", "supports"]
@@ -289,7 +290,9 @@ class StatisticsCache:
     with the widest design first (:meth:`prefer`) to make that happen.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Stopwatch | None = None) -> None:
+        self.clock = clock or Stopwatch()
+        """Times the builds (stage ``statistics``)."""
         self._stats: dict[tuple, RunStatistics] = {}
         self._runs: dict[int, Run] = {}  # keeps the runs alive, so their ids stay theirs
         self._wide: list[HitchModel] = []
@@ -329,7 +332,8 @@ class StatisticsCache:
                 wide_key, cols = source
                 got = self.run(self._wide_models[wide_key], run, window).select(cols)
             else:
-                got = RunStatistics.build(model, run, window)
+                with self.clock.stage("statistics"):
+                    got = RunStatistics.build(model, run, window)
                 self.passes += 1
             self._stats[key] = got
             self._runs[id(run)] = run

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -232,7 +233,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         options = _fit_options(args)
+        t_read = time.perf_counter()
         runs = load_runs(args.inputs, payload_kg=args.payload_kg, channel_map=dict(args.channel))
+        read_s = time.perf_counter() - t_read
         # The channels are checked as the engine reads the runs (naming the file's channel).
         check(options, [RunMeta.of_run(r, with_roles=False) for r in runs])
         callback, close = progress_callback(sys.stderr.isatty() and not args.quiet)
@@ -240,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
             report = fit_runs(runs, options, callback=callback)
         finally:
             close()
+        report.set_timing("reading", read_s)
         written = write_report(report, runs, args.out, plots=not args.no_plots,
                                embed_plots=args.embed_plots)
     except (RunFormatError, FitInputError, CliError) as exc:

@@ -230,12 +230,12 @@ def test_time_budget_covers_the_whole_job(nine_runs, monkeypatch):
     assert rep.elapsed_s <= budget * 1.05
     swarms = [lc.pso for lc in rep.load_cases]
     assert all(r == "time" for p in swarms for r in p.stop_reasons)
-    # 3 load cases x (fit + legacy + 3 folds of each, for the model choice) x 2 restarts share
-    # it: each restart gets some.
+    # 3 load cases x (fit + legacy; the folds of these linear models need no swarm, their
+    # polish starts from the least-squares optimum) x 2 restarts share it: each gets some.
     first, last = swarms[0].iterations_per_restart, swarms[-1].iterations_per_restart
     assert min(last) >= 5 and min(last) >= 0.3 * max(first)
     assert any("time budget of 3 s for the whole job cut the search short" in w
-               and "24 swarms" in w for w in rep.warnings)
+               and "6 swarms" in w for w in rep.warnings)
     assert all(any("time budget cut 2 of 2 restarts" in w for w in lc.warnings)
                for lc in rep.load_cases)
     assert all(b >= a for a, b in zip(seen, seen[1:], strict=False)) and seen[-1] == 1.0
@@ -261,7 +261,8 @@ def test_progress_and_cancellation(nine_runs):
     assert "stall" in stalled
     assert fractions[-2] < 1.0 and fractions[-1] == 1.0
     assert seen[-1].stage == "done" and [p.stage for p in seen].count("done") == 1
-    assert {p.stage for p in seen[:-1]} == {"fit", "compare", "cross-validation"}
+    # The folds of these linear models run no swarm (their polish starts from the optimum).
+    assert {p.stage for p in seen[:-1]} == {"fit", "compare"}
     assert {p.load_case for p in seen} == {0, 1, 2} and seen[0].n_load_cases == 3
     assert {p.model for p in seen} == {"velocity", "legacy"}
     assert all(p.best_cost_rms_N > 0 and p.elapsed_s >= 0 for p in seen)

@@ -9,7 +9,7 @@ import numpy as np
 
 from optim.fit import FitOptions, fit_runs
 
-TIMING_KEYS = {"elapsed_s", "objective_s"}
+TIMING_KEYS = {"elapsed_s", "objective_s", "timings"}
 
 
 def _strip_timing(value):
