@@ -18,7 +18,9 @@ first PNG of that fit over HTTP                        ``GET`` of its first plot
 
 Each row prints its wall time and its ratio to the reference row. Every number is one run of a
 fresh process (a user's fit starts one), on one BLAS thread; the machine is shared, so expect
-noise of some percent. The fit's own report says where its time went.
+noise of some percent. The fit's own report says where its time went: the second table gives
+its stages (``timings`` in report.json); the rest of a row's wall time is the process's start-up
+and imports.
 
 Run: ``.venv/bin/python bench/bench_scaling.py [--quick] [--keep DIR]``
 """
@@ -26,6 +28,7 @@ Run: ``.venv/bin/python bench/bench_scaling.py [--quick] [--keep DIR]``
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import socket
@@ -128,15 +131,21 @@ def main() -> None:
         print(f"generated the runs in {time.perf_counter() - t0:.1f} s under {work}\n")
 
         rows: list[tuple[str, float]] = []
+        stages: dict[str, dict[str, float]] = {}
+        # Wall-time ratios to the reference row that the targets ask for.
+        targets: dict[str, float] = {}
 
-        def fit(label: str, runs: Path, *extra: str) -> None:
+        def fit(label: str, runs: Path, *extra: str, target: float | None = None) -> None:
             out = work / f"out-{len(rows)}"
+            if target is not None:
+                targets[label] = target
             rows.append((label, _run(["fit", str(runs), "--out", str(out), "--no-plots", *extra])))
+            stages[label] = json.loads((out / "report.json").read_text())["timings"]
             print(f"  {label}: {rows[-1][1]:.2f} s", flush=True)
 
         fit("nine runs, 40 Hz, velocity, no plots", nine40)
-        fit("nine runs, 1 kHz, velocity", nine1k)
-        fit(f"{len(list(study.glob('BR*.vs')))} runs, 1 kHz, velocity", study)
+        fit("nine runs, 1 kHz, velocity", nine1k, target=1.3)
+        fit(f"{len(list(study.glob('BR*.vs')))} runs, 1 kHz, velocity", study, target=3.0)
         fit("nine runs, 40 Hz, lagged", nine40, "--model", "lagged")
         if not args.quick:
             fit("nine runs, 1 kHz, lagged", nine1k, "--model", "lagged")
@@ -146,9 +155,20 @@ def main() -> None:
 
         ref = rows[0][1]
         width = max(len(label) for label, _ in rows)
-        print(f"\n{'work':<{width}}  {'wall s':>8}  {'ratio':>6}")
+        print(f"\n{'work':<{width}}  {'wall s':>8}  {'ratio':>6}  {'target':>6}")
         for label, seconds in rows:
-            print(f"{label:<{width}}  {seconds:8.2f}  {seconds / ref:6.2f}")
+            target = targets.get(label)
+            print(f"{label:<{width}}  {seconds:8.2f}  {seconds / ref:6.2f}  "
+                  f"{'' if target is None else f'<= {target:g}':>6}")
+        # Where each fit's time went, from its own report (seconds; the process's start-up and
+        # imports are the rest of its wall time).
+        names = ["reading", "statistics", "swarms", "polish", "metrics", "cross_validation",
+                 "comparison", "writing", "other", "total"]
+        short = ["read", "stats", "swarms", "polish", "metrics", "cv", "compare", "write",
+                 "other", "total"]
+        print(f"\n{'where the time went (s)':<{width}}  " + "  ".join(f"{n:>7}" for n in short))
+        for label, t in stages.items():
+            print(f"{label:<{width}}  " + "  ".join(f"{t.get(n, 0.0):7.3f}" for n in names))
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -1,7 +1,8 @@
 """Local refinement from the swarm's best, and what the data say about each coefficient.
 
 :func:`polish` runs :func:`scipy.optimize.least_squares` on the weighted residual from the PSO
-best, in the swarm's scaled coordinates (each free parameter's search bounds mapped to
+best (for a linear objective, :func:`scipy.optimize.lsq_linear` on its ``k``-row factor:
+Gauss-Newton on a quadratic is exact), in the swarm's scaled coordinates (each free parameter's search bounds mapped to
 ``[-1, 1]``, by their logarithm for the parameters the swarm searched in log space), so the trust
 region treats coefficients of very different magnitudes alike. Linear parameters are unbounded
 there (the swarm's box is a search aid, not a constraint); nonlinear ones keep their bounds (they
@@ -23,7 +24,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, lsq_linear
 
 __all__ = [
     "CONDITION_WARN",
@@ -171,8 +172,14 @@ def polish(
     exact = objective.polish_jacobian(theta0)
     jac = "2-point" if exact is None else (lambda u: exact * dtheta_du(u))
     cost_before = objective.cost_full(theta0)
-    res = least_squares(fun, u0, jac=jac, bounds=(lb, ub), method="trf", x_scale=1.0,
-                        max_nfev=max_nfev, ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    target = getattr(objective, "reduced_target", None)
+    if target is not None and not log.any():
+        # A linear objective on its k-row factor: Gauss-Newton is exact, so the polish is the
+        # bounded least squares of those rows, solved directly (the start does not matter).
+        res = _linear_polish(exact * half, target - exact @ mid, lb, ub)
+    else:
+        res = least_squares(fun, u0, jac=jac, bounds=(lb, ub), method="trf", x_scale=1.0,
+                            max_nfev=max_nfev, ftol=1e-12, xtol=1e-12, gtol=1e-12)
     theta = to_theta(res.x)
     cost_after = objective.cost_full(theta)
     accepted = bool(np.isfinite(cost_after) and cost_after <= cost_before)
@@ -190,9 +197,17 @@ def polish(
         accepted=accepted,
         success=bool(res.success),
         message=str(res.message),
-        nfev=int(res.nfev),
+        nfev=int(getattr(res, "nfev", None) or getattr(res, "nit", 0)),
         jacobian=J,
     )
+
+
+def _linear_polish(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray):
+    """``min |A u - b|`` within ``[lb, ub]`` (``scipy.optimize.lsq_linear``; bounded-variable
+    least squares when any bound is finite, else its least-squares solution)."""
+    bounded = np.isfinite(lb) | np.isfinite(ub)
+    return lsq_linear(A, b, bounds=(lb, ub), method="bvls" if bounded.any() else "trf",
+                      tol=1e-14, lsmr_tol=None)
 
 
 def _numerical_jacobian(objective, theta: np.ndarray, scale: np.ndarray) -> np.ndarray:
