@@ -522,8 +522,11 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     model, payload, members = plan.model, *plan.groups[index]
     clock = Stopwatch()
     cache = stats_mod.StatisticsCache(clock)
-    # The widest design first, so that narrower ones can be its sub-blocks.
-    for m in sorted([model, *(cm for cm, _ in plan.compared)], key=lambda m: -m.n_params):
+    # The widest design first, so that narrower ones (compared models, the models nested in
+    # them) can be its sub-blocks.
+    models = [model, *(cm for cm, _ in plan.compared)]
+    models += [n.model for m in models for n in m.nests()]
+    for m in sorted(models, key=lambda m: -m.n_params):
         cache.prefer(m)
     fit = fit_load_case(model, members, plan.options, payload_kg=payload, load_case=index,
                         progress=progress, cache=cache, clock=clock)
