@@ -211,12 +211,14 @@ def fit_load_case(
     clock = clock or Stopwatch()
     cache = cache if cache is not None else stats_mod.StatisticsCache(clock)
     cache.prefer(model)
+    cache.keep_inputs(model)
     slot = progress.swarm(stage="fit", load_case=load_case, payload_kg=payload_kg, model=model.name)
     s = solve(model, runs, options, slot, polish=options.polish, cache=cache, clock=clock)
     with clock.stage("polish"):
         fit = _primary_fit(model, runs, options, payload_kg, s)
     with clock.stage("metrics"):
-        fit.per_run = _per_run_metrics(s, runs, options)
+        fit.per_run = _per_run_metrics(s, runs, options, cache)
+    cache.release_inputs()
     if options.cross_validate:
         if len(speed_groups(runs)) < 2:
             fit.warnings.append("cross-validation skipped: the load case has runs of a single speed")
@@ -353,9 +355,20 @@ def _primary_fit(model: HitchModel, runs: Sequence[Run], options: FitOptions,
     return fit
 
 
-def _per_run_metrics(s: Solved, runs: Sequence[Run], options: FitOptions) -> list:
+def _per_run_metrics(s: Solved, runs: Sequence[Run], options: FitOptions,
+                     cache: stats_mod.StatisticsCache) -> list:
     """The primary fit's per-run scores: its one pass over the samples after the statistics (the
-    largest error needs the residual itself)."""
+    largest error needs the residual itself), on the designs kept from the statistics' pass."""
+    kept = [cache.inputs(s.model, r, options.window_s) for r in runs] if s.sim is None else []
+    if kept and all(k is not None for k in kept):
+        out = []
+        for run, (inp, mask) in zip(runs, kept, strict=True):
+            # As the simulator predicts a whole run, then windows it (optim.predict does too).
+            pred = s.model.predict_inputs(s.theta[None, :], inp)[0][mask]
+            out.append(metrics.per_run_metrics(
+                run.name, run.speed_kmh, pred, run.hitch_fx_N[mask],
+                weight=float(options.weights.get(run.name, 1.0))))
+        return out
     sim = s.sim if s.sim is not None else build_simulator(
         s.model, runs, window_s=options.window_s, weights=options.weights)
     # Whole runs predicted, then windowed: as optim.predict predicts a run, to the last bit.

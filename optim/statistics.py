@@ -93,6 +93,13 @@ class RunStatistics:
     @classmethod
     def build(cls, model: HitchModel, run: Run,
               window_s: tuple[float | None, float | None] | None) -> RunStatistics:
+        return cls.build_with_inputs(model, run, window_s)[0]
+
+    @classmethod
+    def build_with_inputs(cls, model: HitchModel, run: Run,
+                          window_s: tuple[float | None, float | None] | None):
+        """:meth:`build`, and what the model read of the run (:class:`model.hitch.RunInputs`)
+        with the window's mask, for a later prediction without reading the run again."""
         """The statistics of ``run`` under ``model`` (the samples' only pass after reading).
 
         Raises
@@ -104,7 +111,8 @@ class RunStatistics:
         """
         sim = LoadCaseSimulator(model, [run], window_s=window_s)
         whole = np.column_stack([sim.inputs[0].design0, run.signal("hitch_fx")])
-        return cls.from_arrays(run.name, sim.design_stack(), sim.y, whole)
+        return (cls.from_arrays(run.name, sim.design_stack(), sim.y, whole),
+                (sim.inputs[0], sim.masks[0]))
 
     @classmethod
     def from_arrays(cls, name: str, X: np.ndarray, y: np.ndarray,
@@ -300,6 +308,25 @@ class StatisticsCache:
         self._wide_models: dict[tuple, HitchModel] = {}
         self.passes = 0
         """Runs whose samples were read to build statistics (for tests and the benchmark)."""
+        self._keep: set[tuple] = set()
+        self._inputs: dict[tuple, tuple] = {}
+
+    def keep_inputs(self, model: HitchModel) -> None:
+        """Keep what ``model`` reads of each run it builds statistics for (its design), until
+        :meth:`release_inputs`: the primary fit's per-run scores then predict from it instead
+        of reading the runs again."""
+        self._keep.add(_model_key(model))
+
+    def inputs(self, model: HitchModel, run: Run,
+               window_s: tuple[float | None, float | None] | None):
+        """The kept ``(RunInputs, window mask)`` of ``run`` under ``model``, or ``None``."""
+        window = None if window_s is None else tuple(window_s)
+        return self._inputs.get((_model_key(model), id(run), window))
+
+    def release_inputs(self) -> None:
+        """Drop the kept inputs (they hold every sample of the runs' designs)."""
+        self._keep.clear()
+        self._inputs.clear()
 
     def prefer(self, model: HitchModel) -> None:
         """Let ``model``'s statistics serve as the full block of narrower models."""
@@ -333,7 +360,9 @@ class StatisticsCache:
                 got = self.run(self._wide_models[wide_key], run, window).select(cols)
             else:
                 with self.clock.stage("statistics"):
-                    got = RunStatistics.build(model, run, window)
+                    got, kept = RunStatistics.build_with_inputs(model, run, window)
+                if key[0] in self._keep:
+                    self._inputs[key] = kept
                 self.passes += 1
             self._stats[key] = got
             self._runs[id(run)] = run

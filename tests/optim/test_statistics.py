@@ -231,16 +231,26 @@ def test_samples_are_read_once_per_run(nine_runs, monkeypatch):
     """A job with cross-validation and a compared model builds each run's statistics once:
     folds reuse the load case's, legacy is a sub-block of velocity's."""
     built = []
-    original = stats_mod.RunStatistics.build.__func__
+    original = stats_mod.RunStatistics.build_with_inputs.__func__
 
     def counting(cls, model, run, window_s):
         built.append((model.name, run.name))
         return original(cls, model, run, window_s)
 
-    monkeypatch.setattr(stats_mod.RunStatistics, "build", classmethod(counting))
+    monkeypatch.setattr(stats_mod.RunStatistics, "build_with_inputs", classmethod(counting))
+    # The primary's per-run scores predict from the designs kept from that pass: no simulator.
+    simulators = []
+    original_init = stats_mod.LoadCaseSimulator.__init__
+
+    def init(self, model, runs, **kw):
+        simulators.append(len(runs))
+        original_init(self, model, runs, **kw)
+
+    monkeypatch.setattr(stats_mod.LoadCaseSimulator, "__init__", init)
     report = fit_runs(nine_runs, FitOptions(compare=("legacy",), particles=12, iterations=15,
                                             restarts=1))
     assert sorted(built) == sorted(("velocity", r.name) for r in nine_runs)
+    assert simulators == [1] * len(nine_runs)
     assert all(len(lc.cross_validation) == 3 for lc in report.load_cases)
 
 
