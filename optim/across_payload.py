@@ -29,7 +29,8 @@ from optim.budget import Job
 from optim.objective import build_simulator
 from optim.options import FitOptions
 from optim.result import AcrossPayloadFit, LoadCaseFit, PayloadFold
-from optim.solve import solve
+from optim.solve import solve, swarm_needed
+from optim.statistics import StatisticsCache
 
 __all__ = ["FOLDS_WARN_FACTOR", "MIN_PAYLOADS_FOR_FOLDS", "across_options",
            "across_payload_fit", "compare_with_load_cases", "comparison_warnings", "n_swarms"]
@@ -63,10 +64,11 @@ def across_options(options: FitOptions, base: HitchModel) -> tuple[FitOptions, l
     return dataclasses.replace(options, fixed=fixed, bounds=bounds, compare=()), notes
 
 
-def n_swarms(n_payloads: int, options: FitOptions) -> int:
-    """Swarms of the across-payload unit: its fit and a fold per payload (when there are folds)."""
+def n_swarms(base: HitchModel, n_payloads: int, options: FitOptions) -> int:
+    """Swarms of the across-payload unit: its fit, and a fold per payload when there are folds
+    and they need a swarm (:func:`optim.solve.swarm_needed`)."""
     folds = n_payloads if options.cross_validate and n_payloads >= MIN_PAYLOADS_FOR_FOLDS else 0
-    return 1 + folds
+    return 1 + (folds if swarm_needed(AcrossPayloadModel(base), options.polish) else 0)
 
 
 def _scored(model: HitchModel, runs: Sequence[Run], theta: np.ndarray, options: FitOptions):
@@ -80,7 +82,8 @@ def _scored(model: HitchModel, runs: Sequence[Run], theta: np.ndarray, options: 
 
 def across_payload_fit(model: AcrossPayloadModel, groups: Sequence[tuple[float | None, list[Run]]],
                        options: FitOptions, fit: LoadCaseFit, progress: Job, *, load_case: int,
-                       notes: Sequence[str] = ()) -> AcrossPayloadFit:
+                       notes: Sequence[str] = (),
+                       cache: StatisticsCache | None = None) -> AcrossPayloadFit:
     """The across-payload result of ``fit`` (the model's joint fit over every run of
     ``groups``), with its leave-one-payload-out folds fitted here.
 
@@ -101,6 +104,9 @@ def across_payload_fit(model: AcrossPayloadModel, groups: Sequence[tuple[float |
         The unit's index in the job's progress reports.
     notes
         Warnings to carry (from :func:`across_options`).
+    cache
+        The unit's statistics of the runs (:class:`optim.statistics.StatisticsCache`), so the
+        folds of a linear model read no sample again.
 
     Returns
     -------
@@ -118,11 +124,13 @@ def across_payload_fit(model: AcrossPayloadModel, groups: Sequence[tuple[float |
                             f"needs {MIN_PAYLOADS_FOR_FOLDS - 1} left to fit a line through")
         else:
             fold_options = dataclasses.replace(options, cross_validate=False)
+            searched = swarm_needed(model, fold_options.polish)
             for (payload, held), m2 in zip(groups, masses, strict=True):
                 train = [r for r in runs if r not in held]
                 slot = progress.swarm(stage="cross-validation", load_case=load_case,
                                       payload_kg=None, model=model.name)
-                s = solve(model, train, fold_options, slot, polish=fold_options.polish)
+                s = solve(model, train, fold_options, slot, polish=fold_options.polish,
+                          cache=cache, use_swarm=searched)
                 per_run, nrmse, rmse = _scored(model, held, s.theta, fold_options)
                 folds.append(PayloadFold(
                     payload_kg=float(payload), semitrailer_mass_kg=m2, per_run=per_run,
