@@ -38,6 +38,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
@@ -116,6 +118,65 @@ def _http_rows(runs_dir: Path, work: Path) -> tuple[float, float]:
         server.wait(timeout=30)
 
 
+def _lean_pso(objective, lo: np.ndarray, hi: np.ndarray, particles: int, iterations: int,
+              seed: int) -> float:
+    """The standard inertia-weight global-best update in plain numpy (the same constants,
+    clipped to the box as pyswarms' ``intermediate`` handling does not: this is the floor of
+    the bookkeeping, not a replacement). Returns the best cost."""
+    from optim.pso import CLERC
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(lo, hi, (particles, lo.size))
+    v = np.zeros_like(x)
+    f = objective(x)
+    pbest, pcost = x.copy(), f.copy()
+    g = int(np.argmin(pcost))
+    w, c1, c2 = CLERC["w"], CLERC["c1"], CLERC["c2"]
+    for _ in range(iterations):
+        r1, r2 = rng.random(x.shape), rng.random(x.shape)
+        v = w * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x)
+        x = np.clip(x + v, lo, hi)
+        f = objective(x)
+        better = f < pcost
+        pbest[better], pcost[better] = x[better], f[better]
+        g = int(np.argmin(pcost))
+    return float(pcost[g])
+
+
+def _pso_overhead(runs_dir: Path, particles: int = 40, iterations: int = 200) -> None:
+    """pyswarms (through optim.pso.minimize) against a lean numpy loop: the same particles,
+    iterations and cost function (the nine 40 Hz runs' velocity objective from sufficient
+    statistics), per iteration, and the cost function alone."""
+    from app.cli.fit import load_runs
+    from model.hitch import get_model
+    from optim import pso
+    from optim.objective import LinearObjective, ParameterLayout, build_simulator
+
+    model = get_model("velocity")
+    runs = load_runs([runs_dir])
+    objective = LinearObjective(model, build_simulator(model, runs),
+                                ParameterLayout.build(model))
+    lo, hi = model.default_bounds(runs)
+    x = np.random.default_rng(1).uniform(lo, hi, (particles, lo.size))
+    reps = 2000
+    t = time.perf_counter()
+    for _ in range(reps):
+        objective(x)
+    cost_s = (time.perf_counter() - t) / reps
+    t = time.perf_counter()
+    pso.minimize(objective, lo, hi, particles=particles, iterations=iterations, restarts=1,
+                 seed=0, ftol=0.0, stall_iterations=iterations + 1)
+    pyswarms_s = (time.perf_counter() - t) / iterations
+    t = time.perf_counter()
+    _lean_pso(objective, lo, hi, particles, iterations, seed=0)
+    lean_s = (time.perf_counter() - t) / iterations
+    print(f"\nPSO per iteration ({particles} particles, {iterations} iterations, one restart, "
+          "the velocity objective of the nine 40 Hz runs):")
+    print(f"  cost function alone       {cost_s * 1e6:9.1f} us")
+    print(f"  lean numpy loop           {lean_s * 1e6:9.1f} us  (1.00)")
+    print(f"  optim.pso.minimize        {pyswarms_s * 1e6:9.1f} us  ({pyswarms_s / lean_s:.2f})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="leave out the 1 kHz lagged row")
@@ -146,12 +207,14 @@ def main() -> None:
         fit("nine runs, 40 Hz, velocity, no plots", nine40)
         fit("nine runs, 1 kHz, velocity", nine1k, target=1.3)
         fit(f"{len(list(study.glob('BR*.vs')))} runs, 1 kHz, velocity", study, target=3.0)
-        fit("nine runs, 40 Hz, lagged", nine40, "--model", "lagged")
+        fit("nine runs, 40 Hz, lagged", nine40, "--model", "lagged", target=3.0)
         if not args.quick:
-            fit("nine runs, 1 kHz, lagged", nine1k, "--model", "lagged")
+            fit("nine runs, 1 kHz, lagged", nine1k, "--model", "lagged", target=5.0)
         fitted, png = _http_rows(nine40, work / "http")
         rows.append(("nine runs, 40 Hz, velocity, upload -> succeeded over HTTP", fitted))
+        targets[rows[-1][0]] = 1.5
         rows.append(("first PNG of that fit over HTTP", png))
+        targets[rows[-1][0]] = 0.5
 
         ref = rows[0][1]
         width = max(len(label) for label, _ in rows)
@@ -169,6 +232,7 @@ def main() -> None:
         print(f"\n{'where the time went (s)':<{width}}  " + "  ".join(f"{n:>7}" for n in short))
         for label, t in stages.items():
             print(f"{label:<{width}}  " + "  ".join(f"{t.get(n, 0.0):7.3f}" for n in names))
+        _pso_overhead(nine40)
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)
