@@ -387,6 +387,10 @@ class LoadCaseFit:
     certificate
         How far the nonlinear search can be trusted (``None`` for a fit with nothing nonlinear
         free): see :func:`optim.certify.certificate`.
+    executor
+        Where this load case was fitted: ``{"backend": "local" | "dask", "worker": ...}``, the
+        worker being the local process id or the Dask worker's address, as a string (``None``
+        when the caller did not say, as for the engine called directly).
     """
 
     payload_kg: float | None
@@ -417,6 +421,7 @@ class LoadCaseFit:
     elapsed_s: float = 0.0
     nested: list[dict[str, Any]] = field(default_factory=list)
     certificate: dict[str, Any] | None = None
+    executor: dict[str, str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -464,6 +469,8 @@ class LoadCaseFit:
             elapsed_s=float(d.get("elapsed_s", 0.0)),
             nested=[dict(n) for n in d.get("nested", [])],
             certificate=None if d.get("certificate") is None else dict(d["certificate"]),
+            executor=(None if d.get("executor") is None
+                      else {str(k): str(v) for k, v in d["executor"].items()}),
         )
 
     def per_run_by_name(self) -> dict[str, PerRunMetrics]:
