@@ -22,6 +22,14 @@ re-claimed, a stale execution (its owner presumed dead) changes nothing, and lea
 ``False``/``running=False`` it gets back. Lease times are on the database's clock (PostgreSQL's
 ``now()``; SQLite serves one host, whose clock it is).
 
+Units (a fit spread over a cluster, one unit per load case): when a fit is claimed its units
+are written (:func:`plan_units`) under that claim; each unit's execution takes its unit up
+(:func:`start_unit`, which counts the unit's own attempts, its fencing token), writes its
+progress, which makes the fit's and renews the fit's lease (:func:`record_unit_progress`), and
+stores its result (:func:`finish_unit`); the one that stores the last result gets them all and
+assembles the report. Every unit write is fenced twice: by the fit's claim and by the unit's
+attempt.
+
 Recovery (:func:`reap`, run periodically by every replica): a running fit whose lease expired
 goes back to ``queued`` while its owner was lost fewer than ``max_attempts`` times, then fails
 with :data:`LOST`; a fit whose cancel was asked ends ``cancelled``. The limit is what keeps a fit
@@ -33,15 +41,24 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import and_, delete, func, literal, or_, select, update
+from sqlalchemy import and_, case, delete, func, literal, or_, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from app.errors import Conflict, IdempotencyKeyReused, NotFound, StoreUnavailable
-from app.tables import ACTIVE_STATUSES, FitRow, FitRunRow, RunRow, UTCDateTime, new_id, utcnow
+from app.tables import (
+    ACTIVE_STATUSES,
+    FitRow,
+    FitRunRow,
+    FitUnitRow,
+    RunRow,
+    UTCDateTime,
+    new_id,
+    utcnow,
+)
 
 __all__ = [
     "LOST",
@@ -56,20 +73,26 @@ __all__ = [
     "create",
     "find_by_idempotency_key",
     "finish_cancelled",
+    "finish_unit",
     "finish_failed",
     "finish_succeeded",
     "forget_run",
     "get",
     "list_fits",
+    "plan_units",
     "reap",
     "record_progress",
+    "record_unit_progress",
     "recover_at_start_up",
     "release",
     "renew",
     "replay",
     "request_shutdown",
     "start",
+    "start_unit",
     "unclaim",
+    "unit_results",
+    "units_of",
 ]
 
 LOST = ("the fit was started {n} time(s) and each time the server running it was lost before "
@@ -369,10 +392,11 @@ class FitJob:
     run_ids: list[str]
     runs: dict[str, RunRow]
     attempt: int = 0
+    started_at: datetime | None = None
 
 
 def start(factory: sessionmaker[Session], fit_id: str, attempt: int, *,
-          worker_pid: int) -> FitJob | None:
+          worker_pid: int | None) -> FitJob | None:
     """The worker takes up claim ``attempt`` of a fit: records where it runs and reads what it
     needs.
 
@@ -476,6 +500,170 @@ def release(factory: sessionmaker[Session], fit_id: str, attempt: int) -> bool:
                        cancel_reason=None, updated_at=utcnow())
         session.commit()
     return done == 1
+
+
+# -- units of a fit spread over a cluster ----------------------------------------------------
+
+def plan_units(factory: sessionmaker[Session], fit_id: str, attempt: int,
+               units: Sequence[tuple[float, float | None]]) -> bool:
+    """Write the units of claim ``attempt`` of a running fit, each ``(weight, budget_s)`` in
+    load-case order, replacing those of any earlier claim; ``False`` if the claim is not held."""
+    now = utcnow()
+    with factory() as session:
+        if not _update(session, *_held(fit_id, attempt), updated_at=now):
+            session.rollback()
+            return False
+        session.execute(delete(FitUnitRow).where(FitUnitRow.fit_id == fit_id))
+        session.add_all([FitUnitRow(fit_id=fit_id, unit=i, fit_attempt=attempt, status="queued",
+                                    attempt=0, weight=float(w), progress=0.0, budget_s=b,
+                                    updated_at=now)
+                         for i, (w, b) in enumerate(units)])
+        session.commit()
+    return True
+
+
+def units_of(session: Session, fit_id: str) -> list[FitUnitRow]:
+    """The unit rows of a fit, in load-case order (none for a fit the local pool ran)."""
+    return list(session.scalars(select(FitUnitRow).where(FitUnitRow.fit_id == fit_id)
+                                .order_by(FitUnitRow.unit)))
+
+
+@dataclass(frozen=True)
+class StartedUnit:
+    """What :func:`start_unit` found: the fit (``job``), the unit's fencing token and time
+    budget, and whether the unit's result is already stored (its execution died assembling)."""
+
+    job: FitJob
+    token: int
+    budget_s: float | None
+    done: bool
+    cancel_requested: bool
+
+
+def _unit_held(fit_id: str, attempt: int, unit: int, token: int) -> tuple[Any, ...]:
+    return (FitUnitRow.fit_id == fit_id, FitUnitRow.unit == unit,
+            FitUnitRow.fit_attempt == attempt, FitUnitRow.attempt == token)
+
+
+def _lock_fit(session: Session, fit_id: str, attempt: int) -> FitRow | None:
+    """The fit's row, locked until commit (PostgreSQL; SQLite serialises writers), if claim
+    ``attempt`` still holds it."""
+    return session.scalar(select(FitRow).where(*_held(fit_id, attempt))
+                          .with_for_update().execution_options(populate_existing=True))
+
+
+def start_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: int, *,
+               worker: str, lease_s: float) -> StartedUnit | None:
+    """An execution takes up ``unit`` of claim ``attempt`` of a fit: a new unit attempt, where
+    it runs, the fit's lease renewed; ``None`` when the claim or the unit is not (any more)
+    there to run."""
+    now = utcnow()
+    with factory() as session:
+        row = _lock_fit(session, fit_id, attempt)
+        if row is None:
+            session.rollback()
+            return None
+        picked = session.execute(
+            update(FitUnitRow).where(FitUnitRow.fit_id == fit_id, FitUnitRow.unit == unit,
+                                     FitUnitRow.fit_attempt == attempt)
+            .values(attempt=FitUnitRow.attempt + 1, worker=worker[:255], updated_at=now,
+                    status=case((FitUnitRow.status == "done", "done"), else_="running"))
+            .returning(FitUnitRow.attempt, FitUnitRow.budget_s, FitUnitRow.status)
+            .execution_options(synchronize_session=False)).first()
+        if picked is None:
+            session.rollback()
+            return None
+        _update(session, *_held(fit_id, attempt), lease_until=_lease_end(session, lease_s),
+                updated_at=now)
+        job = FitJob(id=fit_id, status=row.status, request=dict(row.request),
+                     options=dict(row.options) if row.options is not None else None,
+                     run_ids=list(row.run_ids), runs={}, attempt=row.attempt,
+                     started_at=row.started_at)
+        cancel_requested = bool(row.cancel_requested)
+        session.commit()
+        job.runs = {r.id: r for r in session.scalars(select(RunRow).where(
+            RunRow.id.in_(job.run_ids)))}
+    token, budget, status = picked
+    return StartedUnit(job, int(token), budget, status == "done", cancel_requested)
+
+
+def record_unit_progress(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: int,
+                         token: int, *, fraction: float, best_cost_rms_N: float | None,
+                         detail: dict[str, Any], lease_s: float) -> Progress:
+    """A unit's progress: its own, the fit's (the units' weighted mean, never lower than
+    before), and the fit's lease renewed, since the cluster runs the fit whether or not the
+    server that claimed it lives; reads the fit's cancel flag back."""
+    now = utcnow()
+    with factory() as session:
+        mine = session.execute(
+            update(FitUnitRow).where(*_unit_held(fit_id, attempt, unit, token),
+                                     FitUnitRow.status == "running")
+            .values(progress=fraction, updated_at=now)
+            .execution_options(synchronize_session=False)).rowcount
+        held = 0
+        if mine:
+            total = session.execute(
+                select(func.sum(FitUnitRow.weight * FitUnitRow.progress), func.sum(FitUnitRow.weight))
+                .where(FitUnitRow.fit_id == fit_id, FitUnitRow.fit_attempt == attempt)).first()
+            overall = float(total[0] or 0.0) / float(total[1]) if total and total[1] else fraction
+            held = _update(session, *_held(fit_id, attempt),
+                           lease_until=_lease_end(session, lease_s), updated_at=now)
+            if held:
+                _update(session, *_held(fit_id, attempt), FitRow.progress < overall,
+                        progress=overall, best_cost_rms_N=best_cost_rms_N, progress_detail=detail)
+        flag = session.execute(select(FitRow.cancel_requested, FitRow.cancel_reason)
+                               .where(FitRow.id == fit_id)).first()
+        session.commit()
+    return Progress(running=bool(mine and held), cancel_requested=bool(flag and flag[0]),
+                    cancel_reason=(flag[1] if flag else None))
+
+
+def finish_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: int, token: int,
+                result: dict[str, Any]) -> list[dict[str, Any]] | None:
+    """Store a unit's result. Returns every unit's result (load-case order) when this was the
+    last one missing, so its caller assembles the report; ``[]`` while others are missing;
+    ``None`` when the claim or the unit attempt is not this execution's any more.
+
+    The fit's row is locked while the result is stored and the others counted, so exactly one
+    execution sees the set complete.
+    """
+    with factory() as session:
+        if _lock_fit(session, fit_id, attempt) is None:
+            session.rollback()
+            return None
+        stored = session.execute(
+            update(FitUnitRow).where(*_unit_held(fit_id, attempt, unit, token))
+            .values(status="done", progress=1.0, result=result, updated_at=utcnow())
+            .execution_options(synchronize_session=False)).rowcount
+        if not stored:
+            session.rollback()
+            return None
+        out = _complete(session, fit_id, attempt)
+        session.commit()
+    return out
+
+
+def unit_results(factory: sessionmaker[Session], fit_id: str, attempt: int
+                 ) -> list[dict[str, Any]] | None:
+    """Every unit's result when all are stored and claim ``attempt`` still holds the fit (an
+    execution that died assembling is started again with its result stored); ``[]`` while some
+    are missing, ``None`` when the claim is gone."""
+    with factory() as session:
+        if _lock_fit(session, fit_id, attempt) is None:
+            session.rollback()
+            return None
+        out = _complete(session, fit_id, attempt)
+        session.commit()
+    return out
+
+
+def _complete(session: Session, fit_id: str, attempt: int) -> list[dict[str, Any]]:
+    rows = session.execute(select(FitUnitRow.status, FitUnitRow.result)
+                           .where(FitUnitRow.fit_id == fit_id, FitUnitRow.fit_attempt == attempt)
+                           .order_by(FitUnitRow.unit)).all()
+    if not rows or any(status != "done" for status, _ in rows):
+        return []
+    return [dict(result) for _, result in rows]
 
 
 # -- the client's cancel ----------------------------------------------------------------------

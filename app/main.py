@@ -2,8 +2,9 @@
 
 The lifespan owns everything with a life longer than a request: it creates or migrates the
 database (Alembic ``upgrade head``), cleans up after the previous server (:mod:`app.startup`),
-and starts and stops the runner (:mod:`app.runner`) and its local executor
-(:mod:`app.executors.local`) that run the fits.
+and starts and stops the runner (:mod:`app.runner`) and its executor that runs the fits: the
+local process pool (:mod:`app.executors.local`), or a Dask cluster
+(:mod:`app.executors.dask`) when ``HITCHFIT_DASK_SCHEDULER`` is set.
 """
 
 from __future__ import annotations
@@ -85,18 +86,31 @@ def _prepare(settings: Settings) -> tuple[Services, IO[bytes] | None]:
         raise
     config = WorkerConfig(database_url=url, data_dir=str(settings.data_dir.resolve()),
                           progress_interval_s=settings.progress_interval_s,
-                          fit_time_budget_s=settings.fit_time_budget_s)
+                          fit_time_budget_s=settings.fit_time_budget_s,
+                          lease_s=settings.lease_s)
     runner = JobRunner(
-        factory, LocalExecutor(config, settings.workers, warm=settings.warm_workers),
+        factory, _executor(settings, config),
         lease_s=settings.lease_s, heartbeat_s=settings.heartbeat_s,
         max_attempts=settings.max_attempts,
         sweep=lambda: sweep(factory, settings.fits_dir, analyses_dir=settings.analyses_dir,
                             blobs=blobs, max_age_s=settings.abandoned_after_s),
         sweep_interval_s=max(60.0, settings.abandoned_after_s / 4))
-    log.info("hitchfit %s: database %s, data in %s, %d worker(s), replica %s", __version__,
-             redacted_url(url), settings.data_dir.resolve(), settings.workers, runner.owner)
+    log.info("hitchfit %s: database %s, data in %s, fits on %s, replica %s", __version__,
+             redacted_url(url), settings.data_dir.resolve(), runner.executor.where(),
+             runner.owner)
     return Services(settings=settings, engine=engine, factory=factory, blobs=blobs,
                     runner=runner), sqlite_lock
+
+
+def _executor(settings: Settings, config: WorkerConfig):
+    """Where fits run: the Dask cluster of ``HITCHFIT_DASK_SCHEDULER``, else local processes."""
+    if settings.dask_scheduler:
+        from app.executors.dask import DaskExecutor, security_from
+
+        return DaskExecutor(config, settings.dask_scheduler, max_fits=settings.dask_max_fits,
+                            security=security_from(settings.dask_tls_ca, settings.dask_tls_cert,
+                                                   settings.dask_tls_key))
+    return LocalExecutor(config, settings.workers, warm=settings.warm_workers)
 
 
 def _without_api_key(schema: dict[str, Any]) -> None:

@@ -18,7 +18,13 @@ The database failing (unreachable, disk full) makes both back off with a growing
 once when it starts failing and once when it works again rather than on every retry.
 
 On a graceful shutdown running fits are asked to stop (cancel reason ``shutdown``) and go back
-to the queue (:func:`app.fit_store.release`), for another replica or the next start.
+to the queue (:func:`app.fit_store.release`), for another replica or the next start; a detached
+executor's fits (a cluster's, :mod:`app.executors.dask`) are left running there, since their
+units record their outcome and renew their lease themselves.
+
+An executor that is not ready (:meth:`~app.executors.Executor.ready`: no workers, versions that
+differ) is not given work: fits stay queued, and the reason is logged once and shown by
+``GET /health``.
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import fit_store
-from app.executors import Executor, ExecutorUnavailable, WorkUnit
+from app.executors import ClusterLost, Executor, ExecutorUnavailable, UnitLost, WorkUnit
 from app.fit_store import ClaimedFit
 
 __all__ = ["JobRunner", "replica_name"]
@@ -111,6 +117,11 @@ class JobRunner:
         self._dispatch_backoff = _Backoff("job dispatch (database)", poll_interval_s)
         self._heartbeat_backoff = _Backoff("lease heartbeat (database)", heartbeat_s)
         self._next_sweep = time.monotonic() + sweep_interval_s
+        self._not_ready: str | None = None
+
+    @property
+    def detached(self) -> bool:
+        return bool(getattr(self.executor, "detached", False))
 
     @property
     def workers(self) -> int:
@@ -120,7 +131,8 @@ class JobRunner:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
-        self.executor.start()
+        # Off the event loop: starting may wait for processes or a cluster's scheduler.
+        await asyncio.to_thread(self.executor.start)
         self._state = "ok"
         self._tasks = [asyncio.create_task(self._dispatch_loop(), name="hitchfit-dispatcher"),
                        asyncio.create_task(self._heartbeat_loop(), name="hitchfit-heartbeat")]
@@ -142,6 +154,10 @@ class JobRunner:
             pass
         with self._lock:
             inflight = {c: f for c, f in self._inflight.items() if f is not None}
+        if self.detached:
+            # The units run on without this server and record their fits themselves.
+            self.executor.shutdown(terminate=False)
+            return
         if inflight:
             with contextlib.suppress(SQLAlchemyError):
                 fit_store.request_shutdown(self.factory, list(inflight))
@@ -199,7 +215,7 @@ class JobRunner:
             self._state = "ok"
         with self._lock:
             room = self.executor.capacity - len(self._inflight)
-        if room < 1:
+        if room < 1 or not self._ready():
             return
         with self._lock:
             claims = fit_store.claim(self.factory, self.owner, lease_s=self.lease_s, limit=room)
@@ -219,6 +235,17 @@ class JobRunner:
             with self._lock:
                 self._inflight[claimed] = fut
             fut.add_done_callback(lambda f, c=claimed: self._done(c, f))
+
+    def _ready(self) -> bool:
+        ready = getattr(self.executor, "ready", None)
+        why = ready() if ready is not None else None
+        if why != self._not_ready:
+            if why is None:
+                log.warning("%s is ready again; dispatching queued fits", self.executor.where())
+            else:
+                log.error("not dispatching fits: %s", why)
+            self._not_ready = why
+        return why is None
 
     def _forget(self, claimed: ClaimedFit) -> None:
         with self._lock:
@@ -244,12 +271,22 @@ class JobRunner:
         with self._lock:
             self._inflight.pop(claimed, None)
         if self._state in ("stopping", "stopped") and (
-                fut.cancelled() or self.executor.broken(fut.exception())):
+                self.detached or fut.cancelled() or self.executor.broken(fut.exception())):
             return  # stopped by the shutdown, which gives the fit back to the queue
         exc = RuntimeError("the server shut down before the fit started") if fut.cancelled() \
             else fut.exception()
+        if isinstance(exc, ClusterLost):
+            # The units' fate is unknown (the scheduler keeps nothing): run the fit again.
+            if self._state == "ok":
+                self._state = "broken"
+            log.error("fit %s goes back to the queue: %s", claimed.id, exc)
+            self._release(claimed)
+            self.wake()
+            return
         if exc is not None:
-            if self.executor.broken(exc):
+            if isinstance(exc, UnitLost):
+                why = str(exc)
+            elif self.executor.broken(exc):
                 if self._state == "ok":
                     self._state = "broken"
                 why = ("its worker process died (out of memory or killed?); try fewer particles "
@@ -310,5 +347,17 @@ class JobRunner:
             running = len(self._inflight)
         queued = fit_store.count_queued(self.factory)
         pool = self._state if self._state in ("ok", "broken") else "stopped"
-        return {"ok": pool == "ok", "configured": self.executor.capacity, "running": running,
-                "queued": queued, "pool": pool}
+        return {"ok": pool == "ok" and self._not_ready is None,
+                "configured": self.executor.capacity, "running": running, "queued": queued,
+                "pool": pool}
+
+    def executor_status(self) -> dict[str, Any]:
+        """Where fits run, for ``GET /health``."""
+        describe = getattr(self.executor, "describe", None)
+        if describe is not None:
+            return describe()
+        from app.executors.dask import versions
+
+        return {"backend": "local", "scheduler": None, "workers": self.executor.capacity,
+                "worker_addresses": [], "versions": versions(), "worker_versions": {},
+                "ok": self._state == "ok", "error": None}

@@ -309,14 +309,35 @@ class WorkerHealth(BaseModel):
     pool: str = Field(..., description="ok, broken (being restarted) or stopped")
 
 
+class ExecutorHealth(BaseModel):
+    backend: Literal["local", "dask"] = Field(..., description="local process pool or a Dask "
+                                              "cluster (HITCHFIT_DASK_SCHEDULER)")
+    scheduler: str | None = Field(None, description="The Dask scheduler's address")
+    workers: int = Field(..., description="Worker processes (local) or Dask workers connected")
+    worker_addresses: list[str] = Field(default_factory=list)
+    versions: dict[str, str] = Field(..., description="This server's hitchfit, numpy, dask, "
+                                     "distributed and Python versions")
+    worker_versions: dict[str, dict[str, str]] = Field(
+        default_factory=dict, description="Each Dask worker's versions, as last compared")
+    ok: bool
+    error: str | None = Field(None, description="Why fits are not sent (scheduler unreachable, "
+                              "no workers, versions that differ)")
+
+
 class Health(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "status": "ok", "version": "0.1.0",
-        "database": {"ok": True, "backend": "sqlite", "revision": "0003", "error": None},
+        "database": {"ok": True, "backend": "sqlite", "revision": "0004", "error": None},
         "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
+        "executor": {"backend": "local", "scheduler": None, "workers": 2,
+                     "worker_addresses": [], "versions": {
+                         "python": "3.11", "hitchfit": "0.1.0", "numpy": "2.1.3",
+                         "dask": "not installed", "distributed": "not installed"},
+                     "worker_versions": {}, "ok": True, "error": None},
     }]})
 
     status: Literal["ok", "degraded"]
     version: str
     database: DatabaseHealth
     workers: WorkerHealth
+    executor: ExecutorHealth | None = None

@@ -14,7 +14,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, ValidationInfo, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["Settings", "get_settings"]
@@ -91,6 +91,22 @@ class Settings(BaseSettings):
         description="Temporary files and unreferenced blobs in the data directory older than "
         "this (seconds) are removed as abandoned, whoever wrote them.",
     )
+    dask_scheduler: str | None = Field(
+        None,
+        description="Address of a Dask scheduler (`tcp://host:8786`, `tls://...`) to run fits on, "
+        "one load case per task (docs/cluster.md); unset: the local worker processes.",
+    )
+    dask_max_fits: int | None = Field(
+        None, ge=1, le=100_000,
+        description="Fits one server keeps on the Dask cluster at once (each spread over its "
+        "load cases); default the cluster's worker threads.")
+    dask_tls_ca: Path | None = Field(
+        None, description="CA certificate (PEM) of TLS to the Dask scheduler; with "
+        "`HITCHFIT_DASK_TLS_CERT` and `HITCHFIT_DASK_TLS_KEY`.")
+    dask_tls_cert: Path | None = Field(
+        None, description="This server's client certificate (PEM) for TLS to the Dask scheduler.")
+    dask_tls_key: Path | None = Field(
+        None, description="The private key (PEM) of `HITCHFIT_DASK_TLS_CERT`.")
     warm_workers: bool = Field(
         True, description="Start the worker processes at start-up (else at the first fit)."
     )
@@ -127,6 +143,28 @@ class Settings(BaseSettings):
             raise ValueError(f"must be less than HITCHFIT_LEASE_S ({lease:g}), or leases "
                              "expire between heartbeats")
         return value
+
+    @field_validator("dask_scheduler")
+    @classmethod
+    def _scheduler_address(cls, value: str | None) -> str | None:
+        if value is None or not value.strip():
+            return None
+        value = value.strip()
+        scheme, sep, rest = value.partition("://")
+        if not sep or scheme not in ("tcp", "tls", "inproc", "ucx", "ws", "wss") or not rest:
+            raise ValueError("expected a Dask scheduler address such as tcp://10.0.0.5:8786 or "
+                             "tls://scheduler:8786")
+        return value
+
+    @model_validator(mode="after")
+    def _tls_files_together(self) -> Settings:
+        given = [self.dask_tls_ca, self.dask_tls_cert, self.dask_tls_key]
+        if any(given) and not all(given):
+            missing = [n for n, v in zip(("dask_tls_ca", "dask_tls_cert", "dask_tls_key"), given,
+                                         strict=True) if not v]
+            raise ValueError("TLS to the Dask scheduler needs HITCHFIT_DASK_TLS_CA, _CERT and "
+                             f"_KEY together; missing {', '.join('HITCHFIT_' + m.upper() for m in missing)}")
+        return self
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -26,7 +26,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-__all__ = ["ACTIVE_STATUSES", "Base", "FitRow", "FitRunRow", "RunFileRow", "RunRow", "new_id", "utcnow"]
+__all__ = ["ACTIVE_STATUSES", "Base", "FitRow", "FitRunRow", "FitUnitRow", "RunFileRow", "RunRow",
+           "new_id", "utcnow"]
 
 # Of the statuses a fit goes through (app.schemas.FitStatus), those in which it holds its runs.
 ACTIVE_STATUSES = ("queued", "running")
@@ -157,3 +158,26 @@ class FitRunRow(Base):
         String(32), ForeignKey("fits.id", ondelete="CASCADE"), primary_key=True
     )
     run_id: Mapped[str] = mapped_column(String(32), ForeignKey("runs.id"), primary_key=True, index=True)
+
+
+class FitUnitRow(Base):
+    """One load case of a fit spread over a cluster (app.fit_store, "units"); the local pool
+    runs whole fits and writes none."""
+
+    __tablename__ = "fit_units"
+
+    fit_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("fits.id", ondelete="CASCADE"), primary_key=True
+    )
+    unit: Mapped[int] = mapped_column(Integer, primary_key=True)
+    # The fit's claim these units belong to: a unit of an earlier claim writes nothing.
+    fit_attempt: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16), default="queued", server_default="queued")
+    # How many times the unit was started: the fencing token of its execution's writes.
+    attempt: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    worker: Mapped[str | None] = mapped_column(String(255))
+    weight: Mapped[float] = mapped_column(Float, default=1.0, server_default="1")
+    progress: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    budget_s: Mapped[float | None] = mapped_column(Float)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    updated_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

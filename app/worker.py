@@ -37,9 +37,11 @@ from app import fit_store, scratch
 from app.blobs import BlobStore
 from app.db import make_engine, make_sessionmaker
 from app.errors import RunBytesLost
+from app.tables import utcnow
 from model.jsonsafe import json_safe
 
-__all__ = ["WorkerConfig", "execute_fit", "init_worker", "pooled_cost_rms_N", "warm_worker"]
+__all__ = ["WorkerConfig", "execute_fit", "execute_unit", "init_worker", "plan_units",
+           "pooled_cost_rms_N", "warm_worker"]
 
 log = logging.getLogger("hitchfit.jobs")
 
@@ -52,6 +54,8 @@ class WorkerConfig:
     data_dir: str
     progress_interval_s: float = 0.25
     fit_time_budget_s: float | None = None
+    lease_s: float = 30.0
+    """The fit's lease a unit on a cluster renews with its progress (the server's lease)."""
 
 
 def pooled_cost_rms_N(report_dict: dict[str, Any]) -> float | None:
@@ -159,8 +163,7 @@ class _ProgressWriter:
         if _server_gone():
             self._stop, self.reason = True, "orphaned"
             return True
-        state = fit_store.record_progress(
-            self.factory, self.job_id, self.attempt,
+        state = self._record(
             fraction=min(1.0, max(0.0, float(getattr(progress, "fraction", 0.0) or 0.0))),
             best_cost_rms_N=json_safe(getattr(progress, "best_cost_rms_N", None)),
             detail=progress.to_dict() if hasattr(progress, "to_dict") else {})
@@ -170,6 +173,22 @@ class _ProgressWriter:
         elif state.cancel_requested:
             self._stop, self.reason = True, state.cancel_reason or "user"
         return self._stop
+
+    def _record(self, **progress: Any) -> fit_store.Progress:
+        return fit_store.record_progress(self.factory, self.job_id, self.attempt, **progress)
+
+
+class _UnitProgressWriter(_ProgressWriter):
+    """The progress callback of one unit of a fit on a cluster (its own attempt fences it)."""
+
+    def __init__(self, factory: sessionmaker[Session], job_id: str, attempt: int, unit: int,
+                 token: int, config: WorkerConfig):
+        super().__init__(factory, job_id, attempt, config.progress_interval_s)
+        self.unit, self.token, self.lease_s = unit, token, config.lease_s
+
+    def _record(self, **progress: Any) -> fit_store.Progress:
+        return fit_store.record_unit_progress(self.factory, self.job_id, self.attempt, self.unit,
+                                              self.token, lease_s=self.lease_s, **progress)
 
 
 def _options(job: fit_store.FitJob, runs, time_budget_s: float | None):
@@ -202,11 +221,25 @@ def execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
         _WORKER["busy"] = False
 
 
-def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
+def _inputs(job: fit_store.FitJob, blobs: BlobStore, time_budget_s: float | None):
+    """The fit's runs, read again from their bytes (each checked against its sha256), and its
+    options, checked against them."""
     from app.run_store import rebuild_run
+    from optim.fit import FitInputError
+    from optim.options import RunMeta, check
+
+    missing = [i for i in job.run_ids if i not in job.runs]
+    if missing:
+        raise FitInputError(f"run(s) {', '.join(missing)} were deleted before the fit started")
+    runs = [rebuild_run(job.runs[i], blobs) for i in job.run_ids]
+    options = _options(job, runs, time_budget_s)
+    check(options, [RunMeta.of_run(r, source=i) for r, i in zip(runs, job.run_ids, strict=True)])
+    return runs, options
+
+
+def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
     from model.errors import RunFormatError
     from optim.fit import FitCancelled, FitInputError, fit_runs
-    from optim.options import RunMeta, check
 
     factory, blobs = _worker_db(config)
     job = fit_store.start(factory, job_id, attempt, worker_pid=os.getpid())
@@ -220,38 +253,56 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
     out_root = Path(config.data_dir) / "fits"
     partial = out_root / f"{job_id}.partial-{scratch.tag()}"
     try:
-        missing = [i for i in job.run_ids if i not in job.runs]
-        if missing:
-            raise FitInputError(f"run(s) {', '.join(missing)} were deleted before the fit started")
-        runs = [rebuild_run(job.runs[i], blobs) for i in job.run_ids]
-        options = _options(job, runs, config.fit_time_budget_s)
-        check(options, [RunMeta.of_run(r, source=i) for r, i in zip(runs, job.run_ids,
-                                                                     strict=True)])
+        runs, options = _inputs(job, blobs, config.fit_time_budget_s)
         report = fit_runs(runs, options, callback=writer)
-        artifacts = _write_artifacts(report, runs, partial)
-        # The row stores the document report.json holds, so GET /fits/{id} and the report file
-        # never differ (the file adds the load-transfer analysis of the runs to the engine's report).
-        report_dict = json.loads((partial / "report.json").read_text(encoding="utf-8"))
+        where = {"backend": "local", "worker": str(os.getpid())}
+        for lc in report.load_cases:
+            lc.executor = dict(where)
+        artifacts, report_dict = _written(report, runs, partial)
     except FitCancelled:
         shutil.rmtree(partial, ignore_errors=True)
-        if writer.reason == "shutdown":
-            fit_store.release(factory, job_id, attempt)
-            return "queued"
-        if writer.reason == "orphaned":
-            return "abandoned"
-        if writer.reason == "not-running":
-            return "stale"
-        return "cancelled" if fit_store.finish_cancelled(factory, job_id, attempt) else "stale"
+        return _stopped(factory, job_id, attempt, writer.reason)
     except (FitInputError, RunFormatError, RunBytesLost) as exc:
         # RunBytesLost: a run's stored bytes are gone (its message says which and what to do).
         shutil.rmtree(partial, ignore_errors=True)
         return _failed(factory, claim, f"the fit could not run: {exc}")
     except Exception as exc:
         shutil.rmtree(partial, ignore_errors=True)
-        log.error("fit %s failed:\n%s", job_id, traceback.format_exc())
-        return _failed(factory, claim,
-                       f"internal error during the fit ({type(exc).__name__}: {exc}); this is a "
-                       "bug in hitchfit, please report it with the fit id")
+        return _internal_error(factory, claim, exc)
+    return _publish(factory, job_id, attempt, out_root, partial, report_dict, artifacts)
+
+
+def _written(report, runs, partial: Path) -> tuple[list[str], dict[str, Any]]:
+    artifacts = _write_artifacts(report, runs, partial)
+    # The row stores the document report.json holds, so GET /fits/{id} and the report file
+    # never differ (the file adds the load-transfer analysis of the runs to the engine's report).
+    return artifacts, json.loads((partial / "report.json").read_text(encoding="utf-8"))
+
+
+def _stopped(factory: sessionmaker[Session], job_id: str, attempt: int,
+             reason: str | None) -> str:
+    """Record (or not) a fit stopped by its progress callback, by why it was asked to stop."""
+    if reason == "shutdown":
+        fit_store.release(factory, job_id, attempt)
+        return "queued"
+    if reason == "orphaned":
+        return "abandoned"
+    if reason == "not-running":
+        return "stale"
+    return "cancelled" if fit_store.finish_cancelled(factory, job_id, attempt) else "stale"
+
+
+def _internal_error(factory: sessionmaker[Session], claim: fit_store.ClaimedFit,
+                    exc: BaseException) -> str:
+    log.error("fit %s failed:\n%s", claim.id, traceback.format_exc())
+    return _failed(factory, claim,
+                   f"internal error during the fit ({type(exc).__name__}: {exc}); this is a "
+                   "bug in hitchfit, please report it with the fit id")
+
+
+def _publish(factory: sessionmaker[Session], job_id: str, attempt: int, out_root: Path,
+             partial: Path, report_dict: dict[str, Any], artifacts: list[str]) -> str:
+    """Record the fit succeeded and rename its files into place, under the claim."""
 
     def publish() -> None:
         final = out_root / job_id
@@ -266,6 +317,141 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
     finally:
         shutil.rmtree(partial, ignore_errors=True)  # still there unless published
     return "succeeded" if ok else "stale"
+
+
+# -- one load case on a cluster --------------------------------------------------------------
+
+def plan_units(job_id: str, attempt: int, config: WorkerConfig, *, parallel: int) -> int | str:
+    """Split claim ``attempt`` of a fit into units, one per load case (run by the server that
+    claimed it, before it sends the units to a cluster).
+
+    The fit's time budget is shared out over the units as they are written: unit ``i`` of
+    budget weight ``w_i`` (:meth:`optim.fit.FitPlan.unit_work`) gets
+    ``min(B, B * w_i * k / sum(w))``, ``k`` the units that can run at once (``parallel``, at
+    most the number of units), so that ``k`` workers busy with them end near the budget.
+
+    Returns
+    -------
+    int or str
+        The number of units written; else the fit's status as recorded here (``failed``: its
+        runs or options were refused, as a worker would refuse them) or ``stale`` / ``missing``.
+    """
+    from model.errors import RunFormatError
+    from optim.fit import FitInputError, plan_fit
+
+    factory, blobs = _worker_db(config)
+    job = fit_store.start(factory, job_id, attempt, worker_pid=None)
+    if job is None:
+        return "missing"
+    if job.status != "running":
+        return "stale" if job.status in ("running", "stale") else job.status
+    claim = fit_store.ClaimedFit(job_id, attempt)
+    try:
+        runs, options = _inputs(job, blobs, config.fit_time_budget_s)
+        plan = plan_fit(runs, options)
+    except (FitInputError, RunFormatError, RunBytesLost) as exc:
+        return _failed(factory, claim, f"the fit could not run: {exc}")
+    except Exception as exc:
+        return _internal_error(factory, claim, exc)
+    work = [plan.unit_work(i) for i in range(plan.n_units)]
+    budget = options.time_budget_s
+    k = max(1, min(parallel, plan.n_units))
+    total = sum(w for _, w in work) or 1.0
+    units = [(float(n), None if budget is None else min(budget, budget * w * k / total))
+             for n, w in work]
+    if not fit_store.plan_units(factory, job_id, attempt, units):
+        return "stale"
+    return plan.n_units
+
+
+def _cluster_worker() -> str:
+    """This Dask worker's address (outside a Dask worker: this process's id)."""
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().address)
+    except (ImportError, ValueError):
+        return str(os.getpid())
+
+
+def _unit_document(result, note: str | None) -> dict[str, Any]:
+    """A unit's result as the JSON its row stores (the report's own encodings)."""
+    return {"index": result.index, "fit": result.fit.to_dict(),
+            "comparison": result.comparison.to_dict(),
+            "held_out": {name: [[label, json_safe(rmse)] for label, rmse in folds]
+                         for name, folds in result.held_out.items()},
+            "note": note}
+
+
+def _unit_result(doc: dict[str, Any]):
+    from optim.fit import UnitResult
+    from optim.result import LoadCaseFit, ModelComparison
+
+    return UnitResult(
+        index=int(doc["index"]), fit=LoadCaseFit.from_dict(doc["fit"]),
+        comparison=ModelComparison.from_dict(doc["comparison"]),
+        held_out={name: [(str(label), math.nan if rmse is None else float(rmse))
+                         for label, rmse in folds] for name, folds in doc["held_out"].items()})
+
+
+def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> str:
+    """Run load case ``unit`` of claim ``attempt`` of a fit on this (cluster) worker, store its
+    result, and, when it is the last one stored, assemble the report and record the fit.
+
+    Returns
+    -------
+    str
+        ``unit-done`` (stored; others still running), or the fit's status as this execution
+        wrote it (``succeeded``, ``failed``, ``cancelled``), or ``stale`` when the claim or the
+        unit attempt is not this execution's (nothing written).
+    """
+    from model.errors import RunFormatError
+    from optim.fit import FitCancelled, FitInputError, assemble_report, fit_unit, plan_fit
+
+    worker = _cluster_worker()
+    factory, blobs = _worker_db(config)
+    started = fit_store.start_unit(factory, job_id, attempt, unit, worker=worker,
+                                   lease_s=config.lease_s)
+    if started is None:
+        return "stale"
+    claim = fit_store.ClaimedFit(job_id, attempt)
+    writer = _UnitProgressWriter(factory, job_id, attempt, unit, started.token, config)
+    out_root = Path(config.data_dir) / "fits"
+    partial = out_root / f"{job_id}.partial-{scratch.tag()}"
+    try:
+        runs, options = _inputs(started.job, blobs, config.fit_time_budget_s)
+        if started.done:
+            # A worker that died assembling: the result is stored, the report is not.
+            results = fit_store.unit_results(factory, job_id, attempt)
+        else:
+            plan = plan_fit(runs, dataclasses.replace(options, time_budget_s=started.budget_s))
+            t0 = time.perf_counter()
+            progress = plan.job(writer, t0, units=[unit])
+            result = fit_unit(plan, unit, progress)
+            result.fit.executor = {"backend": "dask", "worker": worker}
+            note = progress.budget_warning(time.perf_counter() - t0)
+            results = fit_store.finish_unit(factory, job_id, attempt, unit, started.token,
+                                            _unit_document(result, note))
+        if results is None:
+            return "stale"
+        if not results:
+            return "unit-done"
+        started_at = started.job.started_at
+        elapsed = (utcnow() - started_at).total_seconds() if started_at else 0.0
+        report = assemble_report(plan_fit(runs, options), [_unit_result(d) for d in results],
+                                 elapsed_s=elapsed,
+                                 warnings=[d["note"] for d in results if d.get("note")])
+        artifacts, report_dict = _written(report, runs, partial)
+    except FitCancelled:
+        shutil.rmtree(partial, ignore_errors=True)
+        return _stopped(factory, job_id, attempt, writer.reason)
+    except (FitInputError, RunFormatError, RunBytesLost) as exc:
+        shutil.rmtree(partial, ignore_errors=True)
+        return _failed(factory, claim, f"the fit could not run: {exc}")
+    except Exception as exc:
+        shutil.rmtree(partial, ignore_errors=True)
+        return _internal_error(factory, claim, exc)
+    return _publish(factory, job_id, attempt, out_root, partial, report_dict, artifacts)
 
 
 def _failed(factory: sessionmaker[Session], claim: fit_store.ClaimedFit, error: str) -> str:

@@ -23,6 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int, default=None,
                         help="fit worker processes (default $HITCHFIT_WORKERS or one per core, "
                         "up to 4)")
+    parser.add_argument("--dask-scheduler", default=None, metavar="ADDRESS",
+                        help="run fits on the Dask cluster of this scheduler, e.g. "
+                        "tcp://10.0.0.5:8786 (default $HITCHFIT_DASK_SCHEDULER; unset: local "
+                        "worker processes)")
     parser.add_argument("--log-level", default=None,
                         choices=["critical", "error", "warning", "info", "debug"],
                         help="uvicorn log level (default info)")
@@ -36,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
         os.environ["HITCHFIT_DATA_DIR"] = args.data_dir
     if args.workers is not None:
         os.environ["HITCHFIT_WORKERS"] = str(args.workers)
+    if args.dask_scheduler:
+        os.environ["HITCHFIT_DASK_SCHEDULER"] = args.dask_scheduler
 
     from app.db import DatabaseUnreachable, check_reachable
     from app.main import create_app

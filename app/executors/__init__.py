@@ -10,8 +10,11 @@ period, :meth:`Executor.shutdown` with ``terminate=True``. The runner, not the e
 the unit's lease (its heartbeat renews it); the unit carries the claim's ``attempt``, so a unit
 that outlives its claim (its server presumed dead, the fit claimed again) writes nothing.
 
-A second executor (a Dask cluster, say) is one new module here implementing :class:`Executor`
-(docs/app-modules.md follows one fit through the runner, the executor and the worker).
+A second executor is one new module here implementing :class:`Executor` (docs/app-modules.md
+follows one fit through the runner, the executor and the worker): :mod:`app.executors.dask`
+sends a fit's load cases to a Dask cluster. Its units are *detached*: they record their fit's
+outcome and keep its lease alive themselves, so a server that stops (or dies) leaves them
+running, and its runner neither stops them nor gives their fits back on a graceful shutdown.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Protocol
 
-__all__ = ["Executor", "ExecutorUnavailable", "WorkUnit"]
+__all__ = ["ClusterLost", "Executor", "ExecutorUnavailable", "UnitLost", "WorkUnit"]
 
 
 @dataclass(frozen=True)
@@ -38,11 +41,25 @@ class ExecutorUnavailable(Exception):
     retries with a growing pause."""
 
 
+class ClusterLost(ExecutorUnavailable):
+    """A unit's outcome is unknown because this server lost its cluster (the scheduler went
+    away or the connection to it dropped): the runner gives the fit back to the queue."""
+
+
+class UnitLost(Exception):
+    """A unit was lost with its worker more often than the cluster retries it; the message
+    says which and why, and becomes the fit's error."""
+
+
 class Executor(Protocol):
     """Runs :class:`WorkUnit` s somewhere and says how they ended."""
 
     capacity: int
     """How many units may run at once."""
+
+    detached: bool
+    """Whether units run on without this server (they record their fit's outcome and renew
+    its lease); optional, default ``False``."""
 
     def start(self) -> None:
         """Get ready to take work (start processes, connect to a cluster)."""
@@ -68,3 +85,11 @@ class Executor(Protocol):
 
     def where(self) -> str:
         """Where units run, for logs."""
+
+    def ready(self) -> str | None:
+        """``None`` when units can be sent now; else why not (no workers, mismatched versions),
+        and the runner leaves the fits queued. Optional: an executor without it is ready."""
+
+    def describe(self) -> dict:
+        """The executor for ``GET /health``: ``backend``, ``scheduler``, ``workers``,
+        ``versions``, ``ok``, ``error``. Optional."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
@@ -12,6 +14,7 @@ from app.dependencies import ServicesDep
 from app.schemas import Health
 
 router = APIRouter(tags=["health"])
+log = logging.getLogger("hitchfit.app")
 
 
 @router.get(
@@ -22,7 +25,9 @@ router = APIRouter(tags=["health"])
                      "pool is down."}},
 )
 def health(services: ServicesDep) -> JSONResponse:
-    """`status` is `ok` when the database answers and the worker pool runs; 503 otherwise."""
+    """`status` is `ok` when the database answers and the worker pool runs (on a Dask cluster:
+    the scheduler answers, workers are connected and run the same versions); 503 otherwise.
+    `executor` says where fits run."""
     engine = services.engine
     database = {"ok": True, "backend": engine.dialect.name, "revision": None, "error": None}
     try:
@@ -36,7 +41,12 @@ def health(services: ServicesDep) -> JSONResponse:
     except Exception:
         workers = {"ok": False, "configured": services.runner.workers, "running": 0, "queued": 0,
                    "pool": "stopped"}
+    try:
+        executor = services.runner.executor_status()
+    except Exception as exc:
+        executor = None
+        log.warning("could not describe the executor: %s", exc)
     ok = database["ok"] and workers["ok"]
     body = Health(status="ok" if ok else "degraded", version=__version__, database=database,
-                  workers=workers)
+                  workers=workers, executor=executor)
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)

@@ -1,0 +1,326 @@
+"""The Dask executor: fits on a Dask distributed cluster, one unit per load case.
+
+Chosen by ``HITCHFIT_DASK_SCHEDULER`` (a scheduler address; ``hitchfit serve --dask-scheduler``).
+For a claimed fit, :meth:`DaskExecutor.submit` has :func:`app.worker.plan_units` read the fit's
+runs, plan its load cases and write one unit row each (with its share of the time budget), then
+submits :func:`app.worker.execute_unit` once per unit with ``fire_and_forget`` and a key naming
+the fit, its claim and the unit. Only ids and a :class:`app.worker.WorkerConfig` travel through
+the scheduler: each worker reads the runs' bytes from the shared store and checks their sha256.
+
+The job table, not the scheduler, is the truth. A unit writes its progress, result and outcome
+to the database itself, and renews its fit's lease as it goes, so a server that dies leaves its
+fits running on the cluster; the one that stores the last result assembles the report. What the
+scheduler does for us: re-running a unit whose worker died (up to
+``distributed.scheduler.allowed-failures``; then the future fails with ``KilledWorker``, which
+becomes :class:`~app.executors.UnitLost` and the fit's error). What it cannot do (a lost scheduler
+loses every queued and running task) the leases cover: the submitting server sees its futures
+cancelled (:class:`~app.executors.ClusterLost`: the fit goes back to the queue), or, dead itself,
+stops renewing the lease, and a reaper queues the fit again.
+
+Before it sends anything the executor compares the hitchfit, numpy, dask and distributed versions
+(and Python's) of this process with every worker's, and refuses a cluster that differs
+(:meth:`DaskExecutor.ready`, shown by ``GET /health``); fits stay queued meanwhile.
+
+This module is also the workers' preload (``hitchfit worker`` passes ``--preload
+app.executors.dask``): :func:`dask_setup` prepares each worker process as the local pool prepares
+its processes.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import threading
+from concurrent.futures import Future
+from importlib import metadata
+from typing import Any
+
+from app.executors import ClusterLost, ExecutorUnavailable, UnitLost, WorkUnit
+from app.worker import WorkerConfig, execute_unit, plan_units, warm_worker
+
+__all__ = ["DaskExecutor", "dask_setup", "security_from", "versions"]
+
+log = logging.getLogger("hitchfit.jobs")
+
+VERSIONED = ("hitchfit", "numpy", "dask", "distributed")
+"""Packages whose versions must agree between the server and every worker: the unit's code and
+the arrays it computes with (Python's own version is compared too)."""
+
+
+def versions() -> dict[str, str]:
+    """This process's versions of :data:`VERSIONED` and Python (run on the workers too)."""
+    out = {"python": ".".join(platform.python_version_tuple()[:2])}
+    for name in VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _describe_versions(v: dict[str, str]) -> str:
+    return ", ".join(f"{k} {v.get(k, '?')}" for k in ("hitchfit", "numpy", "dask", "distributed",
+                                                     "python"))
+
+
+def security_from(ca: str | os.PathLike | None, cert: str | os.PathLike | None,
+                  key: str | os.PathLike | None):
+    """Dask's ``Security`` for TLS to the scheduler, or ``None`` when no file is set.
+
+    Raises
+    ------
+    ValueError
+        Only some of the three files are set.
+    """
+    given = {"HITCHFIT_DASK_TLS_CA": ca, "HITCHFIT_DASK_TLS_CERT": cert,
+             "HITCHFIT_DASK_TLS_KEY": key}
+    if not any(given.values()):
+        return None
+    missing = [name for name, value in given.items() if not value]
+    if missing:
+        raise ValueError(f"TLS to the Dask scheduler needs all of HITCHFIT_DASK_TLS_CA, _CERT and "
+                         f"_KEY; missing {', '.join(missing)}")
+    from distributed.security import Security
+
+    return Security(tls_ca_file=str(ca), tls_client_cert=str(cert), tls_client_key=str(key),
+                    require_encryption=True)
+
+
+def dask_setup(worker: Any = None) -> None:
+    """The workers' preload: the environment and imports of a hitchfit worker process (the
+    local pool's ``init_worker`` and ``warm_worker``)."""
+    for name, value in {"MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                        "OPENBLAS_NUM_THREADS": "1"}.items():
+        os.environ.setdefault(name, value)
+    # Imports pyswarms under optim.pso's guard, so it cannot reconfigure the worker's logging.
+    warm_worker()
+
+
+class DaskExecutor:
+    """Fits on the Dask cluster at ``address`` (see the module docstring).
+
+    Parameters
+    ----------
+    config
+        What the units need (database URL, data directory = the shared store, lease).
+    address
+        The scheduler, e.g. ``tcp://10.0.0.5:8786`` (``tls://`` with ``security``).
+    security
+        :func:`security_from` for TLS, else ``None``.
+    max_fits
+        Fits this server keeps on the cluster at once; default the cluster's threads.
+    """
+
+    detached = True
+
+    def __init__(self, config: WorkerConfig, address: str, *, security: Any = None,
+                 max_fits: int | None = None, connect_timeout_s: float = 10.0):
+        self.config = config
+        self.address = address
+        self.security = security
+        self.max_fits = max_fits
+        self.connect_timeout_s = connect_timeout_s
+        self._client: Any = None
+        self._lock = threading.Lock()
+        self._checked: tuple[frozenset[str], str | None] | None = None
+        self._error: str | None = None
+        self._worker_versions: dict[str, dict[str, str]] = {}
+
+    # connection
+    def _connect(self) -> Any:
+        with self._lock:
+            if self._client is not None and self._client.status == "running":
+                return self._client
+            old, self._client = self._client, None
+            if old is not None:
+                self._close(old)
+            from distributed import Client
+
+            try:
+                self._client = Client(self.address, security=self.security,
+                                      timeout=self.connect_timeout_s, set_as_default=False,
+                                      name="hitchfit-server")
+            except (OSError, TimeoutError, ValueError) as exc:
+                self._error = (f"cannot reach the Dask scheduler at {self.address}: "
+                               f"{str(exc).strip() or type(exc).__name__}")
+                raise ExecutorUnavailable(self._error) from exc
+            self._checked = None
+            return self._client
+
+    @staticmethod
+    def _close(client: Any) -> None:
+        try:
+            client.close(timeout=5)
+        except Exception as exc:  # closing a client whose scheduler is gone may fail any way
+            log.debug("closing the Dask client: %s", exc)
+
+    def start(self) -> None:
+        try:
+            self._connect()
+        except ExecutorUnavailable as exc:
+            # Not fatal: the server starts, /health says why, fits wait queued until it works.
+            log.error("%s; fits stay queued until it answers", exc)
+
+    def _workers(self, client: Any) -> dict[str, Any]:
+        return dict(client.scheduler_info(n_workers=-1).get("workers", {}))
+
+    @property
+    def capacity(self) -> int:
+        if self.max_fits is not None:
+            return self.max_fits
+        client = self._client
+        if client is None or client.status != "running":
+            return 1
+        try:
+            threads = sum(int(w.get("nthreads", 1)) for w in self._workers(client).values())
+        except Exception:
+            return 1
+        return max(1, threads)
+
+    # readiness: workers and versions
+    def ready(self) -> str | None:
+        try:
+            client = self._connect()
+        except ExecutorUnavailable as exc:
+            return str(exc)
+        try:
+            workers = frozenset(self._workers(client))
+            if not workers:
+                self._error = f"no Dask worker is connected to the scheduler at {self.address}"
+                return self._error
+            if self._checked is None or self._checked[0] != workers:
+                self._checked = (workers, self._compare(client, workers))
+        except (OSError, TimeoutError) as exc:
+            self._error = f"the Dask scheduler at {self.address} does not answer: {exc}"
+            return self._error
+        self._error = self._checked[1]
+        return self._error
+
+    def _compare(self, client: Any, workers: frozenset[str]) -> str | None:
+        mine = versions()
+        theirs = client.run(versions, workers=list(workers), on_error="return")
+        self._worker_versions = {}
+        for addr in sorted(theirs):
+            v = theirs[addr]
+            if isinstance(v, BaseException):
+                return f"Dask worker {addr} cannot run hitchfit: {type(v).__name__}: {v}"
+            self._worker_versions[addr] = dict(v)
+            if dict(v) != mine:
+                msg = (f"refusing to send fits to the Dask cluster at {self.address}: worker "
+                       f"{addr} runs {_describe_versions(v)}, this server {_describe_versions(mine)}; "
+                       "run the same versions everywhere (one image for the server, scheduler "
+                       "and workers)")
+                log.error("%s", msg)
+                return msg
+        return None
+
+    # units
+    def submit(self, unit: WorkUnit) -> Future[str]:
+        if unit.load_case is not None:
+            raise ValueError("the Dask executor splits whole fits into their load cases itself")
+        client = self._connect()
+        n = plan_units(unit.fit_id, unit.attempt, self.config, parallel=self._threads(client))
+        if isinstance(n, str):  # recorded (refused inputs) or not ours any more
+            done: Future[str] = Future()
+            done.set_result(n)
+            return done
+        from distributed import fire_and_forget
+
+        futures = []
+        try:
+            for i in range(n):
+                fut = client.submit(execute_unit, unit.fit_id, unit.attempt, i, self.config,
+                                    key=f"hitchfit-fit-{unit.fit_id}-claim-{unit.attempt}-unit-{i}",
+                                    pure=False)
+                # Runs even if this server, and with it its client, goes away.
+                fire_and_forget(fut)
+                futures.append(fut)
+        except (OSError, TimeoutError, RuntimeError) as exc:
+            raise ExecutorUnavailable(f"the Dask scheduler at {self.address} refused the fit's "
+                                      f"units: {exc}") from exc
+        return self._combine(futures)
+
+    def _threads(self, client: Any) -> int:
+        try:
+            return max(1, sum(int(w.get("nthreads", 1)) for w in self._workers(client).values()))
+        except Exception:
+            return 1
+
+    def _combine(self, futures: list[Any]) -> Future[str]:
+        """One future for the fit: its status once every unit ended, or the first unit's
+        failure to run."""
+        out: Future[str] = Future()
+        out.set_running_or_notify_cancel()
+        lock = threading.Lock()
+        statuses: list[str] = []
+
+        def one(index: int, fut: Any) -> None:
+            error: BaseException | None = None
+            status = None
+            try:
+                if fut.status == "cancelled":
+                    error = ClusterLost(f"lost the Dask scheduler at {self.address} while load "
+                                        f"case {index + 1} of the fit was on the cluster")
+                elif fut.status == "error":
+                    exc = fut.exception()
+                    if type(exc).__name__ == "KilledWorker":
+                        error = UnitLost(
+                            f"load case {index + 1} of the fit was lost with its Dask worker "
+                            "each time it was run (the worker was killed or ran out of memory?); "
+                            "try fewer particles or runs, and see the workers' logs")
+                    else:
+                        error = exc
+                else:
+                    status = fut.result()
+            except Exception as exc:  # the cluster went away while we asked
+                error = ClusterLost(f"lost the Dask scheduler at {self.address}: {exc}")
+            with lock:
+                if out.done():
+                    return
+                if error is not None:
+                    out.set_exception(error)
+                    return
+                statuses.append(status)
+                if len(statuses) == len(futures):
+                    final = [s for s in statuses if s not in ("unit-done", "stale")]
+                    out.set_result(final[0] if final else (statuses[0] if statuses else "stale"))
+
+        for i, fut in enumerate(futures):
+            fut.add_done_callback(lambda f, i=i: one(i, f))
+        if not futures:
+            out.set_result("stale")
+        return out
+
+    def broken(self, exc: BaseException) -> bool:
+        return isinstance(exc, ExecutorUnavailable)
+
+    def restart(self) -> None:
+        try:
+            self._connect()
+        except ExecutorUnavailable as exc:
+            log.error("%s", exc)
+
+    def shutdown(self, *, terminate: bool) -> None:
+        # The units run on without us (detached); only the connection is closed.
+        with self._lock:
+            client, self._client = self._client, None
+        if client is not None:
+            self._close(client)
+
+    def where(self) -> str:
+        return f"Dask cluster at {self.address}"
+
+    def describe(self) -> dict[str, Any]:
+        client = self._client
+        workers: list[str] = []
+        if client is not None and client.status == "running":
+            try:
+                workers = sorted(self._workers(client))
+            except Exception as exc:
+                self._error = f"the Dask scheduler at {self.address} does not answer: {exc}"
+        return {"backend": "dask", "scheduler": self.address, "workers": len(workers),
+                "worker_addresses": workers, "versions": versions(),
+                "worker_versions": {a: v for a, v in self._worker_versions.items() if a in workers},
+                "ok": self._error is None and client is not None and bool(workers),
+                "error": self._error}
