@@ -197,8 +197,13 @@ class DaskExecutor:
         self._error = self._checked[1]
         return self._error
 
+    @staticmethod
+    def local_versions() -> dict[str, str]:
+        """This server's versions (:func:`versions`), which every worker's must equal."""
+        return versions()
+
     def _compare(self, client: Any, workers: frozenset[str]) -> str | None:
-        mine = versions()
+        mine = self.local_versions()
         theirs = client.run(versions, workers=list(workers), on_error="return")
         self._worker_versions = {}
         for addr in sorted(theirs):
@@ -320,7 +325,7 @@ class DaskExecutor:
             except Exception as exc:
                 self._error = f"the Dask scheduler at {self.address} does not answer: {exc}"
         return {"backend": "dask", "scheduler": self.address, "workers": len(workers),
-                "worker_addresses": workers, "versions": versions(),
+                "worker_addresses": workers, "versions": self.local_versions(),
                 "worker_versions": {a: v for a, v in self._worker_versions.items() if a in workers},
                 "ok": self._error is None and client is not None and bool(workers),
                 "error": self._error}

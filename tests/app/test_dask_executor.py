@@ -241,3 +241,23 @@ def test_the_report_equals_a_local_fit_with_the_same_seed(replicas, runs, tmp_pa
             [f["parameters"] for f in ref["cross_validation"]]
     assert served["comparison"] == local["comparison"]
     assert served["model_choice"] == local["model_choice"]
+
+
+def test_a_mismatched_cluster_gets_no_fits_and_health_says_why(pg_url, tmp_path, runs, cluster,
+                                                               monkeypatch):
+    from app.executors.dask import DaskExecutor, versions
+
+    real = versions()
+    monkeypatch.setattr(DaskExecutor, "local_versions",
+                        staticmethod(lambda: {**real, "hitchfit": "9.9.9"}))
+    _, client = cluster
+    settings = Settings(data_dir=tmp_path / "data", database_url=pg_url, progress_interval_s=0.05,
+                        dask_scheduler=client.scheduler.address, lease_s=3.0, heartbeat_s=0.3)
+    with TestClient(create_app(settings)) as c:
+        fit_id = c.post("/fits", json={"run_ids": runs(c), **QUICK}).json()["id"]
+        time.sleep(2.0)
+        assert c.get(f"/fits/{fit_id}").json()["status"] == "queued"
+        health = c.get("/health")
+        assert health.status_code == 503
+        error = health.json()["executor"]["error"]
+        assert "hitchfit 9.9.9" in error and f"hitchfit {real['hitchfit']}" in error
