@@ -40,8 +40,8 @@ from app.errors import RunBytesLost
 from app.tables import utcnow
 from model.jsonsafe import json_safe
 
-__all__ = ["WorkerConfig", "execute_fit", "execute_unit", "init_worker", "plan_units",
-           "pooled_cost_rms_N", "warm_worker"]
+__all__ = ["WorkerConfig", "budget_shares", "execute_fit", "execute_unit", "init_worker",
+           "plan_units", "pooled_cost_rms_N", "unit_document", "unit_result", "warm_worker"]
 
 log = logging.getLogger("hitchfit.jobs")
 
@@ -353,18 +353,25 @@ def plan_units(job_id: str, attempt: int, config: WorkerConfig, *, parallel: int
         return _failed(factory, claim, f"the fit could not run: {exc}")
     except Exception as exc:
         return _internal_error(factory, claim, exc)
-    work = [plan.unit_work(i) for i in range(plan.n_units)]
-    budget = options.time_budget_s
-    k = max(1, min(parallel, plan.n_units))
-    total = sum(w for _, w in work) or 1.0
-    units = [(float(n), None if budget is None else min(budget, budget * w * k / total))
-             for n, w in work]
+    shares = budget_shares(plan, options.time_budget_s, parallel)
+    units = [(float(plan.unit_work(i)[0]), shares[i]) for i in range(plan.n_units)]
     if not fit_store.plan_units(factory, job_id, attempt, units):
         return "stale"
     return plan.n_units
 
 
-def _cluster_worker() -> str:
+def budget_shares(plan, budget_s: float | None, parallel: int) -> list[float | None]:
+    """Each unit's share of a whole fit's time budget when ``parallel`` units run at once
+    (see :func:`plan_units`); ``None`` each without a budget."""
+    work = [plan.unit_work(i)[1] for i in range(plan.n_units)]
+    if budget_s is None:
+        return [None] * len(work)
+    k = max(1, min(parallel, plan.n_units))
+    total = sum(work) or 1.0
+    return [min(budget_s, budget_s * w * k / total) for w in work]
+
+
+def cluster_worker() -> str:
     """This Dask worker's address (outside a Dask worker: this process's id)."""
     try:
         from distributed import get_worker
@@ -374,8 +381,9 @@ def _cluster_worker() -> str:
         return str(os.getpid())
 
 
-def _unit_document(result, note: str | None) -> dict[str, Any]:
-    """A unit's result as the JSON its row stores (the report's own encodings)."""
+def unit_document(result, note: str | None) -> dict[str, Any]:
+    """A unit's result as plain JSON (the report's own encodings): what a unit row stores and
+    a batch fit's unit returns."""
     return {"index": result.index, "fit": result.fit.to_dict(),
             "comparison": result.comparison.to_dict(),
             "held_out": {name: [[label, json_safe(rmse)] for label, rmse in folds]
@@ -383,7 +391,8 @@ def _unit_document(result, note: str | None) -> dict[str, Any]:
             "note": note}
 
 
-def _unit_result(doc: dict[str, Any]):
+def unit_result(doc: dict[str, Any]):
+    """The :class:`optim.fit.UnitResult` of :func:`unit_document`'s output."""
     from optim.fit import UnitResult
     from optim.result import LoadCaseFit, ModelComparison
 
@@ -408,7 +417,7 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
     from model.errors import RunFormatError
     from optim.fit import FitCancelled, FitInputError, assemble_report, fit_unit, plan_fit
 
-    worker = _cluster_worker()
+    worker = cluster_worker()
     factory, blobs = _worker_db(config)
     started = fit_store.start_unit(factory, job_id, attempt, unit, worker=worker,
                                    lease_s=config.lease_s)
@@ -431,14 +440,14 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
             result.fit.executor = {"backend": "dask", "worker": worker}
             note = progress.budget_warning(time.perf_counter() - t0)
             results = fit_store.finish_unit(factory, job_id, attempt, unit, started.token,
-                                            _unit_document(result, note))
+                                            unit_document(result, note))
         if results is None:
             return "stale"
         if not results:
             return "unit-done"
         started_at = started.job.started_at
         elapsed = (utcnow() - started_at).total_seconds() if started_at else 0.0
-        report = assemble_report(plan_fit(runs, options), [_unit_result(d) for d in results],
+        report = assemble_report(plan_fit(runs, options), [unit_result(d) for d in results],
                                  elapsed_s=elapsed,
                                  warnings=[d["note"] for d in results if d.get("note")])
         artifacts, report_dict = _written(report, runs, partial)

@@ -200,6 +200,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--embed-plots", action="store_true",
                         help="embed the PNGs into report.html instead of linking plots/")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--dask-scheduler", metavar="ADDRESS", default=None,
+                        help="fit each load case as a task on this Dask cluster, e.g. "
+                        "tcp://10.0.0.5:8786 (the workers read the input files at the same "
+                        "paths); the report is the same as a local fit's")
 
 
 def _fit_options(args: argparse.Namespace):
@@ -224,8 +228,48 @@ def _fit_options(args: argparse.Namespace):
     return FitOptions(**kw)
 
 
-def run(args: argparse.Namespace) -> int:
+class ClusterError(Exception):
+    """The Dask cluster cannot take the fit (unreachable, no workers, other versions)."""
+
+
+def _dispatch(args: argparse.Namespace, runs: list[Run], options, callback):
+    """The fit, in this process or on the Dask cluster of ``--dask-scheduler``; each load case
+    records where it ran."""
+    import os
+
     from optim.fit import fit_runs
+
+    if not args.dask_scheduler:
+        report = fit_runs(runs, options, callback=callback)
+        for lc in report.load_cases:
+            lc.executor = {"backend": "local", "worker": str(os.getpid())}
+        return report
+    try:
+        from app.executors.dask import ClusterRefused, fit_on_cluster, security_from
+        from model.formats import expand_inputs
+    except ImportError:
+        raise ClusterError("--dask-scheduler needs Dask: pip install 'hitchfit[dask]'") from None
+    if any(is_zip_path(given) for given in args.inputs):
+        raise CliError("a fit on a Dask cluster reads its run files where every worker sees "
+                       "them; unzip the .zip into a shared directory and give that instead")
+    sources = []
+    for path, kwargs in expand_inputs(args.inputs):
+        kw = dict(kwargs)
+        if args.payload_kg is not None:
+            kw["payload_kg"] = args.payload_kg
+        sources.append((str(path), kw))
+    env = os.environ
+    try:
+        security = security_from(env.get("HITCHFIT_DASK_TLS_CA"), env.get("HITCHFIT_DASK_TLS_CERT"),
+                                 env.get("HITCHFIT_DASK_TLS_KEY"))
+        return fit_on_cluster(runs, sources, options, args.dask_scheduler,
+                              channel_map=dict(args.channel), security=security,
+                              callback=callback)
+    except (ClusterRefused, ValueError) as exc:
+        raise ClusterError(str(exc)) from None
+
+
+def run(args: argparse.Namespace) -> int:
     from optim.options import check
     from optim.report import table3_text, write_report
     from optim.result import FitInputError
@@ -237,12 +281,12 @@ def run(args: argparse.Namespace) -> int:
         check(options, [RunMeta.of_run(r, with_roles=False) for r in runs])
         callback, close = progress_callback(sys.stderr.isatty() and not args.quiet)
         try:
-            report = fit_runs(runs, options, callback=callback)
+            report = _dispatch(args, runs, options, callback)
         finally:
             close()
         written = write_report(report, runs, args.out, plots=not args.no_plots,
                                embed_plots=args.embed_plots)
-    except (RunFormatError, FitInputError, CliError) as exc:
+    except (RunFormatError, FitInputError, CliError, ClusterError) as exc:
         return error("fit", str(exc))
     except OSError as exc:
         return write_error("fit", exc, args.out)

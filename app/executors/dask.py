@@ -34,12 +34,14 @@ import platform
 import threading
 from concurrent.futures import Future
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 from app.executors import ClusterLost, ExecutorUnavailable, UnitLost, WorkUnit
 from app.worker import WorkerConfig, execute_unit, plan_units, warm_worker
 
-__all__ = ["DaskExecutor", "dask_setup", "security_from", "versions"]
+__all__ = ["ClusterRefused", "DaskExecutor", "compare_versions", "dask_setup", "fit_on_cluster",
+           "security_from", "versions"]
 
 log = logging.getLogger("hitchfit.jobs")
 
@@ -95,6 +97,26 @@ def dask_setup(worker: Any = None) -> None:
         os.environ.setdefault(name, value)
     # Imports pyswarms under optim.pso's guard, so it cannot reconfigure the worker's logging.
     warm_worker()
+
+
+def compare_versions(client: Any, workers: frozenset[str] | list[str], address: str,
+                     mine: dict[str, str]) -> tuple[str | None, dict[str, dict[str, str]]]:
+    """Every worker's :func:`versions` against ``mine``: why the cluster is refused (``None``
+    when all agree), and the versions seen."""
+    theirs = client.run(versions, workers=list(workers), on_error="return")
+    seen: dict[str, dict[str, str]] = {}
+    for addr in sorted(theirs):
+        v = theirs[addr]
+        if isinstance(v, BaseException):
+            return f"Dask worker {addr} cannot run hitchfit: {type(v).__name__}: {v}", seen
+        seen[addr] = dict(v)
+        if dict(v) != mine:
+            why = (f"refusing to send fits to the Dask cluster at {address}: worker {addr} runs "
+                   f"{_describe_versions(v)}, this process {_describe_versions(mine)}; run the "
+                   "same versions everywhere (one image for the server, scheduler and workers)")
+            log.error("%s", why)
+            return why, seen
+    return None, seen
 
 
 class DaskExecutor:
@@ -203,22 +225,9 @@ class DaskExecutor:
         return versions()
 
     def _compare(self, client: Any, workers: frozenset[str]) -> str | None:
-        mine = self.local_versions()
-        theirs = client.run(versions, workers=list(workers), on_error="return")
-        self._worker_versions = {}
-        for addr in sorted(theirs):
-            v = theirs[addr]
-            if isinstance(v, BaseException):
-                return f"Dask worker {addr} cannot run hitchfit: {type(v).__name__}: {v}"
-            self._worker_versions[addr] = dict(v)
-            if dict(v) != mine:
-                msg = (f"refusing to send fits to the Dask cluster at {self.address}: worker "
-                       f"{addr} runs {_describe_versions(v)}, this server {_describe_versions(mine)}; "
-                       "run the same versions everywhere (one image for the server, scheduler "
-                       "and workers)")
-                log.error("%s", msg)
-                return msg
-        return None
+        why, self._worker_versions = compare_versions(client, workers, self.address,
+                                                      self.local_versions())
+        return why
 
     # units
     def submit(self, unit: WorkUnit) -> Future[str]:
@@ -329,3 +338,143 @@ class DaskExecutor:
                 "worker_versions": {a: v for a, v in self._worker_versions.items() if a in workers},
                 "ok": self._error is None and client is not None and bool(workers),
                 "error": self._error}
+
+
+# -- batch fits (hitchfit fit --dask-scheduler) -----------------------------------------------
+
+class ClusterRefused(RuntimeError):
+    """A batch fit cannot use the cluster (unreachable, no workers, versions that differ)."""
+
+
+def _batch_unit(sources: list[tuple[str, dict[str, Any], str]], channel_map: dict[str, str],
+                options: Any, index: int, topic: str, interval_s: float) -> dict[str, Any]:
+    """One load case of a batch fit, on a worker: read the runs from the shared files (each
+    checked against the sha256 the submitter read), fit unit ``index``, return its document."""
+    import time
+
+    from app.worker import cluster_worker, unit_document
+    from model.formats import read_run
+    from optim.fit import FitInputError, fit_unit, plan_fit
+
+    worker = cluster_worker()
+    runs = []
+    for path, kwargs, sha in sources:
+        run = read_run(Path(path), channel_map=channel_map or None, **kwargs)
+        if run.sha256 != sha:
+            raise FitInputError(f"{path}: the bytes worker {worker} reads (sha256 {run.sha256}) "
+                                f"are not those the fit read (sha256 {sha}); the workers must "
+                                "see the same files as the command")
+        runs.append(run)
+    plan = plan_fit(runs, options)
+    last = [0.0]
+
+    def callback(p) -> None:
+        now = time.monotonic()
+        if now - last[0] >= interval_s or p.stage == "done":
+            last[0] = now
+            try:
+                from distributed import get_worker
+
+                get_worker().log_event(topic, {"unit": index, "progress": p.to_dict()})
+            except ValueError:  # not on a worker (called directly)
+                pass
+
+    t0 = time.perf_counter()
+    progress = plan.job(callback, t0, units=[index])
+    result = fit_unit(plan, index, progress)
+    result.fit.executor = {"backend": "dask", "worker": worker}
+    return unit_document(result, progress.budget_warning(time.perf_counter() - t0))
+
+
+def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], options: Any,
+                   address: str, *, channel_map: dict[str, str] | None = None,
+                   security: Any = None, callback: Any = None, wait_for_workers_s: float = 60.0,
+                   connect_timeout_s: float = 10.0):
+    """:func:`optim.fit.fit_runs` with each load case a task on the Dask cluster at ``address``.
+
+    ``runs`` were read here from ``sources`` (``(path, read_run kwargs)`` each, in the same
+    order); the workers read the same paths (a directory every worker sees) and refuse bytes
+    whose sha256 differs. Same seed, same report: the units are the engine's own
+    (:func:`optim.fit.fit_unit`), assembled by :func:`optim.fit.assemble_report`.
+
+    Raises
+    ------
+    ClusterRefused
+        The scheduler cannot be reached, has no workers, or runs other versions.
+    FitInputError, model.errors.RunFormatError
+        As :func:`optim.fit.fit_runs`; also a worker that reads other bytes.
+    """
+    import dataclasses
+    import time
+    import uuid
+
+    from distributed import Client
+
+    from app.worker import budget_shares, unit_result
+    from optim.fit import assemble_report, plan_fit
+    from optim.result import FitProgress
+
+    t0 = time.perf_counter()
+    plan = plan_fit(runs, options)
+    try:
+        client = Client(address, security=security, timeout=connect_timeout_s, set_as_default=False,
+                        name="hitchfit-fit")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ClusterRefused(f"cannot reach the Dask scheduler at {address}: "
+                             f"{str(exc).strip() or type(exc).__name__}") from None
+    try:
+        try:
+            client.wait_for_workers(1, timeout=wait_for_workers_s)
+        except TimeoutError:
+            raise ClusterRefused(f"no Dask worker connected to the scheduler at {address} within "
+                                 f"{wait_for_workers_s:g} s; start some with hitchfit worker "
+                                 f"{address}") from None
+        workers = frozenset(client.scheduler_info(n_workers=-1)["workers"])
+        why, _ = compare_versions(client, workers, address, versions())
+        if why:
+            raise ClusterRefused(why)
+        threads = max(1, sum(int(w.get("nthreads", 1)) for w in
+                             client.scheduler_info(n_workers=-1)["workers"].values()))
+        shares = budget_shares(plan, options.time_budget_s, threads)
+        weights = [float(plan.unit_work(i)[0]) for i in range(plan.n_units)]
+        fractions = [0.0] * plan.n_units
+        lock = threading.Lock()
+        topic = f"hitchfit-fit-{uuid.uuid4().hex}"
+
+        def on_event(event: Any) -> None:
+            _, msg = event
+            with lock:
+                d = dict(msg["progress"])
+                fractions[int(msg["unit"])] = float(d.get("fraction", 0.0))
+                d["fraction"] = sum(w * f for w, f in zip(weights, fractions, strict=True)) \
+                    / (sum(weights) or 1.0)
+                d["elapsed_s"] = time.perf_counter() - t0
+                if callback is not None:
+                    callback(FitProgress(**{k: v for k, v in d.items()
+                                            if k in FitProgress.__dataclass_fields__}))
+
+        if callback is not None:
+            client.subscribe_topic(topic, on_event)
+        sent = [(str(Path(p).resolve()), dict(kw), r.sha256)
+                for (p, kw), r in zip(sources, runs, strict=True)]
+        futures = [client.submit(_batch_unit, sent, dict(channel_map or {}),
+                                 dataclasses.replace(options, time_budget_s=shares[i]), i, topic,
+                                 0.2, key=f"{topic}-unit-{i}", pure=False)
+                   for i in range(plan.n_units)]
+        try:
+            docs = client.gather(futures)
+        except BaseException as exc:
+            client.cancel(futures)
+            if type(exc).__name__ == "KilledWorker":
+                raise ClusterRefused("a load case of the fit was lost with its Dask worker each "
+                                     "time it was run (killed, or out of memory?); see the "
+                                     "workers' logs") from None
+            raise
+        if callback is not None:
+            client.unsubscribe_topic(topic)
+    finally:
+        client.close()
+    return assemble_report(plan, [unit_result(d) for d in docs],
+                           elapsed_s=time.perf_counter() - t0,
+                           warnings=[d["note"] for d in docs if d.get("note")])
+
