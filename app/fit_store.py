@@ -86,6 +86,7 @@ __all__ = [
     "recover_at_start_up",
     "release",
     "renew",
+    "renew_unit",
     "replay",
     "request_shutdown",
     "start",
@@ -505,21 +506,37 @@ def release(factory: sessionmaker[Session], fit_id: str, attempt: int) -> bool:
 # -- units of a fit spread over a cluster ----------------------------------------------------
 
 def plan_units(factory: sessionmaker[Session], fit_id: str, attempt: int,
-               units: Sequence[tuple[float, float | None]]) -> bool:
+               units: Sequence[tuple[float, float | None]]) -> list[int] | None:
     """Write the units of claim ``attempt`` of a running fit, each ``(weight, budget_s)`` in
-    load-case order, replacing those of any earlier claim; ``False`` if the claim is not held."""
+    load-case order; returns the units to run, or ``None`` if the claim is not held.
+
+    Units an earlier claim of the fit finished are kept with their results (a fit's load case
+    with the same runs, options and seed gives the same result), so a fit taken up again after
+    its server was lost runs only what was not done; the others are written anew.
+    """
     now = utcnow()
     with factory() as session:
         if not _update(session, *_held(fit_id, attempt), updated_at=now):
             session.rollback()
-            return False
-        session.execute(delete(FitUnitRow).where(FitUnitRow.fit_id == fit_id))
+            return None
+        old = {u.unit: u for u in units_of(session, fit_id)}
+        reuse = len(old) == len(units) and all(
+            old[i].weight == float(w) for i, (w, _) in enumerate(units))
+        keep = {i for i, u in old.items() if reuse and u.status == "done" and u.result is not None}
+        session.execute(delete(FitUnitRow).where(FitUnitRow.fit_id == fit_id,
+                                                 FitUnitRow.unit.not_in(keep)))
+        if keep:
+            session.execute(update(FitUnitRow).where(FitUnitRow.fit_id == fit_id)
+                            .values(fit_attempt=attempt, updated_at=now)
+                            .execution_options(synchronize_session=False))
         session.add_all([FitUnitRow(fit_id=fit_id, unit=i, fit_attempt=attempt, status="queued",
                                     attempt=0, weight=float(w), progress=0.0, budget_s=b,
                                     updated_at=now)
-                         for i, (w, b) in enumerate(units)])
+                         for i, (w, b) in enumerate(units) if i not in keep])
         session.commit()
-    return True
+    todo = [i for i in range(len(units)) if i not in keep]
+    # All done (the last one's execution died assembling): one unit assembles the report.
+    return todo or [len(units) - 1]
 
 
 def units_of(session: Session, fit_id: str) -> list[FitUnitRow]:
@@ -618,8 +635,24 @@ def record_unit_progress(factory: sessionmaker[Session], fit_id: str, attempt: i
                     cancel_reason=(flag[1] if flag else None))
 
 
+def renew_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: int, token: int,
+               *, lease_s: float) -> bool:
+    """A running unit's heartbeat: push its fit's lease forward (between progress writes: a
+    polish or the work between swarms can outlast a lease); ``False`` when the claim or the
+    unit attempt is not this execution's any more."""
+    with factory() as session:
+        # (A unit's result stored, its execution may be assembling the report.)
+        mine = session.scalar(select(func.count()).select_from(FitUnitRow).where(
+            *_unit_held(fit_id, attempt, unit, token)))
+        held = _update(session, *_held(fit_id, attempt),
+                       lease_until=_lease_end(session, lease_s)) if mine else 0
+        session.commit()
+    return bool(held)
+
+
 def finish_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: int, token: int,
-                result: dict[str, Any]) -> list[dict[str, Any]] | None:
+                result: dict[str, Any], *, lease_s: float | None = None
+                ) -> list[dict[str, Any]] | None:
     """Store a unit's result. Returns every unit's result (load-case order) when this was the
     last one missing, so its caller assembles the report; ``[]`` while others are missing;
     ``None`` when the claim or the unit attempt is not this execution's any more.
@@ -638,6 +671,8 @@ def finish_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit:
         if not stored:
             session.rollback()
             return None
+        if lease_s is not None:
+            _update(session, *_held(fit_id, attempt), lease_until=_lease_end(session, lease_s))
         out = _complete(session, fit_id, attempt)
         session.commit()
     return out

@@ -191,6 +191,39 @@ class _UnitProgressWriter(_ProgressWriter):
                                               self.token, lease_s=self.lease_s, **progress)
 
 
+class _UnitHeartbeat:
+    """Renews a running unit's fit lease every third of the lease, in a thread, for as long as
+    the unit runs: on a cluster no server may be left to renew it. A renewal that finds the
+    claim gone stops the unit at its next progress call."""
+
+    def __init__(self, writer: _UnitProgressWriter):
+        self.writer = writer
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hitchfit-unit-lease",
+                                        daemon=True)
+
+    def __enter__(self) -> _UnitHeartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join(timeout=10)
+
+    def _run(self) -> None:
+        w = self.writer
+        while not self._done.wait(max(0.1, w.lease_s / 3)):
+            try:
+                held = fit_store.renew_unit(w.factory, w.job_id, w.attempt, w.unit, w.token,
+                                            lease_s=w.lease_s)
+            except Exception as exc:  # the database is away: the progress writes will say so
+                log.warning("fit %s unit %d: could not renew the lease: %s", w.job_id, w.unit, exc)
+                continue
+            if not held:
+                w._stop, w.reason = True, "not-running"
+                return
+
+
 def _options(job: fit_store.FitJob, runs, time_budget_s: float | None):
     from app.fit_request import fit_options_from_request
     from optim.options import FitOptions
@@ -321,7 +354,8 @@ def _publish(factory: sessionmaker[Session], job_id: str, attempt: int, out_root
 
 # -- one load case on a cluster --------------------------------------------------------------
 
-def plan_units(job_id: str, attempt: int, config: WorkerConfig, *, parallel: int) -> int | str:
+def plan_units(job_id: str, attempt: int, config: WorkerConfig, *,
+               parallel: int) -> list[int] | str:
     """Split claim ``attempt`` of a fit into units, one per load case (run by the server that
     claimed it, before it sends the units to a cluster).
 
@@ -332,9 +366,11 @@ def plan_units(job_id: str, attempt: int, config: WorkerConfig, *, parallel: int
 
     Returns
     -------
-    int or str
-        The number of units written; else the fit's status as recorded here (``failed``: its
-        runs or options were refused, as a worker would refuse them) or ``stale`` / ``missing``.
+    list of int or str
+        The units to run (those an earlier claim finished are kept:
+        :func:`app.fit_store.plan_units`); else the fit's status as recorded here (``failed``:
+        its runs or options were refused, as a worker would refuse them) or ``stale`` /
+        ``missing``.
     """
     from model.errors import RunFormatError
     from optim.fit import FitInputError, plan_fit
@@ -355,9 +391,8 @@ def plan_units(job_id: str, attempt: int, config: WorkerConfig, *, parallel: int
         return _internal_error(factory, claim, exc)
     shares = budget_shares(plan, options.time_budget_s, parallel)
     units = [(float(plan.unit_work(i)[0]), shares[i]) for i in range(plan.n_units)]
-    if not fit_store.plan_units(factory, job_id, attempt, units):
-        return "stale"
-    return plan.n_units
+    todo = fit_store.plan_units(factory, job_id, attempt, units)
+    return "stale" if todo is None else todo
 
 
 def budget_shares(plan, budget_s: float | None, parallel: int) -> list[float | None]:
@@ -428,29 +463,30 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
     out_root = Path(config.data_dir) / "fits"
     partial = out_root / f"{job_id}.partial-{scratch.tag()}"
     try:
-        runs, options = _inputs(started.job, blobs, config.fit_time_budget_s)
-        if started.done:
-            # A worker that died assembling: the result is stored, the report is not.
-            results = fit_store.unit_results(factory, job_id, attempt)
-        else:
-            plan = plan_fit(runs, dataclasses.replace(options, time_budget_s=started.budget_s))
-            t0 = time.perf_counter()
-            progress = plan.job(writer, t0, units=[unit])
-            result = fit_unit(plan, unit, progress)
-            result.fit.executor = {"backend": "dask", "worker": worker}
-            note = progress.budget_warning(time.perf_counter() - t0)
-            results = fit_store.finish_unit(factory, job_id, attempt, unit, started.token,
-                                            unit_document(result, note))
-        if results is None:
-            return "stale"
-        if not results:
-            return "unit-done"
-        started_at = started.job.started_at
-        elapsed = (utcnow() - started_at).total_seconds() if started_at else 0.0
-        report = assemble_report(plan_fit(runs, options), [unit_result(d) for d in results],
-                                 elapsed_s=elapsed,
-                                 warnings=[d["note"] for d in results if d.get("note")])
-        artifacts, report_dict = _written(report, runs, partial)
+        with _UnitHeartbeat(writer):
+            runs, options = _inputs(started.job, blobs, config.fit_time_budget_s)
+            if started.done:
+                # A worker that died assembling: the result is stored, the report is not.
+                results = fit_store.unit_results(factory, job_id, attempt)
+            else:
+                plan = plan_fit(runs, dataclasses.replace(options, time_budget_s=started.budget_s))
+                t0 = time.perf_counter()
+                progress = plan.job(writer, t0, units=[unit])
+                result = fit_unit(plan, unit, progress)
+                result.fit.executor = {"backend": "dask", "worker": worker}
+                note = progress.budget_warning(time.perf_counter() - t0)
+                results = fit_store.finish_unit(factory, job_id, attempt, unit, started.token,
+                                                unit_document(result, note), lease_s=config.lease_s)
+            if results is None:
+                return "stale"
+            if not results:
+                return "unit-done"
+            started_at = started.job.started_at
+            elapsed = (utcnow() - started_at).total_seconds() if started_at else 0.0
+            report = assemble_report(plan_fit(runs, options), [unit_result(d) for d in results],
+                                     elapsed_s=elapsed,
+                                     warnings=[d["note"] for d in results if d.get("note")])
+            artifacts, report_dict = _written(report, runs, partial)
     except FitCancelled:
         shutil.rmtree(partial, ignore_errors=True)
         return _stopped(factory, job_id, attempt, writer.reason)

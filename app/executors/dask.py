@@ -234,16 +234,17 @@ class DaskExecutor:
         if unit.load_case is not None:
             raise ValueError("the Dask executor splits whole fits into their load cases itself")
         client = self._connect()
-        n = plan_units(unit.fit_id, unit.attempt, self.config, parallel=self._threads(client))
-        if isinstance(n, str):  # recorded (refused inputs) or not ours any more
+        todo = plan_units(unit.fit_id, unit.attempt, self.config,
+                          parallel=self._threads(client))
+        if isinstance(todo, str):  # recorded (refused inputs) or not ours any more
             done: Future[str] = Future()
-            done.set_result(n)
+            done.set_result(todo)
             return done
         from distributed import fire_and_forget
 
         futures = []
         try:
-            for i in range(n):
+            for i in todo:
                 fut = client.submit(execute_unit, unit.fit_id, unit.attempt, i, self.config,
                                     key=f"hitchfit-fit-{unit.fit_id}-claim-{unit.attempt}-unit-{i}",
                                     pure=False)
@@ -253,7 +254,7 @@ class DaskExecutor:
         except (OSError, TimeoutError, RuntimeError) as exc:
             raise ExecutorUnavailable(f"the Dask scheduler at {self.address} refused the fit's "
                                       f"units: {exc}") from exc
-        return self._combine(futures)
+        return self._combine(list(zip(todo, futures, strict=True)))
 
     def _threads(self, client: Any) -> int:
         try:
@@ -261,7 +262,7 @@ class DaskExecutor:
         except Exception:
             return 1
 
-    def _combine(self, futures: list[Any]) -> Future[str]:
+    def _combine(self, futures: list[tuple[int, Any]]) -> Future[str]:
         """One future for the fit: its status once every unit ended, or the first unit's
         failure to run."""
         out: Future[str] = Future()
@@ -300,7 +301,7 @@ class DaskExecutor:
                     final = [s for s in statuses if s not in ("unit-done", "stale")]
                     out.set_result(final[0] if final else (statuses[0] if statuses else "stale"))
 
-        for i, fut in enumerate(futures):
+        for i, fut in futures:
             fut.add_done_callback(lambda f, i=i: one(i, f))
         if not futures:
             out.set_result("stale")
