@@ -3,6 +3,11 @@
 #   docker run -p 8000:8000 -v hitchfit-data:/var/lib/hitchfit hitchfit
 #   docker run --rm -v "$PWD/runs:/data:ro" -v "$PWD/out:/out" --user "$(id -u):$(id -g)" \
 #       hitchfit fit /data --out /out
+# and the pieces of a Dask cluster (docs/cluster.md; deploy/compose.yaml puts them together):
+#   docker run --entrypoint dask hitchfit scheduler --port 8786 --no-dashboard
+#   docker run -v hitchfit-data:/var/lib/hitchfit hitchfit worker tcp://scheduler:8786 --nworkers 4
+#   docker run -e HITCHFIT_DASK_SCHEDULER=tcp://scheduler:8786 ... hitchfit
+# Port 8786 (the scheduler) is for the cluster's private network only, never published.
 
 # -- build: install hitchfit and its dependencies into a virtual environment ------------------
 FROM python:3.11-slim AS build
@@ -14,7 +19,7 @@ COPY pyproject.toml README.md ./
 COPY model ./model
 COPY optim ./optim
 COPY app ./app
-RUN /opt/hitchfit/bin/pip install --no-cache-dir .
+RUN /opt/hitchfit/bin/pip install --no-cache-dir ".[dask]"
 
 # -- run: the virtual environment on a clean slim image, as an unprivileged user --------------
 FROM python:3.11-slim

@@ -4,7 +4,8 @@ A thin wrapper over ``dask worker`` (which it replaces: signals reach Dask direc
 what a hitchfit worker process needs, as the local pool does for its processes: one thread per
 worker process (a fit is CPU-bound numpy; threads would share one core's worth of the GIL),
 BLAS threads 1 (a unit's arrays are small; more threads only compete with the other workers),
-the matplotlib backend Agg (reports are drawn without a display), and the preload
+the matplotlib backend Agg (reports are drawn without a display), ``LOG_CFG`` at the bundled
+no-op pyswarms logging config (as the container image sets it), and the preload
 :mod:`app.executors.dask`, which imports the fitting code (pyswarms under its logging guard)
 before the first unit. TLS (``HITCHFIT_DASK_TLS_CA``/``_CERT``/``_KEY``) becomes Dask's TLS
 options. Arguments after ``--`` go to ``dask worker`` as they are.
@@ -16,12 +17,14 @@ import argparse
 import importlib.util
 import os
 import sys
+from pathlib import Path
 
 from app.cli._args import positive_int
 
 HELP = "start Dask worker processes that run hitchfit fits (a wrapper over 'dask worker')"
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+LOGGING_CONFIG = Path(__file__).resolve().parents[2] / "optim" / "pyswarms_logging.yaml"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +49,9 @@ def command(args: argparse.Namespace, environ: dict[str, str] | None = None
     env["MPLBACKEND"] = "Agg"
     for name in THREAD_VARS:
         env[name] = "1"
+    # pyswarms configures logging from LOG_CFG each time it builds an optimiser: the bundled
+    # config is a no-op (a file of the user's own is kept).
+    env.setdefault("LOG_CFG", str(LOGGING_CONFIG))
     cmd = [sys.executable, "-m", "dask", "worker", args.address, "--nworkers", str(args.nworkers),
            "--nthreads", "1", "--memory-limit", str(args.memory_limit),
            "--preload", "app.executors.dask", "--no-dashboard"]

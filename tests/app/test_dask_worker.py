@@ -66,6 +66,7 @@ def test_hitchfit_worker_starts_single_threaded_prepared_workers(scheduler, tmp_
                 return {"env": {k: os.environ.get(k) for k in (
                             "MPLBACKEND", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
                             "OPENBLAS_NUM_THREADS")},
+                        "log_cfg": Path(os.environ.get("LOG_CFG", "")).name,
                         "preloaded": "optim.fit" in sys.modules}
 
             seen = client.run(setup)
@@ -73,7 +74,7 @@ def test_hitchfit_worker_starts_single_threaded_prepared_workers(scheduler, tmp_
             for got in seen.values():
                 assert got == {"env": {"MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1",
                                        "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
-                               "preloaded": True}
+                               "log_cfg": "pyswarms_logging.yaml", "preloaded": True}
     finally:
         _stop(proc)
         log.close()

@@ -173,3 +173,106 @@ def test_a_replica_killed_while_its_fits_run_on_the_cluster_loses_nothing(
             done = wait_for_fit(http, fit_id, timeout_s=300)
             assert done["status"] == "succeeded", done["error"]
             assert {lc["executor"]["backend"] for lc in done["report"]["load_cases"]} == {"dask"}
+
+
+# -- deploy/compose.yaml: valid, and its commands work as processes ----------------------------
+
+COMPOSE = Path(__file__).resolve().parents[2] / "deploy" / "compose.yaml"
+
+
+def _compose() -> dict:
+    import yaml
+
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def test_the_compose_file_is_two_apis_postgres_a_scheduler_and_two_workers_on_one_store():
+    services = _compose()["services"]
+    assert sorted(services) == ["api-1", "api-2", "postgres", "scheduler", "worker-1", "worker-2"]
+    hitchfit = {n: s for n, s in services.items() if n.startswith(("api", "worker"))}
+    for name, svc in hitchfit.items():
+        env = svc["environment"]
+        assert env["HITCHFIT_DASK_SCHEDULER"] == "tcp://scheduler:8786", name
+        assert env["HITCHFIT_DATABASE_URL"].startswith("postgresql+psycopg://"), name
+        # The shared store: one volume at the data directory's path in every one of them.
+        assert svc["volumes"] == [f"hitchfit-data:{env['HITCHFIT_DATA_DIR']}"], name
+    # Only the APIs are published, on loopback; the scheduler's port never is.
+    published = {n: s.get("ports", []) for n, s in services.items() if s.get("ports")}
+    assert published == {"api-1": ["127.0.0.1:8000:8000"], "api-2": ["127.0.0.1:8001:8000"]}
+    assert services["scheduler"]["entrypoint"] == ["dask"]
+    assert {services[w]["command"][0] for w in ("worker-1", "worker-2")} == {"worker"}
+
+
+def test_the_compose_commands_run_a_cluster_that_fits(pg_url, tmp_path):
+    """Each service's command as a process (the image's entrypoint is ``hitchfit``), with the
+    compose network's names mapped to loopback and the test's database."""
+    import httpx
+    from live_server import free_port
+
+    services = _compose()["services"]
+    sched_port = free_port()
+    data = tmp_path / "store"
+
+    def argv(svc: dict) -> list[str]:
+        entry = [sys.executable, "-m", "dask"] if svc.get("entrypoint") == ["dask"] \
+            else [hitchfit_exe()]
+        return [a.replace("tcp://scheduler:8786", f"tcp://127.0.0.1:{sched_port}")
+                for a in entry + list(svc["command"])]
+
+    def env(svc: dict, **extra: str) -> dict[str, str]:
+        out = {k: v for k, v in os.environ.items() if not k.startswith("HITCHFIT_")}
+        for k, v in (svc.get("environment") or {}).items():
+            out[k] = str(v)
+        if "HITCHFIT_DATABASE_URL" in out:
+            out["HITCHFIT_DATABASE_URL"] = pg_url
+            out["HITCHFIT_DATA_DIR"] = str(data)
+            out["HITCHFIT_DASK_SCHEDULER"] = f"tcp://127.0.0.1:{sched_port}"
+        return {**out, **ENV, **extra}
+
+    procs: list[subprocess.Popen] = []
+    logs = []
+
+    def spawn(name: str, cmd: list[str], environ: dict[str, str]) -> None:
+        log = (tmp_path / f"{name}.log").open("w")
+        logs.append(log)
+        procs.append(subprocess.Popen(cmd, env=environ, stdout=log, stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+
+    try:
+        sched = argv(services["scheduler"])
+        sched[sched.index("8786")] = str(sched_port)
+        spawn("scheduler", [*sched, "--host", "127.0.0.1"], env(services["scheduler"]))
+        for w in ("worker-1", "worker-2"):
+            spawn(w, argv(services[w]), env(services[w]))
+        urls = []
+        for a in ("api-1", "api-2"):
+            cmd = argv(services[a])
+            port = free_port()
+            cmd[cmd.index("--port") + 1] = str(port)
+            cmd[cmd.index("--host") + 1] = "127.0.0.1"
+            spawn(a, cmd, env(services[a]))
+            urls.append(f"http://127.0.0.1:{port}")
+        deadline = time.monotonic() + 180
+        for url in urls:
+            while True:
+                assert time.monotonic() < deadline, [p.name for p in tmp_path.glob("*.log")]
+                try:
+                    body = httpx.get(f"{url}/health", timeout=2).json()
+                    if body["executor"]["workers"] == 2 and body["status"] == "ok":
+                        break
+                except (httpx.HTTPError, KeyError, TypeError, ValueError):
+                    pass
+                time.sleep(0.3)
+        with httpx.Client(base_url=urls[0], timeout=60) as one, \
+                httpx.Client(base_url=urls[1], timeout=60) as two:
+            ids = _upload(one, tmp_path, payloads=(10, 20))
+            fit_id = two.post("/fits", json={"run_ids": ids, **FIT, "pso": {
+                **FIT["pso"], "seed": 4}}).json()["id"]
+            done = wait_for_fit(one, fit_id, timeout_s=300)
+        assert done["status"] == "succeeded", done["error"]
+        assert {lc["executor"]["backend"] for lc in done["report"]["load_cases"]} == {"dask"}
+    finally:
+        for proc in reversed(procs):
+            _stop(proc)
+        for log in logs:
+            log.close()
