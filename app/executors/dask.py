@@ -163,7 +163,7 @@ class DaskExecutor:
                 self._client = Client(self.address, security=self.security,
                                       timeout=self.connect_timeout_s, set_as_default=False,
                                       name="hitchfit-server")
-            except (OSError, TimeoutError, ValueError) as exc:
+            except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
                 self._error = (f"cannot reach the Dask scheduler at {self.address}: "
                                f"{str(exc).strip() or type(exc).__name__}")
                 raise ExecutorUnavailable(self._error) from exc
@@ -420,7 +420,7 @@ def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], o
     try:
         client = Client(address, security=security, timeout=connect_timeout_s, set_as_default=False,
                         name="hitchfit-fit")
-    except (OSError, TimeoutError, ValueError) as exc:
+    except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
         raise ClusterRefused(f"cannot reach the Dask scheduler at {address}: "
                              f"{str(exc).strip() or type(exc).__name__}") from None
     try:

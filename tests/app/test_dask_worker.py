@@ -119,3 +119,64 @@ def test_a_cluster_with_other_versions_is_refused_naming_both(scheduler, tmp_pat
     finally:
         _stop(proc)
         log.close()
+
+
+def _private_ca(d: Path) -> dict[str, str]:
+    """A CA and one certificate it signed (for the scheduler, the workers and the server),
+    made with the openssl command line."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+
+    def ssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)
+
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=hitchfit-ca",
+        "-keyout", str(d / "ca.key"), "-out", str(d / "ca.pem"))
+    ssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=hitchfit-cluster",
+        "-keyout", str(d / "node.key"), "-out", str(d / "node.csr"))
+    ssl("x509", "-req", "-in", str(d / "node.csr"), "-CA", str(d / "ca.pem"), "-CAkey",
+        str(d / "ca.key"), "-CAcreateserial", "-days", "2", "-out", str(d / "node.pem"))
+    return {"HITCHFIT_DASK_TLS_CA": str(d / "ca.pem"), "HITCHFIT_DASK_TLS_CERT": str(d / "node.pem"),
+            "HITCHFIT_DASK_TLS_KEY": str(d / "node.key")}
+
+
+def test_tls_to_the_scheduler_with_the_hitchfit_settings(tmp_path: Path):
+    from app.executors.dask import DaskExecutor, security_from
+    from app.worker import WorkerConfig
+
+    tls = _private_ca(tmp_path)
+    info = tmp_path / "scheduler.json"
+    log = (tmp_path / "tls.log").open("w")
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
+         "--protocol", "tls", "--no-dashboard", "--scheduler-file", str(info),
+         "--tls-ca-file", tls["HITCHFIT_DASK_TLS_CA"], "--tls-cert", tls["HITCHFIT_DASK_TLS_CERT"],
+         "--tls-key", tls["HITCHFIT_DASK_TLS_KEY"]], stdout=log, stderr=log)]
+    try:
+        deadline = time.monotonic() + 60
+        while not info.exists():
+            assert time.monotonic() < deadline and procs[0].poll() is None
+            time.sleep(0.1)
+        address = json.loads(info.read_text())["address"]
+        assert address.startswith("tls://")
+        procs.append(subprocess.Popen([hitchfit_exe(), "worker", address], stdout=log,
+                                      stderr=log, env={**os.environ, **tls}))
+        executor = DaskExecutor(WorkerConfig(database_url="sqlite://", data_dir=str(tmp_path)),
+                                address, security=security_from(*tls.values()))
+        executor.start()
+        while (why := executor.ready()) is not None and time.monotonic() < deadline + 60:
+            time.sleep(0.2)
+        assert why is None, why
+        assert executor.describe()["workers"] == 1
+        executor.shutdown(terminate=False)
+        # Without the certificates the scheduler cannot be reached.
+        plain = DaskExecutor(WorkerConfig(database_url="sqlite://", data_dir=str(tmp_path)),
+                             address, connect_timeout_s=3)
+        refused = plain.ready()
+        assert refused is not None and "cannot reach the Dask scheduler" in refused
+    finally:
+        for proc in reversed(procs):
+            _stop(proc)
+        log.close()
