@@ -506,9 +506,11 @@ def release(factory: sessionmaker[Session], fit_id: str, attempt: int) -> bool:
 # -- units of a fit spread over a cluster ----------------------------------------------------
 
 def plan_units(factory: sessionmaker[Session], fit_id: str, attempt: int,
-               units: Sequence[tuple[float, float | None]]) -> list[int] | None:
-    """Write the units of claim ``attempt`` of a running fit, each ``(weight, budget_s)`` in
-    load-case order; returns the units to run, or ``None`` if the claim is not held.
+               units: Sequence[tuple[float, float | None] | tuple[float, float | None, list[str]]]
+               ) -> list[int] | None:
+    """Write the units of claim ``attempt`` of a running fit, each ``(weight, budget_s[,
+    run_ids])`` in load-case order; returns the units to run, or ``None`` if the claim is not
+    held.
 
     Units an earlier claim of the fit finished are kept with their results (a fit's load case
     with the same runs, options and seed gives the same result), so a fit taken up again after
@@ -521,7 +523,7 @@ def plan_units(factory: sessionmaker[Session], fit_id: str, attempt: int,
             return None
         old = {u.unit: u for u in units_of(session, fit_id)}
         reuse = len(old) == len(units) and all(
-            old[i].weight == float(w) for i, (w, _) in enumerate(units))
+            old[i].weight == float(u[0]) for i, u in enumerate(units))
         keep = {i for i, u in old.items() if reuse and u.status == "done" and u.result is not None}
         session.execute(delete(FitUnitRow).where(FitUnitRow.fit_id == fit_id,
                                                  FitUnitRow.unit.not_in(keep)))
@@ -530,9 +532,9 @@ def plan_units(factory: sessionmaker[Session], fit_id: str, attempt: int,
                             .values(fit_attempt=attempt, updated_at=now)
                             .execution_options(synchronize_session=False))
         session.add_all([FitUnitRow(fit_id=fit_id, unit=i, fit_attempt=attempt, status="queued",
-                                    attempt=0, weight=float(w), progress=0.0, budget_s=b,
-                                    updated_at=now)
-                         for i, (w, b) in enumerate(units) if i not in keep])
+                                    attempt=0, weight=float(u[0]), progress=0.0, budget_s=u[1],
+                                    run_ids=list(u[2]) if len(u) > 2 else None, updated_at=now)
+                         for i, u in enumerate(units) if i not in keep])
         session.commit()
     todo = [i for i in range(len(units)) if i not in keep]
     # All done (the last one's execution died assembling): one unit assembles the report.
@@ -555,6 +557,9 @@ class StartedUnit:
     budget_s: float | None
     done: bool
     cancel_requested: bool
+    run_ids: list[str] | None = None
+    """The runs of the unit's load case (``None``: every run of the fit)."""
+    n_units: int = 1
 
 
 def _unit_held(fit_id: str, attempt: int, unit: int, token: int) -> tuple[Any, ...]:
@@ -585,7 +590,8 @@ def start_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: 
                                      FitUnitRow.fit_attempt == attempt)
             .values(attempt=FitUnitRow.attempt + 1, worker=worker[:255], updated_at=now,
                     status=case((FitUnitRow.status == "done", "done"), else_="running"))
-            .returning(FitUnitRow.attempt, FitUnitRow.budget_s, FitUnitRow.status)
+            .returning(FitUnitRow.attempt, FitUnitRow.budget_s, FitUnitRow.status,
+                       FitUnitRow.run_ids)
             .execution_options(synchronize_session=False)).first()
         if picked is None:
             session.rollback()
@@ -597,11 +603,14 @@ def start_unit(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: 
                      run_ids=list(row.run_ids), runs={}, attempt=row.attempt,
                      started_at=row.started_at)
         cancel_requested = bool(row.cancel_requested)
+        n_units = int(session.scalar(select(func.count()).select_from(FitUnitRow).where(
+            FitUnitRow.fit_id == fit_id, FitUnitRow.fit_attempt == attempt)) or 1)
         session.commit()
         job.runs = {r.id: r for r in session.scalars(select(RunRow).where(
             RunRow.id.in_(job.run_ids)))}
-    token, budget, status = picked
-    return StartedUnit(job, int(token), budget, status == "done", cancel_requested)
+    token, budget, status, run_ids = picked
+    return StartedUnit(job, int(token), budget, status == "done", cancel_requested,
+                       list(run_ids) if run_ids is not None else None, n_units)
 
 
 def record_unit_progress(factory: sessionmaker[Session], fit_id: str, attempt: int, unit: int,

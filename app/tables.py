@@ -179,5 +179,7 @@ class FitUnitRow(Base):
     weight: Mapped[float] = mapped_column(Float, default=1.0, server_default="1")
     progress: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     budget_s: Mapped[float | None] = mapped_column(Float)
+    # The runs of this load case: all its execution reads (the last one reads every run).
+    run_ids: Mapped[list[Any] | None] = mapped_column(JSON)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     updated_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

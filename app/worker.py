@@ -40,8 +40,9 @@ from app.errors import RunBytesLost
 from app.tables import utcnow
 from model.jsonsafe import json_safe
 
-__all__ = ["WorkerConfig", "budget_shares", "execute_fit", "execute_unit", "init_worker",
-           "plan_units", "pooled_cost_rms_N", "unit_document", "unit_result", "warm_worker"]
+__all__ = ["WorkerConfig", "budget_shares", "execute_fit", "execute_unit", "fit_one_unit",
+           "init_worker", "plan_units", "pooled_cost_rms_N", "unit_document", "unit_result",
+           "warm_worker"]
 
 log = logging.getLogger("hitchfit.jobs")
 
@@ -182,11 +183,14 @@ class _UnitProgressWriter(_ProgressWriter):
     """The progress callback of one unit of a fit on a cluster (its own attempt fences it)."""
 
     def __init__(self, factory: sessionmaker[Session], job_id: str, attempt: int, unit: int,
-                 token: int, config: WorkerConfig):
+                 token: int, config: WorkerConfig, *, n_units: int = 1):
         super().__init__(factory, job_id, attempt, config.progress_interval_s)
-        self.unit, self.token, self.lease_s = unit, token, config.lease_s
+        self.unit, self.token, self.lease_s, self.n_units = unit, token, config.lease_s, n_units
 
     def _record(self, **progress: Any) -> fit_store.Progress:
+        # The engine fitted this load case alone: say which of the fit's it is.
+        progress["detail"] = {**progress.get("detail", {}), "load_case": self.unit,
+                              "n_load_cases": self.n_units}
         return fit_store.record_unit_progress(self.factory, self.job_id, self.attempt, self.unit,
                                               self.token, lease_s=self.lease_s, **progress)
 
@@ -268,6 +272,51 @@ def _inputs(job: fit_store.FitJob, blobs: BlobStore, time_budget_s: float | None
     options = _options(job, runs, time_budget_s)
     check(options, [RunMeta.of_run(r, source=i) for r, i in zip(runs, job.run_ids, strict=True)])
     return runs, options
+
+
+def _unit_inputs(job: fit_store.FitJob, blobs: BlobStore, time_budget_s: float | None,
+                 run_ids: list[str] | None):
+    """The runs of one load case (``run_ids``) and the fit's options for them (weights of
+    other runs dropped: they are the other units'); every run for a unit without its list."""
+    from app.run_store import rebuild_run
+    from optim.fit import FitInputError
+    from optim.options import FitOptions, RunMeta, check
+
+    if run_ids is None or job.options is None:
+        return _inputs(job, blobs, time_budget_s)
+    missing = [i for i in run_ids if i not in job.runs]
+    if missing:
+        raise FitInputError(f"run(s) {', '.join(missing)} were deleted before the fit started")
+    runs = [rebuild_run(job.runs[i], blobs) for i in run_ids]
+    names = {r.name for r in runs}
+    options = FitOptions.from_dict(job.options)
+    options = dataclasses.replace(options, time_budget_s=time_budget_s, weights={
+        k: v for k, v in options.weights.items() if k in names})
+    check(options, [RunMeta.of_run(r, source=i) for r, i in zip(runs, run_ids, strict=True)])
+    return runs, options
+
+
+def fit_one_unit(runs, options, unit: int, callback, worker: str):
+    """Fit load case ``unit`` of a fit from ``runs``: that load case's runs alone (a worker
+    reads no others) or every run of the fit. The engine's own :func:`optim.fit.fit_unit`, so
+    the result is the one a local fit computes for that load case.
+
+    Returns
+    -------
+    tuple
+        The :class:`optim.fit.UnitResult` (its ``index`` the fit's load case, its load case's
+        ``executor`` the Dask ``worker``) and the time budget's warning, if any.
+    """
+    from optim.fit import fit_unit, plan_fit
+
+    plan = plan_fit(runs, options)
+    index = 0 if plan.n_units == 1 else unit
+    t0 = time.perf_counter()
+    progress = plan.job(callback, t0, units=[index])
+    result = fit_unit(plan, index, progress)
+    result.index = unit
+    result.fit.executor = {"backend": "dask", "worker": worker}
+    return result, progress.budget_warning(time.perf_counter() - t0)
 
 
 def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
@@ -390,7 +439,9 @@ def plan_units(job_id: str, attempt: int, config: WorkerConfig, *,
     except Exception as exc:
         return _internal_error(factory, claim, exc)
     shares = budget_shares(plan, options.time_budget_s, parallel)
-    units = [(float(plan.unit_work(i)[0]), shares[i]) for i in range(plan.n_units)]
+    ids = {id(r): i for r, i in zip(runs, job.run_ids, strict=True)}
+    units = [(float(plan.unit_work(i)[0]), shares[i], [ids[id(r)] for r in plan.groups[i][1]])
+             for i in range(plan.n_units)]
     todo = fit_store.plan_units(factory, job_id, attempt, units)
     return "stale" if todo is None else todo
 
@@ -450,7 +501,7 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
         unit attempt is not this execution's (nothing written).
     """
     from model.errors import RunFormatError
-    from optim.fit import FitCancelled, FitInputError, assemble_report, fit_unit, plan_fit
+    from optim.fit import FitCancelled, FitInputError, assemble_report, plan_fit
 
     worker = cluster_worker()
     factory, blobs = _worker_db(config)
@@ -459,28 +510,28 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
     if started is None:
         return "stale"
     claim = fit_store.ClaimedFit(job_id, attempt)
-    writer = _UnitProgressWriter(factory, job_id, attempt, unit, started.token, config)
+    writer = _UnitProgressWriter(factory, job_id, attempt, unit, started.token, config,
+                                 n_units=started.n_units)
     out_root = Path(config.data_dir) / "fits"
     partial = out_root / f"{job_id}.partial-{scratch.tag()}"
     try:
         with _UnitHeartbeat(writer):
-            runs, options = _inputs(started.job, blobs, config.fit_time_budget_s)
             if started.done:
                 # A worker that died assembling: the result is stored, the report is not.
                 results = fit_store.unit_results(factory, job_id, attempt)
             else:
-                plan = plan_fit(runs, dataclasses.replace(options, time_budget_s=started.budget_s))
-                t0 = time.perf_counter()
-                progress = plan.job(writer, t0, units=[unit])
-                result = fit_unit(plan, unit, progress)
-                result.fit.executor = {"backend": "dask", "worker": worker}
-                note = progress.budget_warning(time.perf_counter() - t0)
+                mine, options = _unit_inputs(started.job, blobs, started.budget_s,
+                                             started.run_ids)
+                result, note = fit_one_unit(mine, options, unit, writer, worker)
+                del mine
                 results = fit_store.finish_unit(factory, job_id, attempt, unit, started.token,
                                                 unit_document(result, note), lease_s=config.lease_s)
             if results is None:
                 return "stale"
             if not results:
                 return "unit-done"
+            # The last unit: every run, for the report (inputs, plots, the load transfer).
+            runs, options = _inputs(started.job, blobs, config.fit_time_budget_s)
             started_at = started.job.started_at
             elapsed = (utcnow() - started_at).total_seconds() if started_at else 0.0
             report = assemble_report(plan_fit(runs, options), [unit_result(d) for d in results],

@@ -5,7 +5,8 @@ what a hitchfit worker process needs, as the local pool does for its processes: 
 worker process (a fit is CPU-bound numpy; threads would share one core's worth of the GIL),
 BLAS threads 1 (a unit's arrays are small; more threads only compete with the other workers),
 the matplotlib backend Agg (reports are drawn without a display), ``LOG_CFG`` at the bundled
-no-op pyswarms logging config (as the container image sets it), and the preload
+no-op pyswarms logging config (as the container image sets it), glibc's malloc thresholds
+(below), and the preload
 :mod:`app.executors.dask`, which imports the fitting code (pyswarms under its logging guard)
 before the first unit. TLS (``HITCHFIT_DASK_TLS_CA``/``_CERT``/``_KEY``) becomes Dask's TLS
 options. Arguments after ``--`` go to ``dask worker`` as they are.
@@ -25,6 +26,8 @@ HELP = "start Dask worker processes that run hitchfit fits (a wrapper over 'dask
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 LOGGING_CONFIG = Path(__file__).resolve().parents[2] / "optim" / "pyswarms_logging.yaml"
+MALLOC_MMAP = 32 << 20
+MALLOC_TRIM = 2 * MALLOC_MMAP
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,6 +55,12 @@ def command(args: argparse.Namespace, environ: dict[str, str] | None = None
     # pyswarms configures logging from LOG_CFG each time it builds an optimiser: the bundled
     # config is a no-op (a file of the user's own is kept).
     env.setdefault("LOG_CFG", str(LOGGING_CONFIG))
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 unless the environment has one, and any
+    # fixed threshold stops glibc adapting its mmap threshold: every large numpy temporary is
+    # then mmapped and page-faulted afresh, which doubled a load case's fit (1.66 s against
+    # 3.31 s, measured). These are glibc's own adapted ceilings: memory is still given back.
+    env.setdefault("MALLOC_TRIM_THRESHOLD_", str(MALLOC_TRIM))
+    env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP))
     cmd = [sys.executable, "-m", "dask", "worker", args.address, "--nworkers", str(args.nworkers),
            "--nthreads", "1", "--memory-limit", str(args.memory_limit),
            "--preload", "app.executors.dask", "--no-dashboard"]

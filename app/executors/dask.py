@@ -353,9 +353,9 @@ def _batch_unit(sources: list[tuple[str, dict[str, Any], str]], channel_map: dic
     checked against the sha256 the submitter read), fit unit ``index``, return its document."""
     import time
 
-    from app.worker import cluster_worker, unit_document
+    from app.worker import cluster_worker, fit_one_unit, unit_document
     from model.formats import read_run
-    from optim.fit import FitInputError, fit_unit, plan_fit
+    from optim.fit import FitInputError
 
     worker = cluster_worker()
     runs = []
@@ -366,7 +366,6 @@ def _batch_unit(sources: list[tuple[str, dict[str, Any], str]], channel_map: dic
                                 f"are not those the fit read (sha256 {sha}); the workers must "
                                 "see the same files as the command")
         runs.append(run)
-    plan = plan_fit(runs, options)
     last = [0.0]
 
     def callback(p) -> None:
@@ -380,11 +379,8 @@ def _batch_unit(sources: list[tuple[str, dict[str, Any], str]], channel_map: dic
             except ValueError:  # not on a worker (called directly)
                 pass
 
-    t0 = time.perf_counter()
-    progress = plan.job(callback, t0, units=[index])
-    result = fit_unit(plan, index, progress)
-    result.fit.executor = {"backend": "dask", "worker": worker}
-    return unit_document(result, progress.budget_warning(time.perf_counter() - t0))
+    result, note = fit_one_unit(runs, options, index, callback, worker)
+    return unit_document(result, note)
 
 
 def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], options: Any,
@@ -446,6 +442,7 @@ def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], o
             _, msg = event
             with lock:
                 d = dict(msg["progress"])
+                d.update(load_case=int(msg["unit"]), n_load_cases=plan.n_units)
                 fractions[int(msg["unit"])] = float(d.get("fraction", 0.0))
                 d["fraction"] = sum(w * f for w, f in zip(weights, fractions, strict=True)) \
                     / (sum(weights) or 1.0)
@@ -456,12 +453,17 @@ def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], o
 
         if callback is not None:
             client.subscribe_topic(topic, on_event)
-        sent = [(str(Path(p).resolve()), dict(kw), r.sha256)
-                for (p, kw), r in zip(sources, runs, strict=True)]
-        futures = [client.submit(_batch_unit, sent, dict(channel_map or {}),
-                                 dataclasses.replace(options, time_budget_s=shares[i]), i, topic,
-                                 0.2, key=f"{topic}-unit-{i}", pure=False)
-                   for i in range(plan.n_units)]
+        by_run = {id(r): (str(Path(p).resolve()), dict(kw), r.sha256)
+                  for (p, kw), r in zip(sources, runs, strict=True)}
+        futures = []
+        for i, (_, members) in enumerate(plan.groups):
+            # Each task reads only its load case's runs; weights of the others are theirs.
+            names = {r.name for r in members}
+            opts = dataclasses.replace(options, time_budget_s=shares[i], weights={
+                k: v for k, v in options.weights.items() if k in names})
+            futures.append(client.submit(_batch_unit, [by_run[id(r)] for r in members],
+                                         dict(channel_map or {}), opts, i, topic, 0.2,
+                                         key=f"{topic}-unit-{i}", pure=False))
         try:
             docs = client.gather(futures)
         except BaseException as exc:

@@ -67,6 +67,7 @@ def test_hitchfit_worker_starts_single_threaded_prepared_workers(scheduler, tmp_
                             "MPLBACKEND", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
                             "OPENBLAS_NUM_THREADS")},
                         "log_cfg": Path(os.environ.get("LOG_CFG", "")).name,
+                        "malloc": os.environ.get("MALLOC_TRIM_THRESHOLD_"),
                         "preloaded": "optim.fit" in sys.modules}
 
             seen = client.run(setup)
@@ -74,7 +75,8 @@ def test_hitchfit_worker_starts_single_threaded_prepared_workers(scheduler, tmp_
             for got in seen.values():
                 assert got == {"env": {"MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1",
                                        "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
-                               "log_cfg": "pyswarms_logging.yaml", "preloaded": True}
+                               "log_cfg": "pyswarms_logging.yaml",
+                               "malloc": str(64 << 20), "preloaded": True}
     finally:
         _stop(proc)
         log.close()

@@ -4,7 +4,7 @@ A fit run on a Dask cluster is split into units, one per load case (``unit``, it
 fit's plan), written when the fit is claimed under claim ``fit_attempt`` of the fit. A unit's
 ``attempt`` counts its starts (the fencing token of its execution's writes), ``worker`` says
 where it ran, ``progress`` and ``weight`` make the fit's progress, ``budget_s`` is its share of
-the fit's time budget, and ``result`` keeps its load case's result until the last unit
+the fit's time budget, ``run_ids`` the runs of its load case (all a unit reads), and ``result`` keeps its load case's result until the last unit
 assembles the report. Fits run by the local process pool have no unit rows.
 
 Revision ID: 0004
@@ -36,6 +36,7 @@ def upgrade() -> None:
         sa.Column("weight", sa.Float(), nullable=False, server_default="1"),
         sa.Column("progress", sa.Float(), nullable=False, server_default="0"),
         sa.Column("budget_s", sa.Float(), nullable=True),
+        sa.Column("run_ids", sa.JSON(), nullable=True),
         sa.Column("result", sa.JSON(), nullable=True),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=True),
     )
