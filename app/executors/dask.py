@@ -95,8 +95,11 @@ def dask_setup(worker: Any = None) -> None:
     for name, value in {"MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                         "OPENBLAS_NUM_THREADS": "1"}.items():
         os.environ.setdefault(name, value)
-    # Imports pyswarms under optim.pso's guard, so it cannot reconfigure the worker's logging.
+    # Imports pyswarms under optim.pso's guard, so it cannot reconfigure the worker's logging;
+    # and the readers and stores a unit uses, as the local pool's fork server preloads them.
     warm_worker()
+    import app.run_store  # noqa: F401
+    import model.formats  # noqa: F401
 
 
 def compare_versions(client: Any, workers: frozenset[str] | list[str], address: str,
