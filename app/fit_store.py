@@ -454,8 +454,15 @@ def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
     values.update(updated_at=now, owner=None, lease_until=None)
     with factory() as session:
         done = 0
+        ended = []
         for fit_id, attempt in claims:
-            done += _update(session, *_held(fit_id, attempt), **values)
+            if _update(session, *_held(fit_id, attempt), **values):
+                done += 1
+                ended.append(fit_id)
+        if ended:
+            # A cluster fit's unit results served only to assemble its report.
+            session.execute(update(FitUnitRow).where(FitUnitRow.fit_id.in_(ended))
+                            .values(result=None).execution_options(synchronize_session=False))
         if done and publish is not None:
             # Between the fenced UPDATE and its commit the row is locked (SQLite: the whole
             # database), so only the execution that holds the claim puts its files in place.

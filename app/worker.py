@@ -509,6 +509,9 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
                                    lease_s=config.lease_s)
     if started is None:
         return "stale"
+    if started.cancel_requested and not started.done:
+        # Cancelled while it waited in the scheduler's queue: stop before reading anything.
+        return _stopped(factory, job_id, attempt, "user")
     claim = fit_store.ClaimedFit(job_id, attempt)
     writer = _UnitProgressWriter(factory, job_id, attempt, unit, started.token, config,
                                  n_units=started.n_units)

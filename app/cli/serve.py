@@ -52,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
         settings = get_settings()
     except ValidationError as exc:
         for err in exc.errors():
+            if not err["loc"]:  # a rule over several settings names them itself
+                print(f"hitchfit serve: error: {err['msg']}", file=sys.stderr)
+                continue
             name = "HITCHFIT_" + "_".join(str(p) for p in err["loc"]).upper()
             print(f"hitchfit serve: error: {name}={err.get('input')!r}: {err['msg']}",
                   file=sys.stderr)

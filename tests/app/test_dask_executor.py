@@ -116,7 +116,7 @@ def _wait_status(client, fit_id: str, statuses, timeout_s: float = 60.0) -> dict
 
 
 def test_happy_path_progress_rises_and_each_load_case_says_where_it_ran(replicas, runs, backend,
-                                                                       request):
+                                                                       request, pg_url):
     a, b = replicas()
     ids = runs(a)
     fit_id = b.post("/fits", json={"run_ids": ids, **MEDIUM}).json()["id"]
@@ -137,6 +137,13 @@ def test_happy_path_progress_rises_and_each_load_case_says_where_it_ran(replicas
     if backend == "dask":
         _, client = request.getfixturevalue("cluster")
         assert {w["worker"] for w in where} <= set(client.scheduler_info()["workers"])
+        engine = _db(pg_url)
+        with engine.connect() as conn:
+            units = conn.execute(text("SELECT status, result IS NULL FROM fit_units WHERE "
+                                      "fit_id = :i"), {"i": fit_id}).all()
+        engine.dispose()
+        # One row per load case, done; their results served the report and are gone.
+        assert [tuple(u) for u in units] == [("done", True), ("done", True)]
     else:
         assert all(w["worker"].isdigit() for w in where)
     health = a.get("/health").json()
