@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import and_, case, delete, func, literal, or_, select, update
+from sqlalchemy import and_, case, delete, func, literal, null, or_, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
@@ -462,7 +462,7 @@ def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
         if ended:
             # A cluster fit's unit results served only to assemble its report.
             session.execute(update(FitUnitRow).where(FitUnitRow.fit_id.in_(ended))
-                            .values(result=None).execution_options(synchronize_session=False))
+                            .values(result=null()).execution_options(synchronize_session=False))
         if done and publish is not None:
             # Between the fenced UPDATE and its commit the row is locked (SQLite: the whole
             # database), so only the execution that holds the claim puts its files in place.
