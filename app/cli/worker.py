@@ -59,7 +59,9 @@ def command(args: argparse.Namespace, environ: dict[str, str] | None = None
     # fixed threshold stops glibc adapting its mmap threshold: every large numpy temporary is
     # then mmapped and page-faulted afresh, which doubled a load case's fit (1.66 s against
     # 3.31 s, measured). These are glibc's own adapted ceilings: memory is still given back.
-    env.setdefault("MALLOC_TRIM_THRESHOLD_", str(MALLOC_TRIM))
+    # (65536 in our own environment is the nanny's too: a nanny in a parent process exports it.)
+    if env.get("MALLOC_TRIM_THRESHOLD_") in (None, "", "65536"):
+        env["MALLOC_TRIM_THRESHOLD_"] = str(MALLOC_TRIM)
     env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP))
     cmd = [sys.executable, "-m", "dask", "worker", args.address, "--nworkers", str(args.nworkers),
            "--nthreads", "1", "--memory-limit", str(args.memory_limit),
