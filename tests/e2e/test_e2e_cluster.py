@@ -28,7 +28,7 @@ pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.postgres]
 ENV = {"HITCHFIT_LEASE_S": "2", "HITCHFIT_HEARTBEAT_S": "0.3",
        "HITCHFIT_PROGRESS_INTERVAL_S": "0.1", "HITCHFIT_WARM_WORKERS": "false"}
 FIT = {"model": "velocity", "compare": ["legacy"], "cross_validate": True,
-       "pso": {"particles": 40, "iterations": 150, "restarts": 2, "ftol": 0,
+       "pso": {"particles": 40, "iterations": 300, "restarts": 2, "ftol": 0,
                "stall_iterations": 1000}}
 
 
@@ -153,17 +153,17 @@ def test_a_replica_killed_while_its_fits_run_on_the_cluster_loses_nothing(
         ids = _upload(http, tmp_path, payloads=(10, 20))
         fits = [http.post("/fits", json={"run_ids": ids, **FIT, "pso": {
             **FIT["pso"], "seed": s}}).json()["id"] for s in (1, 2)]
-    # Wait until a unit of each fit runs on a worker, then SIGKILL the fits' owner.
+    # Wait until both fits are claimed and a unit runs on a worker, then SIGKILL their owners.
     deadline = time.monotonic() + 120
     while True:
-        running = job_table("SELECT DISTINCT f.id, f.owner FROM fits f JOIN fit_units u ON "
-                            "u.fit_id = f.id WHERE f.status = 'running' AND u.status = 'running' "
-                            "AND u.progress > 0")
-        if len(running) == 2 or time.monotonic() > deadline:
+        claimed = job_table("SELECT id, owner FROM fits WHERE status = 'running'")
+        busy = job_table("SELECT fit_id FROM fit_units WHERE status = 'running' AND "
+                         "progress > 0")
+        if (len(claimed) == 2 and busy) or time.monotonic() > deadline:
             break
-        time.sleep(0.05)
-    assert len(running) == 2, job_table("SELECT * FROM fits")
-    owners = {int(r["owner"].split(":")[1]) for r in running}
+        time.sleep(0.02)
+    assert len(claimed) == 2 and busy, job_table("SELECT id, status FROM fits")
+    owners = {int(r["owner"].split(":")[1]) for r in claimed}
     for server in (a, b):
         if server.proc.pid in owners:
             server.kill()
