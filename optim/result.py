@@ -402,6 +402,10 @@ class LoadCaseFit:
         ``polish``, ``metrics``, ``cross_validation``, ``comparison``, ``other``) and ``total``,
         each second counted in one stage (:mod:`optim.timings`); the compared models and their
         folds on these runs included.
+    executor
+        Where this load case was fitted: ``{"backend": "local" | "dask", "worker": ...}``, the
+        worker being the local process id or the Dask worker's address, as a string (``None``
+        when the caller did not say, as for the engine called directly).
     """
 
     payload_kg: float | None
@@ -433,6 +437,7 @@ class LoadCaseFit:
     nested: list[dict[str, Any]] = field(default_factory=list)
     certificate: dict[str, Any] | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    executor: dict[str, str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -481,6 +486,8 @@ class LoadCaseFit:
             nested=[dict(n) for n in d.get("nested", [])],
             certificate=None if d.get("certificate") is None else dict(d["certificate"]),
             timings={k: float(v) for k, v in d.get("timings", {}).items()},
+            executor=(None if d.get("executor") is None
+                      else {str(k): str(v) for k, v in d["executor"].items()}),
         )
 
     def per_run_by_name(self) -> dict[str, PerRunMetrics]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from fastapi import APIRouter
@@ -15,6 +16,7 @@ from app.schemas import Health
 from app.storage import database_file, probe
 
 router = APIRouter(tags=["health"])
+log = logging.getLogger("hitchfit.app")
 
 
 @router.get(
@@ -25,9 +27,11 @@ router = APIRouter(tags=["health"])
                      "pool is down."}},
 )
 def health(services: ServicesDep) -> JSONResponse:
-    """`status` is `ok` when the database answers, the worker pool runs and the storage takes
+    """`status` is `ok` when the database answers, the worker pool runs (on a Dask cluster: the
+    scheduler answers, workers are connected and run the same versions) and the storage takes
     writes. A database that does not answer or a pool that is down is a 503; storage that cannot
-    take writes (full or read-only disk) is `degraded` with a 200 and its free space."""
+    take writes (full or read-only disk) is `degraded` with a 200 and its free space.
+    `executor` says where fits run."""
     engine = services.engine
     database = {"ok": True, "backend": engine.dialect.name, "revision": None, "error": None}
     try:
@@ -41,10 +45,15 @@ def health(services: ServicesDep) -> JSONResponse:
     except Exception:
         workers = {"ok": False, "configured": services.runner.workers, "running": 0, "queued": 0,
                    "pool": "stopped"}
+    try:
+        executor = services.runner.executor_status()
+    except Exception as exc:
+        executor = None
+        log.warning("could not describe the executor: %s", exc)
     storage = _storage(services)
     ok = database["ok"] and workers["ok"]
     body = Health(status="ok" if ok and storage["ok"] else "degraded", version=__version__,
-                  database=database, workers=workers, storage=storage)
+                  database=database, workers=workers, storage=storage, executor=executor)
     # A full or read-only disk is degraded but alive: an orchestrator restarting the server
     # for it would only lose the fits it is running.
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if ok else 503)
