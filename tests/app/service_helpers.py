@@ -83,6 +83,19 @@ def require_tool(names: tuple[str, ...], why_missing: str, require_var: str) -> 
     pytest.skip(why_missing)
 
 
+def require_module(name: str, why_missing: str, require_var: str = "HITCHFIT_REQUIRE_DASK"):
+    """The module ``name``; else skip, or fail when ``require_var`` is 1 (CI installs it with
+    the test extra and sets it, so those tests cannot silently skip there)."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        if os.environ.get(require_var) == "1":
+            pytest.fail(f"{why_missing}, and {require_var}=1 requires it")
+        pytest.skip(why_missing)
+
+
 def hitchfit_exe() -> str:
     """The installed ``hitchfit`` console script (beside this interpreter, else on PATH)."""
     beside = Path(sys.executable).with_name("hitchfit")

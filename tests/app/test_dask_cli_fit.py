@@ -8,10 +8,10 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from service_helpers import hitchfit_exe, write_synthetic
+from service_helpers import hitchfit_exe, require_module, write_synthetic
 
-distributed = pytest.importorskip(
-    "distributed", reason="dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_module(
+    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
 
 pytestmark = pytest.mark.slow
 

@@ -18,14 +18,21 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from service_helpers import LONG_FIT, postgres_schema_url, upload, wait_for_fit, write_synthetic
+from service_helpers import (
+    LONG_FIT,
+    postgres_schema_url,
+    require_module,
+    upload,
+    wait_for_fit,
+    write_synthetic,
+)
 from sqlalchemy import create_engine, text
 
 from app.main import create_app
 from app.settings import Settings
 
-distributed = pytest.importorskip(
-    "distributed", reason="dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_module(
+    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
 

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
-from service_helpers import hitchfit_exe
+from service_helpers import hitchfit_exe, require_module, require_tool
 
-distributed = pytest.importorskip(
-    "distributed", reason="dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_module(
+    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
 
 pytestmark = pytest.mark.slow
 
@@ -126,10 +126,9 @@ def test_a_cluster_with_other_versions_is_refused_naming_both(scheduler, tmp_pat
 def _private_ca(d: Path) -> dict[str, str]:
     """A CA and one certificate it signed (for the scheduler, the workers and the server),
     made with the openssl command line."""
-    import shutil
 
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed")
+    require_tool(("openssl",), "openssl is not installed (Debian package openssl)",
+                 "HITCHFIT_REQUIRE_DASK")
 
     def ssl(*args: str) -> None:
         subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)

@@ -17,11 +17,18 @@ import time
 from pathlib import Path
 
 import pytest
-from service_helpers import hitchfit_exe, postgres_schema_url, upload, wait_for_fit, write_synthetic
+from service_helpers import (
+    hitchfit_exe,
+    postgres_schema_url,
+    require_module,
+    upload,
+    wait_for_fit,
+    write_synthetic,
+)
 from sqlalchemy import create_engine, text
 
-pytest.importorskip("distributed",
-                    reason="dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_module(
+    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.postgres]
 
