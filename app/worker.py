@@ -325,8 +325,7 @@ def fit_one_unit(runs, options, unit: int, callback, worker: str):
 
 
 def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
-    from model.errors import RunFormatError
-    from optim.fit import FitCancelled, FitInputError, fit_runs
+    from optim.fit import fit_runs
 
     factory, blobs = _worker_db(config)
     job = fit_store.start(factory, job_id, attempt, worker_pid=os.getpid())
@@ -350,26 +349,8 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
                                        else []):
             lc.executor = dict(where)
         artifacts, report_dict = _written(report, runs, partial)
-    except FitCancelled:
-        shutil.rmtree(partial, ignore_errors=True)
-        return _stopped(factory, job_id, attempt, writer.reason)
-    except (FitInputError, RunFormatError, RunBytesLost) as exc:
-        # RunBytesLost: a run's stored bytes are gone (its message says which and what to do).
-        shutil.rmtree(partial, ignore_errors=True)
-        return _failed(factory, claim, f"the fit could not run: {exc}")
-    except OSError as exc:
-        shutil.rmtree(partial, ignore_errors=True)
-        if exc.errno not in NO_SPACE_ERRNOS:
-            log.error("fit %s failed:\n%s", job_id, traceback.format_exc())
-            return _failed(factory, claim, f"internal error during the fit ({type(exc).__name__}: "
-                           f"{exc}); this is a bug in hitchfit, please report it with the fit id")
-        # A full or read-only disk is the storage's condition, not a bug: say where and what to do.
-        return _failed(factory, claim, storage_full(
-            exc, out_root, "the fit's report", outcome="the fit's result was not kept",
-            retry="start the fit again").message)
     except Exception as exc:
-        shutil.rmtree(partial, ignore_errors=True)
-        return _internal_error(factory, claim, exc)
+        return _ended_by(exc, factory, claim, writer.reason, partial, out_root)
     return _publish(factory, job_id, attempt, out_root, partial, report_dict, artifacts)
 
 
@@ -391,6 +372,28 @@ def _stopped(factory: sessionmaker[Session], job_id: str, attempt: int,
     if reason == "not-running":
         return "stale"
     return "cancelled" if fit_store.finish_cancelled(factory, job_id, attempt) else "stale"
+
+
+def _ended_by(exc: Exception, factory: sessionmaker[Session], claim: fit_store.ClaimedFit,
+              reason: str | None, partial: Path, out_root: Path) -> str:
+    """Record what an execution that raised ``exc`` ends its fit as (its files written aside
+    removed), and return that: stopped by its progress callback (``reason``), refused input,
+    a disk that took no more, or a bug."""
+    from model.errors import RunFormatError
+    from optim.fit import FitCancelled, FitInputError
+
+    shutil.rmtree(partial, ignore_errors=True)
+    if isinstance(exc, FitCancelled):
+        return _stopped(factory, claim.id, claim.attempt, reason)
+    if isinstance(exc, FitInputError | RunFormatError | RunBytesLost):
+        # RunBytesLost: a run's stored bytes are gone (its message says which and what to do).
+        return _failed(factory, claim, f"the fit could not run: {exc}")
+    if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS:
+        # A full or read-only disk is the storage's condition, not a bug: say where and what to do.
+        return _failed(factory, claim, storage_full(
+            exc, out_root, "the fit's report", outcome="the fit's result was not kept",
+            retry="start the fit again").message)
+    return _internal_error(factory, claim, exc)
 
 
 def _internal_error(factory: sessionmaker[Session], claim: fit_store.ClaimedFit,
@@ -524,8 +527,7 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
         wrote it (``succeeded``, ``failed``, ``cancelled``), or ``stale`` when the claim or the
         unit attempt is not this execution's (nothing written).
     """
-    from model.errors import RunFormatError
-    from optim.fit import FitCancelled, FitInputError, assemble_report, plan_fit
+    from optim.fit import assemble_report, plan_fit
 
     worker = cluster_worker()
     factory, blobs = _worker_db(config)
@@ -565,15 +567,8 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
                                      elapsed_s=elapsed,
                                      warnings=[d["note"] for d in results if d.get("note")])
             artifacts, report_dict = _written(report, runs, partial)
-    except FitCancelled:
-        shutil.rmtree(partial, ignore_errors=True)
-        return _stopped(factory, job_id, attempt, writer.reason)
-    except (FitInputError, RunFormatError, RunBytesLost) as exc:
-        shutil.rmtree(partial, ignore_errors=True)
-        return _failed(factory, claim, f"the fit could not run: {exc}")
     except Exception as exc:
-        shutil.rmtree(partial, ignore_errors=True)
-        return _internal_error(factory, claim, exc)
+        return _ended_by(exc, factory, claim, writer.reason, partial, out_root)
     return _publish(factory, job_id, attempt, out_root, partial, report_dict, artifacts)
 
 
