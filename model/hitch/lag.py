@@ -16,6 +16,7 @@ import scipy.linalg
 __all__ = [
     "FohRealization",
     "apply_response",
+    "check_delay",
     "foh_realization",
     "lag_kernel_from_delay",
     "naive_lag",
@@ -373,6 +374,29 @@ def naive_lag(u: np.ndarray, wn: float, zeta: float, dt_s: float) -> np.ndarray:
     return np.array(y)
 
 
+def check_delay(tau_s, zeta) -> tuple[np.ndarray, np.ndarray]:
+    """A lag given by its mean delay, checked: ``(tau, zeta)`` as ``(P,)`` float arrays (copies).
+
+    Raises
+    ------
+    ValueError
+        ``tau`` and ``zeta`` of different lengths, a ``tau`` not finite or negative, or a
+        ``zeta`` not finite and positive where ``tau > 0`` (at ``tau = 0`` there is no lag and
+        ``zeta`` is not read).
+    """
+    tau = np.array(tau_s, dtype=np.float64).ravel()
+    z = np.array(zeta, dtype=np.float64).ravel()
+    if tau.shape != z.shape:
+        raise ValueError(f"tau and zeta must be the same length, got {tau.size} and {z.size}")
+    if not (np.all(np.isfinite(tau)) and np.all(tau >= 0)):
+        raise ValueError(f"lag delay tau must be finite and >= 0 s, got {tau}")
+    lagging = tau > 0
+    if not (np.all(np.isfinite(z[lagging])) and np.all(z[lagging] > 0)):
+        raise ValueError(f"lag damping ratio zeta must be finite and > 0 where the delay tau > 0, "
+                         f"got {z[lagging]}")
+    return tau, z
+
+
 def lag_kernel_from_delay(tau_s, zeta, dt_s: float, n: int) -> np.ndarray:
     """First-order-hold step kernel of the lag given by its mean delay ``tau = 2 zeta / wn``.
 
@@ -398,16 +422,8 @@ def lag_kernel_from_delay(tau_s, zeta, dt_s: float, n: int) -> np.ndarray:
     numpy.ndarray
         ``(P, n)``.
     """
-    tau = np.asarray(tau_s, dtype=np.float64).ravel()
-    z = np.asarray(zeta, dtype=np.float64).ravel()
-    if tau.shape != z.shape:
-        raise ValueError(f"tau and zeta must be the same length, got {tau.size} and {z.size}")
-    if not (np.all(np.isfinite(tau)) and np.all(tau >= 0)):
-        raise ValueError(f"lag delay tau must be finite and >= 0 s, got {tau}")
+    tau, z = check_delay(tau_s, zeta)
     lagging = tau > 0
-    if not (np.all(np.isfinite(z[lagging])) and np.all(z[lagging] > 0)):
-        raise ValueError(f"lag damping ratio zeta must be finite and > 0 where the delay tau > 0, "
-                         f"got {z[lagging]}")
     out = np.ones((tau.size, int(n)))
     if lagging.any():
         out[lagging] = second_order_foh_kernel(2.0 * z[lagging] / tau[lagging], z[lagging], dt_s, n)

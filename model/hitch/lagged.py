@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from model.hitch.base import DerivedQuantity, HitchModel, Nesting, Parameter
-from model.hitch.lag import lag_kernel_from_delay, naive_lag
+from model.hitch.lag import check_delay, lag_kernel_from_delay, naive_lag
 from model.hitch.registry import MODELS
 
 __all__ = ["LAG_DELAY", "TAU_MAX_FRACTION", "ZETA_BOUNDS", "LaggedModel"]
@@ -110,14 +110,7 @@ class LaggedModel(HitchModel):
         lag's two-state realisation (:func:`model.hitch.lag.foh_realization`) and these.
         """
         theta_dyn = np.atleast_2d(np.asarray(theta_dyn, dtype=np.float64))
-        tau, zeta = theta_dyn[:, 0].copy(), theta_dyn[:, 1].copy()
-        if not (np.all(np.isfinite(tau)) and np.all(tau >= 0)):
-            raise ValueError(f"lag delay tau must be finite and >= 0 s, got {tau}")
-        lagging = tau > 0
-        if not (np.all(np.isfinite(zeta[lagging])) and np.all(zeta[lagging] > 0)):
-            raise ValueError(f"lag damping ratio zeta must be finite and > 0 where the delay "
-                             f"tau > 0, got {zeta[lagging]}")
-        return tau, zeta
+        return check_delay(theta_dyn[:, 0], theta_dyn[:, 1])
 
     def _dynamic_bounds(self, runs):
         duration = min(float(r.time_s[-1] - r.time_s[0]) for r in runs)
