@@ -99,12 +99,18 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                         "files of runs (e.g. a TruckSim Results folder)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR",
                         help="directory to write into (created if missing)")
+    add_run_options(parser)
+    parser.add_argument("--no-plots", action="store_true", help="do not write plots/")
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """``--payload-kg`` and ``--channel``: how every command that reads runs to fit or predict
+    reads them (:func:`load_runs`)."""
     parser.add_argument("--payload-kg", type=float_arg, metavar="N",
                         help="payload of every run, overriding names and manifest.json")
     parser.add_argument("--channel", type=channel_arg, action="append", default=[],
                         metavar="ROLE=NAME",
                         help="use channel NAME for ROLE (repeatable), e.g. hitch_fx=Fx_H2")
-    parser.add_argument("--no-plots", action="store_true", help="do not write plots/")
 
 
 def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,

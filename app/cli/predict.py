@@ -13,8 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from app.cli._args import float_arg
-from app.cli.fit import CliError, channel_arg, error, load_runs, write_error
+from app.cli.fit import CliError, add_run_options, error, load_runs, write_error
 from model.errors import RunFormatError
 
 HELP = "predict F_xh with a fit's model on runs (its report.json) and score them"
@@ -29,11 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write <run>.csv series and predictions.json into DIR (created)")
     parser.add_argument("--json", action="store_true",
                         help="print the predictions (scores and series) as JSON")
-    parser.add_argument("--payload-kg", type=float_arg, metavar="N",
-                        help="payload of every run, overriding names and manifest.json")
-    parser.add_argument("--channel", type=channel_arg, action="append", default=[],
-                        metavar="ROLE=NAME",
-                        help="use channel NAME for ROLE (repeatable), e.g. hitch_fx=Fx_H2")
+    add_run_options(parser)
 
 
 def read_report(path: Path) -> dict:
