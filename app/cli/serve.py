@@ -44,8 +44,10 @@ def run(args: argparse.Namespace) -> int:
         os.environ["HITCHFIT_DASK_SCHEDULER"] = args.dask_scheduler
 
     from app.db import DatabaseUnreachable, check_reachable
+    from app.errors import StartupRefused
     from app.main import create_app
     from app.settings import get_settings
+    from app.startup import hold_sqlite
 
     get_settings.cache_clear()
     try:
@@ -65,6 +67,16 @@ def run(args: argparse.Namespace) -> int:
     except DatabaseUnreachable as exc:
         print(f"hitchfit serve: error: {exc}\nhitchfit serve: {exc.hint}", file=sys.stderr)
         return 1
+    try:
+        # The same reason: a second server on one SQLite database is refused in the lifespan,
+        # which would print the refusal under a traceback. The lifespan still takes the lock
+        # for good (a server started between the two is refused there).
+        probe = hold_sqlite(settings.resolved_database_url)
+    except StartupRefused as exc:
+        print(f"hitchfit serve: error: {exc}", file=sys.stderr)
+        return 1
+    if probe is not None:
+        probe.close()
     uvicorn.run(create_app(settings), host=args.host, port=args.port,
                 log_level=args.log_level or settings.log_level, **uvicorn_limits(settings))
     return 0

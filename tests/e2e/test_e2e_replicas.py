@@ -195,5 +195,6 @@ def test_a_second_server_on_one_sqlite_database_is_refused(start_server, tmp_pat
     out = proc.stdout + proc.stderr
     assert "another hitchfit server" in out and "SQLite serves one server process" in out
     assert "PostgreSQL" in out
+    assert "Traceback" not in out and out.startswith("hitchfit serve: error: ")
     with first.client() as http:  # the first one is untouched
         assert http.get("/health").status_code == 200
