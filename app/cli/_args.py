@@ -1,4 +1,5 @@
-"""argparse value types the sub-commands share: numbers with their range, ``KEY=VALUE`` pairs.
+"""argparse value types the sub-commands share: numbers with their range, ``KEY=VALUE`` pairs,
+channel roles; and the run options every command that reads runs takes.
 
 Each raises :class:`argparse.ArgumentTypeError`, which argparse prints as
 ``argument --x: <message>`` and exit status 2, never a traceback. (A private module: the
@@ -11,7 +12,11 @@ import argparse
 import math
 from collections.abc import Callable
 
+from model.run import ROLE_QUANTITIES
+
 __all__ = [
+    "add_run_options",
+    "channel_arg",
     "float_arg",
     "key_value",
     "non_negative_float",
@@ -85,3 +90,21 @@ def key_value(text: str, what: str) -> tuple[str, str]:
     if not sep or not key.strip() or not value.strip():
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return key.strip(), value.strip()
+
+
+def channel_arg(text: str) -> tuple[str, str]:
+    role, name = key_value(text, "ROLE=CHANNEL, e.g. hitch_fx=Fx_H2")
+    if role not in ROLE_QUANTITIES:
+        raise argparse.ArgumentTypeError(
+            f"unknown channel role {role!r}; roles: {', '.join(ROLE_QUANTITIES)}")
+    return role, name
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """``--payload-kg`` and ``--channel``: how every command that reads runs (fit, predict,
+    inspect) is told what the files do not say."""
+    parser.add_argument("--payload-kg", type=float_arg, metavar="N",
+                        help="payload of every run, overriding names and manifest.json")
+    parser.add_argument("--channel", type=channel_arg, action="append", default=[],
+                        metavar="ROLE=NAME",
+                        help="use channel NAME for ROLE (repeatable), e.g. hitch_fx=Fx_H2")

@@ -14,11 +14,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from app.cli._args import float_arg, key_value, positive_int
+from app.cli._args import add_run_options, float_arg, key_value, positive_int
 from app.cli._terminal import progress_bar
 from app.cli._zips import is_zip_path, zip_runs
 from model.errors import RunFormatError
-from model.run import ROLE_QUANTITIES, Run
+from model.run import Run
 from optim.options import DEFAULT_MODEL, FitRequestError, RunMeta, check_run_names
 
 HELP = "fit a hitch model to runs and write report.json/.md/.html, runs.csv and plots"
@@ -31,14 +31,6 @@ class CliError(Exception):
 
 
 # -- argument types of fit (the number types are app.cli._args's) ---------------------------
-
-def channel_arg(text: str) -> tuple[str, str]:
-    role, name = key_value(text, "ROLE=CHANNEL, e.g. hitch_fx=Fx_H2")
-    if role not in ROLE_QUANTITIES:
-        raise argparse.ArgumentTypeError(
-            f"unknown channel role {role!r}; roles: {', '.join(ROLE_QUANTITIES)}")
-    return role, name
-
 
 def window_arg(text: str) -> tuple[float | None, float | None]:
     """``A:B`` seconds relative to brake onset; either side may be empty (open)."""
@@ -101,16 +93,6 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                         help="directory to write into (created if missing)")
     add_run_options(parser)
     parser.add_argument("--no-plots", action="store_true", help="do not write plots/")
-
-
-def add_run_options(parser: argparse.ArgumentParser) -> None:
-    """``--payload-kg`` and ``--channel``: how every command that reads runs to fit or predict
-    reads them (:func:`load_runs`)."""
-    parser.add_argument("--payload-kg", type=float_arg, metavar="N",
-                        help="payload of every run, overriding names and manifest.json")
-    parser.add_argument("--channel", type=channel_arg, action="append", default=[],
-                        metavar="ROLE=NAME",
-                        help="use channel NAME for ROLE (repeatable), e.g. hitch_fx=Fx_H2")
 
 
 def load_runs(inputs: Sequence[str | Path], *, payload_kg: float | None = None,

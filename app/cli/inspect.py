@@ -11,7 +11,7 @@ import json
 import sys
 from typing import Any
 
-from app.cli._args import float_arg, key_value
+from app.cli._args import add_run_options, float_arg
 from app.cli._zips import is_zip_path, zip_runs
 from model.errors import RunFormatError
 from model.formats import expand_inputs, read_raw
@@ -21,21 +21,14 @@ from model.summary import summarize
 HELP = "show format, samples, channels, load case and braking figures of run files"
 
 
-def _channel_arg(text: str) -> tuple[str, str]:
-    return key_value(text, "ROLE=NAME (e.g. brake=PbkCh_L1)")
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="+", metavar="FILE",
                         help="run files (.csv, .erd, .vs, .mat, .mf4; format by content), "
                         "directories, or .zip files of runs")
     parser.add_argument("--json", action="store_true", help="print a JSON array, one object per run")
-    parser.add_argument("--payload-kg", type=float_arg, default=None,
-                        help="payload of every run (default: BRmmsss name, or manifest.json)")
+    add_run_options(parser)
     parser.add_argument("--speed-kmh", type=float_arg, default=None,
                         help="initial speed of every run (default: name, manifest, or speed channel)")
-    parser.add_argument("--channel", type=_channel_arg, action="append", default=[], metavar="ROLE=NAME",
-                        help=f"use channel NAME for ROLE (roles: {', '.join(ROLE_QUANTITIES)}); repeatable")
 
 
 def _fmt(value: Any, unit: str = "", spec: str = ".6g") -> str:

@@ -13,7 +13,8 @@ import json
 import sys
 from pathlib import Path
 
-from app.cli.fit import CliError, add_run_options, error, load_runs, write_error
+from app.cli._args import add_run_options
+from app.cli.fit import CliError, error, load_runs, write_error
 from model.errors import RunFormatError
 
 HELP = "predict F_xh with a fit's model on runs (its report.json) and score them"

@@ -122,7 +122,9 @@ def test_bad_file_and_unknown_role(tmp_path):
     assert proc.returncode != 0 and "ragged.csv: line 3" in proc.stderr
     assert "Traceback" not in proc.stderr
     proc = _run("--channel", "brakes=Pbk_Con", bad)
-    assert proc.returncode != 0 and "unknown channel role(s) 'brakes'" in proc.stderr
+    # the same argument check as fit's and predict's: before any file is read
+    assert proc.returncode == 2 and "argument --channel: unknown channel role 'brakes'" in proc.stderr
+    assert "roles: " in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
