@@ -15,8 +15,14 @@ For each load case (the runs of one payload, all speeds together):
 4. for models linear in their free coefficients the least-squares optimum
    (:mod:`optim.oracle`; within the caller's bounds, when given) is reported beside it, with
    the gap;
-5. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
-   procedure for each ``compare`` model on the same runs.
+5. with ``objective="output-error"``, a swarm over the coefficients on the closed-loop cost,
+   seeded with the equation-error optimum and never worse in the loop than it
+   (:mod:`optim.output_error`); its coefficients are the fit's;
+6. per-run scores (:mod:`optim.metrics`), leave-one-speed-out cross-validation, and the same
+   procedure for each ``compare`` model on the same runs;
+7. every fitted model (the primary and each compared one) in the closed loop of the load case,
+   scored per run and summarised (:mod:`optim.closed_loop_metrics`), unless ``closed_loop`` is
+   off.
 
 A job is one unit per load case (steps 1-5 on its runs): :func:`plan_fit` decides the units,
 :func:`fit_unit` runs one, :func:`assemble_report` puts their results together, so units can run
@@ -37,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from model.errors import RunFormatError
 from model.hitch import HitchModel
 from model.hitch.across_payload import AcrossPayloadModel
 from model.jsonsafe import json_safe
@@ -47,6 +54,7 @@ from optim import statistics as stats_mod
 from optim.budget import PRIMARY_BUDGET_WEIGHT, ProgressCallback
 from optim.budget import Job as _Job
 from optim.choice import model_choice
+from optim.closed_loop_metrics import LoopEvaluation, evaluate_closed_loop, loop_inputs
 from optim.objective import build_simulator
 from optim.options import (
     FitOptions,
@@ -55,6 +63,7 @@ from optim.options import (
     compare_model,
     group_by_payload,
 )
+from optim.output_error import fit_output_error
 from optim.result import (
     AcrossPayloadFit,
     CrossValidationFold,
@@ -208,8 +217,9 @@ def fit_load_case(
         n_speeds = len(speed_groups(runs))
         n_folds = (n_speeds if options.cross_validate and n_speeds >= 2
                    and swarm_needed(model, options.polish) else 0)
-        progress = _Job(None, 1 + n_folds, options, 1, t0,
-                        total_weight=PRIMARY_BUDGET_WEIGHT + n_folds)
+        n_oe = 1 if options.objective == "output-error" else 0
+        progress = _Job(None, 1 + n_folds + n_oe, options, 1, t0,
+                        total_weight=PRIMARY_BUDGET_WEIGHT + n_folds + n_oe)
     clock = clock or Stopwatch()
     cache = cache if cache is not None else stats_mod.StatisticsCache(clock)
     cache.prefer(model)
@@ -218,9 +228,22 @@ def fit_load_case(
     s = solve(model, runs, options, slot, polish=options.polish, cache=cache, clock=clock)
     with clock.stage("polish"):
         fit = _primary_fit(model, runs, options, payload_kg, s)
+    prepared = None
+    if options.closed_loop:
+        with clock.stage("closed_loop"):
+            prepared = loop_inputs(model, runs, mode=options.loop_mode)
+    if options.objective == "output-error":
+        with clock.stage("output_error"):
+            s = _output_error(model, runs, options, s, fit, prepared, progress, load_case,
+                              payload_kg)
     with clock.stage("metrics"):
         fit.per_run = _per_run_metrics(s, runs, options, cache)
     cache.release_inputs()
+    if options.closed_loop:
+        with clock.stage("closed_loop"):
+            ev = evaluate_closed_loop(model, s.theta, runs, mode=options.loop_mode,
+                                      prepared=prepared)
+            _attach_closed_loop(fit, ev)
     if options.cross_validate:
         if len(speed_groups(runs)) < 2:
             fit.warnings.append("cross-validation skipped: the load case has runs of a single speed")
@@ -237,6 +260,70 @@ def fit_load_case(
     fit.elapsed_s = time.perf_counter() - t0
     fit.timings = clock.record(fit.elapsed_s)
     return fit
+
+
+def _output_error(model: HitchModel, runs: Sequence[Run], options: FitOptions, s: Solved,
+                  fit: LoadCaseFit, prepared: tuple | None, progress: _Job, load_case: int,
+                  payload_kg: float | None) -> Solved:
+    """The output-error swarm from the equation-error solve ``s``; records it in ``fit`` and
+    returns ``s`` with the coefficients kept (the equation-error ones when the loop cannot run
+    or the swarm does not beat them)."""
+    inputs, looped, without, reason = (prepared if prepared is not None
+                                       else loop_inputs(model, runs, mode=options.loop_mode))
+    if inputs is None:
+        fit.output_error = {"available": False, "reason": reason}
+        fit.warnings.append(f"output-error fit not possible ({reason}): the coefficients are "
+                            "the equation-error ones")
+        return s
+    slot = progress.swarm(stage="output-error", load_case=load_case, payload_kg=payload_kg,
+                          model=model.name)
+    oe = fit_output_error(
+        model, s.layout, s.theta, s.lower, s.upper, inputs, looped,
+        particles=options.particles, iterations=options.iterations, seed=options.seed,
+        ftol=options.ftol, stall_iterations=options.stall_iterations,
+        time_budget_s=slot.begin(), callback=lambda r, i, b: slot.on_iteration(r, i, b),
+        window_s=options.window_s, weights=options.weights,
+        speed_weight=options.output_error_speed_weight)
+    slot.finish(oe.swarm)
+    names = model.param_names
+    fit.output_error = {**oe.to_dict(names), "equation_error_cost_rms_N": s.cost_rms_N}
+    if without:
+        fit.warnings.append(f"the output-error cost leaves out {len(without)} run(s) without "
+                            f"the closed loop's inputs: {', '.join(without)}")
+    if oe.equation_error_unstable:
+        fit.warnings.append(f"the equation-error coefficients are unstable in the closed loop "
+                            f"({oe.equation_error_unstable})"
+                            + ("; the output-error swarm found stable ones" if oe.improved
+                               else " and the output-error swarm found no stable coefficients"))
+    if not oe.improved:
+        if not oe.equation_error_unstable:
+            fit.warnings.append("the output-error swarm did not beat the equation-error "
+                                "coefficients in the closed loop: they are kept")
+        return s
+    theta_free = oe.theta[s.layout.free]
+    fit.parameters = {n: float(v) for n, v in zip(names, oe.theta, strict=True)}
+    fit.cost_rms_N = float(s.evaluator.cost_full(theta_free))
+    return replace(s, theta=oe.theta, theta_free=theta_free, cost_rms_N=fit.cost_rms_N)
+
+
+def _attach_closed_loop(fit: LoadCaseFit, ev: LoopEvaluation) -> None:
+    """A load case's closed loop into its fit: per-run scores and the summary."""
+    for p in fit.per_run:
+        p.closed_loop = ev.per_run.get(p.name)
+    fit.closed_loop = {k: v for k, v in ev.to_dict().items() if k != "per_run"}
+    if not ev.available:
+        fit.warnings.append(f"closed loop of {ev.model!r} not available: {ev.reason}")
+    elif ev.summary and ev.summary["unstable"]:
+        bad = [f"{n} ({d['reason']} at {d['unstable_at_s']:.3g} s)" if d.get("unstable_at_s")
+               is not None else f"{n} ({d['reason']})"
+               for n, d in ev.per_run.items() if d is not None and not d["stable"]]
+        fit.warnings.append(f"the fitted {ev.model} model is unstable in the closed loop on "
+                            f"{', '.join(bad)}")
+
+
+def _comparison_loop(ev: LoopEvaluation) -> dict[str, Any]:
+    return {"available": ev.available, "reason": ev.reason, "summary": ev.summary,
+            "per_run": dict(ev.per_run)}
 
 
 def _primary_fit(model: HitchModel, runs: Sequence[Run], options: FitOptions,
@@ -474,7 +561,9 @@ class FitPlan:
         # linear model's folds need no swarm (optim.solve.swarm_needed).
         searched = sum(swarm_needed(m, self.options.polish)
                        for m in (self.model, *(cm for cm, _ in self.compared)))
-        return 1 + k + n_folds * searched, PRIMARY_BUDGET_WEIGHT + k + n_folds * searched
+        n_oe = 1 if self.options.objective == "output-error" else 0
+        return (1 + k + n_folds * searched + n_oe,
+                PRIMARY_BUDGET_WEIGHT + k + n_folds * searched + n_oe)
 
     def job(self, callback: ProgressCallback | None, t0: float,
             units: Sequence[int] | None = None) -> _Job:
@@ -539,7 +628,22 @@ def plan_fit(runs: Sequence[Run], options: FitOptions = FitOptions()) -> FitPlan
             run.require(*cm.required_roles())
         for w in run.metadata.get("warnings", []) or []:
             warnings.append(f"{run.name}: {w}")
+    if options.closed_loop:
+        warnings += _loop_input_warnings(runs)
     return FitPlan(runs, options, model, groups, compared, warnings)
+
+
+def _loop_input_warnings(runs: Sequence[Run]) -> list[str]:
+    """One warning per kind of missing closed-loop input, naming its runs (their closed loop is
+    null in the report)."""
+    missing: dict[str, list[str]] = {}
+    for run in runs:
+        try:
+            run.require("tyre_fx")
+        except RunFormatError as exc:
+            missing.setdefault(exc.message, []).append(run.name)
+    return [f"no closed loop for {len(names)} run(s) ({', '.join(names)}): {why}"
+            for why, names in missing.items()]
 
 
 def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
@@ -571,6 +675,12 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     built: dict[str, dict[str, Any]] = {}
     nrmse = {model.name: {p.name: p.nrmse_pct for p in fit.per_run}}
     thesis = {model.name: {p.name: p.rms_error_pct for p in fit.per_run}}
+    loops: dict[str, dict[str, Any]] = {}
+    if fit.closed_loop is not None:
+        loops[model.name] = {"available": fit.closed_loop["available"],
+                             "reason": fit.closed_loop["reason"],
+                             "summary": fit.closed_loop["summary"],
+                             "per_run": {p.name: p.closed_loop for p in fit.per_run}}
     for cm, copt in plan.compared:
         with clock.stage("comparison"):
             slot = progress.swarm(stage="compare", load_case=index, payload_kg=payload,
@@ -590,6 +700,10 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
                 for run, pred, sl in zip(s.sim.runs, preds, s.sim.slices, strict=True):
                     nrmse[cm.name][run.name] = metrics.nrmse_pct(pred, s.sim.y[sl])
                     thesis[cm.name][run.name] = metrics.rms_error_pct(pred, s.sim.y[sl])
+            if plan.options.closed_loop:
+                with clock.stage("closed_loop"):
+                    loops[cm.name] = _comparison_loop(evaluate_closed_loop(
+                        cm, s.theta, members, mode=plan.options.loop_mode))
             held_out[cm.name] = []
             if fit.cross_validation:
                 held_out[cm.name] = [
@@ -603,6 +717,7 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     comparison = ModelComparison(
         payload_kg=payload, model=model.name, cost_rms_N=costs, improvement_pct=improvement,
         parameters=params, nrmse_pct=nrmse, rms_error_pct=thesis, model_options=built,
+        closed_loop=loops,
     )
     fit.timings = clock.record(time.perf_counter() - t0)
     return UnitResult(index, fit, comparison, held_out)
@@ -614,6 +729,8 @@ def _fit_across_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
     aopt, notes = across_payload.across_options(plan.options, plan.model)
     clock = Stopwatch()
     cache = stats_mod.StatisticsCache(clock)
+    # The loop runs one load case's tractor: the per-load-case fits carry it, not the lines.
+    aopt = replace(aopt, closed_loop=False, objective="equation-error")
     fit = fit_load_case(model, plan.unit_runs(index), replace(aopt, cross_validate=False),
                         payload_kg=None, load_case=index, progress=progress, cache=cache,
                         clock=clock)

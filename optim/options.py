@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from model.closed_loop import MODES as CLOSED_LOOP_MODES
 from model.hitch import HitchModel, get_model
 from model.jsonsafe import json_safe
 from model.run import DEFAULT_CHANNELS
@@ -178,6 +179,19 @@ class FitOptions:
         payloads whose every linear coefficient is a line in the semitrailer mass
         (:class:`model.hitch.across_payload.AcrossPayloadModel`), fitted jointly over every load
         case and validated leave-one-payload-out (:mod:`optim.across_payload`).
+    closed_loop
+        Run every fitted model (the primary and each compared one) in the closed loop of each
+        load case and report how it behaves there (``docs/closed-loop.md``); runs without the
+        loop's inputs are listed in the warnings, never a failed fit.
+    loop_mode
+        The closed loop's input mode (:data:`model.closed_loop.MODES`, ``"tyre-forces"``).
+    objective
+        ``"equation-error"``: the model scored on the recorded motion (least squares).
+        ``"output-error"``: then a swarm over the coefficients on the closed-loop cost, seeded
+        with the equation-error optimum and never worse in the loop than it
+        (:mod:`optim.output_error`); the reported coefficients are its.
+    output_error_speed_weight
+        Weight of the speed error in the output-error cost, N per m/s (0: F_xh alone).
     """
 
     model: str = DEFAULT_MODEL
@@ -200,6 +214,10 @@ class FitOptions:
     method: str = "auto"
     search_space: str = "whitened"
     payload_model: str = "per-load-case"
+    closed_loop: bool = True
+    loop_mode: str = "tyre-forces"
+    objective: str = "equation-error"
+    output_error_speed_weight: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe settings (for the report, and to store a request; see :meth:`from_dict`)."""
@@ -226,6 +244,10 @@ class FitOptions:
             "method": self.method,
             "search_space": self.search_space,
             "payload_model": self.payload_model,
+            "closed_loop": self.closed_loop,
+            "loop_mode": self.loop_mode,
+            "objective": self.objective,
+            "output_error_speed_weight": float(self.output_error_speed_weight),
             "pso_constants": dict(pso.CLERC),
             "bh_strategy": "intermediate",
         }
@@ -331,6 +353,21 @@ def _check_settings(options: FitOptions) -> None:
     if options.search_space not in ("whitened", "box"):
         raise bad("search_space",
                   f"unknown search_space {options.search_space!r}; expected whitened or box")
+    if not isinstance(options.closed_loop, bool):
+        raise bad("closed_loop", f"closed_loop must be true or false, got {options.closed_loop!r}")
+    if options.objective not in OBJECTIVES:
+        raise bad("objective", f"unknown objective {options.objective!r}; expected "
+                  f"{' or '.join(OBJECTIVES)}")
+    if options.loop_mode not in LOOP_MODES:
+        raise bad("loop_mode", f"unknown loop_mode {options.loop_mode!r}; expected "
+                  f"{' or '.join(LOOP_MODES)}")
+    sw = options.output_error_speed_weight
+    if not (isinstance(sw, int | float) and np.isfinite(sw) and 0 <= sw <= PARAM_MAGNITUDE_LIMIT):
+        raise bad("output_error_speed_weight", "output_error_speed_weight must be a finite number "
+                  f"from 0 to {PARAM_MAGNITUDE_LIMIT:g} N per m/s, got {sw!r}")
+    if options.objective == "output-error" and not options.closed_loop:
+        raise bad("closed_loop", "objective 'output-error' fits in the closed loop: it cannot be "
+                  "combined with closed_loop false")
     if options.window_s is not None:
         w = tuple(options.window_s)
         if len(w) != 2:
@@ -472,6 +509,12 @@ def check(options: FitOptions, runs: Sequence[RunMeta]) -> HitchModel:
     _check_roles(runs, [model, *compared])
     return model
 
+
+OBJECTIVES = ("equation-error", "output-error")
+"""The values of :attr:`FitOptions.objective`."""
+
+LOOP_MODES = CLOSED_LOOP_MODES
+"""The values of :attr:`FitOptions.loop_mode`: the input modes the closed loop implements."""
 
 PAYLOAD_MODELS = ("per-load-case", "linear")
 """The values of :attr:`FitOptions.payload_model`."""

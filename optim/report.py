@@ -567,7 +567,8 @@ TIMING_LABELS = {
     "reading": "reading the run files", "statistics": "per-run statistics (samples)",
     "swarms": "particle swarms", "polish": "polish, oracle, standard errors",
     "metrics": "per-run scores (samples)", "cross_validation": "cross-validation (rest)",
-    "comparison": "compared models (rest)", "writing": "plots and analysis",
+    "comparison": "compared models (rest)", "closed_loop": "closed loop",
+    "output_error": "output-error fit (closed-loop swarm)", "writing": "plots and analysis",
     "other": "other", "total": "total",
 }
 """What each stage of :mod:`optim.timings` is called in the report's table."""

@@ -97,6 +97,12 @@ class PerRunMetrics:
         Samples scored.
     weight
         The run's weight in the objective.
+    closed_loop
+        The fitted model in the closed loop on this run (:mod:`optim.closed_loop_metrics`):
+        ``fx_nrmse_pct``, ``speed_rmse_mps``, ``stop_distance_error_m`` (``None`` when the loop
+        or the record does not stop), ``stable``, and for an unstable loop its ``reason`` and
+        ``unstable_at_s`` (the scores then ``None``); ``None`` when the run was not looped (no
+        tyre forces, a model the loop does not support, the closed loop turned off).
     """
 
     name: str
@@ -110,6 +116,7 @@ class PerRunMetrics:
     max_abs_error_N: float
     n_samples: int = 0
     weight: float = 1.0
+    closed_loop: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return json_safe(dataclasses.asdict(self))
@@ -128,6 +135,7 @@ class PerRunMetrics:
             max_abs_error_N=_nan_if_none(d["max_abs_error_N"]),
             n_samples=int(d.get("n_samples", 0)),
             weight=float(d.get("weight", 1.0)),
+            closed_loop=None if d.get("closed_loop") is None else dict(d["closed_loop"]),
         )
 
 
@@ -406,6 +414,23 @@ class LoadCaseFit:
         Where this load case was fitted: ``{"backend": "local" | "dask", "worker": ...}``, the
         worker being the local process id or the Dask worker's address, as a string (``None``
         when the caller did not say, as for the engine called directly).
+    closed_loop
+        The fitted coefficients in the closed loop of this load case (``None`` with the closed
+        loop turned off): ``model``, ``mode``, ``available``, ``reason`` (why not, when not
+        available), ``summary`` (runs looped, stable, unstable, without inputs; mean and largest
+        F_xh NRMSE, speed RMSE and absolute stopping-distance error), ``without_inputs`` (run ->
+        the missing channel); the per-run scores are in ``per_run[i].closed_loop``.
+    output_error
+        The output-error fit (fit option ``objective="output-error"``; ``None`` otherwise):
+        ``available`` and ``reason``, ``iterations``, ``evaluations``, ``rejected`` (reason ->
+        particle evaluations rejected for an unstable loop), ``cost_equation_error`` and
+        ``cost_output_error`` (closed-loop cost, N, of the equation-error coefficients and of
+        the reported ones; ``None`` for an unstable loop), ``improvement_pct``, ``improved``,
+        ``equation_error_parameters``, ``equation_error_cost_rms_N`` (their open-loop cost),
+        ``runs``, ``speed_weight_N_per_mps``, ``history``, ``bounds``, ``elapsed_s``, ``loop_s``.
+        ``parameters``, ``cost_rms_N`` and ``per_run`` are then the output-error coefficients'
+        (open-loop scores), while ``std_errors``, ``oracle_*``, ``polish``, ``pso`` and
+        ``cross_validation`` stay the equation-error fit's.
     """
 
     payload_kg: float | None
@@ -438,6 +463,8 @@ class LoadCaseFit:
     certificate: dict[str, Any] | None = None
     timings: dict[str, float] = field(default_factory=dict)
     executor: dict[str, str] | None = None
+    closed_loop: dict[str, Any] | None = None
+    output_error: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -488,6 +515,8 @@ class LoadCaseFit:
             timings={k: float(v) for k, v in d.get("timings", {}).items()},
             executor=(None if d.get("executor") is None
                       else {str(k): str(v) for k, v in d["executor"].items()}),
+            closed_loop=None if d.get("closed_loop") is None else dict(d["closed_loop"]),
+            output_error=None if d.get("output_error") is None else dict(d["output_error"]),
         )
 
     def per_run_by_name(self) -> dict[str, PerRunMetrics]:
@@ -520,6 +549,11 @@ class ModelComparison:
         Compared model name -> the options it was built with (``get_model(name, **options)``
         rebuilds it): the primary's when it takes them, else its defaults. Plots predict with
         these rather than guessing.
+    closed_loop
+        Model name (the primary included) -> its fitted coefficients in the closed loop of this
+        load case: ``available``, ``reason``, ``summary`` and ``per_run`` (run name -> scores as
+        :attr:`PerRunMetrics.closed_loop`, ``None`` for a run not looped); empty with the
+        closed loop turned off.
     """
 
     payload_kg: float | None
@@ -530,6 +564,7 @@ class ModelComparison:
     nrmse_pct: dict[str, dict[str, float]] = field(default_factory=dict)
     rms_error_pct: dict[str, dict[str, float]] = field(default_factory=dict)
     model_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    closed_loop: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return json_safe(dataclasses.asdict(self))
@@ -548,6 +583,7 @@ class ModelComparison:
             nrmse_pct=nested(d.get("nrmse_pct", {})),
             rms_error_pct=nested(d.get("rms_error_pct", {})),
             model_options={k: dict(v) for k, v in d.get("model_options", {}).items()},
+            closed_loop={k: dict(v) for k, v in (d.get("closed_loop") or {}).items()},
         )
 
 

@@ -18,6 +18,12 @@ excludes the stages nested in it, so the stages of a record add up to its total 
 ``cross_validation``, ``comparison``
     The rest of the leave-one-speed-out folds and of the compared models (setting them up,
     scoring the held-out runs), without their swarms, polish and statistics.
+``closed_loop``
+    The closed loop of every fitted model (primary and compared) on the load case's runs, and
+    its scores (:mod:`optim.closed_loop_metrics`), outside any swarm.
+``output_error``
+    The output-error swarm on the closed-loop cost (:mod:`optim.output_error`; fit option
+    ``objective="output-error"``), and the open-loop scores of its coefficients.
 ``writing``
     Writing the report's files (:func:`optim.report.write_report`; ``report.json`` is written
     last and cannot time itself).
@@ -34,7 +40,7 @@ from contextlib import contextmanager
 __all__ = ["STAGES", "Stopwatch", "add_up"]
 
 STAGES = ("reading", "statistics", "swarms", "polish", "metrics", "cross_validation",
-          "comparison", "writing")
+          "comparison", "closed_loop", "output_error", "writing")
 """The stages, in the order the report shows them (then ``other`` and ``total``)."""
 
 
