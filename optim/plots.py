@@ -17,6 +17,9 @@ deterministic, so a service can serve ``plots/{name}.png``:
                               speed per payload, with linear trends (thesis Figs. 3.5-3.7)
 ``load_transfer_<run>``       F_zh, trailer axle load (measured and from the equations) and
                               the load transfer of one run over time
+``closed_loop_<payload>kg``   measured and closed-loop F_xh and tractor speed of every run of a
+                              load case that has the loop's inputs (the fitted model in place of
+                              the semitrailer, ``docs/closed-loop.md``)
 ============================  =================================================================
 
 ``<run>`` is the run name with every character outside ``A-Z a-z 0-9 . _ -`` replaced by ``_``
@@ -84,6 +87,8 @@ __all__ = [
     "PlotDataError",
     "coefficients_figure",
     "convergence_figure",
+    "closed_loop_figure",
+    "closed_loop_plot_name",
     "convergence_plot_name",
     "draw_plot",
     "figure_bytes",
@@ -144,6 +149,10 @@ def fit_plot_name(run_name: str) -> str:
 
 def convergence_plot_name(payload_kg: float | None) -> str:
     return f"convergence_{payload_slug(payload_kg)}"
+
+
+def closed_loop_plot_name(payload_kg: float | None) -> str:
+    return f"closed_loop_{payload_slug(payload_kg)}"
 
 
 def load_transfer_plot_name(run_name: str) -> str:
@@ -215,6 +224,50 @@ def fit_figure(
             ax.axvline(onset_s, color="grey", lw=0.8, ls=":")
     top.legend(loc="best", fontsize="small")
     top.set_title(title, y=1.0)  # an explicit y skips re-measuring the axes for it
+    return fig
+
+
+def closed_loop_figure(runs: Sequence[Mapping[str, Any]], *, title: str = "",
+                       reuse: Figure | None = None) -> Figure:
+    """Measured (solid) and closed-loop (dashed) F_xh and tractor speed of several runs.
+
+    Parameters
+    ----------
+    runs
+        Per run: ``name``, ``time_s``, ``measured_N``, ``loop_N``, ``measured_mps``,
+        ``loop_mps`` (the loop's series may be ``None`` for an unstable loop, drawn up to where
+        it left the plausible range: ``unstable_at_s``).
+    reuse
+        As :func:`fit_figure`.
+    """
+    axes = reused(reuse, "closed_loop")
+    if axes is None:
+        fig = new_figure(8.0, 6.0)
+        axes = grid(fig, 2, 1, left_in=0.95, top_in=0.35, hgap_in=0.15, sharex=True)
+        pin_axis_labels(fig, axes)
+        mark_reusable(fig, "closed_loop", axes)
+        for ax in axes:
+            ax.grid(True, lw=0.3)
+        axes[0].set_ylabel("F_xh (kN)")
+        axes[1].set_ylabel("tractor speed (m/s)")
+        axes[1].set_xlabel("time (s)")
+    else:
+        fig = reuse
+    top, bottom = axes
+    for i, r in enumerate(runs):
+        color = f"C{i % 10}"
+        t = np.asarray(r["time_s"])
+        cols = pixel_columns(fig, top, t)
+        end = r.get("unstable_at_s")
+        keep = np.ones(t.size, bool) if end is None else t <= end
+        top.plot(*cols.reduce(np.asarray(r["measured_N"]) / 1e3), color=color, lw=1.4,
+                 label=f"{r['name']} measured")
+        bottom.plot(*cols.reduce(np.asarray(r["measured_mps"])), color=color, lw=1.4)
+        top.plot(t[keep], np.asarray(r["loop_N"])[keep] / 1e3, color=color, lw=1.0, ls="--",
+                 label=f"{r['name']} closed loop" + ("" if end is None else " (unstable)"))
+        bottom.plot(t[keep], np.asarray(r["loop_mps"])[keep], color=color, lw=1.0, ls="--")
+    top.legend(loc="best", fontsize="x-small", ncol=2)
+    top.set_title(title, y=1.0)
     return fig
 
 
@@ -517,7 +570,8 @@ class PlotData:
         return len(self._plots)
 
     def kind(self, name: str) -> str:
-        """``fit``, ``convergence``, ``coefficients``, ``peaks_vs_speed`` or ``load_transfer``."""
+        """``fit``, ``convergence``, ``coefficients``, ``peaks_vs_speed``, ``load_transfer`` or
+        ``closed_loop``."""
         return self._plot(name).kind
 
     def _plot(self, name: str) -> _Plot:
@@ -679,6 +733,10 @@ def _fit_plots(report, runs: Sequence[Run]) -> dict[str, _Plot]:
                 "title": f"{name} ({_payload_label(lc.payload_kg)}){subtitle}",
                 "model": lc.model, "others": others, "onset_s": run.brake_onset_s,
             }, arrays)
+        loop = _closed_loop_plot(lc, [by_name[n] for n in lc.runs if n in by_name],
+                                 report.settings)
+        if loop is not None:
+            plots[_unique(closed_loop_plot_name(lc.payload_kg), used)] = loop
         if lc.pso.history:
             plots[_unique(convergence_plot_name(lc.payload_kg), used)] = _Plot("convergence", {
                 "title": f"PSO convergence, {lc.model}, {_payload_label(lc.payload_kg)}",
@@ -695,6 +753,38 @@ def _fit_plots(report, runs: Sequence[Run]) -> dict[str, _Plot]:
                            for lc in report.load_cases],
         }, {})
     return plots
+
+
+def _closed_loop_plot(lc, runs: Sequence[Run], settings: Mapping) -> _Plot | None:
+    """The load case's closed-loop plot: its fitted coefficients' loop run again (one particle
+    over the runs with the loop's inputs), ``None`` when the report has no closed loop."""
+    from optim.closed_loop_metrics import evaluate_closed_loop
+
+    if not runs or not (lc.closed_loop or {}).get("available"):
+        return None
+    try:
+        model = get_model(lc.model, **dict(lc.model_options or {}))
+        theta = np.array([lc.parameters[n] for n in model.param_names], dtype=float)
+    except (KeyError, ValueError):
+        return None
+    ev = evaluate_closed_loop(model, theta, runs, mode=lc.closed_loop.get("mode", "tyre-forces"))
+    if ev.result is None:
+        return None
+    res, inp = ev.result, ev.result.inputs
+    arrays: dict[str, np.ndarray] = {}
+    entries = []
+    for i, name in enumerate(inp.names):
+        n = int(inp.n_samples[i])
+        run = next(r for r in runs if r.name == name)
+        arrays.update({f"time_s_{i}": run.time_s, f"measured_N_{i}": run.hitch_fx_N,
+                       f"loop_N_{i}": res.hitch_fx_N[0, i, :n].copy(),
+                       f"measured_mps_{i}": run.speed_mps,
+                       f"loop_mps_{i}": res.speed_mps[0, i, :n].copy()})
+        at = float(res.unstable_at_s[0, i])
+        entries.append({"name": name, "unstable_at_s": None if math.isnan(at) else at})
+    return _Plot("closed_loop", {
+        "title": f"closed loop, {lc.model}, {_payload_label(lc.payload_kg)}",
+        "runs": entries}, arrays)
 
 
 _LOAD_TRANSFER_SERIES = ("time_s", "hitch_fz_model_N", "hitch_fz_measured_N",
@@ -780,7 +870,15 @@ def _draw_load_transfer(plot: _Plot, reuse: Figure | None) -> Figure:
     return load_transfer_figure(SimpleNamespace(**plot.args, **series), reuse=reuse)
 
 
-_DRAWERS = {"fit": _draw_fit, "convergence": _draw_convergence,
+def _draw_closed_loop(plot: _Plot, reuse: Figure | None) -> Figure:
+    a = plot.arrays
+    runs = [{**e, **{k: a[f"{k}_{i}"] for k in ("time_s", "measured_N", "loop_N",
+                                                 "measured_mps", "loop_mps")}}
+            for i, e in enumerate(plot.args["runs"])]
+    return closed_loop_figure(runs, title=plot.args["title"], reuse=reuse)
+
+
+_DRAWERS = {"fit": _draw_fit, "closed_loop": _draw_closed_loop, "convergence": _draw_convergence,
             "coefficients": _draw_coefficients, "peaks_vs_speed": _draw_peaks_vs_speed,
             "load_transfer": _draw_load_transfer}
 

@@ -56,6 +56,7 @@ from optim.timings import STAGES as TIMING_STAGES
 
 __all__ = [
     "across_payload_blocks",
+    "closed_loop_blocks",
     "across_payload_text",
     "fit_report",
     "load_case_blocks",
@@ -355,6 +356,98 @@ def _cross_validation(lc: LoadCaseFit) -> Table:
                  "llrrrr")
 
 
+def _loop_cell(d: Mapping[str, Any] | None, key: str, spec: str) -> str:
+    if d is None:
+        return "n/a"
+    if not d.get("stable"):
+        return "unstable"
+    v = d.get(key)
+    return "n/a" if v is None else format(v, spec)
+
+
+def _summary_cell(sm: Mapping[str, Any] | None, key: str, spec: str) -> str:
+    v = None if sm is None else sm.get(key)
+    return "n/a" if v is None else format(v, spec)
+
+
+def closed_loop_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *,
+                       level: int = 3) -> list[Block]:
+    """The closed-loop section of one load case: how the fitted coefficients (and the compared
+    models') behave when the model replaces the semitrailer (``docs/closed-loop.md``), and the
+    output-error fit when there is one."""
+    cl = lc.closed_loop
+    blocks: list[Block] = []
+    if cl is None and lc.output_error is None:
+        return blocks
+    blocks.append(Heading(level, "Closed loop"))
+    if cl is not None:
+        if not cl.get("available"):
+            blocks.append(Paragraph(f"Closed loop of {lc.model} not available: {cl.get('reason')}."))
+        else:
+            blocks.append(Paragraph(
+                f"The fitted model in place of the semitrailer, mode {cl.get('mode')}: the "
+                "tractor driven by its recorded tyre forces and the model's coupling force, "
+                "simulated and compared with the record. Stopping-distance errors are loop minus "
+                "record, from brake onset (n/a: the loop or the record does not stop)."))
+            rows = []
+            for p in lc.per_run:
+                d = p.closed_loop
+                why = "" if d is None else (
+                    "" if d.get("stable") else f"{d.get('reason')}" + (
+                        f" at {d['unstable_at_s']:.3g} s" if d.get("unstable_at_s") is not None
+                        else ""))
+                if d is None:
+                    why = cl.get("without_inputs", {}).get(p.name, "not looped")
+                rows.append((p.name, _loop_cell(d, "fx_nrmse_pct", ".2f"),
+                             _loop_cell(d, "speed_rmse_mps", ".3f"),
+                             _loop_cell(d, "stop_distance_error_m", "+.2f"), why))
+            blocks.append(Table(("run", "F_xh NRMSE (%)", "speed RMSE (m/s)",
+                                 "stop distance error (m)", "unstable / not looped"),
+                                tuple(rows), "lrrrl"))
+    if comp is not None and comp.closed_loop:
+        rows = []
+        for name, d in comp.closed_loop.items():
+            sm = d.get("summary")
+            rows.append((name, "yes" if d.get("available") else f"no: {d.get('reason')}",
+                         _summary_cell(sm, "stable", "d") + " / " + _summary_cell(sm, "runs", "d"),
+                         _summary_cell(sm, "fx_nrmse_pct_mean", ".2f"),
+                         _summary_cell(sm, "speed_rmse_mps_mean", ".3f"),
+                         _summary_cell(sm, "stop_distance_error_m_max_abs", ".2f")))
+        blocks += [Paragraph("Per model, over the load case's looped runs (means; the largest "
+                             "absolute stopping-distance error):"),
+                   Table(("model", "available", "stable / runs", "mean F_xh NRMSE (%)",
+                          "mean speed RMSE (m/s)", "max |stop error| (m)"), tuple(rows),
+                         "llrrrr")]
+    oe = lc.output_error
+    if oe is not None:
+        blocks.append(Heading(level + 1, "Output-error fit"))
+        if not oe.get("available"):
+            blocks.append(Paragraph(f"Not possible: {oe.get('reason')}; the coefficients are "
+                                    "the equation-error ones."))
+        else:
+            rejected = ", ".join(f"{k}: {v}" for k, v in (oe.get("rejected") or {}).items())
+            blocks.append(Paragraph(
+                "A swarm over the coefficients on the closed-loop cost (RMS of F_xh in the loop"
+                + (f", plus {oe.get('speed_weight_N_per_mps'):g} N per m/s of speed error"
+                   if oe.get("speed_weight_N_per_mps") else "")
+                + "), seeded with the equation-error optimum. The coefficients above are "
+                + ("its best." if oe.get("improved") else
+                   "the equation-error ones: the swarm did not beat them in the loop.")))
+            blocks.append(Table(("", "value"), (
+                ("closed-loop cost, equation-error coefficients (N)",
+                 fmt_sci(oe.get("cost_equation_error"))),
+                ("closed-loop cost, reported coefficients (N)", fmt_sci(oe.get("cost_output_error"))),
+                ("improvement in the loop (%)", fmt_pct(oe.get("improvement_pct"))),
+                ("open-loop cost, equation-error coefficients (N)",
+                 fmt_sci(oe.get("equation_error_cost_rms_N"))),
+                ("open-loop cost, reported coefficients (N)", fmt_sci(lc.cost_rms_N)),
+                ("iterations / particle evaluations",
+                 f"{oe.get('iterations')} / {oe.get('evaluations')}"),
+                ("rejected (unstable loop)", rejected or "none"),
+            ), "lr"))
+    return blocks
+
+
 def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, level: int = 2,
                      plots: Mapping[str, str] | None = None) -> list[Block]:
     """The report of one load case, in the manner of lmfit's ``fit_report``: its warnings, fit
@@ -399,6 +492,7 @@ def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, le
         t = _comparison_runs_table(lc, comp)
         if t is not None:
             blocks += [Heading(level + 1, "Models compared per run"), t]
+    blocks += closed_loop_blocks(lc, comp, level=level + 1)
     images = []
     for name in lc.runs:
         plot = plotting.fit_plot_name(name)
@@ -407,6 +501,10 @@ def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, le
     conv = plotting.convergence_plot_name(lc.payload_kg)
     if conv in plots:
         images.append(Image(conv, plots[conv], f"PSO convergence, {fmt_payload(lc.payload_kg)}"))
+    loop = plotting.closed_loop_plot_name(lc.payload_kg)
+    if loop in plots:
+        images.append(Image(loop, plots[loop], "measured and closed-loop F_xh and speed, "
+                            f"{fmt_payload(lc.payload_kg)}"))
     if images:
         blocks += [Heading(level + 1, "Plots"), *images]
     return blocks
