@@ -93,6 +93,10 @@ def fit_options_from_request(request: Mapping[str, Any], run_names: Mapping[str,
     kw["single_group"] = bool(request.get("single_group", False))
     kw["cross_validate"] = bool(request.get("cross_validate", True))
     kw["payload_model"] = str(request.get("payload_model", "per-load-case"))
+    kw["closed_loop"] = bool(request.get("closed_loop", True))
+    kw["loop_mode"] = str(request.get("loop_mode") or "tyre-forces")
+    kw["objective"] = str(request.get("objective") or "equation-error")
+    kw["output_error_speed_weight"] = float(request.get("output_error_speed_weight") or 0.0)
     if time_budget_s is not None:
         kw["time_budget_s"] = float(time_budget_s)
     return FitOptions(**kw)

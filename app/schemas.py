@@ -178,6 +178,22 @@ class FitRequest(_Strict):
         "payloads whose every coefficient is a line in the semitrailer mass (tare + payload), "
         "fitted over all load cases and validated leave-one-payload-out; predictions of runs "
         "at payloads not fitted use it.")
+    closed_loop: bool = Field(True, description="Run every fitted model (primary and compared) "
+                              "in the closed loop of each load case, the model in place of the "
+                              "semitrailer, and report how it behaves there (per run and per "
+                              "load case); runs without the tractor's tyre forces are listed in "
+                              "the warnings.")
+    loop_mode: Literal["tyre-forces"] = Field(
+        "tyre-forces", description="The closed loop's input mode: `tyre-forces`, the tractor "
+        "driven by its recorded tyre longitudinal forces.")
+    objective: Literal["equation-error", "output-error"] = Field(
+        "equation-error", description="`equation-error`: the model scored on the recorded "
+        "motion (least squares). `output-error`: then a particle swarm over the coefficients on "
+        "the closed-loop cost (RMS of F_xh in the loop), seeded with the equation-error "
+        "optimum and never worse in the loop than it; the reported coefficients are its.")
+    output_error_speed_weight: float = Field(
+        0.0, ge=0, le=1e9, description="Weight of the tractor speed's error in the "
+        "output-error cost, N per m/s (0: F_xh alone).")
 
     @field_validator("run_ids")
     @classmethod

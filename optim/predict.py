@@ -15,6 +15,11 @@ for the runs the fit was fitted on they are computed along the same path as the 
 equal the report's ``per_run`` entries exactly: the same prediction
 (:meth:`~model.hitch.HitchModel.predict_inputs`, with a lag's step kernel as long as the longest
 run of the load case, as the fit's simulator makes it), the same window, the same run weight.
+
+A run with the closed loop's inputs (the tractor's tyre forces, and a measured F_xh to compare
+with) also gets the coefficients' closed-loop scores on it (:mod:`optim.closed_loop_metrics`,
+in the report's ``loop_mode``); a run without them gets ``closed_loop`` ``None`` and a warning
+saying why.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from model.hitch.across_payload import AcrossPayloadModel
 from model.run import DEFAULT_CHANNELS, Run
 from model.vehicle import semitrailer_mass_kg
 from optim import metrics
+from optim.closed_loop_metrics import evaluate_closed_loop
 from optim.options import FitRequestError
 from optim.result import FitReport, LoadCaseFit, PerRunMetrics
 
@@ -109,6 +115,11 @@ class RunPrediction:
         The fit's window (relative to brake onset), ``None`` for whole runs.
     warnings
         What the caller should know about this prediction.
+    closed_loop
+        The coefficients in the closed loop on this run (the report's ``per_run[].closed_loop``
+        scores: ``fx_nrmse_pct``, ``speed_rmse_mps``, ``stop_distance_error_m``, ``stable``, and
+        ``reason``, ``unstable_at_s`` when unstable); ``None`` when the run lacks the loop's
+        inputs or the model is not supported in the loop (a warning says which).
     """
 
     name: str
@@ -125,6 +136,7 @@ class RunPrediction:
     window_s: tuple[float | None, float | None] | None
     warnings: list[str] = field(default_factory=list)
     predicted_by: str = "load-case"
+    closed_loop: dict[str, Any] | None = None
 
     @property
     def residual_N(self) -> np.ndarray | None:
@@ -147,6 +159,7 @@ class RunPrediction:
             "n_samples": int(self.time_s.size),
             "window_s": None if self.window_s is None else list(self.window_s),
             "metrics": None if self.metrics is None else self.metrics.to_dict(),
+            "closed_loop": self.closed_loop,
             "warnings": list(self.warnings),
         }
         if series:
@@ -217,6 +230,7 @@ class FittedModel:
         self.weights: dict[str, float] = {str(k): float(v)
                                           for k, v in (settings.get("weights") or {}).items()}
         self._inputs = {str(i.get("name")): i for i in self.report.inputs}
+        self.loop_mode = str(settings.get("loop_mode") or "tyre-forces")
         self.across_model: AcrossPayloadModel | None = None
         if self.report.across_payload is not None:
             self.across_model = AcrossPayloadModel(self.model)
@@ -359,6 +373,18 @@ class FittedModel:
                                 "sample of this run: no scores")
         else:
             warnings.append("the run has no measured F_xh: no scores")
+        loop = None
+        if measured is not None:
+            # the base model with the coefficients used (on their lines for the model across
+            # payloads): the tractor in the loop is this run's
+            theta_loop = np.array([parameters[n] for n in self.model.param_names])
+            ev = evaluate_closed_loop(self.model, theta_loop, [run], mode=self.loop_mode)
+            loop = ev.per_run.get(run.name)
+            if not ev.available:
+                warnings.append("no closed-loop scores: "
+                                + (ev.without_inputs.get(run.name) or ev.reason or "not looped"))
+        else:
+            warnings.append("the run has no measured F_xh: no closed-loop scores")
         return RunPrediction(
             name=run.name, payload_kg=run.payload_kg, speed_kmh=run.speed_kmh,
             load_case_payload_kg=None if across else lc.payload_kg,
@@ -367,7 +393,7 @@ class FittedModel:
             fitted=fitted, parameters=parameters, time_s=np.asarray(run.time_s),
             measured_N=None if measured is None else np.asarray(measured),
             predicted_N=predicted, metrics=scores, window_s=self.window_s, warnings=warnings,
-            predicted_by="across-payload" if across else "load-case")
+            predicted_by="across-payload" if across else "load-case", closed_loop=loop)
 
     def predict(self, runs: Sequence[Run]) -> list[RunPrediction]:
         """:meth:`predict_run` of each run; every run is checked before any is predicted."""

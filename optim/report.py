@@ -57,6 +57,7 @@ from optim.timings import STAGES as TIMING_STAGES
 __all__ = [
     "across_payload_blocks",
     "closed_loop_blocks",
+    "closed_loop_text",
     "across_payload_text",
     "fit_report",
     "load_case_blocks",
@@ -508,6 +509,35 @@ def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, le
     if images:
         blocks += [Heading(level + 1, "Plots"), *images]
     return blocks
+
+
+def closed_loop_text(report: FitReport) -> str:
+    """One line per load case on the fitted model in the closed loop (and the output-error
+    fit's costs), for the command line; empty when the report has no closed loop."""
+    lines = []
+    for lc in report.load_cases:
+        cl, oe = lc.closed_loop, lc.output_error
+        if cl is None and oe is None:
+            continue
+        where = fmt_payload(lc.payload_kg) if lc.payload_kg is not None else "all runs"
+        if cl is not None and not cl.get("available"):
+            text = f"not available: {cl.get('reason')}"
+        elif cl is not None:
+            sm = cl.get("summary") or {}
+            text = (f"stable {sm.get('stable')}/{sm.get('runs')} runs, mean F_xh NRMSE "
+                    f"{_summary_cell(sm, 'fx_nrmse_pct_mean', '.2f')} %, mean speed RMSE "
+                    f"{_summary_cell(sm, 'speed_rmse_mps_mean', '.3f')} m/s, max |stop error| "
+                    f"{_summary_cell(sm, 'stop_distance_error_m_max_abs', '.2f')} m")
+        else:
+            text = "off"
+        if oe is not None and oe.get("available"):
+            text += (f"; output-error cost {fmt_sci(oe.get('cost_output_error'))} N against "
+                     f"{fmt_sci(oe.get('cost_equation_error'))} N equation-error"
+                     + ("" if oe.get("improved") else " (equation-error kept)"))
+        elif oe is not None:
+            text += f"; output-error fit not possible: {oe.get('reason')}"
+        lines.append(f"closed loop {where}: {text}")
+    return "".join(f"{line}\n" for line in lines)
 
 
 def fit_report(lc: LoadCaseFit, comp: ModelComparison | None = None) -> str:

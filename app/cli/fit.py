@@ -19,7 +19,13 @@ from app.cli._terminal import progress_bar
 from app.cli._zips import is_zip_path, zip_runs
 from model.errors import RunFormatError
 from model.run import ROLE_QUANTITIES, Run
-from optim.options import DEFAULT_MODEL, FitRequestError, RunMeta, check_run_names
+from optim.options import (
+    DEFAULT_MODEL,
+    LOOP_MODES,
+    FitRequestError,
+    RunMeta,
+    check_run_names,
+)
 
 HELP = "fit a hitch model to runs and write report.json/.md/.html, runs.csv and plots"
 
@@ -220,6 +226,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default="per-load-case",
                         help="linear: also one model across payloads, every coefficient a line "
                         "in the semitrailer mass (predicts payloads not fitted)")
+    parser.add_argument("--objective", choices=("equation-error", "output-error"),
+                        default="equation-error",
+                        help="output-error: after the least-squares fit, a swarm over the "
+                        "coefficients on the closed-loop cost (F_xh with the model in place of "
+                        "the semitrailer), seeded with the least-squares optimum and never "
+                        "worse in the loop (default equation-error)")
+    parser.add_argument("--output-error-speed-weight", type=float_arg, metavar="N_PER_MPS",
+                        default=0.0,
+                        help="weight of the tractor speed's error in the output-error cost, N "
+                        "per m/s (default 0: F_xh alone)")
+    parser.add_argument("--no-closed-loop", action="store_true",
+                        help="do not run the fitted models in the closed loop (no closed-loop "
+                        "metrics in the report)")
+    parser.add_argument("--loop-mode", choices=LOOP_MODES, default="tyre-forces",
+                        help="input mode of the closed loop (default tyre-forces: the tractor "
+                        "driven by its recorded tyre forces)")
     parser.add_argument("--time-budget", type=float_arg, metavar="S",
                         help="wall-time budget of the whole job: load cases, restarts, compared models, cross-validation (s)")
     parser.add_argument("--plots", type=plot_formats_arg, metavar="FORMATS",
@@ -252,6 +274,10 @@ def _fit_options(args: argparse.Namespace):
     kw["single_group"] = args.single_group
     kw["cross_validate"] = not args.no_cross_validation
     kw["payload_model"] = args.payload_model
+    kw["objective"] = args.objective
+    kw["output_error_speed_weight"] = args.output_error_speed_weight
+    kw["closed_loop"] = not args.no_closed_loop
+    kw["loop_mode"] = args.loop_mode
     if args.time_budget is not None:
         kw["time_budget_s"] = args.time_budget
     return FitOptions(**kw)
@@ -300,7 +326,7 @@ def _dispatch(args: argparse.Namespace, runs: list[Run], options, callback):
 
 def run(args: argparse.Namespace) -> int:
     from optim.options import check
-    from optim.report import across_payload_text, table3_text, write_report
+    from optim.report import across_payload_text, closed_loop_text, table3_text, write_report
     from optim.result import FitInputError
 
     if args.no_plots and args.plots is not None:
@@ -331,6 +357,7 @@ def run(args: argparse.Namespace) -> int:
         return write_error("fit", exc, args.out)
     sys.stdout.write(table3_text(report))
     sys.stdout.write(across_payload_text(report))
+    sys.stdout.write(closed_loop_text(report))
     print(f"\nwrote report.json, report.md, report.html, runs.csv and {plots_written(written)} "
           f"plots to {args.out}")
     return 0
