@@ -380,6 +380,8 @@ class FittedModel:
             theta_loop = np.array([parameters[n] for n in self.model.param_names])
             ev = evaluate_closed_loop(self.model, theta_loop, [run], mode=self.loop_mode)
             loop = ev.per_run.get(run.name)
+            if scores is not None:
+                scores.closed_loop = loop  # as the report's per_run entry carries it
             if not ev.available:
                 warnings.append("no closed-loop scores: "
                                 + (ev.without_inputs.get(run.name) or ev.reason or "not looped"))
