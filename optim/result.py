@@ -812,7 +812,8 @@ class FitProgress:
     elapsed_s
         Since the fit began.
     stage
-        ``"fit"``, ``"compare"`` or ``"cross-validation"``; ``"done"`` in the one final call
+        ``"fit"``, ``"compare"``, ``"cross-validation"`` or ``"output-error"`` (the closed-loop
+        swarm of ``objective="output-error"``); ``"done"`` in the one final call
         after the whole job, whose ``fraction`` is exactly 1 (the fraction never decreases).
     """
 

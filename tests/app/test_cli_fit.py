@@ -300,4 +300,8 @@ def test_fit_on_the_reference_dataset(reference_dir, tmp_path):
     trends = [t for t in d["load_transfer"]["trends"] if t["quantity"] == "rms_hitch_fx_N"]
     assert len(trends) == 3 and all(t["slope_per_kmh"] > 0 for t in trends)
     pngs = sorted(p.stem for p in (out / "plots").glob("*.png"))
-    assert len(pngs) == 9 + 3 + 1 + 1 + 9
+    # fits, convergences, closed loops, coefficients, peaks vs speed, load transfers
+    assert len(pngs) == 9 + 3 + 3 + 1 + 1 + 9
+    assert [p for p in pngs if p.startswith("closed_loop_")] == [
+        "closed_loop_10000kg", "closed_loop_20000kg", "closed_loop_30000kg"]
+    assert all(p["closed_loop"]["stable"] for lc in d["load_cases"] for p in lc["per_run"])
