@@ -281,7 +281,7 @@ def _output_error(model: HitchModel, runs: Sequence[Run], options: FitOptions, s
         model, s.layout, s.theta, s.lower, s.upper, inputs, looped,
         particles=options.particles, iterations=options.iterations, seed=options.seed,
         ftol=options.ftol, stall_iterations=options.stall_iterations,
-        time_budget_s=slot.begin(), callback=lambda r, i, b: slot.on_iteration(r, i, b),
+        time_budget_s=slot.begin(), callback=slot.on_iteration,
         window_s=options.window_s, weights=options.weights,
         speed_weight=options.output_error_speed_weight)
     slot.finish(oe.swarm)

@@ -236,3 +236,14 @@ def test_predictions_carry_the_reports_closed_loop(report, runs):
     bare = fitted.predict([runs[0].replace(tyre_fx_N=None)])[0]
     assert bare.closed_loop is None
     assert any("no closed-loop scores" in w and "tyre_fx" in w for w in bare.warnings)
+
+
+def test_the_output_error_swarm_reports_progress_within_the_job(one_case):
+    seen = []
+    fit_runs(one_case, FitOptions(compare=("legacy",), objective="output-error", **QUICK),
+             callback=lambda p: seen.append((p.stage, p.fraction)))
+    stages = [s for s, _ in seen]
+    assert "output-error" in stages and stages[-1] == "done"
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert max(f for s, f in seen if s != "done") <= 1.0
