@@ -24,7 +24,7 @@ For each load case (the runs of one payload, all speeds together):
    scored per run and summarised (:mod:`optim.closed_loop_metrics`), unless ``closed_loop`` is
    off.
 
-A job is one unit per load case (steps 1-5 on its runs): :func:`plan_fit` decides the units,
+A job is one unit per load case (steps 1-7 on its runs): :func:`plan_fit` decides the units,
 :func:`fit_unit` runs one, :func:`assemble_report` puts their results together, so units can run
 in one process (:func:`fit_runs`) or spread over several. Steps 1-4 for one model and one set of
 runs are :func:`optim.solve.solve`; the time budget and
