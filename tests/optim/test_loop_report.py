@@ -247,3 +247,16 @@ def test_the_output_error_swarm_reports_progress_within_the_job(one_case):
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
     assert max(f for s, f in seen if s != "done") <= 1.0
+
+
+def test_an_unstable_loop_is_scored_none_with_its_reason_and_time(one_case, report):
+    model = get_model("velocity")
+    theta = _theta(model, report.load_case(10000.0).parameters)
+    theta[model.param_names.index("A23")] = -2e6
+    ev = evaluate_closed_loop(model, theta, one_case)
+    assert ev.available and ev.summary["unstable"] == len(one_case) and ev.summary["stable"] == 0
+    assert ev.summary["fx_nrmse_pct_mean"] is None
+    for d in ev.per_run.values():
+        assert d["stable"] is False and d["fx_nrmse_pct"] is None
+        assert d["reason"] in ("diverged", "no mass", "no convergence")
+        assert 0.0 <= d["unstable_at_s"] <= one_case[0].time_s[-1]
