@@ -1,6 +1,7 @@
 """``hitchfit predict REPORT_JSON RUN...``: a fit's model on runs, fitted or new.
 
-Prints one line per run with the report's per-run scores (over the fit's window); ``--json``
+Prints one line per run with the report's per-run scores (over the fit's window) and its
+closed-loop F_xh NRMSE and stopping-distance error (``n/a`` without the loop's inputs); ``--json``
 prints the predictions document instead (scores and series); ``--out DIR`` writes one CSV of the
 series per run (``time_s, measured_N, predicted_N, residual_N``) and ``predictions.json``.
 """
@@ -68,6 +69,15 @@ def _fmt(x, spec: str) -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _loop(d, key: str, width: int, spec: str) -> str:
+    """A closed-loop score for the table: ``unstable`` for an unstable loop, ``n/a`` without a
+    loop or a value."""
+    if d is not None and not d.get("stable"):
+        return format("unstable", f">{width}")
+    value = None if d is None else d.get(key)
+    return format("n/a" if value is None else format(value, spec), f">{width}")
+
+
 def run(args: argparse.Namespace) -> int:
     from optim.predict import FittedModel, ReportError, predictions_document
     from optim.result import FitInputError
@@ -95,14 +105,16 @@ def run(args: argparse.Namespace) -> int:
              if fitted.across_model is not None else "")
           + ("" if fitted.window_s is None else f"; scores over {fitted.window_s} s after brake onset"))
     print(f"{'run':<16} {'load case':>10} {'fitted':>6} {'RMS model N':>12} {'RMS meas. N':>12} "
-          f"{'NRMSE %':>8} {'R2':>8}")
+          f"{'NRMSE %':>8} {'R2':>8} {'loop NRMSE %':>12} {'loop stop err m':>15}")
     for p in predictions:
         m = p.metrics
         case = ("lines" if p.predicted_by == "across-payload" else "all"
                 if p.load_case_payload_kg is None else f"{p.load_case_payload_kg / 1e3:g} t")
         print(f"{p.name:<16} {case:>10} {'yes' if p.fitted else 'no':>6} "
               f"{_fmt(m and m.rms_model_N, '12.4g')} {_fmt(m and m.rms_reference_N, '12.4g')} "
-              f"{_fmt(m and m.nrmse_pct, '8.3f')} {_fmt(m and m.r2, '8.4f')}")
+              f"{_fmt(m and m.nrmse_pct, '8.3f')} {_fmt(m and m.r2, '8.4f')} "
+              f"{_loop(p.closed_loop, 'fx_nrmse_pct', 12, '.3f')} "
+              f"{_loop(p.closed_loop, 'stop_distance_error_m', 15, '+.3f')}")
         for w in p.warnings:
             print(f"  warning: {w}")
     if args.out is not None:

@@ -58,6 +58,11 @@ def test_cli_output_error_fit_end_to_end(generated, tmp_path):
     by_name = {p["name"]: p for p in lc["per_run"]}
     for p in doc["predictions"]:
         assert p["closed_loop"] == by_name[p["name"]]["closed_loop"]
+    proc = _hitchfit("predict", out / "report.json", generated)
+    assert proc.returncode == 0, proc.stderr
+    assert "loop NRMSE %" in proc.stdout
+    row = next(line for line in proc.stdout.splitlines() if line.startswith("BR10060"))
+    assert f"{by_name['BR10060']['closed_loop']['fx_nrmse_pct']:.3f}" in row
 
 
 def test_cli_refuses_a_bad_objective_and_speed_weight(generated, tmp_path):
