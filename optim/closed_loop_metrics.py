@@ -13,9 +13,12 @@ runs without the tractor's tyre forces, give "not available" with the reason, ne
 
 from __future__ import annotations
 
+import json
 import math
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -23,6 +26,7 @@ import numpy as np
 from model.closed_loop import LoopInputs, LoopResult, prepare_loop, simulate_loop
 from model.errors import RunFormatError
 from model.hitch import HitchModel
+from model.jsonsafe import json_safe
 from model.run import Run
 from optim.metrics import nrmse_pct, rmse
 
@@ -220,9 +224,27 @@ def loop_inputs(model: HitchModel, runs: Sequence[Run], *, mode: str = "tyre-for
     return prepare_loop(looped, model, mode=mode), looped, without, None
 
 
+_CACHE_SIZE = 8
+_cache: OrderedDict[tuple, tuple[tuple[Run, ...], LoopEvaluation]] = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def _cache_key(model: HitchModel, theta: np.ndarray, runs: Sequence[Run], mode: str) -> tuple:
+    options = json.dumps(json_safe(model.options()), sort_keys=True)
+    return (model.name, options, np.asarray(theta, dtype=np.float64).tobytes(), mode,
+            tuple(id(r) for r in runs))
+
+
+def _copy(ev: LoopEvaluation) -> LoopEvaluation:
+    """A copy whose dicts a caller may change (the trajectories are shared, read-only)."""
+    return replace(ev, per_run={k: None if v is None else dict(v) for k, v in ev.per_run.items()},
+                   without_inputs=dict(ev.without_inputs),
+                   summary=None if ev.summary is None else dict(ev.summary))
+
+
 def evaluate_closed_loop(model: HitchModel, theta: np.ndarray, runs: Sequence[Run], *,
                          mode: str = "tyre-forces", prepared: tuple | None = None,
-                         ) -> LoopEvaluation:
+                         remember: bool = True) -> LoopEvaluation:
     """The closed loop of ``theta`` (``(n_params,)``, model order) on ``runs``, scored.
 
     Parameters
@@ -235,6 +257,11 @@ def evaluate_closed_loop(model: HitchModel, theta: np.ndarray, runs: Sequence[Ru
         The loop's input mode (:data:`model.closed_loop.MODES`).
     prepared
         What :func:`loop_inputs` returned for these runs, to read them once.
+    remember
+        Keep the result for a later call with the same model, coefficients, mode and run
+        objects (the last few are kept in this process): a report's plots loop the fitted
+        coefficients again on the same runs (:mod:`optim.plots`), and a loop at 1 kHz is worth
+        not running twice. An entry holds its runs, so it matches only those very objects.
 
     Returns
     -------
@@ -242,6 +269,26 @@ def evaluate_closed_loop(model: HitchModel, theta: np.ndarray, runs: Sequence[Ru
         Never raises for a model or run the loop cannot take: ``available`` is then False with
         the reason.
     """
+    runs = list(runs)
+    key = _cache_key(model, theta, runs, mode)
+    with _cache_lock:
+        hit = _cache.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], runs, strict=True)):
+            _cache.move_to_end(key)
+            return _copy(hit[1])
+    ev = _evaluate(model, theta, runs, mode=mode, prepared=prepared)
+    if not remember:
+        return ev
+    with _cache_lock:
+        _cache[key] = (tuple(runs), ev)
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+    return _copy(ev)
+
+
+def _evaluate(model: HitchModel, theta: np.ndarray, runs: Sequence[Run], *,
+              mode: str = "tyre-forces", prepared: tuple | None = None) -> LoopEvaluation:
+    """:func:`evaluate_closed_loop` without the cache."""
     runs = list(runs)
     inputs, looped, without, reason = prepared if prepared is not None else loop_inputs(
         model, runs, mode=mode)

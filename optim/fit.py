@@ -702,8 +702,9 @@ def fit_unit(plan: FitPlan, index: int, progress: _Job) -> UnitResult:
                     thesis[cm.name][run.name] = metrics.rms_error_pct(pred, s.sim.y[sl])
             if plan.options.closed_loop:
                 with clock.stage("closed_loop"):
+                    # not remembered: only the primary's loop is plotted
                     loops[cm.name] = _comparison_loop(evaluate_closed_loop(
-                        cm, s.theta, members, mode=plan.options.loop_mode))
+                        cm, s.theta, members, mode=plan.options.loop_mode, remember=False))
             held_out[cm.name] = []
             if fit.cross_validation:
                 held_out[cm.name] = [

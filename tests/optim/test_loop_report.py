@@ -80,9 +80,10 @@ def test_every_load_case_and_model_has_closed_loop_metrics(report, runs):
         # the primary's entry is the load case's own
         assert comp.closed_loop["velocity"]["per_run"] == {p.name: p.closed_loop
                                                           for p in lc.per_run}
-        # the loop of the reported coefficients, run again here, scores the same
+        # the loop of the reported coefficients, run again here on runs read again (so not
+        # the remembered loop), scores the same
         model = get_model("velocity")
-        members = [r for r in runs if r.name in lc.runs]
+        members = [build_run(r.raw) for r in runs if r.name in lc.runs]
         again = evaluate_closed_loop(model, _theta(model, lc.parameters), members)
         assert again.per_run == {p.name: p.closed_loop for p in lc.per_run}
         assert lc.timings["closed_loop"] > 0
@@ -260,3 +261,17 @@ def test_an_unstable_loop_is_scored_none_with_its_reason_and_time(one_case, repo
         assert d["stable"] is False and d["fx_nrmse_pct"] is None
         assert d["reason"] in ("diverged", "no mass", "no convergence")
         assert 0.0 <= d["unstable_at_s"] <= one_case[0].time_s[-1]
+
+
+def test_a_loop_is_remembered_for_the_same_run_objects_only(one_case, report):
+    model = get_model("velocity")
+    theta = _theta(model, report.load_case(10000.0).parameters)
+    first = evaluate_closed_loop(model, theta, one_case)
+    first.per_run[one_case[0].name]["fx_nrmse_pct"] = -1.0  # a caller's change stays its own
+    second = evaluate_closed_loop(model, theta, list(one_case))
+    assert second.result is first.result
+    assert second.per_run[one_case[0].name]["fx_nrmse_pct"] > 0
+    fresh = evaluate_closed_loop(model, theta, [build_run(r.raw) for r in one_case])
+    assert fresh.result is not first.result and fresh.per_run == second.per_run
+    other = evaluate_closed_loop(model, theta * 1.01, one_case)
+    assert other.result is not first.result and other.per_run != second.per_run
