@@ -76,6 +76,11 @@ CORRELATION_SHOWN = 0.1
 CORRELATION_UNIDENTIFIABLE = 0.99
 """From this |correlation| on a pair is flagged as not separately identifiable."""
 
+CLOSED_LOOP_CSV_KEYS = ("fx_nrmse_pct", "speed_rmse_mps", "stop_distance_error_m", "stable",
+                        "reason", "unstable_at_s")
+"""The per-run closed-loop scores in ``runs.csv`` (last, as ``closed_loop_<key>``; empty for a
+run not looped)."""
+
 PER_RUN_CSV_COLUMNS = (
     "payload_kg", "run", "speed_kmh", "model", "rms_model_N", "rms_reference_N", "rms_error_pct",
     "rmse_N", "nrmse_pct", "r2", "max_abs_error_N", "n_samples", "weight", "cv_nrmse_pct",
@@ -166,6 +171,7 @@ def per_run_csv(report: FitReport) -> str:
     headers = list(PER_RUN_CSV_COLUMNS)
     for m in others:
         headers += [f"{m}_nrmse_pct", f"{m}_rms_error_pct"]
+    headers += [f"closed_loop_{k}" for k in CLOSED_LOOP_CSV_KEYS]
     buf = io.StringIO()
     writer = csvsafe.writer(buf)  # a run name may look like a formula to a spreadsheet
     writer.writerow(headers)
@@ -185,6 +191,9 @@ def per_run_csv(report: FitReport) -> str:
             for other in others:
                 row += [num(comp.nrmse_pct.get(other, {}).get(m.name) if comp else None),
                         num(comp.rms_error_pct.get(other, {}).get(m.name) if comp else None)]
+            loop = m.closed_loop or {}
+            row += [("" if loop.get(k) is None else str(loop[k]).lower()) if k in ("stable", "reason")
+                    else num(loop.get(k)) for k in CLOSED_LOOP_CSV_KEYS]
             writer.writerow(row)
     return buf.getvalue()
 

@@ -6,6 +6,8 @@ swarms.
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 
 import numpy as np
@@ -22,7 +24,7 @@ from optim.options import FitRequestError, RunMeta, check
 from optim.output_error import LoopCost
 from optim.plots import closed_loop_plot_name, plot_data
 from optim.predict import FittedModel
-from optim.report import closed_loop_text, render_markdown
+from optim.report import closed_loop_text, per_run_csv, render_markdown
 from optim.result import FitReport
 
 QUICK = {"particles": 12, "iterations": 15, "restarts": 1, "cross_validate": False}
@@ -275,3 +277,13 @@ def test_a_loop_is_remembered_for_the_same_run_objects_only(one_case, report):
     assert fresh.result is not first.result and fresh.per_run == second.per_run
     other = evaluate_closed_loop(model, theta * 1.01, one_case)
     assert other.result is not first.result and other.per_run != second.per_run
+
+
+def test_runs_csv_carries_the_closed_loop_scores(report):
+    rows = list(csv.DictReader(io.StringIO(per_run_csv(report))))
+    assert len(rows) == 4
+    for row in rows:
+        loop = report.load_case(float(row["payload_kg"])).per_run_by_name()[row["run"]].closed_loop
+        assert float(row["closed_loop_fx_nrmse_pct"]) == loop["fx_nrmse_pct"]
+        assert float(row["closed_loop_stop_distance_error_m"]) == loop["stop_distance_error_m"]
+        assert row["closed_loop_stable"] == "true" and row["closed_loop_reason"] == ""
