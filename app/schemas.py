@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from optim.options import DEFAULT_MODEL
+from optim.options import DEFAULT_MODEL, LOOP_MODES
 from optim.report_schema import report_model
 
 __all__ = [
@@ -183,7 +183,8 @@ class FitRequest(_Strict):
                               "semitrailer, and report how it behaves there (per run and per "
                               "load case); runs without the tractor's tyre forces are listed in "
                               "the warnings.")
-    loop_mode: Literal["tyre-forces"] = Field(
+    # the modes the loop implements (a mode added to the loop is accepted here without an edit)
+    loop_mode: Literal[LOOP_MODES] = Field(  # type: ignore[valid-type]
         "tyre-forces", description="The closed loop's input mode: `tyre-forces`, the tractor "
         "driven by its recorded tyre longitudinal forces.")
     objective: Literal["equation-error", "output-error"] = Field(
