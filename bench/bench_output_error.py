@@ -8,7 +8,9 @@ absolute stopping-distance error, stable runs), the open-loop cost and, for the 
 its closed-loop costs before and after, iterations, evaluations and rejected particles; and the
 wall time of each fit with its ``closed_loop`` and ``output_error`` stages.
 
-Run: ``.venv/bin/python bench/bench_output_error.py [--interval 0.025] [--speed-weight N_PER_MPS]``
+Run: ``.venv/bin/python bench/bench_output_error.py [--interval 0.025] [--speed-weight N_PER_MPS]``;
+``--equation-error-only`` times the default fit (legacy compared, cross-validated) with the
+closed loop off and on instead, e.g. at ``--interval 0.001``.
 (``docs/closed-loop.md`` gives the figures measured with it).
 """
 
@@ -31,9 +33,20 @@ def main() -> None:
     ap.add_argument("--interval", type=float, default=0.025, help="sample interval (s)")
     ap.add_argument("--speed-weight", type=float, default=0.0,
                     help="output_error_speed_weight (N per m/s)")
+    ap.add_argument("--equation-error-only", action="store_true",
+                    help="only the equation-error fit, with the closed loop on and off (what "
+                    "the closed-loop metrics cost, e.g. at --interval 0.001)")
     args = ap.parse_args()
     cases = [(p, v) for p in (10000.0, 20000.0, 30000.0) for v in (60.0, 80.0, 100.0)]
     runs = [build_run(r) for r in simulate_braking(cases, interval_s=args.interval)]
+    if args.equation_error_only:
+        for closed_loop in (False, True):
+            t0 = time.perf_counter()
+            rep = fit_runs(runs, FitOptions(closed_loop=closed_loop))
+            print(f"equation-error (compared with legacy, cross-validated), closed_loop "
+                  f"{closed_loop}: {time.perf_counter() - t0:.2f} s wall, of which closed_loop "
+                  f"{rep.timings.get('closed_loop', 0):.2f} s")
+        return
     for objective in ("equation-error", "output-error"):
         t0 = time.perf_counter()
         rep = fit_runs(runs, FitOptions(objective=objective, compare=(), cross_validate=False,
