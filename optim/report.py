@@ -56,6 +56,8 @@ from optim.timings import STAGES as TIMING_STAGES
 
 __all__ = [
     "across_payload_blocks",
+    "closed_loop_blocks",
+    "closed_loop_text",
     "across_payload_text",
     "fit_report",
     "load_case_blocks",
@@ -73,6 +75,11 @@ CORRELATION_SHOWN = 0.1
 
 CORRELATION_UNIDENTIFIABLE = 0.99
 """From this |correlation| on a pair is flagged as not separately identifiable."""
+
+CLOSED_LOOP_CSV_KEYS = ("fx_nrmse_pct", "speed_rmse_mps", "stop_distance_error_m", "stable",
+                        "reason", "unstable_at_s")
+"""The per-run closed-loop scores in ``runs.csv`` (last, as ``closed_loop_<key>``; empty for a
+run not looped)."""
 
 PER_RUN_CSV_COLUMNS = (
     "payload_kg", "run", "speed_kmh", "model", "rms_model_N", "rms_reference_N", "rms_error_pct",
@@ -164,6 +171,7 @@ def per_run_csv(report: FitReport) -> str:
     headers = list(PER_RUN_CSV_COLUMNS)
     for m in others:
         headers += [f"{m}_nrmse_pct", f"{m}_rms_error_pct"]
+    headers += [f"closed_loop_{k}" for k in CLOSED_LOOP_CSV_KEYS]
     buf = io.StringIO()
     writer = csvsafe.writer(buf)  # a run name may look like a formula to a spreadsheet
     writer.writerow(headers)
@@ -183,6 +191,9 @@ def per_run_csv(report: FitReport) -> str:
             for other in others:
                 row += [num(comp.nrmse_pct.get(other, {}).get(m.name) if comp else None),
                         num(comp.rms_error_pct.get(other, {}).get(m.name) if comp else None)]
+            loop = m.closed_loop or {}
+            row += [("" if loop.get(k) is None else str(loop[k]).lower()) if k in ("stable", "reason")
+                    else num(loop.get(k)) for k in CLOSED_LOOP_CSV_KEYS]
             writer.writerow(row)
     return buf.getvalue()
 
@@ -355,6 +366,98 @@ def _cross_validation(lc: LoadCaseFit) -> Table:
                  "llrrrr")
 
 
+def _loop_cell(d: Mapping[str, Any] | None, key: str, spec: str) -> str:
+    if d is None:
+        return "n/a"
+    if not d.get("stable"):
+        return "unstable"
+    v = d.get(key)
+    return "n/a" if v is None else format(v, spec)
+
+
+def _summary_cell(sm: Mapping[str, Any] | None, key: str, spec: str) -> str:
+    v = None if sm is None else sm.get(key)
+    return "n/a" if v is None else format(v, spec)
+
+
+def closed_loop_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *,
+                       level: int = 3) -> list[Block]:
+    """The closed-loop section of one load case: how the fitted coefficients (and the compared
+    models') behave when the model replaces the semitrailer (``docs/closed-loop.md``), and the
+    output-error fit when there is one."""
+    cl = lc.closed_loop
+    blocks: list[Block] = []
+    if cl is None and lc.output_error is None:
+        return blocks
+    blocks.append(Heading(level, "Closed loop"))
+    if cl is not None:
+        if not cl.get("available"):
+            blocks.append(Paragraph(f"Closed loop of {lc.model} not available: {cl.get('reason')}."))
+        else:
+            blocks.append(Paragraph(
+                f"The fitted model in place of the semitrailer, mode {cl.get('mode')}: the "
+                "tractor driven by its recorded tyre forces and the model's coupling force, "
+                "simulated and compared with the record. Stopping-distance errors are loop minus "
+                "record, from brake onset (n/a: the loop or the record does not stop)."))
+            rows = []
+            for p in lc.per_run:
+                d = p.closed_loop
+                why = "" if d is None else (
+                    "" if d.get("stable") else f"{d.get('reason')}" + (
+                        f" at {d['unstable_at_s']:.3g} s" if d.get("unstable_at_s") is not None
+                        else ""))
+                if d is None:
+                    why = cl.get("without_inputs", {}).get(p.name, "not looped")
+                rows.append((p.name, _loop_cell(d, "fx_nrmse_pct", ".2f"),
+                             _loop_cell(d, "speed_rmse_mps", ".3f"),
+                             _loop_cell(d, "stop_distance_error_m", "+.2f"), why))
+            blocks.append(Table(("run", "F_xh NRMSE (%)", "speed RMSE (m/s)",
+                                 "stop distance error (m)", "unstable / not looped"),
+                                tuple(rows), "lrrrl"))
+    if comp is not None and comp.closed_loop:
+        rows = []
+        for name, d in comp.closed_loop.items():
+            sm = d.get("summary")
+            rows.append((name, "yes" if d.get("available") else f"no: {d.get('reason')}",
+                         _summary_cell(sm, "stable", "d") + " / " + _summary_cell(sm, "runs", "d"),
+                         _summary_cell(sm, "fx_nrmse_pct_mean", ".2f"),
+                         _summary_cell(sm, "speed_rmse_mps_mean", ".3f"),
+                         _summary_cell(sm, "stop_distance_error_m_max_abs", ".2f")))
+        blocks += [Paragraph("Per model, over the load case's looped runs (means; the largest "
+                             "absolute stopping-distance error):"),
+                   Table(("model", "available", "stable / runs", "mean F_xh NRMSE (%)",
+                          "mean speed RMSE (m/s)", "max |stop error| (m)"), tuple(rows),
+                         "llrrrr")]
+    oe = lc.output_error
+    if oe is not None:
+        blocks.append(Heading(level + 1, "Output-error fit"))
+        if not oe.get("available"):
+            blocks.append(Paragraph(f"Not possible: {oe.get('reason')}; the coefficients are "
+                                    "the equation-error ones."))
+        else:
+            rejected = ", ".join(f"{k}: {v}" for k, v in (oe.get("rejected") or {}).items())
+            blocks.append(Paragraph(
+                "A swarm over the coefficients on the closed-loop cost (RMS of F_xh in the loop"
+                + (f", plus {oe.get('speed_weight_N_per_mps'):g} N per m/s of speed error"
+                   if oe.get("speed_weight_N_per_mps") else "")
+                + "), seeded with the equation-error optimum. The coefficients above are "
+                + ("its best." if oe.get("improved") else
+                   "the equation-error ones: the swarm did not beat them in the loop.")))
+            blocks.append(Table(("", "value"), (
+                ("closed-loop cost, equation-error coefficients (N)",
+                 fmt_sci(oe.get("cost_equation_error"))),
+                ("closed-loop cost, reported coefficients (N)", fmt_sci(oe.get("cost_output_error"))),
+                ("improvement in the loop (%)", fmt_pct(oe.get("improvement_pct"))),
+                ("open-loop cost, equation-error coefficients (N)",
+                 fmt_sci(oe.get("equation_error_cost_rms_N"))),
+                ("open-loop cost, reported coefficients (N)", fmt_sci(lc.cost_rms_N)),
+                ("iterations / particle evaluations",
+                 f"{oe.get('iterations')} / {oe.get('evaluations')}"),
+                ("rejected (unstable loop)", rejected or "none"),
+            ), "lr"))
+    return blocks
+
+
 def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, level: int = 2,
                      plots: Mapping[str, str] | None = None) -> list[Block]:
     """The report of one load case, in the manner of lmfit's ``fit_report``: its warnings, fit
@@ -399,6 +502,7 @@ def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, le
         t = _comparison_runs_table(lc, comp)
         if t is not None:
             blocks += [Heading(level + 1, "Models compared per run"), t]
+    blocks += closed_loop_blocks(lc, comp, level=level + 1)
     images = []
     for name in lc.runs:
         plot = plotting.fit_plot_name(name)
@@ -407,9 +511,42 @@ def load_case_blocks(lc: LoadCaseFit, comp: ModelComparison | None = None, *, le
     conv = plotting.convergence_plot_name(lc.payload_kg)
     if conv in plots:
         images.append(Image(conv, plots[conv], f"PSO convergence, {fmt_payload(lc.payload_kg)}"))
+    loop = plotting.closed_loop_plot_name(lc.payload_kg)
+    if loop in plots:
+        images.append(Image(loop, plots[loop], "measured and closed-loop F_xh and speed, "
+                            f"{fmt_payload(lc.payload_kg)}"))
     if images:
         blocks += [Heading(level + 1, "Plots"), *images]
     return blocks
+
+
+def closed_loop_text(report: FitReport) -> str:
+    """One line per load case on the fitted model in the closed loop (and the output-error
+    fit's costs), for the command line; empty when the report has no closed loop."""
+    lines = []
+    for lc in report.load_cases:
+        cl, oe = lc.closed_loop, lc.output_error
+        if cl is None and oe is None:
+            continue
+        where = fmt_payload(lc.payload_kg) if lc.payload_kg is not None else "all runs"
+        if cl is not None and not cl.get("available"):
+            text = f"not available: {cl.get('reason')}"
+        elif cl is not None:
+            sm = cl.get("summary") or {}
+            text = (f"stable {sm.get('stable')}/{sm.get('runs')} runs, mean F_xh NRMSE "
+                    f"{_summary_cell(sm, 'fx_nrmse_pct_mean', '.2f')} %, mean speed RMSE "
+                    f"{_summary_cell(sm, 'speed_rmse_mps_mean', '.3f')} m/s, max |stop error| "
+                    f"{_summary_cell(sm, 'stop_distance_error_m_max_abs', '.2f')} m")
+        else:
+            text = "off"
+        if oe is not None and oe.get("available"):
+            text += (f"; output-error cost {fmt_sci(oe.get('cost_output_error'))} N against "
+                     f"{fmt_sci(oe.get('cost_equation_error'))} N equation-error"
+                     + ("" if oe.get("improved") else " (equation-error kept)"))
+        elif oe is not None:
+            text += f"; output-error fit not possible: {oe.get('reason')}"
+        lines.append(f"closed loop {where}: {text}")
+    return "".join(f"{line}\n" for line in lines)
 
 
 def fit_report(lc: LoadCaseFit, comp: ModelComparison | None = None) -> str:
@@ -567,7 +704,8 @@ TIMING_LABELS = {
     "reading": "reading the run files", "statistics": "per-run statistics (samples)",
     "swarms": "particle swarms", "polish": "polish, oracle, standard errors",
     "metrics": "per-run scores (samples)", "cross_validation": "cross-validation (rest)",
-    "comparison": "compared models (rest)", "writing": "plots and analysis",
+    "comparison": "compared models (rest)", "closed_loop": "closed loop",
+    "output_error": "output-error fit (closed-loop swarm)", "writing": "plots and analysis",
     "other": "other", "total": "total",
 }
 """What each stage of :mod:`optim.timings` is called in the report's table."""
