@@ -68,12 +68,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from model.errors import RunFormatError
-from model.hitch.base import HitchModel
+from model.hitch.base import HitchModel, LoopForm
+from model.hitch.lag import foh_realization, second_order_modes
+from model.hitch.realization import discrete_filter
 from model.load_transfer import AIR_DENSITY_KGM3, load_transfer_N, static_hitch_fz_N
 from model.plausibility import LIMITS
 from model.run import BRAKE_ONSET_FRACTION, Run
@@ -152,6 +155,13 @@ class LoopInputs:
     grade_force_N: float
     rolling_coef: float
     grade_rad: float
+    coefficient_maps: np.ndarray | None = None
+    """``(R, n_linear, k)``: per run, the model's linear coefficients to the run's (a model whose
+    coefficients depend on the run, :attr:`model.hitch.LoopForm.coefficient_map`), else ``None``."""
+    mode: str = "tyre-forces"
+    tractor: Any = None
+    """For mode ``brake-pressure``: the tractor of :mod:`model.reference_tractor`."""
+    _cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_runs(self) -> int:
@@ -198,11 +208,24 @@ class LoopResult:
 
 
 def _check_model(model: HitchModel) -> None:
-    if model.n_dynamic or model.n_static_nonlinear:
+    """Refuse a model the loop cannot run at all (before any run is read)."""
+    if model.loop_form() is None or model.n_static_nonlinear:
+        names = [p.name for p in model._static_nonlinear_parameters()]
         raise ValueError(
-            f"hitch model {model.name!r} has output dynamics or static nonlinear parameters "
-            f"({', '.join(model.param_names[i] for i in model.nonlinear_index)}); the closed loop "
-            "supports models whose force is a function of the present sample only, so far")
+            f"hitch model {model.name!r} has static nonlinear parameters ({', '.join(names)}) "
+            "inside its design columns; the closed loop runs models whose columns are affine in "
+            "the tractor's states (every catalogue model)")
+
+
+def _check_generic(model: HitchModel) -> None:
+    """What the generic per-step path (the reference) cannot run."""
+    form = model.loop_form()
+    if model.n_dynamic or model.n_static_nonlinear or (
+            form is not None and form.coefficient_map is not None):
+        raise ValueError(
+            f"hitch model {model.name!r}: the generic per-step closed loop runs static models "
+            "with fixed coefficients only (output dynamics and run-dependent coefficients need "
+            "the loop form, whose columns must be affine in the states)")
 
 
 def _pad(arrays: Sequence[np.ndarray], n: int) -> np.ndarray:
@@ -303,6 +326,10 @@ def prepare_loop(
             b = r.brake_MPa > BRAKE_ONSET_FRACTION * float(np.max(r.brake_MPa))
             braked[i, : b.shape[0]] = b
             braked[i, b.shape[0]:] = b[-1]
+    maps = None
+    form = model.loop_form() if model is not None else None
+    if form is not None and form.coefficient_map is not None:
+        maps = np.stack([np.asarray(form.coefficient_map(r), dtype=np.float64) for r in runs])
     return LoopInputs(
         names=tuple(r.name for r in runs),
         n_samples=np.array([r.n_samples for r in runs]),
@@ -319,6 +346,7 @@ def prepare_loop(
         grade_force_N=float(veh.m1_kg * G0 * math.sin(grade)),
         rolling_coef=float(veh.Cr) if rolling_resistance else 0.0,
         grade_rad=grade,
+        coefficient_maps=maps,
     )
 
 
@@ -490,9 +518,11 @@ def _run_loop(force, inp: LoopInputs) -> LoopResult:
                 held = inp.braked[None, :, k]
                 crossing = (v > 0) & (v_new <= 0) & held & ~stopped
                 frac = np.where(crossing, v / np.where(crossing, v - v_new, 1.0), 1.0)
+                # a tractor held at rest does not creep: its displacement stays
+                still = stopped & held
                 x_new = np.where(crossing, x + 0.5 * v * frac * h[None, :],
-                                 x + 0.5 * h[None, :] * (v + v_new))
-                stopped = (stopped & held) | crossing
+                                 np.where(still, x, x + 0.5 * h[None, :] * (v + v_new)))
+                stopped = still | crossing
                 if np.any(stopped):
                     f_rest = force(np.zeros((P, R)), x_new, np.zeros((P, R)), k)
                     a_new = np.where(stopped, 0.0, a_new)
@@ -519,7 +549,499 @@ def _run_loop(force, inp: LoopInputs) -> LoopResult:
     return LoopResult(out_v, out_x, out_a, out_f, reason == 0, reason, unstable_at, max_res, inp)
 
 
-def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray) -> LoopResult:
+# ----------------------------------------------------------------------------- fast path
+
+_CHUNK = 256  # samples whose coefficients are formed at once: bounded memory at 1 kHz
+_NEWTON_MAX = 12
+_STATE_PROBES = ("speed", "displacement", "accel")
+_AFFINE_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class _FormTables:
+    """A loop form's columns at unit states, every sample of every run: ``(R, n, m)`` each.
+
+    ``base`` at zero speed, displacement, acceleration and F_zh; ``unit[s]`` the change per unit
+    of state ``s`` (``"speed"``, ``"displacement"``, ``"accel"``, ``"fz"``), exact because the
+    columns are affine (checked on the recorded states).
+    """
+
+    base: np.ndarray
+    unit: dict[str, np.ndarray]
+    affine: bool
+
+
+def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
+    R, n = inp.n_runs, inp.n_max
+    rows = R * n
+    open_sig = {role: inp.signals[role].reshape(rows) for role in form.roles
+                if role not in _STATE_ROLES}
+
+    def cols(state: dict[str, np.ndarray | float], fz: np.ndarray | float) -> np.ndarray:
+        sig = dict(open_sig)
+        for role in _STATE_ROLES:
+            if role in form.roles:
+                sig[role] = np.broadcast_to(np.asarray(state.get(role, 0.0), dtype=np.float64),
+                                            (rows,)).copy()
+        out = np.asarray(form.columns(sig, np.broadcast_to(np.asarray(fz, dtype=np.float64),
+                                                           (rows,)).copy()), dtype=np.float64)
+        return out.reshape(R, n, -1)
+
+    base = cols({}, 0.0)
+    unit = {s: cols({s: 1.0}, 0.0) - base for s in _STATE_PROBES if s in form.roles}
+    unit["fz"] = cols({}, 1.0) - base
+    # Affine, not merely linear along each axis: the columns at the recorded states (all at once,
+    # so a product of two states shows) must be the sum of the unit changes.
+    affine = True
+    recorded = {s: inp.signals[s].reshape(rows) for s in _STATE_PROBES
+                if s in form.roles and s in inp.signals}
+    if len(recorded) == len([s for s in _STATE_PROBES if s in form.roles]):
+        fz_rec = (inp.hitch_fz_N if inp.hitch_fz_N is not None
+                  else inp.fz_static_N[:, None] - inp.fz_gain[:, None] * inp.signals.get(
+                      "accel", np.zeros((R, n)))).reshape(rows)
+        for scale in (1.0, -0.7):
+            state = {s: scale * v for s, v in recorded.items()}
+            fz = 1.3 * scale * fz_rec
+            direct = cols(state, fz)
+            composed = base + unit["fz"] * fz.reshape(R, n, 1)
+            for s, v in state.items():
+                composed = composed + unit[s] * v.reshape(R, n, 1)
+            size = np.abs(direct) + np.abs(composed) + 1.0
+            if np.any(np.abs(direct - composed) > _AFFINE_TOLERANCE * size):
+                affine = False
+                break
+    else:
+        affine = False
+    return _FormTables(base, unit, affine)
+
+
+def _tables_for(model: HitchModel, form: LoopForm, inp: LoopInputs) -> _FormTables:
+    key = (type(model).__module__, type(model).__qualname__, repr(model))
+    cached = inp._cache.get(key)
+    if cached is None:
+        cached = _form_tables(form, inp)
+        inp._cache[key] = cached
+    return cached
+
+
+@dataclass(frozen=True, eq=False)
+class _Lag:
+    """Output dynamics per (particle, run) as ``y = u0 + C s + D (u - u0)``, ``s <- A s + B (u - u0)``."""
+
+    A: np.ndarray  # (P, R, r, r)
+    B: np.ndarray  # (P, R, r)
+    C: np.ndarray  # (P, R, r)
+    D: np.ndarray  # (P, R)
+
+    @property
+    def order(self) -> int:
+        return int(self.B.shape[-1])
+
+
+def loop_lag(model: HitchModel, theta_dyn: np.ndarray, dt_s: np.ndarray) -> _Lag | None:
+    """The state-space recursion of ``model``'s output dynamics per particle and run interval.
+
+    ``lagged`` (any model with ``response_lag``): the lag's first-order-hold two-state
+    realisation (:func:`model.hitch.lag.foh_realization`), the same discretisation as its
+    step kernel; ``tau = 0`` is no lag (``D = 1``). Another model with dynamics: the
+    eigensystem realisation of its step kernel (:func:`model.hitch.realization.discrete_filter`).
+    ``None`` for a static model.
+    """
+    if not model.n_dynamic:
+        return None
+    theta_dyn = np.atleast_2d(np.asarray(theta_dyn, dtype=np.float64))
+    P, R = theta_dyn.shape[0], dt_s.size
+    if hasattr(model, "response_lag"):
+        tau, zeta = model.response_lag(theta_dyn)
+        r = 2
+        A = np.zeros((P, R, r, r))
+        B = np.zeros((P, R, r))
+        C = np.zeros((P, R, r))
+        D = np.ones((P, R))
+        lagging = tau > 0
+        if lagging.any():
+            wn = 2.0 * zeta[lagging] / tau[lagging]
+            for dt in np.unique(dt_s):
+                runs = dt_s == dt
+                real = foh_realization(wn, zeta[lagging], float(dt))
+                c, ws = second_order_modes(wn, zeta[lagging], np.array([float(dt)]))
+                c, ws, z = c[:, 0], ws[:, 0], zeta[lagging]
+                Am = np.empty((c.size, 2, 2))
+                Am[:, 0, 0], Am[:, 0, 1] = c + ws * z, ws
+                Am[:, 1, 0], Am[:, 1, 1] = -ws, c - ws * z
+                idx = np.ix_(np.flatnonzero(lagging), np.flatnonzero(runs))
+                A[idx] = Am[:, None]
+                B[idx] = real.B[:, None]
+                C[idx] = np.array([1.0, 0.0])
+                D[idx] = real.D[:, None]
+        return _Lag(A, B, C, D)
+    filters = {}
+    for dt in np.unique(dt_s):
+        filters[float(dt)] = [discrete_filter(model, theta_dyn[p], float(dt), 4096)
+                              for p in range(P)]
+    r = max(f.order for fs in filters.values() for f in fs)
+    A = np.zeros((P, R, r, r))
+    B = np.zeros((P, R, r))
+    C = np.zeros((P, R, r))
+    D = np.zeros((P, R))
+    for j, dt in enumerate(dt_s):
+        for p, f in enumerate(filters[float(dt)]):
+            q = f.order
+            A[p, j, :q, :q], B[p, j, :q], C[p, j, :q], D[p, j] = f.A, f.B, f.C, f.D
+    return _Lag(A, B, C, D)
+
+
+class _FastForce:
+    """A model's coupling force in its loop form, for a swarm: coefficients per sample and block.
+
+    ``coefficients(k0, k1)`` gives, per block, ``(c0, cv, cx, ca)`` of shape ``(k1 - k0, P, R)``:
+    the block's static force is ``c0 + cv v + cx x + ca a`` at samples ``k0..k1-1``, F_zh folded in
+    (the measured channel, or the load transfer ``fz_static - K2 gain a``, affine in ``a``).
+    """
+
+    def __init__(self, model: HitchModel, form: LoopForm, tables: _FormTables, theta: np.ndarray,
+                 inp: LoopInputs, dt_lag_s: np.ndarray | None = None) -> None:
+        self.model, self.form, self.tables, self.inp = model, form, tables, inp
+        self.blend = form.weight
+        self.P, self.R = theta.shape[0], inp.n_runs
+        lin = theta[:, model.linear_index]
+        if form.coefficient_map is not None:
+            if inp.coefficient_maps is None:
+                raise ValueError(f"model {model.name!r} has run-dependent coefficients: prepare "
+                                 "the loop inputs with this model (prepare_loop(runs, model))")
+            lin_r = np.einsum("pk,rkj->prj", lin, inp.coefficient_maps)
+        else:
+            lin_r = lin[:, None, :]
+        self.blocks = [np.ascontiguousarray(np.broadcast_to(lin_r[:, :, idx], (self.P, self.R,
+                                                                             idx.size)))
+                       for idx in form.blocks]
+        self.k2 = None
+        if model.uses_load_transfer:
+            _, self.k2 = model.split_nonlinear(theta[:, model.nonlinear_index])
+        self.lag = loop_lag(model, theta[:, model.nonlinear_index[: model.n_dynamic]]
+                            if model.n_dynamic else np.empty((self.P, 0)),
+                            inp.dt_s if dt_lag_s is None else dt_lag_s)
+
+    def fz_terms(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """F_zh of the load transfer as ``Fz0 (R,) + Fz1 (P, R) a`` (``None`` when measured)."""
+        if self.k2 is None:
+            return None, None
+        return self.inp.fz_static_N, -self.k2[:, None] * self.inp.fz_gain[None, :]
+
+    def coefficients(self, k0: int, k1: int) -> list[tuple[np.ndarray, ...]]:
+        t = self.tables
+        out = []
+        zero = np.zeros((k1 - k0, self.P, self.R))
+        for L in self.blocks:
+            def c(X, L=L):
+                return np.einsum("prj,rkj->kpr", L, X[:, k0:k1])
+            c0 = c(t.base)
+            cv = c(t.unit["speed"]) if "speed" in t.unit else zero
+            cx = c(t.unit["displacement"]) if "displacement" in t.unit else zero
+            ca = c(t.unit["accel"]) if "accel" in t.unit else zero.copy()
+            cf = c(t.unit["fz"])
+            if self.k2 is None:
+                c0 = c0 + cf * self.inp.hitch_fz_N[:, k0:k1].T[:, None, :]
+            else:
+                c0 = c0 + cf * self.inp.fz_static_N[None, None, :]
+                ca = ca - cf * (self.k2[:, None] * self.inp.fz_gain[None, :])[None]
+            out.append((c0, cv, cx, ca))
+        return out
+
+
+def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
+    """The loop of :func:`_run_loop` with the force in its loop form: per step a few ``(P, R)``
+    operations, the acceleration from a quadratic (one block) or a scalar Newton iteration
+    (a blend of two), exactly the scheme, stop and instability rules of the generic path."""
+    P, R, n = force.P, inp.n_runs, inp.n_max
+    m = inp.mass_kg
+    cd, cr = inp.drag_coef, inp.rolling_coef
+    normal_static = m * G0 * math.cos(inp.grade_rad)
+    tol = _RESIDUAL_TOLERANCE * m
+    min_dr = 1e-3 * m
+    blend = force.blend
+    lag = force.lag
+    fz0_lt, fz1_lt = force.fz_terms()
+
+    out_v = np.empty((n, P, R))
+    out_x = np.empty((n, P, R))
+    out_a = np.empty((n, P, R))
+    out_f = np.empty((n, P, R))
+    reason = np.zeros((P, R), dtype=np.int8)
+    unstable_at = np.full((P, R), np.nan)
+    max_res = np.zeros((P, R))
+
+    steps = np.arange(n)[:, None] < inp.n_samples[None, :]
+    HV = np.where(steps, 0.5 * inp.dt_s[None, :], 0.0)       # (n, R) half steps
+    HV[0] = 0.0
+    HV2 = HV * HV
+    Q = inp.tyre_fx_N.T - inp.grade_force_N                   # (n, R) drive less the grade
+    FZM = inp.hitch_fz_N.T if inp.hitch_fz_N is not None else None
+
+    def normal_terms(k):
+        """Rolling resistance's normal load as ``N0 + N1 a``."""
+        if fz1_lt is not None:
+            return normal_static + fz0_lt[None, :], fz1_lt
+        return normal_static + FZM[k][None, :], 0.0
+
+    def residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
+        """r(a), dr/da and the static force u(a) of the blend, elementwise."""
+        w, dw = blend(a)
+        g = dU0 + dS * a
+        u = U0t + St * a + w * g
+        du = St + w * dS + dw * g
+        vv = V0 + hv * a
+        av = np.abs(vv)
+        r = m * a - q + cd * vv * av + D * u + E
+        dr = m + 2.0 * cd * av * hv + D * du
+        if cr:
+            sv = np.sign(vv)
+            r = r + cr * (nk[0] + nk[1] * a) * sv
+            dr = dr + cr * nk[1] * sv
+        return r, dr, u
+
+    def solve_affine(V0, hv, hv2, q, U0, S, D, E, nk):
+        M1 = m + D * S
+        C0 = D * U0 + E - q
+        sigma = np.where(V0 >= 0.0, 1.0, -1.0)
+
+        def root(sigma):
+            sc = sigma * cd
+            A2 = sc * hv2
+            A1 = M1 + 2.0 * sc * hv * V0
+            A0 = C0 + sc * V0 * V0
+            if cr:
+                A1 = A1 + sigma * cr * nk[1]
+                A0 = A0 + sigma * cr * nk[0]
+            # the root continuous with the linear one as the drag vanishes, without cancellation
+            a = -2.0 * A0 / (A1 + np.sqrt(A1 * A1 - 4.0 * A2 * A0))
+            return a, A0, A1, A2
+
+        a, A0, A1, A2 = root(sigma)
+        wrong = sigma * (V0 + hv * a) < 0.0
+        if wrong.any():
+            a2, B0, B1, B2 = root(-sigma)
+            a = np.where(wrong, a2, a)
+            A0, A1, A2 = (np.where(wrong, B0, A0), np.where(wrong, B1, A1),
+                          np.where(wrong, B2, A2))
+        dr = A1 + 2.0 * A2 * a
+        bad = ~(dr > min_dr)
+        res = np.abs(A0 + a * (A1 + A2 * a))
+        u = U0 + S * a
+        return a, u, res, bad
+
+    def solve_blend(a0, skip, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
+        a = a0.copy()
+        done = np.zeros((P, R), dtype=bool) if skip is None else skip.copy()
+        todo = ~done
+        bad = np.zeros((P, R), dtype=bool)
+        for _ in range(_NEWTON_MAX):
+            r, dr, _u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            bad |= ~(dr > min_dr) & ~done
+            move = ~done & ~bad
+            # one more step after the residual is within tolerance: converged to rounding
+            a = np.where(move, a - r / np.where(move, dr, 1.0), a)
+            done |= np.abs(r) <= tol
+            if done.all() or not (move & ~done).any():
+                break
+        r, _dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+        res = np.abs(r)
+        failed = todo & ((res > tol) | bad)
+        if failed.any():
+            # A steep blend can fold the force balance: bisection finds a root where Newton
+            # cannot follow one (the generic path's rule), on those elements alone.
+            i = np.nonzero(failed)
+            sub = [np.broadcast_to(x, (P, R))[i] for x in (V0, q, U0t, St, dU0, dS, D, E)]
+            hv_sub = np.broadcast_to(hv, (P, R))[i]
+            nk_sub = tuple(np.broadcast_to(x, (P, R))[i] for x in nk) if cr else nk
+
+            def rsub(aa):
+                return residual_parts(aa, sub[0], hv_sub, sub[1], *sub[2:], nk_sub)[0]
+
+            lo = np.full(i[0].size, -_ACCEL_LIMIT)
+            hi = np.full(i[0].size, _ACCEL_LIMIT)
+            bracketed = (rsub(lo) < 0) & (rsub(hi) > 0)
+            for _ in range(_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                neg = rsub(mid) < 0
+                lo = np.where(neg, mid, lo)
+                hi = np.where(neg, hi, mid)
+            a_b = 0.5 * (lo + hi)
+            _r, _d, u_b = residual_parts(a_b, sub[0], hv_sub, sub[1], *sub[2:], nk_sub)
+            ii = (i[0][bracketed], i[1][bracketed])
+            a[ii] = a_b[bracketed]
+            u[ii] = u_b[bracketed]
+            res[ii] = 0.0
+            bad[ii] = False
+        return a, u, res, bad
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        v = np.broadcast_to(inp.signals["speed"][:, 0], (P, R)).copy()
+        x = np.zeros((P, R))
+        a = np.zeros((P, R))
+        f = np.zeros((P, R))
+        u = np.zeros((P, R))
+        active = np.ones((P, R), dtype=bool)
+        all_active = True
+        stopped = np.zeros((P, R), dtype=bool)
+        any_stopped = False
+        first_bad = np.full((P, R), n)
+        out_rest = np.zeros((n, P, R), dtype=bool)
+        if lag is not None:
+            state = np.zeros((P, R, lag.order))
+            u0 = np.zeros((P, R))
+            Cs = [lag.C[:, :, i] for i in range(lag.order)]
+        coeffs = None
+        k0 = 0
+        for k in range(n):
+            if coeffs is None or k >= k0 + _CHUNK:
+                k0 = k
+                k1 = min(n, k0 + _CHUNK)
+                coeffs = force.coefficients(k0, k1)
+                hvc = HV[k0:k1, None, :]
+                slopes = [ca + hvc * (cv + hvc * cx) for (_c0, cv, cx, ca) in coeffs]
+            j = k - k0
+            hv, hv2, q = HV[k], HV2[k], Q[k]
+            held = inp.braked[None, :, k]
+            V0 = v + hv * a
+            X0 = x + hv * (v + V0)
+            U0s = [c0[j] + cv[j] * V0 + cx[j] * X0 for (c0, cv, cx, _ca) in coeffs]
+            Ss = [s[j] for s in slopes]
+            if lag is None or k == 0:
+                D, E = 1.0, 0.0    # at the first sample the lag rests on the static force
+            else:
+                D = lag.D
+                E = (1.0 - D) * u0
+                for i, c in enumerate(Cs):
+                    E = E + c * state[:, :, i]
+            nk = normal_terms(k) if cr else (0.0, 0.0)
+            if blend is None:
+                a_new, u_new, res, bad = solve_affine(V0, hv, hv2, q, U0s[0], Ss[0], D, E, nk)
+            else:
+                # a tractor held at rest stays there whatever the balance says: not solved
+                skip = ~active | (stopped & held) if (any_stopped or not all_active) else None
+                dU0, dS = U0s[0] - U0s[1], Ss[0] - Ss[1]
+                a_new, u_new, res, bad = solve_blend(a, skip, V0, hv, q, U0s[1], Ss[1], dU0,
+                                                     dS, D, E, nk)
+            v_new = V0 + hv * a_new
+            x_new = X0 + hv2 * a_new
+            if k == 0:
+                bad = bad | ~np.isfinite(a_new)
+                reason[bad] = 2
+                unstable_at[bad] = np.broadcast_to(inp.time_s[:, 0], (P, R))[bad]
+                first_bad[bad] = 0
+                active &= ~bad
+                all_active = bool(active.all())
+                a, u = np.where(active, a_new, a), np.where(active, u_new, u)
+                f = u.copy()
+                if lag is not None:
+                    u0 = u.copy()
+            else:
+                if any_stopped or v_new.min() <= 0.0:
+                    # stop: speed crosses zero from above while the brakes hold the tractor
+                    # (a stopped tractor has v = 0, so it cannot cross again while held)
+                    crossing = (v > 0) & (v_new <= 0) & held
+                    still = stopped & held
+                    if crossing.any():
+                        frac = np.where(crossing, v / np.where(crossing, v - v_new, 1.0), 1.0)
+                        x_new = np.where(crossing, x + hv * v * frac, x_new)
+                    # a tractor held at rest does not creep: its displacement stays
+                    x_new = np.where(still, x, x_new)
+                    stopped = still | crossing
+                    any_stopped = bool(stopped.any())
+                    if any_stopped:
+                        out_rest[k] = stopped
+                        # at rest the static force is the columns at zero speed and
+                        # acceleration (a blend's weights at a = 0)
+                        rest = [c0[j] + cx[j] * x_new for (c0, _cv, cx, _ca) in coeffs]
+                        if blend is None:
+                            u_rest = rest[0]
+                        else:
+                            w0 = float(blend(np.zeros(1))[0][0])
+                            u_rest = rest[1] + w0 * (rest[0] - rest[1])
+                        a_new = np.where(stopped, 0.0, a_new)
+                        v_new = np.where(stopped, 0.0, v_new)
+                        u_new = np.where(stopped, u_rest, u_new)
+                        res = np.where(stopped, 0.0, res)
+                        bad = bad & ~stopped
+                f_new = u_new if lag is None else D * u_new + E
+                trouble = not (np.abs(a_new).max() <= _ACCEL_LIMIT
+                               and np.abs(v_new).max() <= _SPEED_LIMIT) or bool(bad.any()) or (
+                    blend is not None and not res.max() <= tol)
+                if trouble:
+                    diverged = ~((np.abs(v_new) <= _SPEED_LIMIT)
+                                 & (np.abs(a_new) <= _ACCEL_LIMIT) & np.isfinite(x_new))
+                    failed = (res > tol) & ~diverged & ~bad & (blend is not None)
+                    newly = active & (diverged | bad | failed)
+                    if newly.any():
+                        reason[newly & diverged] = 1
+                        reason[newly & bad & ~diverged] = 2
+                        reason[newly & failed] = 3
+                        unstable_at[newly] = inp.time_s[np.nonzero(newly)[1], k]
+                        first_bad[newly] = k
+                        active &= ~newly
+                        all_active = False
+                if all_active:
+                    v, x, a, f, u = v_new, x_new, a_new, f_new, u_new
+                else:
+                    # frozen particles keep their last good state: nothing grows or overflows
+                    v = np.where(active, v_new, v)
+                    x = np.where(active, x_new, x)
+                    a = np.where(active, a_new, a)
+                    f = np.where(active, f_new, f)
+                    u = np.where(active, u_new, u)
+            if lag is not None:
+                wk = u - u0
+                new_state = np.matmul(lag.A, state[:, :, :, None])[:, :, :, 0] + lag.B * wk[:, :, None]
+                state = new_state if all_active else np.where(active[:, :, None], new_state, state)
+            out_v[k], out_x[k], out_a[k], out_f[k] = v, x, a, f
+        max_res = _max_residual(inp, out_v, out_x, out_a, out_f, out_rest, first_bad, fz0_lt,
+                                fz1_lt)
+    T = (1, 2, 0)
+    return LoopResult(out_v.transpose(T), out_x.transpose(T), out_a.transpose(T),
+                      out_f.transpose(T), reason == 0, reason, unstable_at, max_res, inp)
+
+
+def _max_residual(inp, v, x, a, f, at_rest, first_bad, fz0, fz1) -> np.ndarray:
+    """Largest force-balance residual per (particle, run) over the samples solved: moving and
+    before the loop went unstable, on the stored ``(n, P, R)`` trajectories."""
+    m, cd, cr = inp.mass_kg, inp.drag_coef, inp.rolling_coef
+    r = m * a - (inp.tyre_fx_N.T - inp.grade_force_N)[:, None, :] + cd * v * np.abs(v) + f
+    if cr:
+        normal = m * G0 * math.cos(inp.grade_rad) + (
+            inp.hitch_fz_N.T[:, None, :] if fz1 is None else fz0[None, None, :] + fz1[None] * a)
+        r = r + cr * normal * np.sign(v)
+    k = np.arange(v.shape[0])[:, None, None]
+    solved = ~at_rest & (k < first_bad[None]) & np.isfinite(r)
+    return np.max(np.where(solved, np.abs(r), 0.0), axis=0)
+
+
+class _MeasuredFast:
+    """The run's recorded F_xh as a loop form of one constant block (one particle)."""
+
+    blend = None
+    lag = None
+
+    def __init__(self, inp: LoopInputs) -> None:
+        self.inp, self.P = inp, 1
+        self.fxh = inp.signals["hitch_fx"]
+
+    def fz_terms(self):
+        return None, None
+
+    def coefficients(self, k0: int, k1: int):
+        c0 = self.fxh[:, k0:k1].T[:, None, :].copy()
+        zero = np.zeros_like(c0)
+        return [(c0, zero, zero, zero)]
+
+
+METHODS = ("fast", "generic")
+"""How :func:`simulate_loop` evaluates the model: its loop form (``fast``) or its design columns
+at every step (``generic``, the reference the fast path is tested against)."""
+
+
+def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
+                  method: str = "fast") -> LoopResult:
     """Run the closed loop of every particle of ``theta`` ``(P, n_params)`` over every run.
 
     Parameters
@@ -527,30 +1049,59 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray) -> L
     inputs
         From :func:`prepare_loop` with the same ``model``.
     model
-        The hitch model (read through its class interface: its design columns, parameter
-        layout and F_zh source).
+        The hitch model (read through its class interface: its loop form or design columns,
+        parameter layout, F_zh source and output dynamics).
     theta
         Coefficients in the order of ``model.param_names``.
+    method
+        ``"fast"`` (default): the model's loop form, its columns evaluated once before the time
+        loop; a model whose columns turn out not to be affine in the states falls back to the
+        generic path. ``"generic"``: the design columns evaluated at every step (static models
+        only), the reference.
 
     Returns
     -------
     LoopResult
         ``(P, R, n)`` trajectories and the per-particle, per-run stability flags.
     """
+    if method not in METHODS:
+        raise ValueError(f"closed-loop method must be one of {', '.join(METHODS)}, not {method!r}")
     _check_model(model)
     if (inputs.hitch_fz_N is None) != model.uses_load_transfer:
         raise ValueError("the loop inputs were prepared for another F_zh source than the model's")
+    theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
+    if theta.ndim != 2 or theta.shape[1] != model.n_params:
+        raise ValueError(f"model {model.name!r} has {model.n_params} parameters "
+                         f"{list(model.param_names)}, got theta of shape {theta.shape}")
+    if inputs.mode == "brake-pressure":
+        from model.reference_tractor import run_brake_pressure
+        return run_brake_pressure(model, theta, inputs)
+    form = model.loop_form()
+    if method == "fast":
+        tables = _tables_for(model, form, inputs)
+        if tables.affine:
+            return _run_fast(_FastForce(model, form, tables, theta, inputs), inputs)
+    _check_generic(model)
     return _run_loop(_ModelForce(model, theta, inputs), inputs)
 
 
-def replay_measured(runs: Sequence[Run] | LoopInputs, **options) -> LoopResult:
+def replay_measured(runs: Sequence[Run] | LoopInputs, *, method: str = "fast",
+                    **options) -> LoopResult:
     """The loop driven by the runs' *measured* F_xh in place of a model (one particle).
 
-    With the recorded tyre forces and the recorded coupling force the loop should reproduce the
-    recorded speed and displacement: the consistency check of the simulator itself.
-    ``options`` as :func:`prepare_loop`.
+    With the recorded tyre forces (or, in mode ``brake-pressure``, the tractor's own tyres and
+    brakes) and the recorded coupling force the loop should reproduce the recorded speed and
+    displacement: the consistency check of the simulator itself. ``options`` as
+    :func:`prepare_loop`; ``method`` as :func:`simulate_loop`.
     """
+    if method not in METHODS:
+        raise ValueError(f"closed-loop method must be one of {', '.join(METHODS)}, not {method!r}")
     inp = runs if isinstance(runs, LoopInputs) else prepare_loop(runs, None, **options)
     if "hitch_fx" not in inp.signals:
         raise ValueError("the loop inputs carry no measured hitch_fx")
+    if inp.mode == "brake-pressure":
+        from model.reference_tractor import run_brake_pressure
+        return run_brake_pressure(None, None, inp)
+    if method == "fast":
+        return _run_fast(_MeasuredFast(inp), inp)
     return _run_loop(_MeasuredForce(inp), inp)

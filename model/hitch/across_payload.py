@@ -17,13 +17,14 @@ report names the base model.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from model.errors import RunFormatError
-from model.hitch.base import HitchModel, Nesting, Parameter
+from model.hitch.base import HitchModel, LoopForm, Nesting, Parameter
 from model.hitch.inputs import RunInputs
 from model.run import Run
 from model.vehicle import semitrailer_mass_kg
@@ -121,6 +122,22 @@ class AcrossPayloadModel(HitchModel):
         return RunInputs(inp.name, inp.n_samples, inp.dt_s, _doubled(inp.design0, m2),
                          None if inp.design_k2 is None else _doubled(inp.design_k2, m2),
                          inp.hitch_fz_N, {**inp.metadata, "semitrailer_mass_kg": m2})
+
+    def loop_form(self) -> LoopForm | None:
+        # the run's base coefficients are the lines at its m2: theta_0 + m2 theta_m2
+        form = self.base.loop_form()
+        if form is None:
+            return None
+        k = len(self.base._linear_parameters())
+        inner = form.coefficient_map
+
+        def coefficient_map(run: Run) -> np.ndarray:
+            M = np.zeros((2 * k, k))
+            M[0::2] = np.eye(k)
+            M[1::2] = self.semitrailer_mass_kg(run) * np.eye(k)
+            return M if inner is None else M @ inner(run)
+
+        return dataclasses.replace(form, coefficient_map=coefficient_map)
 
     # -- what it means ---------------------------------------------------------------------
     def coefficients_at(self, theta: np.ndarray, m2_kg: float) -> dict[str, float]:

@@ -43,6 +43,7 @@ __all__ = [
     "DerivedQuantity",
     "HitchModel",
     "IdentifiedCombination",
+    "LoopForm",
     "Nesting",
     "Parameter",
 ]
@@ -172,6 +173,42 @@ class Nesting:
     where: str
 
 
+@dataclass(frozen=True)
+class LoopForm:
+    """How the closed loop (:mod:`model.closed_loop`) evaluates a model's static force fast.
+
+    ``F_static = sum_b w_b(a) (theta_run[blocks[b]] . columns(signals, F_zh))``: one or two
+    blocks of design columns that are **affine** in the tractor's speed, displacement,
+    acceleration and F_zh (the loop verifies this once at set-up and otherwise falls back to its
+    generic per-step path), with one block weighted 1, or two weighted ``w(a)`` and
+    ``1 - w(a)``. The loop then evaluates the columns once per load case at unit states and
+    contracts them with the coefficients before its time loop; a step is a handful of array
+    operations. Output dynamics are not part of the form: the loop applies them itself.
+
+    Attributes
+    ----------
+    columns
+        ``columns(signals, fz_N) -> (n, m)`` as :meth:`HitchModel._columns`.
+    roles
+        The roles ``columns`` reads.
+    blocks
+        Per block, ``(m,)`` positions in the run's coefficient vector (below) of the
+        coefficients of the columns.
+    weight
+        ``None`` for one block; for two, ``weight(a) -> (w, dw/da)``, the first block's weight.
+    coefficient_map
+        ``None`` when the run's coefficient vector is the model's linear coefficients; else
+        ``coefficient_map(run) -> (n_linear, k)`` matrix ``M`` with the run's coefficients
+        ``theta_lin @ M`` (a model whose coefficients depend on the run, e.g. on its payload).
+    """
+
+    columns: Callable[[Mapping[str, np.ndarray], np.ndarray], np.ndarray]
+    roles: tuple[str, ...]
+    blocks: tuple[np.ndarray, ...]
+    weight: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    coefficient_map: Callable[[Run], np.ndarray] | None = None
+
+
 def _as_vehicle(vehicle: VehicleParams | Mapping[str, float] | None) -> VehicleParams:
     if vehicle is None:
         return TABLE1
@@ -284,6 +321,19 @@ class HitchModel(ABC):
     def _option_dict(self) -> dict[str, Any]:
         """Options of the subclass (besides the F_zh ones), for :meth:`options`."""
         return {}
+
+    def loop_form(self) -> LoopForm | None:
+        """The static force as affine column blocks for the closed loop (:class:`LoopForm`), or
+        ``None`` when it has none (static nonlinear parameters inside the columns).
+
+        The default is the design columns as one block; the loop checks they are affine in the
+        states and uses its generic per-step path when they are not. A model whose force is a
+        blend of affine forces (``two-mode``) says so here.
+        """
+        if self.n_static_nonlinear:
+            return None
+        return LoopForm(self._columns, self._column_roles(),
+                        (np.arange(len(self._linear_parameters())),))
 
     # -- what the fit and the report need to know ----------------------------------------
     EXAMPLE_OPTIONS: ClassVar[tuple[dict[str, Any], ...]] = ({},)

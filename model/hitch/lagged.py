@@ -98,6 +98,10 @@ class LaggedModel(HitchModel):
     def _dynamic_parameters(self) -> tuple[Parameter, ...]:
         return _LAG_PARAMS
 
+    def loop_form(self):
+        # the static part is the base's (a two-mode base keeps its blend); the loop carries the lag
+        return self.base.loop_form()
+
     def response_kernel(self, theta_dyn, dt_s, n):
         theta_dyn = np.atleast_2d(theta_dyn)
         return lag_kernel_from_delay(theta_dyn[:, 0], theta_dyn[:, 1], dt_s, n)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from scipy.special import expit
 
-from model.hitch.base import HitchModel, Nesting, Parameter
+from model.hitch.base import HitchModel, LoopForm, Nesting, Parameter
 from model.hitch.velocity import (
     VELOCITY_PARAMS,
     VELOCITY_ROLES,
@@ -69,6 +69,18 @@ class TwoModeModel(HitchModel):
 
     def _option_dict(self) -> dict[str, Any]:
         return {"blend_width_mps2": self.blend_width_mps2}
+
+    def loop_form(self) -> LoopForm:
+        # The braking and towing sets are each affine: the loop solves the blend itself.
+        width = self.blend_width_mps2
+        k = len(VELOCITY_PARAMS)
+
+        def weight(a):
+            w = braking_weight(a, width)
+            return w, -w * (1.0 - w) / width
+
+        return LoopForm(velocity_columns, VELOCITY_ROLES, (np.arange(k), np.arange(k, 2 * k)),
+                        weight)
 
     def nests(self) -> tuple[Nesting, ...]:
         # The two weights sum to 1, so equal sets predict what one velocity set predicts.

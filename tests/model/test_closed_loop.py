@@ -259,11 +259,9 @@ def test_unstable_coefficients_are_flagged_per_particle(reference_runs):
     assert REASONS[0] == ""
 
 
-def test_models_the_loop_cannot_run_are_refused(reference_runs):
-    with pytest.raises(ValueError, match="output dynamics"):
-        prepare_loop(reference_runs[:1], get_model("lagged"))
+def test_bad_modes_and_runs_without_tyre_forces_are_refused(reference_runs):
     with pytest.raises(ValueError, match="mode"):
-        prepare_loop(reference_runs[:1], get_model("velocity"), mode="brake-pressure")
+        prepare_loop(reference_runs[:1], get_model("velocity"), mode="tyre-pressure")
     bare = _arrays_run({})
     with pytest.raises(RunFormatError, match="tyre_fx"):
         prepare_loop([bare], get_model("velocity"))
