@@ -733,8 +733,10 @@ class _FastForce:
         out = []
         zero = np.zeros((k1 - k0, self.P, self.R))
         for L in self.blocks:
-            def c(X, L=L):
-                return np.einsum("prj,rkj->kpr", L, X[:, k0:k1])
+            Lt = L.transpose(1, 2, 0)   # (R, m, P): one batched product per run
+
+            def c(X, Lt=Lt):
+                return np.ascontiguousarray(np.matmul(X[:, k0:k1], Lt).transpose(1, 2, 0))
             c0 = c(t.base)
             cv = c(t.unit["speed"]) if "speed" in t.unit else zero
             cx = c(t.unit["displacement"]) if "displacement" in t.unit else zero
@@ -758,6 +760,7 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
     cd, cr = inp.drag_coef, inp.rolling_coef
     normal_static = m * G0 * math.cos(inp.grade_rad)
     tol = _RESIDUAL_TOLERANCE * m
+    tight = 1e-9 * m
     min_dr = 1e-3 * m
     blend = force.blend
     lag = force.lag
@@ -801,50 +804,57 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
         return r, dr, u
 
     def solve_affine(V0, hv, hv2, q, U0, S, D, E, nk):
-        M1 = m + D * S
-        C0 = D * U0 + E - q
-        sigma = np.where(V0 >= 0.0, 1.0, -1.0)
+        """The force balance with the drag on the trapezoid's speed, a quadratic in ``a``."""
+        if lag is None:
+            M1 = m + S
+            C0 = U0 - q
+        else:
+            M1 = m + D * S
+            C0 = D * U0 + E - q
+        # the drag's branch from the speed without it; corrected below where that is wrong
+        sigma = np.copysign(1.0, V0 - hv * (C0 / M1))
 
         def root(sigma):
-            sc = sigma * cd
-            A2 = sc * hv2
-            A1 = M1 + 2.0 * sc * hv * V0
-            A0 = C0 + sc * V0 * V0
+            sV = (sigma * cd) * V0
+            A2 = (sigma * cd) * hv2
+            A1 = M1 + (2.0 * hv) * sV
+            A0 = C0 + sV * V0
             if cr:
                 A1 = A1 + sigma * cr * nk[1]
                 A0 = A0 + sigma * cr * nk[0]
             # the root continuous with the linear one as the drag vanishes, without cancellation
-            a = -2.0 * A0 / (A1 + np.sqrt(A1 * A1 - 4.0 * A2 * A0))
-            return a, A0, A1, A2
+            return -2.0 * A0 / (A1 + np.sqrt(A1 * A1 - 4.0 * A2 * A0)), A1, A2
 
-        a, A0, A1, A2 = root(sigma)
-        wrong = sigma * (V0 + hv * a) < 0.0
+        a, A1, A2 = root(sigma)
+        v_new = V0 + hv * a
+        wrong = sigma * v_new < 0.0
         if wrong.any():
-            a2, B0, B1, B2 = root(-sigma)
+            a2, B1, B2 = root(-sigma)
             a = np.where(wrong, a2, a)
-            A0, A1, A2 = (np.where(wrong, B0, A0), np.where(wrong, B1, A1),
-                          np.where(wrong, B2, A2))
+            A1, A2 = np.where(wrong, B1, A1), np.where(wrong, B2, A2)
+            v_new = V0 + hv * a
         dr = A1 + 2.0 * A2 * a
-        bad = ~(dr > min_dr)
-        res = np.abs(A0 + a * (A1 + A2 * a))
-        u = U0 + S * a
-        return a, u, res, bad
+        bad = None if dr.min() > min_dr else ~(dr > min_dr)
+        return a, v_new, U0 + S * a, None, bad
 
     def solve_blend(a0, skip, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
         a = a0.copy()
         done = np.zeros((P, R), dtype=bool) if skip is None else skip.copy()
         todo = ~done
         bad = np.zeros((P, R), dtype=bool)
+        # Newton until the residual is at rounding level (far below the tolerance that flags a
+        # failure): an element that converged no longer moves, so the last evaluation holds
+        # for it too and the result of a particle does not depend on its swarm.
         for _ in range(_NEWTON_MAX):
-            r, dr, _u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            r, dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            done |= np.abs(r) <= tight
             bad |= ~(dr > min_dr) & ~done
             move = ~done & ~bad
-            # one more step after the residual is within tolerance: converged to rounding
-            a = np.where(move, a - r / np.where(move, dr, 1.0), a)
-            done |= np.abs(r) <= tol
-            if done.all() or not (move & ~done).any():
+            if not move.any():
                 break
-        r, _dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            a = np.where(move, a - r / np.where(move, dr, 1.0), a)
+        else:
+            r, _dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
         res = np.abs(r)
         failed = todo & ((res > tol) | bad)
         if failed.any():
@@ -886,6 +896,7 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
         stopped = np.zeros((P, R), dtype=bool)
         any_stopped = False
         first_bad = np.full((P, R), n)
+        no_bad = np.zeros((P, R), dtype=bool)
         out_rest = np.zeros((n, P, R), dtype=bool)
         if lag is not None:
             state = np.zeros((P, R, lag.order))
@@ -916,14 +927,17 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
                     E = E + c * state[:, :, i]
             nk = normal_terms(k) if cr else (0.0, 0.0)
             if blend is None:
-                a_new, u_new, res, bad = solve_affine(V0, hv, hv2, q, U0s[0], Ss[0], D, E, nk)
+                a_new, v_new, u_new, res, bad = solve_affine(V0, hv, hv2, q, U0s[0], Ss[0], D,
+                                                             E, nk)
             else:
                 # a tractor held at rest stays there whatever the balance says: not solved
                 skip = ~active | (stopped & held) if (any_stopped or not all_active) else None
                 dU0, dS = U0s[0] - U0s[1], Ss[0] - Ss[1]
                 a_new, u_new, res, bad = solve_blend(a, skip, V0, hv, q, U0s[1], Ss[1], dU0,
                                                      dS, D, E, nk)
-            v_new = V0 + hv * a_new
+                v_new = V0 + hv * a_new
+            if bad is None:
+                bad = no_bad
             x_new = X0 + hv2 * a_new
             if k == 0:
                 bad = bad | ~np.isfinite(a_new)
@@ -962,16 +976,18 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
                         a_new = np.where(stopped, 0.0, a_new)
                         v_new = np.where(stopped, 0.0, v_new)
                         u_new = np.where(stopped, u_rest, u_new)
-                        res = np.where(stopped, 0.0, res)
+                        if res is not None:
+                            res = np.where(stopped, 0.0, res)
                         bad = bad & ~stopped
                 f_new = u_new if lag is None else D * u_new + E
                 trouble = not (np.abs(a_new).max() <= _ACCEL_LIMIT
-                               and np.abs(v_new).max() <= _SPEED_LIMIT) or bool(bad.any()) or (
-                    blend is not None and not res.max() <= tol)
+                               and np.abs(v_new).max() <= _SPEED_LIMIT) or (
+                    bad is not no_bad and bool(bad.any())) or (
+                    res is not None and not res.max() <= tol)
                 if trouble:
                     diverged = ~((np.abs(v_new) <= _SPEED_LIMIT)
                                  & (np.abs(a_new) <= _ACCEL_LIMIT) & np.isfinite(x_new))
-                    failed = (res > tol) & ~diverged & ~bad & (blend is not None)
+                    failed = no_bad if res is None else (res > tol) & ~diverged & ~bad
                     newly = active & (diverged | bad | failed)
                     if newly.any():
                         reason[newly & diverged] = 1
