@@ -79,6 +79,8 @@ from model.hitch.lag import foh_realization, second_order_modes
 from model.hitch.realization import discrete_filter
 from model.load_transfer import AIR_DENSITY_KGM3, load_transfer_N, static_hitch_fz_N
 from model.plausibility import LIMITS
+from model.reference_params import ReferenceParams
+from model.reference_tractor import tractor_setup
 from model.run import BRAKE_ONSET_FRACTION, Run
 from model.units import G0
 from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitrailer_mass_kg
@@ -93,8 +95,9 @@ __all__ = [
     "simulate_loop",
 ]
 
-MODES = ("tyre-forces",)
-"""Input modes implemented (``brake-pressure`` is not yet)."""
+MODES = ("tyre-forces", "brake-pressure")
+"""Input modes: the recorded tyre forces drive the tractor, or the reference simulator's tractor
+(:mod:`model.reference_tractor`) is driven by the run's brake signal."""
 
 REASONS = ("", "diverged", "no mass", "no convergence")
 """Why a particle's loop is unstable, by the codes of :attr:`LoopResult.reason` (0: stable)."""
@@ -246,6 +249,7 @@ def prepare_loop(
     trailer_tare_kg: float | None = None,
     rolling_resistance: bool = False,
     air_density_kgpm3: float = AIR_DENSITY_KGM3,
+    reference_params: ReferenceParams | None = None,
 ) -> LoopInputs:
     """Read what the loop needs from ``runs`` (one load case), once for many swarm evaluations.
 
@@ -269,7 +273,11 @@ def prepare_loop(
         Add ``Cr`` times the tractor's normal load (``m1 g cos(phi) + F_zh``) against the motion;
         off because tyre force channels already carry it (module docstring).
     air_density_kgpm3
-        For the drag.
+        For the drag (mode ``tyre-forces``; the tractor of ``brake-pressure`` takes
+        ``reference_params``'s).
+    reference_params
+        Mode ``brake-pressure``: the tractor's suspension, tyres, brakes and step
+        (:class:`model.reference_params.ReferenceParams`, default its calibrated values).
 
     Raises
     ------
@@ -294,10 +302,11 @@ def prepare_loop(
     load_transfer = model is not None and model.uses_load_transfer
     if model is not None:
         open_roles = [r for r in model._column_roles() if r not in _STATE_ROLES]
+    brake_mode = mode == "brake-pressure"
     for run in runs:
-        run.require("tyre_fx", "speed", *open_roles)
+        run.require("speed", *open_roles, *(("brake",) if brake_mode else ("tyre_fx",)))
         if model is None:
-            run.require("hitch_fx")
+            run.require("hitch_fx", *(("hitch_fz",) if brake_mode else ()))
         elif not load_transfer:
             run.require("hitch_fz")
         elif run.payload_kg is None:
@@ -314,8 +323,8 @@ def prepare_loop(
         trailers = [veh.with_semitrailer_mass(semitrailer_mass_kg(r.payload_kg, tare)) for r in runs]
         fz_static = np.array([float(static_hitch_fz_N(t, grade)) for t in trailers])
         fz_gain = np.array([float(load_transfer_N(t, 1.0, K2=1.0)) for t in trailers])
-    elif model is not None or (rolling_resistance
-                               and all(r.hitch_fz_N is not None for r in runs)):
+    elif model is not None or brake_mode or (rolling_resistance
+                                             and all(r.hitch_fz_N is not None for r in runs)):
         fz = _pad([r.signal("hitch_fz") for r in runs], n)
     if rolling_resistance and fz is None and fz_static is None:
         raise RunFormatError("rolling resistance needs F_zh: the runs have no hitch_fz channel",
@@ -326,6 +335,9 @@ def prepare_loop(
             b = r.brake_MPa > BRAKE_ONSET_FRACTION * float(np.max(r.brake_MPa))
             braked[i, : b.shape[0]] = b
             braked[i, b.shape[0]:] = b[-1]
+    tractor = None
+    if brake_mode:
+        tractor = tractor_setup(runs, veh, reference_params, n)
     maps = None
     form = model.loop_form() if model is not None else None
     if form is not None and form.coefficient_map is not None:
@@ -335,7 +347,8 @@ def prepare_loop(
         n_samples=np.array([r.n_samples for r in runs]),
         dt_s=np.array([r.dt_s for r in runs]),
         time_s=_pad([r.time_s for r in runs], n),
-        tyre_fx_N=_pad([r.signal("tyre_fx") for r in runs], n),
+        tyre_fx_N=(_pad([r.signal("tyre_fx") for r in runs], n)
+                   if all(r.tyre_fx_N is not None for r in runs) else np.zeros((len(runs), n))),
         signals=signals,
         hitch_fz_N=fz,
         fz_static_N=fz_static,
@@ -347,6 +360,8 @@ def prepare_loop(
         rolling_coef=float(veh.Cr) if rolling_resistance else 0.0,
         grade_rad=grade,
         coefficient_maps=maps,
+        mode=mode,
+        tractor=tractor,
     )
 
 
