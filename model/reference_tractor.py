@@ -73,7 +73,9 @@ def tractor_setup(runs, vehicle: VehicleParams, params: ReferenceParams | None,
     brake = _pad([r.brake_MPa for r in runs], n)
     apply = []
     for r in runs:
-        on = np.flatnonzero(r.brake_MPa > 0)
+        # (a threshold, not > 0: a sample time a rounding past the treadle's start must not
+        # count as applied)
+        on = np.flatnonzero(r.brake_MPa > 1e-6 * max(float(np.max(r.brake_MPa)), 1e-300))
         k = int(on[0]) if on.size else r.n_samples - 1
         apply.append(float(r.time_s[max(k - 1, 0)] - r.time_s[0]))
     return TractorSetup(params or DEFAULT_PARAMS, vehicle, brake, np.array(apply))
