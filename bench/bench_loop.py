@@ -1,17 +1,24 @@
-"""Closed-loop swarm evaluation: all particles x runs in one integration against particle by particle.
+"""Closed-loop swarm evaluation: the fast path over particles x runs against particle by particle
+and against the generic per-step path.
 
 The nine reference runs (10/20/30 t x 60/80/100 km/h, 12 s, from :mod:`model.reference`) at 40 Hz
 and at 1 kHz; 40 particles scattered by 5 % about the equation-error optimum of each model (measured
-F_zh). One swarm evaluation is :func:`model.closed_loop.simulate_loop` of the whole swarm over the
-nine runs; "per particle" calls it once per particle (the same code with a swarm of one, so the ratio
-is what the vectorisation over particles buys). At 1 kHz the per-particle side is timed on
-``--subset`` particles and scaled to the swarm (the table says so). Both sides are checked to agree.
-Times are the best of ``--repeat`` runs, on one BLAS thread (``--threads`` to change).
+F_zh; ``lagged`` at tau 0.1 s, zeta 0.7). One swarm evaluation is
+:func:`model.closed_loop.simulate_loop` of the whole swarm over the nine runs (mode ``tyre-forces``,
+the fast path: the model's loop form). "per particle" calls it once per particle (the same code with
+a swarm of one, so the ratio is what the vectorisation over particles buys); "generic" is the
+swarm on the generic per-step path (``method="generic"``: the design columns evaluated at every
+step, the code before the loop form; static models only). At 1 kHz the per-particle side is
+timed on ``--subset`` particles and scaled to the swarm (the table says so); the generic side is
+timed once. All sides are checked to agree. ``--brake-pressure`` adds the same evaluation in mode
+``brake-pressure`` (the reference tractor driven by the brake signal) at 40 Hz. Times are the
+best of ``--repeat`` runs, on one BLAS thread (``--threads`` to change).
 
-``--consistency`` prints instead the replay of the measured F_xh against the record (the figures
-``tests/model/test_closed_loop.py`` states its tolerances from).
+``--consistency`` prints instead the replay of the measured F_xh against the record, in both modes
+(the figures ``tests/model/test_closed_loop.py`` and ``test_closed_loop_brake.py`` state their
+tolerances from).
 
-Run: ``.venv/bin/python bench/bench_loop.py [--particles 40] [--subset 5] [--repeat 2]``
+Run: ``.venv/bin/python bench/bench_loop.py [--particles 40] [--subset 5] [--repeat 3]``
 """
 
 from __future__ import annotations
@@ -41,12 +48,17 @@ def _runs(interval_s: float, noise: float = 0.0):
 
 
 def _swarm(model, runs, n: int) -> np.ndarray:
-    X = np.concatenate([model.design(r) for r in runs])
+    static = model.base if model.n_dynamic else model
+    X = np.concatenate([static.design(r) for r in runs])
     y = np.concatenate([r.hitch_fx_N for r in runs])
     scale = np.sqrt(np.mean(X**2, axis=0))
     best = np.linalg.lstsq(X / scale, y, rcond=None)[0] / scale
     rng = np.random.default_rng(0)
-    return best * (1.0 + 0.05 * rng.standard_normal((n, best.size)))
+    theta = np.zeros((n, model.n_params))
+    theta[:, model.linear_index] = best * (1.0 + 0.05 * rng.standard_normal((n, best.size)))
+    if model.n_dynamic:
+        theta[:, model.nonlinear_index[:2]] = [0.1, 0.7]
+    return theta
 
 
 def _stop_index(run) -> int:
@@ -55,64 +67,107 @@ def _stop_index(run) -> int:
 
 
 def consistency() -> None:
-    print("| runs | speed until stop (m/s) | speed, whole run (m/s) | displacement (m) |")
-    print("|---|---|---|---|")
+    from optim.closed_loop_metrics import stop_distance_m
+
+    print("| mode | runs | speed until stop (m/s) | speed, whole run (m/s) | displacement (m) "
+          "| stopping distance (m) |")
+    print("|---|---|---|---|---|---|")
     clean = _runs(0.025)
-    for label, interval, noise in (("40 Hz", 0.025, 0.0), ("1 kHz", 0.001, 0.0),
-                                   ("40 Hz, noise 0.01", 0.025, 0.01)):
-        runs = _runs(interval, noise)
-        truth = clean if noise else runs
-        res = replay_measured(runs)
-        dv_stop = max(float(np.abs(res.speed_mps[0, i] - r.speed_mps)[: _stop_index(r)].max())
-                      for i, r in enumerate(truth))
-        dv = max(float(np.abs(res.speed_mps[0, i] - r.speed_mps).max()) for i, r in enumerate(truth))
-        dx = max(float(np.abs(res.displacement_m[0, i] - r.displacement_m).max())
-                 for i, r in enumerate(truth))
-        against = " (against the noise-free runs)" if noise else ""
-        print(f"| {label}{against} | {dv_stop:.4f} | {dv:.4f} | {dx:.4f} |")
+    for mode in ("tyre-forces", "brake-pressure"):
+        for label, interval, noise in (("40 Hz", 0.025, 0.0), ("1 kHz", 0.001, 0.0),
+                                       ("40 Hz, noise 0.01", 0.025, 0.01)):
+            runs = _runs(interval, noise)
+            truth = clean if noise else runs
+            res = replay_measured(runs, mode=mode)
+            dv_stop = max(float(np.abs(res.speed_mps[0, i] - r.speed_mps)[: _stop_index(r)].max())
+                          for i, r in enumerate(truth))
+            dv = max(float(np.abs(res.speed_mps[0, i] - r.speed_mps).max())
+                     for i, r in enumerate(truth))
+            dx = max(float(np.abs(res.displacement_m[0, i] - r.displacement_m).max())
+                     for i, r in enumerate(truth))
+            ds = max(abs(stop_distance_m(r.time_s, res.speed_mps[0, i], res.displacement_m[0, i],
+                                         r.brake_onset_s)
+                         - stop_distance_m(r.time_s, r.speed_mps, r.displacement_m,
+                                           r.brake_onset_s))
+                     for i, r in enumerate(truth))
+            against = " (against the noise-free runs)" if noise else ""
+            print(f"| {mode} | {label}{against} | {dv_stop:.4f} | {dv:.4f} | {dx:.4f} | "
+                  f"{ds:.4f} |")
+
+
+def _agree(name, label, res, other, what, tol_v):
+    if not np.allclose(other.speed_mps, res.speed_mps, rtol=0, atol=tol_v):
+        raise SystemExit(f"{name} {label}: the {what} differs from the swarm "
+                         f"({np.max(np.abs(other.speed_mps - res.speed_mps)):.3g} m/s)")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--particles", type=int, default=40)
     parser.add_argument("--subset", type=int, default=5)
-    parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", default="1")
-    parser.add_argument("--models", default="velocity,two-mode")
+    parser.add_argument("--models", default="velocity,two-mode,lagged")
     parser.add_argument("--rates", default="40,1000", help="sample rates (Hz), comma-separated")
-    parser.add_argument("--subset-all", action="store_true",
-                        help="time the per-particle side on --subset particles at every rate")
+    parser.add_argument("--no-generic", action="store_true", help="skip the generic path")
+    parser.add_argument("--brake-pressure", action="store_true",
+                        help="also time mode brake-pressure at 40 Hz")
     parser.add_argument("--consistency", action="store_true")
     args = parser.parse_args()
     if args.consistency:
         consistency()
         return
-    print(f"closed-loop swarm evaluation: {args.particles} particles x 9 runs of 12 s, "
-          "measured F_zh, one BLAS thread\n")
-    print("| model | rate | samples/run | swarm (s) | per particle (s) | ratio | note |")
-    print("|---|---|---|---|---|---|---|")
+    P = args.particles
+    print(f"closed-loop swarm evaluation: {P} particles x 9 runs of 12 s, measured F_zh, "
+          "one BLAS thread\n")
+    print("| mode | model | rate | samples/run | swarm (s) | per particle (s) | per particle / "
+          "swarm | generic swarm (s) | generic / fast | note |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rates = {"40": ("40 Hz", 0.025), "1000": ("1 kHz", 0.001)}
-    for label, interval in (rates[r] for r in args.rates.split(",")):
+    rows = [("tyre-forces", r) for r in args.rates.split(",")]
+    if args.brake_pressure:
+        rows.append(("brake-pressure", "40"))
+    for mode, rate in rows:
+        label, interval = rates[rate]
         runs = _runs(interval)
         for name in args.models.split(","):
             model = get_model(name)
-            theta = _swarm(model, runs, args.particles)
-            inp = prepare_loop(runs, model)
-            t_swarm, res = best_time(lambda i=inp, m=model, t=theta: simulate_loop(i, m, t), args.repeat)
-            subset = args.subset_all or interval < 0.025
-            count = min(args.subset, args.particles) if subset else args.particles
+            theta = _swarm(model, runs, P)
+            inp = prepare_loop(runs, model, mode=mode)
+            simulate_loop(inp, model, theta[:1])   # set-up (columns at unit states) cached
+            t_swarm, res = best_time(lambda i=inp, m=model, t=theta: simulate_loop(i, m, t),
+                                     args.repeat)
+            count = min(args.subset, P) if (interval < 0.025 or mode != "tyre-forces") else P
 
             def one_by_one(count=count, theta=theta, model=model, inp=inp):
                 return [simulate_loop(inp, model, theta[p:p + 1]) for p in range(count)]
 
-            t_one, singles = best_time(one_by_one, 1 if count < args.particles else args.repeat)
+            t_one, singles = best_time(one_by_one, 1 if count < P else args.repeat)
             for p, single in enumerate(singles):
                 if not np.allclose(single.speed_mps[0], res.speed_mps[p], rtol=1e-9, atol=1e-9):
                     raise SystemExit(f"{name} {label}: particle {p} differs from the swarm")
-            t_one *= args.particles / count
-            note = "" if count == args.particles else f"per particle timed on {count}, scaled"
-            print(f"| {name} | {label} | {runs[0].n_samples} | {t_swarm:.3f} | {t_one:.3f} | "
-                  f"{t_one / t_swarm:.1f} | {note} |")
+            t_one *= P / count
+            notes = [] if count == P else [f"per particle timed on {count}, scaled"]
+            gen = gen_ratio = "-"
+            if not args.no_generic and not model.n_dynamic and mode == "tyre-forces":
+                t_gen, generic = best_time(
+                    lambda i=inp, m=model, t=theta: simulate_loop(i, m, t, method="generic"),
+                    1 if interval < 0.025 else min(args.repeat, 2))
+                if model.loop_form().weight is None:
+                    _agree(name, label, res, generic, "generic path", 1e-9)
+                else:
+                    # A blend: the generic path stops at a residual of 1e-6 m1 (the fast at 1e-9
+                    # m1), and where the blend folds the balance (several accelerations balance
+                    # it) the two may take different roots: count the loops that agree.
+                    same = np.max(np.abs(generic.speed_mps - res.speed_mps), axis=2) < 1e-4
+                    notes.append(f"{int(same.sum())}/{same.size} loops agree within 1e-4 m/s "
+                                 "(the rest: another root of a folded blend)")
+                gen, gen_ratio = f"{t_gen:.3f}", f"{t_gen / t_swarm:.1f}"
+                if interval < 0.025:
+                    notes.append("generic timed once")
+            print(f"| {mode} | {name} | {label} | {runs[0].n_samples} | {t_swarm:.3f} | "
+                  f"{t_one:.3f} | {t_one / t_swarm:.1f} | {gen} | {gen_ratio} | "
+                  f"{'; '.join(notes)} |", flush=True)
 
 
 if __name__ == "__main__":
