@@ -40,19 +40,29 @@ Why this scheme:
 - Second order, like the recorded channels' own sampling allows.
 
 The new acceleration is the root of ``r(a) = m1 a - F_tyre + F_d(v(a)) + m1 g sin(phi) +
-F_xh(v(a), x(a), a)``, with ``v(a)``, ``x(a)`` from the rule above. The model's ``-A22 a`` term
-and everything else enter through the model's design columns, evaluated at two accelerations per
-Newton step (a secant, exact for a model affine in the acceleration, speed and displacement); the
-drag's curvature is resolved by inner Newton steps on that secant. A model found affine at set-up
-(probed at three accelerations on the runs' samples) needs one outer step: the solution is exact
-up to rounding. Otherwise (``two-mode``'s logistic blend) a few outer steps are taken; where a
-steep blend folds the force balance (``dr/da < 0`` near ``a = 0``, so Newton cannot follow it)
-bisection over the plausible accelerations finds a root, and a particle with none is flagged.
+F_xh(v(a), x(a), a)``, with ``v(a)``, ``x(a)`` from the rule above.
+
+Fast path (default): the model's loop form (:meth:`model.hitch.HitchModel.loop_form`), design
+columns affine in the states in one block or two blended by ``w(a)``, is evaluated once per load
+case at unit states (checked affine on the recorded states) and contracted with the swarm's
+coefficients per chunk of samples, so a step is a handful of ``(particles, runs)`` operations: one
+block's balance is a quadratic in ``a`` (the drag), solved in closed form; a blend takes a scalar
+Newton iteration, with bisection where a steep blend folds the balance. Output dynamics (the
+``lagged`` model's lag) are carried as a state-space recursion per particle and run, its direct
+feed-through keeping the step affine in ``a``. Generic path (``method="generic"``, the reference):
+the model's design columns at every step, a secant per Newton step. ``docs/closed-loop.md``
+compares them.
+
+Mode ``brake-pressure``
+-----------------------
+The reference simulator's tractor driven by the run's brake signal, the model's force on the
+coupling: :mod:`model.reference_tractor`.
 
 At rest: when the speed crosses zero from above while the brake is applied (or the run has no
 brake channel), the tractor stops there (the crossing interpolated within the step, so the
 stopping distance is not quantised to a sample) and stays at rest while the brake is applied:
-the brakes hold it, and the recorded tyre forces at rest are reactions, not drivers.
+the brakes hold it (its displacement stays too), and the recorded tyre forces at rest are
+reactions, not drivers.
 
 Instability: a particle whose loop diverges (speed beyond 150 m/s, acceleration beyond
 100 m/s^2, the run-reading limits of ``docs/limits.md``), whose force balance loses its mass
@@ -60,8 +70,8 @@ Instability: a particle whose loop diverges (speed beyond 150 m/s, acceleration 
 nonlinear solve does not converge is flagged per run and frozen at its last good state, so no
 NaN or overflow arises. ``docs/closed-loop.md`` describes the loop and its limits.
 
-Models with output dynamics (``lagged``) or static nonlinear parameters are not supported in the
-loop yet: :func:`prepare_loop` refuses them with a clear message.
+Models with static nonlinear parameters inside their columns are not supported: :func:`prepare_loop`
+refuses them with a clear message.
 """
 
 from __future__ import annotations
@@ -88,8 +98,10 @@ from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitr
 __all__ = [
     "MODES",
     "REASONS",
+    "METHODS",
     "LoopInputs",
     "LoopResult",
+    "loop_lag",
     "prepare_loop",
     "replay_measured",
     "simulate_loop",
