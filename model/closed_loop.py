@@ -678,8 +678,11 @@ def loop_lag(model: HitchModel, theta_dyn: np.ndarray, dt_s: np.ndarray) -> _Lag
         return None
     theta_dyn = np.atleast_2d(np.asarray(theta_dyn, dtype=np.float64))
     P, R = theta_dyn.shape[0], dt_s.size
-    if hasattr(model, "response_lag"):
-        tau, zeta = model.response_lag(theta_dyn)
+    # a model that wraps a lagged one (one model across payloads) carries its lag unchanged
+    lagger = next((mm for mm in (model, getattr(model, "base", None))
+                   if mm is not None and hasattr(mm, "response_lag")), None)
+    if lagger is not None:
+        tau, zeta = lagger.response_lag(theta_dyn)
         r = 2
         A = np.zeros((P, R, r, r))
         B = np.zeros((P, R, r))
@@ -822,8 +825,12 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
         du = St + w * dS + dw * g
         vv = V0 + hv * a
         av = np.abs(vv)
-        r = m * a - q + cd * vv * av + D * u + E
-        dr = m + 2.0 * cd * av * hv + D * du
+        if lag is None:
+            r = m * a - q + (cd * vv) * av + u
+            dr = m + av * (2.0 * cd * hv) + du
+        else:
+            r = m * a - q + (cd * vv) * av + D * u + E
+            dr = m + av * (2.0 * cd * hv) + D * du
         if cr:
             sv = np.sign(vv)
             r = r + cr * (nk[0] + nk[1] * a) * sv
@@ -865,25 +872,25 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
         return a, v_new, U0 + S * a, None, bad
 
     def solve_blend(a0, skip, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
-        a = a0.copy()
-        done = np.zeros((P, R), dtype=bool) if skip is None else skip.copy()
-        todo = ~done
-        bad = np.zeros((P, R), dtype=bool)
+        a = a0
+        todo = np.ones((P, R), dtype=bool) if skip is None else ~skip
         # Newton until the residual is at rounding level (far below the tolerance that flags a
-        # failure): an element that converged no longer moves, so the last evaluation holds
-        # for it too and the result of a particle does not depend on its swarm.
+        # failure). An element that converged, or whose balance lost its slope, no longer moves,
+        # so the next evaluation gives it the same values: the last evaluation holds for every
+        # element, and a particle's result does not depend on the swarm it is in.
         for _ in range(_NEWTON_MAX):
             r, dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
-            done |= np.abs(r) <= tight
-            bad |= ~(dr > min_dr) & ~done
-            move = ~done & ~bad
+            move = (np.abs(r) > tight) & (dr > min_dr)
+            if skip is not None:
+                move &= todo
             if not move.any():
                 break
-            a = np.where(move, a - r / np.where(move, dr, 1.0), a)
+            a = a - np.where(move, r / dr, 0.0)
         else:
-            r, _dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            r, dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+        bad = ~(dr > min_dr) & ~(np.abs(r) <= tight) & todo
         res = np.abs(r)
-        failed = todo & ((res > tol) | bad)
+        failed = todo & (~(res <= tol) | bad)
         if failed.any():
             # A steep blend can fold the force balance: bisection finds a root where Newton
             # cannot follow one (the generic path's rule), on those elements alone.

@@ -340,3 +340,20 @@ def test_static_nonlinear_parameters_and_unknown_methods_are_refused(runs_20t):
     with pytest.raises(ValueError, match="generic per-step"):
         simulate_loop(prepare_loop(runs_20t, lagged), lagged, _swarm(lagged, runs_20t, P=1),
                       method="generic")
+
+
+def test_a_lagged_model_across_payloads_carries_its_lag_in_the_loop():
+    runs = _runs([(10000.0, 80.0), (30000.0, 60.0)])
+    lagged = get_model("lagged")
+    model = AcrossPayloadModel(lagged)
+    lin = _lstsq(AcrossPayloadModel(get_model("velocity")), runs)
+    theta = np.concatenate([lin, [0.2, 0.7]])[None]
+    res = simulate_loop(prepare_loop(runs, model), model, theta)
+    assert res.stable.all()
+    for i, run in enumerate(runs):
+        at = model.coefficients_at(theta[0], model.semitrailer_mass_kg(run))
+        one = simulate_loop(prepare_loop([run], lagged), lagged,
+                            np.array([[at[n] for n in lagged.param_names]]))
+        np.testing.assert_allclose(res.speed_mps[0, i], one.speed_mps[0, 0], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(res.hitch_fx_N[0, i], one.hitch_fx_N[0, 0], rtol=1e-9,
+                                   atol=1e-4)
