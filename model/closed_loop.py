@@ -139,7 +139,8 @@ class LoopInputs:
     time_s
         ``(R, n)`` sample times.
     tyre_fx_N
-        ``(R, n)`` the tractor's summed tyre longitudinal forces.
+        ``(R, n)`` the tractor's summed tyre longitudinal forces (zeros in mode
+        ``brake-pressure`` when the runs have none: that mode computes its own).
     signals
         Role -> ``(R, n)`` for the open-loop roles the model reads (the brake signal), and the
         recorded ``speed``, ``accel``, ``displacement`` and ``hitch_fx`` (for comparison).
@@ -177,6 +178,7 @@ class LoopInputs:
     tractor: Any = None
     """For mode ``brake-pressure``: the tractor of :mod:`model.reference_tractor`."""
     _cache: dict = field(default_factory=dict, repr=False)
+    """A model's columns at unit states, per model (:func:`_tables_for`): set-up done once."""
 
     @property
     def n_runs(self) -> int:
@@ -202,7 +204,9 @@ class LoopResult:
     unstable_at_s
         ``(P, R)`` time of the first unstable sample, NaN for a stable loop.
     max_residual_N
-        ``(P, R)`` largest force-balance residual of the stable samples (N).
+        ``(P, R)`` largest force-balance residual of the stable samples (N); 0 in mode
+        ``brake-pressure``, whose acceleration solves the tractor's balance at every step by
+        construction (exactly for an affine force, to 1e-9 m1 for a blend, else flagged).
     inputs
         What the loop read.
     """
@@ -1047,9 +1051,11 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
             out_v[k], out_x[k], out_a[k], out_f[k] = v, x, a, f
         max_res = _max_residual(inp, out_v, out_x, out_a, out_f, out_rest, first_bad, fz0_lt,
                                 fz1_lt)
-    T = (1, 2, 0)
-    return LoopResult(out_v.transpose(T), out_x.transpose(T), out_a.transpose(T),
-                      out_f.transpose(T), reason == 0, reason, unstable_at, max_res, inp)
+    def pra(arr):
+        return np.ascontiguousarray(arr.transpose(1, 2, 0))
+
+    return LoopResult(pra(out_v), pra(out_x), pra(out_a), pra(out_f), reason == 0, reason,
+                      unstable_at, max_res, inp)
 
 
 def _max_residual(inp, v, x, a, f, at_rest, first_bad, fz0, fz1) -> np.ndarray:
