@@ -647,7 +647,7 @@ def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
 
 
 def _tables_for(model: HitchModel, form: LoopForm, inp: LoopInputs) -> _FormTables:
-    key = (type(model).__module__, type(model).__qualname__, repr(model))
+    key = (type(model).__module__, type(model).__qualname__, model.name, repr(model))
     cached = inp._cache.get(key)
     if cached is None:
         cached = _form_tables(form, inp)
@@ -743,6 +743,10 @@ class _FastForce:
             if inp.coefficient_maps is None:
                 raise ValueError(f"model {model.name!r} has run-dependent coefficients: prepare "
                                  "the loop inputs with this model (prepare_loop(runs, model))")
+            width = max(int(idx.max()) for idx in form.blocks) + 1
+            if inp.coefficient_maps.shape[1:] != (lin.shape[1], width):
+                raise ValueError(f"the loop inputs were prepared for another model than "
+                                 f"{model.name!r} (its run coefficients do not fit)")
             lin_r = np.einsum("pk,rkj->prj", lin, inp.coefficient_maps)
         else:
             lin_r = lin[:, None, :]
@@ -1133,6 +1137,11 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
         from model.reference_tractor import run_brake_pressure
         return run_brake_pressure(model, theta, inputs)
     form = model.loop_form()
+    missing = [r for r in model._column_roles() if r not in _STATE_ROLES and r not in inputs.signals]
+    if missing:
+        raise ValueError(f"the loop inputs were prepared for another model: model {model.name!r} "
+                         f"reads {', '.join(missing)}, which they do not carry (prepare_loop(runs, "
+                         "model))")
     if method == "fast":
         tables = _tables_for(model, form, inputs)
         if tables.affine:

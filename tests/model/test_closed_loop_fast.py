@@ -357,3 +357,28 @@ def test_a_lagged_model_across_payloads_carries_its_lag_in_the_loop():
         np.testing.assert_allclose(res.speed_mps[0, i], one.speed_mps[0, 0], rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(res.hitch_fx_N[0, i], one.hitch_fx_N[0, 0], rtol=1e-9,
                                    atol=1e-4)
+
+
+def test_inputs_prepared_for_another_model_are_refused_and_set_ups_kept_apart(runs_20t):
+    legacy = get_model("legacy")
+    inp = prepare_loop(runs_20t, legacy)
+    # inputs without what the model reads (here the replay's: no F_zh, no brake) are refused
+    bare = replay_measured(runs_20t).inputs
+    with pytest.raises(ValueError, match="prepared for another"):
+        simulate_loop(bare, legacy, _swarm(legacy, runs_20t, P=1))
+    # two models on one set of inputs: each its own set-up
+    velocity = get_model("velocity")
+    both = prepare_loop(runs_20t, velocity)
+    a = simulate_loop(both, legacy, _swarm(legacy, runs_20t, P=1))
+    b = simulate_loop(inp, legacy, _swarm(legacy, runs_20t, P=1))
+    np.testing.assert_array_equal(a.speed_mps, b.speed_mps)
+    across_v = AcrossPayloadModel(velocity)
+    across_l = AcrossPayloadModel(legacy)
+    mixed = _runs([(10000.0, 80.0), (30000.0, 60.0)])
+    inp_v = prepare_loop(mixed, across_v)
+    simulate_loop(inp_v, across_v, _swarm(across_v, mixed, P=1))
+    assert len(inp_v._cache) == 1
+    prepare_loop(mixed, across_l)
+    with pytest.raises(ValueError, match="prepared for another model"):
+        # another model's coefficient maps do not fit: refused, not silently reused
+        simulate_loop(inp_v, across_l, _swarm(across_l, mixed, P=1))
