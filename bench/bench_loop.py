@@ -156,7 +156,7 @@ def main() -> None:
                 if model.loop_form().weight is None:
                     _agree(name, label, res, generic, "generic path", 1e-9)
                 else:
-                    # A blend: the generic path stops at a residual of 1e-6 m1 (the fast at 1e-9
+                    # A blend: the generic path stops at a residual of 1e-6 m1 (the fast at 1e-8
                     # m1), and where the blend folds the balance (several accelerations balance
                     # it) the two may take different roots: count the loops that agree.
                     same = np.max(np.abs(generic.speed_mps - res.speed_mps), axis=2) < 1e-4

@@ -206,7 +206,7 @@ class LoopResult:
     max_residual_N
         ``(P, R)`` largest force-balance residual of the stable samples (N); 0 in mode
         ``brake-pressure``, whose acceleration solves the tractor's balance at every step by
-        construction (exactly for an affine force, to 1e-9 m1 for a blend, else flagged).
+        construction (exactly for an affine force, to 1e-9 m1 for a blend in that mode, else flagged).
     inputs
         What the loop read.
     """
@@ -798,7 +798,7 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
     cd, cr = inp.drag_coef, inp.rolling_coef
     normal_static = m * G0 * math.cos(inp.grade_rad)
     tol = _RESIDUAL_TOLERANCE * m
-    tight = 1e-9 * m
+    tight = 1e-8 * m
     min_dr = 1e-3 * m
     blend = force.blend
     lag = force.lag

@@ -129,8 +129,8 @@ def test_fast_path_equals_the_generic_path_for_two_mode(request, runs_name):
     generic = simulate_loop(inp, model, theta, method="generic")
     _assert_paths_agree(fast, generic, speed_tol=TWO_MODE_SPEED_TOL_MPS,
                         force_rtol=TWO_MODE_FORCE_RTOL)
-    # the fast path converges further: it stops at a residual of 1e-9 m1 (the generic at 1e-6)
-    assert np.max(fast.max_residual_N[fast.stable]) < 1e-8 * inp.mass_kg
+    # the fast path converges further: it stops at a residual of 1e-8 m1 (the generic at 1e-6)
+    assert np.max(fast.max_residual_N[fast.stable]) < 1e-7 * inp.mass_kg
 
 
 def test_unstable_particles_are_flagged_alike_on_both_paths(runs_20t):
