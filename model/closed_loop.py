@@ -825,25 +825,25 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
             return normal_static + fz0_lt[None, :], fz1_lt
         return normal_static + FZM[k][None, :], 0.0
 
-    def residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
-        """r(a), dr/da and the static force u(a) of the blend, elementwise."""
+    def residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk):
+        """r(a) and dr/da of the blend's balance, elementwise, and the weight and set difference
+        ``w``, ``g`` (the static force is ``U0t + St a + w g``). ``MS = m1 + D St`` and
+        ``K0 = D U0t + E - q`` are the parts that do not depend on ``a``."""
         w, dw = blend(a)
         g = dU0 + dS * a
-        u = U0t + St * a + w * g
-        du = St + w * dS + dw * g
         vv = V0 + hv * a
         av = np.abs(vv)
         if lag is None:
-            r = m * a - q + (cd * vv) * av + u
-            dr = m + av * (2.0 * cd * hv) + du
+            r = MS * a + K0 + w * g + (cd * vv) * av
+            dr = MS + w * dS + dw * g + av * (2.0 * cd * hv)
         else:
-            r = m * a - q + (cd * vv) * av + D * u + E
-            dr = m + av * (2.0 * cd * hv) + D * du
+            r = MS * a + K0 + D * (w * g) + (cd * vv) * av
+            dr = MS + D * (w * dS + dw * g) + av * (2.0 * cd * hv)
         if cr:
             sv = np.sign(vv)
             r = r + cr * (nk[0] + nk[1] * a) * sv
             dr = dr + cr * nk[1] * sv
-        return r, dr, u
+        return r, dr, w, g
 
     def solve_affine(V0, hv, hv2, q, U0, S, D, E, nk):
         """The force balance with the drag on the trapezoid's speed, a quadratic in ``a``."""
@@ -882,12 +882,16 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
     def solve_blend(a0, skip, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
         a = a0
         todo = np.ones((P, R), dtype=bool) if skip is None else ~skip
-        # Newton until the residual is at rounding level (far below the tolerance that flags a
-        # failure). An element that converged, or whose balance lost its slope, no longer moves,
-        # so the next evaluation gives it the same values: the last evaluation holds for every
-        # element, and a particle's result does not depend on the swarm it is in.
+        if lag is None:
+            MS, K0 = m + St, U0t - q
+        else:
+            MS, K0 = m + D * St, D * U0t + E - q
+        # Newton to a residual far below the tolerance that flags a failure. An element that
+        # converged, or whose balance lost its slope, no longer moves, so the next evaluation
+        # gives it the same values: the last evaluation holds for every element, and a
+        # particle's result does not depend on the swarm it is in.
         for _ in range(_NEWTON_MAX):
-            r, dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
             move = (np.abs(r) > tight) & (dr > min_dr)
             if skip is not None:
                 move &= todo
@@ -895,7 +899,8 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
                 break
             a = a - np.where(move, r / dr, 0.0)
         else:
-            r, dr, u = residual_parts(a, V0, hv, q, U0t, St, dU0, dS, D, E, nk)
+            r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
+        u = U0t + St * a + w * g
         bad = ~(dr > min_dr) & ~(np.abs(r) <= tight) & todo
         res = np.abs(r)
         failed = todo & (~(res <= tol) | bad)
@@ -903,26 +908,28 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
             # A steep blend can fold the force balance: bisection finds a root where Newton
             # cannot follow one (the generic path's rule), on those elements alone.
             i = np.nonzero(failed)
-            sub = [np.broadcast_to(x, (P, R))[i] for x in (V0, q, U0t, St, dU0, dS, D, E)]
+            V0s, MSs, K0s, dU0s, dSs, Ds, U0ts, Sts = (
+                np.broadcast_to(x, (P, R))[i] for x in (V0, MS, K0, dU0, dS, D, U0t, St))
             hv_sub = np.broadcast_to(hv, (P, R))[i]
             nk_sub = tuple(np.broadcast_to(x, (P, R))[i] for x in nk) if cr else nk
 
             def rsub(aa):
-                return residual_parts(aa, sub[0], hv_sub, sub[1], *sub[2:], nk_sub)[0]
+                return residual_parts(aa, V0s, hv_sub, MSs, K0s, dU0s, dSs, Ds, nk_sub)
 
             lo = np.full(i[0].size, -_ACCEL_LIMIT)
             hi = np.full(i[0].size, _ACCEL_LIMIT)
-            bracketed = (rsub(lo) < 0) & (rsub(hi) > 0)
+            bracketed = (rsub(lo)[0] < 0) & (rsub(hi)[0] > 0)
             for _ in range(_BISECTIONS):
                 mid = 0.5 * (lo + hi)
-                neg = rsub(mid) < 0
+                neg = rsub(mid)[0] < 0
                 lo = np.where(neg, mid, lo)
                 hi = np.where(neg, hi, mid)
             a_b = 0.5 * (lo + hi)
-            _r, _d, u_b = residual_parts(a_b, sub[0], hv_sub, sub[1], *sub[2:], nk_sub)
+            _r, _d, w_b, g_b = rsub(a_b)
             ii = (i[0][bracketed], i[1][bracketed])
+            a = a.copy()    # never the caller's state
             a[ii] = a_b[bracketed]
-            u[ii] = u_b[bracketed]
+            u[ii] = (U0ts + Sts * a_b + w_b * g_b)[bracketed]
             res[ii] = 0.0
             bad[ii] = False
         return a, u, res, bad
