@@ -672,11 +672,26 @@ class _Lag:
 def loop_lag(model: HitchModel, theta_dyn: np.ndarray, dt_s: np.ndarray) -> _Lag | None:
     """The state-space recursion of ``model``'s output dynamics per particle and run interval.
 
-    ``lagged`` (any model with ``response_lag``): the lag's first-order-hold two-state
-    realisation (:func:`model.hitch.lag.foh_realization`), the same discretisation as its
-    step kernel; ``tau = 0`` is no lag (``D = 1``). Another model with dynamics: the
-    eigensystem realisation of its step kernel (:func:`model.hitch.realization.discrete_filter`).
-    ``None`` for a static model.
+    ``lagged`` (any model with ``response_lag``, or wrapping one as ``base``): the lag's
+    first-order-hold two-state realisation (:func:`model.hitch.lag.foh_realization`), the same
+    discretisation as its step kernel; ``tau = 0`` is no lag (``D = 1``). Another model with
+    dynamics: the eigensystem realisation of its step kernel
+    (:func:`model.hitch.realization.discrete_filter`, per particle: slower).
+
+    Parameters
+    ----------
+    model
+        The hitch model.
+    theta_dyn
+        ``(P, n_dynamic)`` values of its dynamic parameters.
+    dt_s
+        ``(R,)`` the interval each run's recursion steps at.
+
+    Returns
+    -------
+    _Lag or None
+        ``y = u0 + C s + D (u - u0)``, ``s <- A s + B (u - u0)`` per particle and run, at rest
+        in steady state with the first sample's static force ``u0``; ``None`` for a static model.
     """
     if not model.n_dynamic:
         return None
