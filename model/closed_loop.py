@@ -963,9 +963,15 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
         no_bad = np.zeros((P, R), dtype=bool)
         out_rest = np.zeros((n, P, R), dtype=bool)
         if lag is not None:
-            state = np.zeros((P, R, lag.order))
+            # the recursion by components: a few (P, R) operations, no batched 2x2 products
+            r_lag = lag.order
+            state = [np.zeros((P, R)) for _ in range(r_lag)]
             u0 = np.zeros((P, R))
-            Cs = [lag.C[:, :, i] for i in range(lag.order)]
+            rest_part = u0
+            Cs = [lag.C[:, :, i] for i in range(r_lag)]
+            first_only = bool(np.all(lag.C[:, :, 0] == 1.0) and np.all(lag.C[:, :, 1:] == 0.0))
+            As = [[lag.A[:, :, i, j] for j in range(r_lag)] for i in range(r_lag)]
+            Bs = [lag.B[:, :, i] for i in range(r_lag)]
         coeffs = None
         k0 = 0
         for k in range(n):
@@ -986,9 +992,12 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
                 D, E = 1.0, 0.0    # at the first sample the lag rests on the static force
             else:
                 D = lag.D
-                E = (1.0 - D) * u0
-                for i, c in enumerate(Cs):
-                    E = E + c * state[:, :, i]
+                if first_only:
+                    E = rest_part + state[0]
+                else:
+                    E = rest_part
+                    for c, si in zip(Cs, state, strict=True):
+                        E = E + c * si
             nk = normal_terms(k) if cr else (0.0, 0.0)
             if blend is None:
                 a_new, v_new, u_new, res, bad = solve_affine(V0, hv, hv2, q, U0s[0], Ss[0], D,
@@ -1014,6 +1023,7 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
                 f = u.copy()
                 if lag is not None:
                     u0 = u.copy()
+                    rest_part = (1.0 - lag.D) * u0
             else:
                 if any_stopped or v_new.min() <= 0.0:
                     # stop: speed crosses zero from above while the brakes hold the tractor
@@ -1072,8 +1082,14 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
                     u = np.where(active, u_new, u)
             if lag is not None:
                 wk = u - u0
-                new_state = np.matmul(lag.A, state[:, :, :, None])[:, :, :, 0] + lag.B * wk[:, :, None]
-                state = new_state if all_active else np.where(active[:, :, None], new_state, state)
+                new_state = []
+                for Ai, Bi in zip(As, Bs, strict=True):
+                    si = Bi * wk
+                    for Aij, sj in zip(Ai, state, strict=True):
+                        si = si + Aij * sj
+                    new_state.append(si)
+                state = new_state if all_active else [np.where(active, sn, so) for sn, so in
+                                                      zip(new_state, state, strict=True)]
             out_v[k], out_x[k], out_a[k], out_f[k] = v, x, a, f
         max_res = _max_residual(inp, out_v, out_x, out_a, out_f, out_rest, first_bad, fz0_lt,
                                 fz1_lt)
