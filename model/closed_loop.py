@@ -916,8 +916,13 @@ def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
         else:
             r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
         u = U0t + St * a + w * g
-        bad = ~(dr > min_dr) & ~(np.abs(r) <= tight) & todo
         res = np.abs(r)
+        if skip is not None:        # a tractor held at rest was not solved: nothing to flag
+            res = np.where(todo, res, 0.0)
+            dr = np.where(todo, dr, m)
+        if res.max() <= tight and dr.min() > min_dr:
+            return a, u, res, None      # every element converged (the usual step)
+        bad = ~(dr > min_dr) & ~(res <= tight) & todo
         failed = todo & (~(res <= tol) | bad)
         if failed.any():
             # A steep blend can fold the force balance: bisection finds a root where Newton

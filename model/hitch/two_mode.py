@@ -75,9 +75,12 @@ class TwoModeModel(HitchModel):
         width = self.blend_width_mps2
         k = len(VELOCITY_PARAMS)
 
+        inv_width = 1.0 / width
+
         def weight(a):
-            w = braking_weight(a, width)
-            return w, -w * (1.0 - w) / width
+            # braking_weight's logistic, in as few array operations as the loop's steps allow
+            w = expit(a * -inv_width)
+            return w, (w * w - w) * inv_width
 
         return LoopForm(velocity_columns, VELOCITY_ROLES, (np.arange(k), np.arange(k, 2 * k)),
                         weight)
