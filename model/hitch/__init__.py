@@ -40,7 +40,10 @@ from the base class. A model with its own dynamics also overrides
 :meth:`~HitchModel._dynamic_bounds`. What the fit report says about a model (identified
 combinations of parameters, hints on ill-conditioning) and its plain reference for tests
 (:mod:`model.hitch_naive`) are hooks of the class too, with generic defaults; see
-:class:`~model.hitch.base.HitchModel`. A model in another package is registered through the
+:class:`~model.hitch.base.HitchModel`. The closed loop (:mod:`model.closed_loop`) reads a model
+through :meth:`~HitchModel.loop_form` (its columns as affine blocks; the default suits a model
+whose columns are affine in the tractor's states, a blend of such forces says so). A model in
+another package is registered through the
 entry-point group ``hitchfit.models`` (:func:`~model.hitch.registry.load_entry_points`, called on
 import; what failed to load is in ``ENTRY_POINT_PROBLEMS``).
 """
@@ -50,6 +53,7 @@ from model.hitch.base import (
     DerivedQuantity,
     HitchModel,
     IdentifiedCombination,
+    LoopForm,
     Nesting,
     Parameter,
 )
@@ -77,6 +81,7 @@ __all__ = [
     "IdentifiedCombination",
     "LaggedModel",
     "LegacyModel",
+    "LoopForm",
     "Nesting",
     "Parameter",
     "RunInputs",
