@@ -152,3 +152,18 @@ def test_brake_pressure_needs_the_brake_signal():
         prepare_loop([run], None, mode="brake-pressure")
     with pytest.raises(RunFormatError, match="brake"):
         prepare_loop([run], get_model("legacy"), mode="brake-pressure")
+
+
+def test_the_tractors_parameters_are_the_loops_to_give():
+    """Runs of a tractor with weaker brakes: replayed with its parameters they reproduce the stop;
+    with the defaults the tractor stops short (its brakes are the defaults' stronger ones)."""
+    weak = DEFAULT_PARAMS.replace(brake_gain_NmpMPa=tuple(0.7 * g for g in
+                                                          DEFAULT_PARAMS.brake_gain_NmpMPa))
+    runs = _runs(CASES[1:2] + CASES[7:8], params=weak)
+    _, _, ds = _errors(replay_measured(runs, mode="brake-pressure", reference_params=weak), runs)
+    assert ds < STOP_TOL_M, ds
+    default = replay_measured(runs, mode="brake-pressure")
+    for i, run in enumerate(runs):
+        short = (_stop(run, run.speed_mps, run.displacement_m)
+                 - _stop(run, default.speed_mps[0, i], default.displacement_m[0, i]))
+        assert short > 1.0, short
