@@ -21,7 +21,8 @@ from model.run import G0, build_run, run_from_arrays
 # until the recorded stop the loop's speed is within 0.0084 m/s of the record and its displacement
 # within 0.035 m (at 1 kHz: 0.0033 m/s, 0.014 m). Over the whole run the speed differs by up to
 # 0.25 m/s: after the stop the record rocks back on its tyres' carcass springs (to -0.13 m/s)
-# while the loop holds the tractor at rest; the displacement stays within 0.035 m.
+# while the loop holds the tractor at rest (speed and displacement); the displacement stays within
+# 0.035 m (at 1 kHz 0.044 m over the whole run: the record's rock-back, which the loop holds off).
 SPEED_TOL_MPS = 0.02
 WHOLE_RUN_SPEED_TOL_MPS = 0.3
 DISPLACEMENT_TOL_M = 0.06
