@@ -40,19 +40,29 @@ Why this scheme:
 - Second order, like the recorded channels' own sampling allows.
 
 The new acceleration is the root of ``r(a) = m1 a - F_tyre + F_d(v(a)) + m1 g sin(phi) +
-F_xh(v(a), x(a), a)``, with ``v(a)``, ``x(a)`` from the rule above. The model's ``-A22 a`` term
-and everything else enter through the model's design columns, evaluated at two accelerations per
-Newton step (a secant, exact for a model affine in the acceleration, speed and displacement); the
-drag's curvature is resolved by inner Newton steps on that secant. A model found affine at set-up
-(probed at three accelerations on the runs' samples) needs one outer step: the solution is exact
-up to rounding. Otherwise (``two-mode``'s logistic blend) a few outer steps are taken; where a
-steep blend folds the force balance (``dr/da < 0`` near ``a = 0``, so Newton cannot follow it)
-bisection over the plausible accelerations finds a root, and a particle with none is flagged.
+F_xh(v(a), x(a), a)``, with ``v(a)``, ``x(a)`` from the rule above.
+
+Fast path (default): the model's loop form (:meth:`model.hitch.HitchModel.loop_form`), design
+columns affine in the states in one block or two blended by ``w(a)``, is evaluated once per load
+case at unit states (checked affine on the recorded states) and contracted with the swarm's
+coefficients per chunk of samples, so a step is a handful of ``(particles, runs)`` operations: one
+block's balance is a quadratic in ``a`` (the drag), solved in closed form; a blend takes a scalar
+Newton iteration, with bisection where a steep blend folds the balance. Output dynamics (the
+``lagged`` model's lag) are carried as a state-space recursion per particle and run, its direct
+feed-through keeping the step affine in ``a``. Generic path (``method="generic"``, the reference):
+the model's design columns at every step, a secant per Newton step. ``docs/closed-loop.md``
+compares them.
+
+Mode ``brake-pressure``
+-----------------------
+The reference simulator's tractor driven by the run's brake signal, the model's force on the
+coupling: :mod:`model.reference_tractor`.
 
 At rest: when the speed crosses zero from above while the brake is applied (or the run has no
 brake channel), the tractor stops there (the crossing interpolated within the step, so the
 stopping distance is not quantised to a sample) and stays at rest while the brake is applied:
-the brakes hold it, and the recorded tyre forces at rest are reactions, not drivers.
+the brakes hold it (its displacement stays too), and the recorded tyre forces at rest are
+reactions, not drivers.
 
 Instability: a particle whose loop diverges (speed beyond 150 m/s, acceleration beyond
 100 m/s^2, the run-reading limits of ``docs/limits.md``), whose force balance loses its mass
@@ -60,22 +70,27 @@ Instability: a particle whose loop diverges (speed beyond 150 m/s, acceleration 
 nonlinear solve does not converge is flagged per run and frozen at its last good state, so no
 NaN or overflow arises. ``docs/closed-loop.md`` describes the loop and its limits.
 
-Models with output dynamics (``lagged``) or static nonlinear parameters are not supported in the
-loop yet: :func:`prepare_loop` refuses them with a clear message.
+Models with static nonlinear parameters inside their columns are not supported: :func:`prepare_loop`
+refuses them with a clear message.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from model.errors import RunFormatError
-from model.hitch.base import HitchModel
+from model.hitch.base import HitchModel, LoopForm
+from model.hitch.lag import foh_realization, second_order_modes
+from model.hitch.realization import discrete_filter
 from model.load_transfer import AIR_DENSITY_KGM3, load_transfer_N, static_hitch_fz_N
 from model.plausibility import LIMITS
+from model.reference_params import ReferenceParams
+from model.reference_tractor import tractor_setup
 from model.run import BRAKE_ONSET_FRACTION, Run
 from model.units import G0
 from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitrailer_mass_kg
@@ -83,15 +98,18 @@ from model.vehicle import DEFAULT_TRAILER_TARE_KG, TABLE1, VehicleParams, semitr
 __all__ = [
     "MODES",
     "REASONS",
+    "METHODS",
     "LoopInputs",
     "LoopResult",
+    "loop_lag",
     "prepare_loop",
     "replay_measured",
     "simulate_loop",
 ]
 
-MODES = ("tyre-forces",)
-"""Input modes implemented (``brake-pressure`` is not yet)."""
+MODES = ("tyre-forces", "brake-pressure")
+"""Input modes: the recorded tyre forces drive the tractor, or the reference simulator's tractor
+(:mod:`model.reference_tractor`) is driven by the run's brake signal."""
 
 REASONS = ("", "diverged", "no mass", "no convergence")
 """Why a particle's loop is unstable, by the codes of :attr:`LoopResult.reason` (0: stable)."""
@@ -121,7 +139,8 @@ class LoopInputs:
     time_s
         ``(R, n)`` sample times.
     tyre_fx_N
-        ``(R, n)`` the tractor's summed tyre longitudinal forces.
+        ``(R, n)`` the tractor's summed tyre longitudinal forces (zeros in mode
+        ``brake-pressure`` when the runs have none: that mode computes its own).
     signals
         Role -> ``(R, n)`` for the open-loop roles the model reads (the brake signal), and the
         recorded ``speed``, ``accel``, ``displacement`` and ``hitch_fx`` (for comparison).
@@ -152,6 +171,14 @@ class LoopInputs:
     grade_force_N: float
     rolling_coef: float
     grade_rad: float
+    coefficient_maps: np.ndarray | None = None
+    """``(R, n_linear, k)``: per run, the model's linear coefficients to the run's (a model whose
+    coefficients depend on the run, :attr:`model.hitch.LoopForm.coefficient_map`), else ``None``."""
+    mode: str = "tyre-forces"
+    tractor: Any = None
+    """For mode ``brake-pressure``: the tractor of :mod:`model.reference_tractor`."""
+    _cache: dict = field(default_factory=dict, repr=False)
+    """A model's columns at unit states, per model (:func:`_tables_for`): set-up done once."""
 
     @property
     def n_runs(self) -> int:
@@ -177,7 +204,9 @@ class LoopResult:
     unstable_at_s
         ``(P, R)`` time of the first unstable sample, NaN for a stable loop.
     max_residual_N
-        ``(P, R)`` largest force-balance residual of the stable samples (N).
+        ``(P, R)`` largest force-balance residual of the stable samples (N); 0 in mode
+        ``brake-pressure``, whose acceleration solves the tractor's balance at every step by
+        construction (exactly for an affine force, to 1e-9 m1 for a blend in that mode, else flagged).
     inputs
         What the loop read.
     """
@@ -198,11 +227,24 @@ class LoopResult:
 
 
 def _check_model(model: HitchModel) -> None:
-    if model.n_dynamic or model.n_static_nonlinear:
+    """Refuse a model the loop cannot run at all (before any run is read)."""
+    if model.loop_form() is None or model.n_static_nonlinear:
+        names = [p.name for p in model._static_nonlinear_parameters()]
         raise ValueError(
-            f"hitch model {model.name!r} has output dynamics or static nonlinear parameters "
-            f"({', '.join(model.param_names[i] for i in model.nonlinear_index)}); the closed loop "
-            "supports models whose force is a function of the present sample only, so far")
+            f"hitch model {model.name!r} has static nonlinear parameters ({', '.join(names)}) "
+            "inside its design columns; the closed loop runs models whose columns are affine in "
+            "the tractor's states (every catalogue model)")
+
+
+def _check_generic(model: HitchModel) -> None:
+    """What the generic per-step path (the reference) cannot run."""
+    form = model.loop_form()
+    if model.n_dynamic or model.n_static_nonlinear or (
+            form is not None and form.coefficient_map is not None):
+        raise ValueError(
+            f"hitch model {model.name!r}: the generic per-step closed loop runs static models "
+            "with fixed coefficients only (output dynamics and run-dependent coefficients need "
+            "the loop form, whose columns must be affine in the states)")
 
 
 def _pad(arrays: Sequence[np.ndarray], n: int) -> np.ndarray:
@@ -223,6 +265,7 @@ def prepare_loop(
     trailer_tare_kg: float | None = None,
     rolling_resistance: bool = False,
     air_density_kgpm3: float = AIR_DENSITY_KGM3,
+    reference_params: ReferenceParams | None = None,
 ) -> LoopInputs:
     """Read what the loop needs from ``runs`` (one load case), once for many swarm evaluations.
 
@@ -246,7 +289,11 @@ def prepare_loop(
         Add ``Cr`` times the tractor's normal load (``m1 g cos(phi) + F_zh``) against the motion;
         off because tyre force channels already carry it (module docstring).
     air_density_kgpm3
-        For the drag.
+        For the drag (mode ``tyre-forces``; the tractor of ``brake-pressure`` takes
+        ``reference_params``'s).
+    reference_params
+        Mode ``brake-pressure``: the tractor's suspension, tyres, brakes and step
+        (:class:`model.reference_params.ReferenceParams`, default its calibrated values).
 
     Raises
     ------
@@ -271,10 +318,11 @@ def prepare_loop(
     load_transfer = model is not None and model.uses_load_transfer
     if model is not None:
         open_roles = [r for r in model._column_roles() if r not in _STATE_ROLES]
+    brake_mode = mode == "brake-pressure"
     for run in runs:
-        run.require("tyre_fx", "speed", *open_roles)
+        run.require("speed", *open_roles, *(("brake",) if brake_mode else ("tyre_fx",)))
         if model is None:
-            run.require("hitch_fx")
+            run.require("hitch_fx", *(("hitch_fz",) if brake_mode else ()))
         elif not load_transfer:
             run.require("hitch_fz")
         elif run.payload_kg is None:
@@ -291,8 +339,8 @@ def prepare_loop(
         trailers = [veh.with_semitrailer_mass(semitrailer_mass_kg(r.payload_kg, tare)) for r in runs]
         fz_static = np.array([float(static_hitch_fz_N(t, grade)) for t in trailers])
         fz_gain = np.array([float(load_transfer_N(t, 1.0, K2=1.0)) for t in trailers])
-    elif model is not None or (rolling_resistance
-                               and all(r.hitch_fz_N is not None for r in runs)):
+    elif model is not None or brake_mode or (rolling_resistance
+                                             and all(r.hitch_fz_N is not None for r in runs)):
         fz = _pad([r.signal("hitch_fz") for r in runs], n)
     if rolling_resistance and fz is None and fz_static is None:
         raise RunFormatError("rolling resistance needs F_zh: the runs have no hitch_fz channel",
@@ -303,12 +351,20 @@ def prepare_loop(
             b = r.brake_MPa > BRAKE_ONSET_FRACTION * float(np.max(r.brake_MPa))
             braked[i, : b.shape[0]] = b
             braked[i, b.shape[0]:] = b[-1]
+    tractor = None
+    if brake_mode:
+        tractor = tractor_setup(runs, veh, reference_params, n)
+    maps = None
+    form = model.loop_form() if model is not None else None
+    if form is not None and form.coefficient_map is not None:
+        maps = np.stack([np.asarray(form.coefficient_map(r), dtype=np.float64) for r in runs])
     return LoopInputs(
         names=tuple(r.name for r in runs),
         n_samples=np.array([r.n_samples for r in runs]),
         dt_s=np.array([r.dt_s for r in runs]),
         time_s=_pad([r.time_s for r in runs], n),
-        tyre_fx_N=_pad([r.signal("tyre_fx") for r in runs], n),
+        tyre_fx_N=(_pad([r.signal("tyre_fx") for r in runs], n)
+                   if all(r.tyre_fx_N is not None for r in runs) else np.zeros((len(runs), n))),
         signals=signals,
         hitch_fz_N=fz,
         fz_static_N=fz_static,
@@ -319,6 +375,9 @@ def prepare_loop(
         grade_force_N=float(veh.m1_kg * G0 * math.sin(grade)),
         rolling_coef=float(veh.Cr) if rolling_resistance else 0.0,
         grade_rad=grade,
+        coefficient_maps=maps,
+        mode=mode,
+        tractor=tractor,
     )
 
 
@@ -490,9 +549,11 @@ def _run_loop(force, inp: LoopInputs) -> LoopResult:
                 held = inp.braked[None, :, k]
                 crossing = (v > 0) & (v_new <= 0) & held & ~stopped
                 frac = np.where(crossing, v / np.where(crossing, v - v_new, 1.0), 1.0)
+                # a tractor held at rest does not creep: its displacement stays
+                still = stopped & held
                 x_new = np.where(crossing, x + 0.5 * v * frac * h[None, :],
-                                 x + 0.5 * h[None, :] * (v + v_new))
-                stopped = (stopped & held) | crossing
+                                 np.where(still, x, x + 0.5 * h[None, :] * (v + v_new)))
+                stopped = still | crossing
                 if np.any(stopped):
                     f_rest = force(np.zeros((P, R)), x_new, np.zeros((P, R)), k)
                     a_new = np.where(stopped, 0.0, a_new)
@@ -519,7 +580,571 @@ def _run_loop(force, inp: LoopInputs) -> LoopResult:
     return LoopResult(out_v, out_x, out_a, out_f, reason == 0, reason, unstable_at, max_res, inp)
 
 
-def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray) -> LoopResult:
+# ----------------------------------------------------------------------------- fast path
+
+_CHUNK = 256  # samples whose coefficients are formed at once: bounded memory at 1 kHz
+_NEWTON_MAX = 12
+_STATE_PROBES = ("speed", "displacement", "accel")
+_AFFINE_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class _FormTables:
+    """A loop form's columns at unit states, every sample of every run: ``(R, n, m)`` each.
+
+    ``base`` at zero speed, displacement, acceleration and F_zh; ``unit[s]`` the change per unit
+    of state ``s`` (``"speed"``, ``"displacement"``, ``"accel"``, ``"fz"``), exact because the
+    columns are affine (checked on the recorded states).
+    """
+
+    base: np.ndarray
+    unit: dict[str, np.ndarray]
+    affine: bool
+
+
+def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
+    R, n = inp.n_runs, inp.n_max
+    rows = R * n
+    open_sig = {role: inp.signals[role].reshape(rows) for role in form.roles
+                if role not in _STATE_ROLES}
+
+    def cols(state: dict[str, np.ndarray | float], fz: np.ndarray | float) -> np.ndarray:
+        sig = dict(open_sig)
+        for role in _STATE_ROLES:
+            if role in form.roles:
+                sig[role] = np.broadcast_to(np.asarray(state.get(role, 0.0), dtype=np.float64),
+                                            (rows,)).copy()
+        out = np.asarray(form.columns(sig, np.broadcast_to(np.asarray(fz, dtype=np.float64),
+                                                           (rows,)).copy()), dtype=np.float64)
+        return out.reshape(R, n, -1)
+
+    base = cols({}, 0.0)
+    unit = {s: cols({s: 1.0}, 0.0) - base for s in _STATE_PROBES if s in form.roles}
+    unit["fz"] = cols({}, 1.0) - base
+    # Affine, not merely linear along each axis: the columns at the recorded states (all at once,
+    # so a product of two states shows) must be the sum of the unit changes.
+    affine = True
+    recorded = {s: inp.signals[s].reshape(rows) for s in _STATE_PROBES
+                if s in form.roles and s in inp.signals}
+    if len(recorded) == len([s for s in _STATE_PROBES if s in form.roles]):
+        fz_rec = (inp.hitch_fz_N if inp.hitch_fz_N is not None
+                  else inp.fz_static_N[:, None] - inp.fz_gain[:, None] * inp.signals.get(
+                      "accel", np.zeros((R, n)))).reshape(rows)
+        for scale in (1.0, -0.7):
+            state = {s: scale * v for s, v in recorded.items()}
+            fz = 1.3 * scale * fz_rec
+            direct = cols(state, fz)
+            composed = base + unit["fz"] * fz.reshape(R, n, 1)
+            for s, v in state.items():
+                composed = composed + unit[s] * v.reshape(R, n, 1)
+            size = np.abs(direct) + np.abs(composed) + 1.0
+            if np.any(np.abs(direct - composed) > _AFFINE_TOLERANCE * size):
+                affine = False
+                break
+    else:
+        affine = False
+    return _FormTables(base, unit, affine)
+
+
+def _tables_for(model: HitchModel, form: LoopForm, inp: LoopInputs) -> _FormTables:
+    key = (type(model).__module__, type(model).__qualname__, model.name, repr(model))
+    cached = inp._cache.get(key)
+    if cached is None:
+        cached = _form_tables(form, inp)
+        inp._cache[key] = cached
+    return cached
+
+
+@dataclass(frozen=True, eq=False)
+class _Lag:
+    """Output dynamics per (particle, run) as ``y = u0 + C s + D (u - u0)``, ``s <- A s + B (u - u0)``."""
+
+    A: np.ndarray  # (P, R, r, r)
+    B: np.ndarray  # (P, R, r)
+    C: np.ndarray  # (P, R, r)
+    D: np.ndarray  # (P, R)
+
+    @property
+    def order(self) -> int:
+        return int(self.B.shape[-1])
+
+
+def loop_lag(model: HitchModel, theta_dyn: np.ndarray, dt_s: np.ndarray) -> _Lag | None:
+    """The state-space recursion of ``model``'s output dynamics per particle and run interval.
+
+    ``lagged`` (any model with ``response_lag``, or wrapping one as ``base``): the lag's
+    first-order-hold two-state realisation (:func:`model.hitch.lag.foh_realization`), the same
+    discretisation as its step kernel; ``tau = 0`` is no lag (``D = 1``). Another model with
+    dynamics: the eigensystem realisation of its step kernel
+    (:func:`model.hitch.realization.discrete_filter`, per particle: slower).
+
+    Parameters
+    ----------
+    model
+        The hitch model.
+    theta_dyn
+        ``(P, n_dynamic)`` values of its dynamic parameters.
+    dt_s
+        ``(R,)`` the interval each run's recursion steps at.
+
+    Returns
+    -------
+    _Lag or None
+        ``y = u0 + C s + D (u - u0)``, ``s <- A s + B (u - u0)`` per particle and run, at rest
+        in steady state with the first sample's static force ``u0``; ``None`` for a static model.
+    """
+    if not model.n_dynamic:
+        return None
+    theta_dyn = np.atleast_2d(np.asarray(theta_dyn, dtype=np.float64))
+    P, R = theta_dyn.shape[0], dt_s.size
+    # a model that wraps a lagged one (one model across payloads) carries its lag unchanged
+    lagger = next((mm for mm in (model, getattr(model, "base", None))
+                   if mm is not None and hasattr(mm, "response_lag")), None)
+    if lagger is not None:
+        tau, zeta = lagger.response_lag(theta_dyn)
+        r = 2
+        A = np.zeros((P, R, r, r))
+        B = np.zeros((P, R, r))
+        C = np.zeros((P, R, r))
+        D = np.ones((P, R))
+        lagging = tau > 0
+        if lagging.any():
+            wn = 2.0 * zeta[lagging] / tau[lagging]
+            for dt in np.unique(dt_s):
+                runs = dt_s == dt
+                real = foh_realization(wn, zeta[lagging], float(dt))
+                c, ws = second_order_modes(wn, zeta[lagging], np.array([float(dt)]))
+                c, ws, z = c[:, 0], ws[:, 0], zeta[lagging]
+                Am = np.empty((c.size, 2, 2))
+                Am[:, 0, 0], Am[:, 0, 1] = c + ws * z, ws
+                Am[:, 1, 0], Am[:, 1, 1] = -ws, c - ws * z
+                idx = np.ix_(np.flatnonzero(lagging), np.flatnonzero(runs))
+                A[idx] = Am[:, None]
+                B[idx] = real.B[:, None]
+                C[idx] = np.array([1.0, 0.0])
+                D[idx] = real.D[:, None]
+        return _Lag(A, B, C, D)
+    filters = {}
+    for dt in np.unique(dt_s):
+        filters[float(dt)] = [discrete_filter(model, theta_dyn[p], float(dt), 4096)
+                              for p in range(P)]
+    r = max(f.order for fs in filters.values() for f in fs)
+    A = np.zeros((P, R, r, r))
+    B = np.zeros((P, R, r))
+    C = np.zeros((P, R, r))
+    D = np.zeros((P, R))
+    for j, dt in enumerate(dt_s):
+        for p, f in enumerate(filters[float(dt)]):
+            q = f.order
+            A[p, j, :q, :q], B[p, j, :q], C[p, j, :q], D[p, j] = f.A, f.B, f.C, f.D
+    return _Lag(A, B, C, D)
+
+
+class _FastForce:
+    """A model's coupling force in its loop form, for a swarm: coefficients per sample and block.
+
+    ``coefficients(k0, k1)`` gives, per block, ``(c0, cv, cx, ca)`` of shape ``(k1 - k0, P, R)``:
+    the block's static force is ``c0 + cv v + cx x + ca a`` at samples ``k0..k1-1``, F_zh folded in
+    (the measured channel, or the load transfer ``fz_static - K2 gain a``, affine in ``a``).
+    """
+
+    def __init__(self, model: HitchModel, form: LoopForm, tables: _FormTables, theta: np.ndarray,
+                 inp: LoopInputs, dt_lag_s: np.ndarray | None = None) -> None:
+        self.model, self.form, self.tables, self.inp = model, form, tables, inp
+        self.blend = form.weight
+        self.P, self.R = theta.shape[0], inp.n_runs
+        lin = theta[:, model.linear_index]
+        if form.coefficient_map is not None:
+            if inp.coefficient_maps is None:
+                raise ValueError(f"model {model.name!r} has run-dependent coefficients: prepare "
+                                 "the loop inputs with this model (prepare_loop(runs, model))")
+            width = max(int(idx.max()) for idx in form.blocks) + 1
+            if inp.coefficient_maps.shape[1:] != (lin.shape[1], width):
+                raise ValueError(f"the loop inputs were prepared for another model than "
+                                 f"{model.name!r} (its run coefficients do not fit)")
+            lin_r = np.einsum("pk,rkj->prj", lin, inp.coefficient_maps)
+        else:
+            lin_r = lin[:, None, :]
+        self.blocks = [np.ascontiguousarray(np.broadcast_to(lin_r[:, :, idx], (self.P, self.R,
+                                                                             idx.size)))
+                       for idx in form.blocks]
+        self.k2 = None
+        if model.uses_load_transfer:
+            _, self.k2 = model.split_nonlinear(theta[:, model.nonlinear_index])
+        self.lag = loop_lag(model, theta[:, model.nonlinear_index[: model.n_dynamic]]
+                            if model.n_dynamic else np.empty((self.P, 0)),
+                            inp.dt_s if dt_lag_s is None else dt_lag_s)
+
+    def fz_terms(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """F_zh of the load transfer as ``Fz0 (R,) + Fz1 (P, R) a`` (``None`` when measured)."""
+        if self.k2 is None:
+            return None, None
+        return self.inp.fz_static_N, -self.k2[:, None] * self.inp.fz_gain[None, :]
+
+    def coefficients(self, k0: int, k1: int) -> list[tuple[np.ndarray, ...]]:
+        t = self.tables
+        out = []
+        zero = np.zeros((k1 - k0, self.P, self.R))
+        for L in self.blocks:
+            Lt = L.transpose(1, 2, 0)   # (R, m, P): one batched product per run
+
+            def c(X, Lt=Lt):
+                return np.ascontiguousarray(np.matmul(X[:, k0:k1], Lt).transpose(1, 2, 0))
+            c0 = c(t.base)
+            cv = c(t.unit["speed"]) if "speed" in t.unit else zero
+            cx = c(t.unit["displacement"]) if "displacement" in t.unit else zero
+            ca = c(t.unit["accel"]) if "accel" in t.unit else zero.copy()
+            cf = c(t.unit["fz"])
+            if self.k2 is None:
+                c0 = c0 + cf * self.inp.hitch_fz_N[:, k0:k1].T[:, None, :]
+            else:
+                c0 = c0 + cf * self.inp.fz_static_N[None, None, :]
+                ca = ca - cf * (self.k2[:, None] * self.inp.fz_gain[None, :])[None]
+            out.append((c0, cv, cx, ca))
+        return out
+
+
+def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
+    """The loop of :func:`_run_loop` with the force in its loop form: per step a few ``(P, R)``
+    operations, the acceleration from a quadratic (one block) or a scalar Newton iteration
+    (a blend of two), exactly the scheme, stop and instability rules of the generic path."""
+    P, R, n = force.P, inp.n_runs, inp.n_max
+    m = inp.mass_kg
+    cd, cr = inp.drag_coef, inp.rolling_coef
+    normal_static = m * G0 * math.cos(inp.grade_rad)
+    tol = _RESIDUAL_TOLERANCE * m
+    tight = 1e-8 * m
+    min_dr = 1e-3 * m
+    blend = force.blend
+    lag = force.lag
+    fz0_lt, fz1_lt = force.fz_terms()
+
+    out_v = np.empty((n, P, R))
+    out_x = np.empty((n, P, R))
+    out_a = np.empty((n, P, R))
+    out_f = np.empty((n, P, R))
+    reason = np.zeros((P, R), dtype=np.int8)
+    unstable_at = np.full((P, R), np.nan)
+    max_res = np.zeros((P, R))
+
+    steps = np.arange(n)[:, None] < inp.n_samples[None, :]
+    HV = np.where(steps, 0.5 * inp.dt_s[None, :], 0.0)       # (n, R) half steps
+    HV[0] = 0.0
+    HV2 = HV * HV
+    Q = inp.tyre_fx_N.T - inp.grade_force_N                   # (n, R) drive less the grade
+    FZM = inp.hitch_fz_N.T if inp.hitch_fz_N is not None else None
+
+    def normal_terms(k):
+        """Rolling resistance's normal load as ``N0 + N1 a``."""
+        if fz1_lt is not None:
+            return normal_static + fz0_lt[None, :], fz1_lt
+        return normal_static + FZM[k][None, :], 0.0
+
+    def residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk):
+        """r(a) and dr/da of the blend's balance, elementwise, and the weight and set difference
+        ``w``, ``g`` (the static force is ``U0t + St a + w g``). ``MS = m1 + D St`` and
+        ``K0 = D U0t + E - q`` are the parts that do not depend on ``a``."""
+        w, dw = blend(a)
+        g = dU0 + dS * a
+        vv = V0 + hv * a
+        av = np.abs(vv)
+        if lag is None:
+            r = MS * a + K0 + w * g + (cd * vv) * av
+            dr = MS + w * dS + dw * g + av * (2.0 * cd * hv)
+        else:
+            r = MS * a + K0 + D * (w * g) + (cd * vv) * av
+            dr = MS + D * (w * dS + dw * g) + av * (2.0 * cd * hv)
+        if cr:
+            sv = np.sign(vv)
+            r = r + cr * (nk[0] + nk[1] * a) * sv
+            dr = dr + cr * nk[1] * sv
+        return r, dr, w, g
+
+    def solve_affine(V0, hv, hv2, q, U0, S, D, E, nk):
+        """The force balance with the drag on the trapezoid's speed, a quadratic in ``a``."""
+        if lag is None:
+            M1 = m + S
+            C0 = U0 - q
+        else:
+            M1 = m + D * S
+            C0 = D * U0 + E - q
+        # the drag's branch from the speed without it; corrected below where that is wrong
+        sigma = np.copysign(1.0, V0 - hv * (C0 / M1))
+
+        def root(sigma):
+            sV = (sigma * cd) * V0
+            A2 = (sigma * cd) * hv2
+            A1 = M1 + (2.0 * hv) * sV
+            A0 = C0 + sV * V0
+            if cr:
+                A1 = A1 + sigma * cr * nk[1]
+                A0 = A0 + sigma * cr * nk[0]
+            # the root continuous with the linear one as the drag vanishes, without cancellation
+            return -2.0 * A0 / (A1 + np.sqrt(A1 * A1 - 4.0 * A2 * A0)), A1, A2
+
+        a, A1, A2 = root(sigma)
+        v_new = V0 + hv * a
+        wrong = sigma * v_new < 0.0
+        if wrong.any():
+            a2, B1, B2 = root(-sigma)
+            a = np.where(wrong, a2, a)
+            A1, A2 = np.where(wrong, B1, A1), np.where(wrong, B2, A2)
+            v_new = V0 + hv * a
+        dr = A1 + 2.0 * A2 * a
+        bad = None if dr.min() > min_dr else ~(dr > min_dr)
+        return a, v_new, U0 + S * a, None, bad
+
+    def solve_blend(a0, skip, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
+        a = a0
+        todo = np.ones((P, R), dtype=bool) if skip is None else ~skip
+        if lag is None:
+            MS, K0 = m + St, U0t - q
+        else:
+            MS, K0 = m + D * St, D * U0t + E - q
+        # Newton to a residual far below the tolerance that flags a failure. An element that
+        # converged, or whose balance lost its slope, no longer moves, so the next evaluation
+        # gives it the same values: the last evaluation holds for every element, and a
+        # particle's result does not depend on the swarm it is in.
+        for _ in range(_NEWTON_MAX):
+            r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
+            move = (np.abs(r) > tight) & (dr > min_dr)
+            if skip is not None:
+                move &= todo
+            if not move.any():
+                break
+            a = a - np.where(move, r / dr, 0.0)
+        else:
+            r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
+        u = U0t + St * a + w * g
+        res = np.abs(r)
+        if skip is not None:        # a tractor held at rest was not solved: nothing to flag
+            res = np.where(todo, res, 0.0)
+            dr = np.where(todo, dr, m)
+        if res.max() <= tight and dr.min() > min_dr:
+            return a, u, res, None      # every element converged (the usual step)
+        bad = ~(dr > min_dr) & ~(res <= tight) & todo
+        failed = todo & (~(res <= tol) | bad)
+        if failed.any():
+            # A steep blend can fold the force balance: bisection finds a root where Newton
+            # cannot follow one (the generic path's rule), on those elements alone.
+            i = np.nonzero(failed)
+            V0s, MSs, K0s, dU0s, dSs, Ds, U0ts, Sts = (
+                np.broadcast_to(x, (P, R))[i] for x in (V0, MS, K0, dU0, dS, D, U0t, St))
+            hv_sub = np.broadcast_to(hv, (P, R))[i]
+            nk_sub = tuple(np.broadcast_to(x, (P, R))[i] for x in nk) if cr else nk
+
+            def rsub(aa):
+                return residual_parts(aa, V0s, hv_sub, MSs, K0s, dU0s, dSs, Ds, nk_sub)
+
+            lo = np.full(i[0].size, -_ACCEL_LIMIT)
+            hi = np.full(i[0].size, _ACCEL_LIMIT)
+            bracketed = (rsub(lo)[0] < 0) & (rsub(hi)[0] > 0)
+            for _ in range(_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                neg = rsub(mid)[0] < 0
+                lo = np.where(neg, mid, lo)
+                hi = np.where(neg, hi, mid)
+            a_b = 0.5 * (lo + hi)
+            _r, _d, w_b, g_b = rsub(a_b)
+            ii = (i[0][bracketed], i[1][bracketed])
+            a = a.copy()    # never the caller's state
+            a[ii] = a_b[bracketed]
+            u[ii] = (U0ts + Sts * a_b + w_b * g_b)[bracketed]
+            res[ii] = 0.0
+            bad[ii] = False
+        return a, u, res, bad
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        v = np.broadcast_to(inp.signals["speed"][:, 0], (P, R)).copy()
+        x = np.zeros((P, R))
+        a = np.zeros((P, R))
+        f = np.zeros((P, R))
+        u = np.zeros((P, R))
+        active = np.ones((P, R), dtype=bool)
+        all_active = True
+        stopped = np.zeros((P, R), dtype=bool)
+        any_stopped = False
+        first_bad = np.full((P, R), n)
+        no_bad = np.zeros((P, R), dtype=bool)
+        out_rest = np.zeros((n, P, R), dtype=bool)
+        if lag is not None:
+            # the recursion by components: a few (P, R) operations, no batched 2x2 products
+            r_lag = lag.order
+            state = [np.zeros((P, R)) for _ in range(r_lag)]
+            u0 = np.zeros((P, R))
+            rest_part = u0
+            Cs = [lag.C[:, :, i] for i in range(r_lag)]
+            first_only = bool(np.all(lag.C[:, :, 0] == 1.0) and np.all(lag.C[:, :, 1:] == 0.0))
+            As = [[lag.A[:, :, i, j] for j in range(r_lag)] for i in range(r_lag)]
+            Bs = [lag.B[:, :, i] for i in range(r_lag)]
+        coeffs = None
+        k0 = 0
+        for k in range(n):
+            if coeffs is None or k >= k0 + _CHUNK:
+                k0 = k
+                k1 = min(n, k0 + _CHUNK)
+                coeffs = force.coefficients(k0, k1)
+                hvc = HV[k0:k1, None, :]
+                slopes = [ca + hvc * (cv + hvc * cx) for (_c0, cv, cx, ca) in coeffs]
+            j = k - k0
+            hv, hv2, q = HV[k], HV2[k], Q[k]
+            held = inp.braked[None, :, k]
+            V0 = v + hv * a
+            X0 = x + hv * (v + V0)
+            U0s = [c0[j] + cv[j] * V0 + cx[j] * X0 for (c0, cv, cx, _ca) in coeffs]
+            Ss = [s[j] for s in slopes]
+            if lag is None or k == 0:
+                D, E = 1.0, 0.0    # at the first sample the lag rests on the static force
+            else:
+                D = lag.D
+                if first_only:
+                    E = rest_part + state[0]
+                else:
+                    E = rest_part
+                    for c, si in zip(Cs, state, strict=True):
+                        E = E + c * si
+            nk = normal_terms(k) if cr else (0.0, 0.0)
+            if blend is None:
+                a_new, v_new, u_new, res, bad = solve_affine(V0, hv, hv2, q, U0s[0], Ss[0], D,
+                                                             E, nk)
+            else:
+                # a tractor held at rest stays there whatever the balance says: not solved
+                skip = ~active | (stopped & held) if (any_stopped or not all_active) else None
+                dU0, dS = U0s[0] - U0s[1], Ss[0] - Ss[1]
+                a_new, u_new, res, bad = solve_blend(a, skip, V0, hv, q, U0s[1], Ss[1], dU0,
+                                                     dS, D, E, nk)
+                v_new = V0 + hv * a_new
+            if bad is None:
+                bad = no_bad
+            x_new = X0 + hv2 * a_new
+            if k == 0:
+                bad = bad | ~np.isfinite(a_new)
+                reason[bad] = 2
+                unstable_at[bad] = np.broadcast_to(inp.time_s[:, 0], (P, R))[bad]
+                first_bad[bad] = 0
+                active &= ~bad
+                all_active = bool(active.all())
+                a, u = np.where(active, a_new, a), np.where(active, u_new, u)
+                f = u.copy()
+                if lag is not None:
+                    u0 = u.copy()
+                    rest_part = (1.0 - lag.D) * u0
+            else:
+                if any_stopped or v_new.min() <= 0.0:
+                    # stop: speed crosses zero from above while the brakes hold the tractor
+                    # (a stopped tractor has v = 0, so it cannot cross again while held)
+                    crossing = (v > 0) & (v_new <= 0) & held
+                    still = stopped & held
+                    if crossing.any():
+                        frac = np.where(crossing, v / np.where(crossing, v - v_new, 1.0), 1.0)
+                        x_new = np.where(crossing, x + hv * v * frac, x_new)
+                    # a tractor held at rest does not creep: its displacement stays
+                    x_new = np.where(still, x, x_new)
+                    stopped = still | crossing
+                    any_stopped = bool(stopped.any())
+                    if any_stopped:
+                        out_rest[k] = stopped
+                        # at rest the static force is the columns at zero speed and
+                        # acceleration (a blend's weights at a = 0)
+                        rest = [c0[j] + cx[j] * x_new for (c0, _cv, cx, _ca) in coeffs]
+                        if blend is None:
+                            u_rest = rest[0]
+                        else:
+                            w0 = float(blend(np.zeros(1))[0][0])
+                            u_rest = rest[1] + w0 * (rest[0] - rest[1])
+                        a_new = np.where(stopped, 0.0, a_new)
+                        v_new = np.where(stopped, 0.0, v_new)
+                        u_new = np.where(stopped, u_rest, u_new)
+                        if res is not None:
+                            res = np.where(stopped, 0.0, res)
+                        bad = bad & ~stopped
+                f_new = u_new if lag is None else D * u_new + E
+                trouble = not (np.abs(a_new).max() <= _ACCEL_LIMIT
+                               and np.abs(v_new).max() <= _SPEED_LIMIT) or (
+                    bad is not no_bad and bool(bad.any())) or (
+                    res is not None and not res.max() <= tol)
+                if trouble:
+                    diverged = ~((np.abs(v_new) <= _SPEED_LIMIT)
+                                 & (np.abs(a_new) <= _ACCEL_LIMIT) & np.isfinite(x_new))
+                    failed = no_bad if res is None else (res > tol) & ~diverged & ~bad
+                    newly = active & (diverged | bad | failed)
+                    if newly.any():
+                        reason[newly & diverged] = 1
+                        reason[newly & bad & ~diverged] = 2
+                        reason[newly & failed] = 3
+                        unstable_at[newly] = inp.time_s[np.nonzero(newly)[1], k]
+                        first_bad[newly] = k
+                        active &= ~newly
+                        all_active = False
+                if all_active:
+                    v, x, a, f, u = v_new, x_new, a_new, f_new, u_new
+                else:
+                    # frozen particles keep their last good state: nothing grows or overflows
+                    v = np.where(active, v_new, v)
+                    x = np.where(active, x_new, x)
+                    a = np.where(active, a_new, a)
+                    f = np.where(active, f_new, f)
+                    u = np.where(active, u_new, u)
+            if lag is not None:
+                wk = u - u0
+                new_state = []
+                for Ai, Bi in zip(As, Bs, strict=True):
+                    si = Bi * wk
+                    for Aij, sj in zip(Ai, state, strict=True):
+                        si = si + Aij * sj
+                    new_state.append(si)
+                state = new_state if all_active else [np.where(active, sn, so) for sn, so in
+                                                      zip(new_state, state, strict=True)]
+            out_v[k], out_x[k], out_a[k], out_f[k] = v, x, a, f
+        max_res = _max_residual(inp, out_v, out_x, out_a, out_f, out_rest, first_bad, fz0_lt,
+                                fz1_lt)
+    def pra(arr):
+        return np.ascontiguousarray(arr.transpose(1, 2, 0))
+
+    return LoopResult(pra(out_v), pra(out_x), pra(out_a), pra(out_f), reason == 0, reason,
+                      unstable_at, max_res, inp)
+
+
+def _max_residual(inp, v, x, a, f, at_rest, first_bad, fz0, fz1) -> np.ndarray:
+    """Largest force-balance residual per (particle, run) over the samples solved: moving and
+    before the loop went unstable, on the stored ``(n, P, R)`` trajectories."""
+    m, cd, cr = inp.mass_kg, inp.drag_coef, inp.rolling_coef
+    r = m * a - (inp.tyre_fx_N.T - inp.grade_force_N)[:, None, :] + cd * v * np.abs(v) + f
+    if cr:
+        normal = m * G0 * math.cos(inp.grade_rad) + (
+            inp.hitch_fz_N.T[:, None, :] if fz1 is None else fz0[None, None, :] + fz1[None] * a)
+        r = r + cr * normal * np.sign(v)
+    k = np.arange(v.shape[0])[:, None, None]
+    solved = ~at_rest & (k < first_bad[None]) & np.isfinite(r)
+    return np.max(np.where(solved, np.abs(r), 0.0), axis=0)
+
+
+class _MeasuredFast:
+    """The run's recorded F_xh as a loop form of one constant block (one particle)."""
+
+    blend = None
+    lag = None
+
+    def __init__(self, inp: LoopInputs) -> None:
+        self.inp, self.P = inp, 1
+        self.fxh = inp.signals["hitch_fx"]
+
+    def fz_terms(self):
+        return None, None
+
+    def coefficients(self, k0: int, k1: int):
+        c0 = self.fxh[:, k0:k1].T[:, None, :].copy()
+        zero = np.zeros_like(c0)
+        return [(c0, zero, zero, zero)]
+
+
+METHODS = ("fast", "generic")
+"""How :func:`simulate_loop` evaluates the model: its loop form (``fast``) or its design columns
+at every step (``generic``, the reference the fast path is tested against)."""
+
+
+def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
+                  method: str = "fast") -> LoopResult:
     """Run the closed loop of every particle of ``theta`` ``(P, n_params)`` over every run.
 
     Parameters
@@ -527,30 +1152,64 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray) -> L
     inputs
         From :func:`prepare_loop` with the same ``model``.
     model
-        The hitch model (read through its class interface: its design columns, parameter
-        layout and F_zh source).
+        The hitch model (read through its class interface: its loop form or design columns,
+        parameter layout, F_zh source and output dynamics).
     theta
         Coefficients in the order of ``model.param_names``.
+    method
+        ``"fast"`` (default): the model's loop form, its columns evaluated once before the time
+        loop; a model whose columns turn out not to be affine in the states falls back to the
+        generic path. ``"generic"``: the design columns evaluated at every step (static models
+        only), the reference.
 
     Returns
     -------
     LoopResult
         ``(P, R, n)`` trajectories and the per-particle, per-run stability flags.
     """
+    if method not in METHODS:
+        raise ValueError(f"closed-loop method must be one of {', '.join(METHODS)}, not {method!r}")
     _check_model(model)
     if (inputs.hitch_fz_N is None) != model.uses_load_transfer:
         raise ValueError("the loop inputs were prepared for another F_zh source than the model's")
+    theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
+    if theta.ndim != 2 or theta.shape[1] != model.n_params:
+        raise ValueError(f"model {model.name!r} has {model.n_params} parameters "
+                         f"{list(model.param_names)}, got theta of shape {theta.shape}")
+    if inputs.mode == "brake-pressure":
+        from model.reference_tractor import run_brake_pressure
+        return run_brake_pressure(model, theta, inputs)
+    form = model.loop_form()
+    missing = [r for r in model._column_roles() if r not in _STATE_ROLES and r not in inputs.signals]
+    if missing:
+        raise ValueError(f"the loop inputs were prepared for another model: model {model.name!r} "
+                         f"reads {', '.join(missing)}, which they do not carry (prepare_loop(runs, "
+                         "model))")
+    if method == "fast":
+        tables = _tables_for(model, form, inputs)
+        if tables.affine:
+            return _run_fast(_FastForce(model, form, tables, theta, inputs), inputs)
+    _check_generic(model)
     return _run_loop(_ModelForce(model, theta, inputs), inputs)
 
 
-def replay_measured(runs: Sequence[Run] | LoopInputs, **options) -> LoopResult:
+def replay_measured(runs: Sequence[Run] | LoopInputs, *, method: str = "fast",
+                    **options) -> LoopResult:
     """The loop driven by the runs' *measured* F_xh in place of a model (one particle).
 
-    With the recorded tyre forces and the recorded coupling force the loop should reproduce the
-    recorded speed and displacement: the consistency check of the simulator itself.
-    ``options`` as :func:`prepare_loop`.
+    With the recorded tyre forces (or, in mode ``brake-pressure``, the tractor's own tyres and
+    brakes) and the recorded coupling force the loop should reproduce the recorded speed and
+    displacement: the consistency check of the simulator itself. ``options`` as
+    :func:`prepare_loop`; ``method`` as :func:`simulate_loop`.
     """
+    if method not in METHODS:
+        raise ValueError(f"closed-loop method must be one of {', '.join(METHODS)}, not {method!r}")
     inp = runs if isinstance(runs, LoopInputs) else prepare_loop(runs, None, **options)
     if "hitch_fx" not in inp.signals:
         raise ValueError("the loop inputs carry no measured hitch_fx")
+    if inp.mode == "brake-pressure":
+        from model.reference_tractor import run_brake_pressure
+        return run_brake_pressure(None, None, inp)
+    if method == "fast":
+        return _run_fast(_MeasuredFast(inp), inp)
     return _run_loop(_MeasuredForce(inp), inp)
