@@ -15,6 +15,7 @@ import pytest
 
 from model.closed_loop import prepare_loop, simulate_loop
 from model.hitch import get_model
+from model.hitch.velocity import VelocityModel
 from model.reference import simulate_braking
 from model.run import build_run
 from optim.closed_loop_metrics import evaluate_closed_loop
@@ -133,14 +134,28 @@ def test_no_run_with_tyre_forces_still_fits(one_case):
     assert all(p.closed_loop is None for p in lc.per_run)
 
 
-def test_a_model_the_loop_refuses_is_not_available_not_a_failed_fit(one_case):
+def test_lagged_runs_in_the_loop_like_every_model(one_case):
     rep = fit_runs(one_case, FitOptions(model="lagged", compare=(), particles=8, iterations=4,
                                         restarts=1, cross_validate=False))
     lc = rep.load_cases[0]
-    assert lc.closed_loop["available"] is False
-    assert "output dynamics" in lc.closed_loop["reason"]
-    assert any(w.startswith("closed loop of 'lagged' not available") for w in lc.warnings)
-    assert "not available" in closed_loop_text(rep)
+    assert lc.closed_loop["available"] is True
+    for p in lc.per_run:
+        assert set(p.closed_loop) >= LOOP_KEYS and math.isfinite(p.closed_loop["fx_nrmse_pct"])
+
+
+class _NoLoopForm(VelocityModel):
+    """A model whose force the loop cannot take (no catalogue model is one)."""
+
+    def loop_form(self):
+        return None
+
+
+def test_a_model_the_loop_refuses_is_not_available_not_an_error(one_case):
+    model = _NoLoopForm()
+    theta = np.ones(model.n_params)
+    ev = evaluate_closed_loop(model, theta, one_case)
+    assert ev.available is False and "static nonlinear parameters" in ev.reason
+    assert all(v is None for v in ev.per_run.values())
 
 
 def test_closed_loop_off(one_case, runs):
