@@ -8,6 +8,17 @@ region treats coefficients of very different magnitudes alike. Linear parameters
 there (the swarm's box is a search aid, not a constraint); nonlinear ones keep their bounds (they
 carry physical limits, e.g. a positive natural frequency).
 
+:func:`profiled_polish` is the polish of a model whose cost at fixed nonlinear parameters is a
+linear least-squares problem its simulator's normal equations solve cheaply (the lagged model's
+fast path, :mod:`model.lag_statistics`): variable projection. It minimises over the nonlinear
+parameters alone the profiled cost ``min_linear cost(linear, nonlinear)`` that the separable
+objective returns for a batch of points (bounded quasi-Newton, L-BFGS-B, each gradient by
+central differences evaluated in the same vectorised call as the point), then evaluates the
+result once on the exact path: the linear coefficients by least squares on the lagged design
+columns at the polished nonlinear values, the cost from the simulator's predictions, and the
+Jacobian the standard errors need (the design columns for the linear coefficients, central
+differences of the predictions for the nonlinear ones, one batched call).
+
 :func:`uncertainty` turns the Jacobian at the result into standard errors and a correlation
 matrix, ``cov = s^2 (J'J)^-1`` with the residual variance ``s^2 = SSE / (n - p)``. Residuals of a
 hitch-force fit are a smooth time series, not white noise: neighbouring samples carry almost the
@@ -24,7 +35,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares, lsq_linear
+from scipy.optimize import least_squares, lsq_linear, minimize
 
 __all__ = [
     "CONDITION_WARN",
@@ -33,6 +44,7 @@ __all__ = [
     "Uncertainty",
     "identifiability_warnings",
     "polish",
+    "profiled_polish",
     "uncertainty",
 ]
 
@@ -61,6 +73,12 @@ class PolishOutcome:
     jacobian
         Jacobian of the weighted residual in native units at ``theta_free``: ``(n, n_free)``, or
         for a linear model its ``(n_free, n_free)`` triangular factor with the same ``J'J``.
+    profiled_cost_rms_N
+        :func:`profiled_polish` only: the profiled cost (the fast normal equations') at the
+        polished nonlinear values; ``None`` otherwise.
+    fast_path_cost_error
+        :func:`profiled_polish` only: relative difference of ``profiled_cost_rms_N`` from the
+        exact cost of the polished point (``None`` otherwise, or when the start was kept).
     """
 
     theta_free: np.ndarray
@@ -71,6 +89,8 @@ class PolishOutcome:
     message: str
     nfev: int
     jacobian: np.ndarray
+    profiled_cost_rms_N: float | None = None
+    fast_path_cost_error: float | None = None
 
 
 @dataclass(frozen=True)
@@ -200,6 +220,284 @@ def polish(
         nfev=int(getattr(res, "nfev", None) or getattr(res, "nit", 0)),
         jacobian=J,
     )
+
+
+PROFILE_STEP = 1e-6
+"""Central-difference step of the profiled cost's gradient and of the exact Jacobian's
+nonlinear columns, in the polish's scaled coordinates (each bound pair mapped to ``[-1, 1]``)."""
+
+
+PROFILE_FTOL = 1e-11
+"""L-BFGS-B's relative reduction of the profiled mean square below which the polish stops
+(5e-12 of the cost: the fast normal equations agree with the convolution to about 1e-13 near a
+fit's optimum, so a tighter tolerance only chases rounding, and the line search then fails)."""
+
+
+NEIGHBOUR_STEP = 1e-4
+"""Distance (scaled coordinates) of the points that decide whether a failed line search had
+converged (none lower) or stopped short (the polish goes on from the lowest)."""
+
+
+class _Scaled:
+    """The scaled coordinates of :func:`polish`: ``[lower, upper]`` to ``[-1, 1]``, by the
+    logarithm where ``log``."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, log: np.ndarray):
+        self.log = np.asarray(log, bool)
+        lo_s = np.where(self.log, np.log(np.where(self.log, lower, 1.0)), lower)
+        hi_s = np.where(self.log, np.log(np.where(self.log, upper, 1.0)), upper)
+        self.mid, self.half = 0.5 * (hi_s + lo_s), 0.5 * (hi_s - lo_s)
+
+    def to_native(self, u: np.ndarray) -> np.ndarray:
+        s = self.mid + self.half * u
+        return np.where(self.log, np.exp(np.where(self.log, s, 0.0)), s)
+
+    def to_unit(self, x: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        s = np.where(self.log, np.log(np.where(self.log, np.maximum(x, lower), 1.0)), x)
+        return np.clip((s - self.mid) / self.half, -1.0, 1.0)
+
+
+def _stencil(u: np.ndarray, h: float) -> np.ndarray:
+    """``(1 + 2 d, d)``: ``u`` and ``u +- h e_i`` kept inside ``[-1, 1]`` (one-sided at a bound)."""
+    d = u.size
+    pts = np.repeat(u[None, :], 1 + 2 * d, axis=0)
+    for i in range(d):
+        pts[1 + 2 * i, i] = min(u[i] + h, 1.0)
+        pts[2 + 2 * i, i] = max(u[i] - h, -1.0)
+    return pts
+
+
+def _differences(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Central (or one-sided) differences along each coordinate from :func:`_stencil`'s points
+    and the values there (first axis), over the scaled coordinate's step."""
+    d = pts.shape[1]
+    out = []
+    for i in range(d):
+        step = pts[1 + 2 * i, i] - pts[2 + 2 * i, i]
+        out.append((values[1 + 2 * i] - values[2 + 2 * i]) / step)
+    return np.array(out)
+
+
+def profiled_polish(
+    separable,
+    evaluator,
+    theta0_free: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    *,
+    log: np.ndarray | None = None,
+    max_iterations: int = 200,
+) -> PolishOutcome:
+    """Refine ``theta0_free`` by variable projection: over the free nonlinear parameters only.
+
+    The profiled cost ``min_linear cost`` at given nonlinear values is ``separable``'s (the
+    simulator's normal equations, the lag's fast path); it is minimised by
+    :func:`scipy.optimize.minimize` (L-BFGS-B: the nonlinear parameters are bounded, their
+    few dimensions need no more than a quasi-Newton model, and each gradient is central
+    differences evaluated with the point in one batched call) in the scaled coordinates of
+    :func:`polish`. The result is evaluated once on the exact path: the free linear
+    coefficients by least squares on the weighted lagged design at the polished nonlinear
+    values (the exact optimum there), the cost by ``evaluator.cost_full`` (the simulator's
+    predictions), and the Jacobian (design columns; central differences of the predictions
+    for the nonlinear parameters). The start is kept if the result is not lower.
+
+    Parameters
+    ----------
+    separable
+        A :class:`optim.objective.SeparableObjective` of the layout (its free linear parameters
+        must be unbounded: the per-point least squares knows no bounds).
+    evaluator
+        The exact evaluator of the same layout (:class:`optim.objective.SimulatorObjective`).
+    theta0_free
+        Start, free parameters in layout order (only its nonlinear values matter but for the
+        start's own cost, which is kept if nothing lower is found).
+    lower, upper
+        The free parameters' search bounds (the nonlinear ones' are enforced).
+    log
+        Boolean mask (free parameters) of those refined by their logarithm.
+    max_iterations
+        L-BFGS-B's iteration limit.
+    """
+    theta0 = np.asarray(theta0_free, dtype=np.float64)
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    log = np.zeros(theta0.size, bool) if log is None else np.asarray(log, bool)
+    layout = separable.layout
+    free = layout.free.tolist()
+    nl = np.array([free.index(i) for i in separable.search_index], dtype=int)
+    lin = np.array([k for k in range(theta0.size) if k not in set(nl.tolist())], dtype=int)
+    if np.any(log[nl] & ~(lower[nl] > 0)):
+        raise ValueError("parameters refined by their logarithm need positive bounds")
+    scaled = _Scaled(lower[nl], upper[nl], log[nl])
+    cost_before = evaluator.cost_full(theta0)
+    u0 = scaled.to_unit(theta0[nl], lower[nl])
+    # The profiled mean square relative to the start's, so the tolerances are relative.
+    norm = max(cost_before, 1e-300) ** 2
+    nfev = 0
+
+    def profiled(pts: np.ndarray) -> np.ndarray:
+        nonlocal nfev
+        nfev += pts.shape[0]
+        with np.errstate(all="ignore"):
+            c = np.asarray(separable(scaled.to_native(pts)), dtype=np.float64)
+        return np.where(np.isfinite(c), c * c / norm, np.inf)
+
+    def fun(u: np.ndarray) -> tuple[float, np.ndarray]:
+        pts = _stencil(np.clip(u, -1.0, 1.0), PROFILE_STEP)
+        f = profiled(pts)
+        if not np.all(np.isfinite(f)):
+            return float("inf") if not np.isfinite(f[0]) else float(f[0]), np.zeros(u.size)
+        return float(f[0]), _differences(f, pts)
+
+    u, success, message = u0, False, ""
+    for _ in range(3):
+        res = minimize(fun, u, jac=True, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * u0.size,
+                       options={"maxiter": max_iterations, "ftol": PROFILE_FTOL, "gtol": 1e-9})
+        u, success, message = np.clip(res.x, -1.0, 1.0), bool(res.success), str(res.message)
+        if success:
+            break
+        # A line search that fails near the optimum has met the profile's rounding (its
+        # gradient is differences of a cost known to about 1e-13): it has converged unless a
+        # neighbour is lower, and then it goes on from there.
+        pts = _stencil(u, NEIGHBOUR_STEP)
+        f = profiled(pts)
+        j = int(np.argmin(f))
+        if not f[j] < f[0] * (1.0 - PROFILE_FTOL):
+            success = True
+            message += (f" (no point {NEIGHBOUR_STEP:g} away in the scaled box is lower: "
+                        "converged to rounding)")
+            break
+        u = pts[j]
+    x = scaled.to_native(u)
+    theta = separable.assemble(x[None, :])[0]
+    theta, J, steps = _exact_refinement(separable, evaluator, theta, lin, nl, scaled,
+                                        lower[nl], upper[nl])
+    cost_after = evaluator.cost_full(theta)
+    accepted = bool(np.isfinite(cost_after) and cost_after <= cost_before)
+    kept = theta if accepted else theta0
+    if not accepted:
+        J = _exact_jacobian(separable, evaluator, kept, lin, nl, scaled, lower[nl])[0]
+    profiled_cost = float(separable(kept[nl][None, :])[0])
+    names = ", ".join(layout.names[i] for i in separable.search_index)
+    error = abs(profiled_cost - cost_after) / cost_after if accepted and cost_after > 0 else None
+    return PolishOutcome(
+        theta_free=kept,
+        cost_rms_N=cost_after if accepted else cost_before,
+        cost_before_rms_N=cost_before,
+        accepted=accepted,
+        success=success,
+        message=(f"variable projection over {names} (L-BFGS-B): {message}"
+                 + (f"; then {steps} Gauss-Newton step{'s' if steps > 1 else ''} on the exact "
+                    "residual" if steps else "")
+                 + ("" if error is None else
+                    f"; profiled cost {error:.1e} from the exact evaluation")),
+        nfev=nfev,
+        jacobian=J,
+        profiled_cost_rms_N=profiled_cost,
+        fast_path_cost_error=error,
+    )
+
+
+EXACT_STEPS = 10
+"""Most Gauss-Newton steps on the exact residual after the profile's minimum."""
+
+STATIONARY_RTOL = 1e-10
+"""Relative reduction of the exact cost^2 a Gauss-Newton step predicts below which the point is
+taken as the exact problem's stationary point (no step is tried)."""
+
+
+def _exact_jacobian(separable, evaluator, theta: np.ndarray, lin: np.ndarray, nl: np.ndarray,
+                    scaled: _Scaled, lower_nl: np.ndarray):
+    """The weighted residual's Jacobian at ``theta`` (free layout order, native units): the
+    weighted design columns for the linear coefficients, central differences of the
+    predictions for the nonlinear ones; with the design and target (:func:`_weighted_design`)."""
+    A, t = _weighted_design(separable, evaluator, theta, lin)
+    J = np.empty((A.shape[0], theta.size))
+    J[:, lin] = A
+    J[:, nl] = _nonlinear_columns(evaluator, theta, nl, scaled, lower_nl)
+    return J, A, t
+
+
+def _exact_refinement(separable, evaluator, theta: np.ndarray, lin: np.ndarray, nl: np.ndarray,
+                      scaled: _Scaled, lower_nl: np.ndarray, upper_nl: np.ndarray):
+    """From the profile's minimum: the linear coefficients by least squares on the exact design
+    there, then Gauss-Newton on the exact residual while a step predicts a reduction above
+    :data:`STATIONARY_RTOL` and achieves one (halved up to three times; nonlinear values kept in
+    their bounds; the linear coefficients solved again at each new point, so the point stays
+    on the profile). Returns the point, the Jacobian there and the steps taken.
+
+    Normally no step is taken: the predicted reduction certifies that the profile's minimum is
+    the exact problem's stationary point. The steps matter where the profile is known only to
+    about 1e-10 (a nearly collinear design, whose coefficients cancel) and its minimisation
+    stops short in a narrow valley, which Gauss-Newton on the residual crosses.
+    """
+    def at(point: np.ndarray):
+        # the exact optimum of the linear coefficients at the point's nonlinear values
+        point = point.copy()
+        J, A, t = _exact_jacobian(separable, evaluator, point, lin, nl, scaled, lower_nl)
+        if lin.size:
+            point[lin] = np.linalg.lstsq(A, t, rcond=None)[0]
+        r = evaluator.residual(point)
+        return point, J, r, float(r @ r)
+
+    theta, J, r, sq = at(theta)
+    steps = 0
+    for _ in range(EXACT_STEPS):
+        delta = np.linalg.lstsq(J, -r, rcond=None)[0]
+        predicted = sq - float(np.sum((r + J @ delta) ** 2))
+        if not predicted > STATIONARY_RTOL * sq:
+            break
+        for _ in range(4):
+            trial = theta + delta
+            trial[nl] = np.clip(trial[nl], lower_nl, upper_nl)
+            with np.errstate(all="ignore"):
+                r_new = evaluator.residual(trial)
+            sq_new = float(r_new @ r_new)
+            if np.isfinite(sq_new) and sq_new < sq:
+                break
+            delta = 0.5 * delta
+        else:
+            break
+        theta, J, r, sq = at(trial)
+        steps += 1
+    return theta, J, steps
+
+
+def _weighted_design(separable, evaluator, theta_free: np.ndarray,
+                     lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``sqrt(w / W) Z_free`` and ``sqrt(w / W) (y - Z_fixed theta_fixed)`` over the windowed
+    samples, ``Z`` the design at ``theta_free``'s nonlinear values (the exact path's columns);
+    ``Z_free`` in the order of the free linear positions ``lin``."""
+    layout, model = separable.layout, separable.model
+    theta = layout.full(theta_free)
+    Z = evaluator.sim.design_stack(theta[model.nonlinear_index][None, :])[0]
+    lin_list = model.linear_index.tolist()
+    free = layout.free
+    cols = [lin_list.index(free[k]) for k in lin]
+    fixed = [j for j, i in enumerate(lin_list) if i not in set(free.tolist())]
+    y = evaluator.sim.y
+    if fixed:
+        y = y - Z[:, fixed] @ theta[model.linear_index[fixed]]
+    sw = evaluator.sqrt_w
+    return Z[:, cols] * sw[:, None], y * sw
+
+
+def _nonlinear_columns(evaluator, theta_free: np.ndarray, nl: np.ndarray, scaled: _Scaled,
+                       lower_nl: np.ndarray) -> np.ndarray:
+    """Central differences of the weighted residual in the nonlinear free parameters (native
+    units), every shifted point predicted in one call."""
+    u = scaled.to_unit(theta_free[nl], lower_nl)
+    pts = _stencil(u, PROFILE_STEP)
+    batch = np.repeat(theta_free[None, :], pts.shape[0], axis=0)
+    batch[:, nl] = scaled.to_native(pts)
+    layout = evaluator.layout
+    with np.errstate(all="ignore"):
+        r = evaluator.sqrt_w * evaluator.sim.residuals(layout.full(batch))
+    out = np.empty((r.shape[1], nl.size))
+    for i in range(nl.size):
+        plus, minus = 1 + 2 * i, 2 + 2 * i
+        out[:, i] = (r[plus] - r[minus]) / (batch[plus, nl[i]] - batch[minus, nl[i]])
+    return out
 
 
 def _linear_polish(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray):

@@ -431,7 +431,12 @@ def _search(model, runs, options, slot, polish, cache, clock, sim, stats, layout
     # a default linear box is a search aid, not a constraint, so its sign must stay free).
     log = bounded & np.isin(layout.free, log_searched)
 
+    profile = _profile(model, sim, layout, objective, user_bounded)
+
     def refine(start: np.ndarray) -> polish_mod.PolishOutcome:
+        if profile is not None:
+            return polish_mod.profiled_polish(profile, evaluator, start, lo[layout.free],
+                                              hi[layout.free], log=log)
         return polish_mod.polish(evaluator, start, lo[layout.free], hi[layout.free],
                                  bounded=bounded, log=log)
 
@@ -478,6 +483,26 @@ def _search(model, runs, options, slot, polish, cache, clock, sim, stats, layout
     return Solved(model, layout, sim, objective, evaluator, layout.full(theta_free), theta_free,
                   cost, pso_cost, swarm, lo, hi, polished, orc, search, log_searched, nested,
                   fell_back, tuple(options.bounds), grid, from_grid, fast_error, stats)
+
+
+def _profile(model: HitchModel, sim, layout: ParameterLayout, objective,
+             user_bounded: np.ndarray) -> SeparableObjective | None:
+    """The separable objective the polish profiles over (variable projection,
+    :func:`optim.polish.profiled_polish`), or ``None`` for the polish on the full residual.
+
+    Variable projection needs the profiled cost to be cheap and exact: the simulator's fast
+    normal equations (a lagged model's). A free linear coefficient the user bounded keeps the
+    full polish (the profile's per-point least squares knows no bounds)."""
+    if sim is None or not sim.fast_normal_equations:
+        return None
+    free = set(layout.free.tolist())
+    if not any(i in free for i in model.nonlinear_index.tolist()):
+        return None
+    if any(user_bounded[i] for i in model.linear_index.tolist() if i in free):
+        return None
+    if isinstance(objective, SeparableObjective):
+        return objective
+    return SeparableObjective(model, sim, layout)
 
 
 def speed_groups(runs: Sequence[Run]) -> list[tuple[str, float | None, list[Run]]]:
