@@ -32,6 +32,9 @@ measured agreement with the convolution.
 from __future__ import annotations
 
 import functools
+import hashlib
+import threading
+import weakref
 from collections.abc import Sequence
 
 import numpy as np
@@ -39,7 +42,7 @@ import scipy.fft
 
 from model.hitch.lag import FohRealization, second_order_modes
 
-__all__ = ["LagRunStatistics", "lagged_normal_equations"]
+__all__ = ["LagRunStatistics", "lagged_normal_equations", "shared_run_statistics"]
 
 _MIN_BUCKET = 64
 """Particles whose memories fall within a factor of two (and at least this many samples) share
@@ -214,6 +217,36 @@ class LagRunStatistics:
         moment = np.repeat(x0[None, :] * self._sum_y, P, axis=0)
         moment[:, nz] += lin["y"]
         return gram, moment
+
+
+_SHARED: weakref.WeakValueDictionary[bytes, LagRunStatistics] = weakref.WeakValueDictionary()
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_run_statistics(columns: np.ndarray, target: np.ndarray,
+                          span: slice) -> LagRunStatistics:
+    """:class:`LagRunStatistics` of ``columns``, ``target`` and ``span``, the same object for
+    the same content while anything holds it.
+
+    A fit builds a simulator of a run several times (its load case, each cross-validation
+    fold that trains on it), and the run's statistics (FFTs over the run, the quadrature
+    levels filled in as swarms ask) are the same each time. Keyed by a digest of the arrays
+    and the window, so equal content is the only way to share; held weakly, so nothing lives
+    longer than the simulators that use it.
+    """
+    X = np.ascontiguousarray(columns, dtype=np.float64)
+    y = np.ascontiguousarray(target, dtype=np.float64)
+    digest = hashlib.blake2b(digest_size=20)
+    for part in (np.array([*X.shape, y.size, int(span.start), int(span.stop)]), X, y):
+        digest.update(part.tobytes())
+    key = digest.digest()
+    with _SHARED_LOCK:
+        found = _SHARED.get(key)
+    if found is not None:
+        return found
+    made = LagRunStatistics(X, y, span)
+    with _SHARED_LOCK:
+        return _SHARED.setdefault(key, made)
 
 
 def _modes_on_grid(zeta: np.ndarray, c_a: np.ndarray, s_a: np.ndarray, c_b: np.ndarray,

@@ -22,7 +22,7 @@ import numpy as np
 
 from model.hitch import HitchModel, RunInputs, StepKernel
 from model.hitch.lag import foh_realization
-from model.lag_statistics import LagRunStatistics, lagged_normal_equations
+from model.lag_statistics import LagRunStatistics, lagged_normal_equations, shared_run_statistics
 from model.run import Run
 
 __all__ = ["LoadCaseSimulator", "NormalEquations"]
@@ -357,7 +357,8 @@ class LoadCaseSimulator:
             for inp, run, sp in zip(self.inputs, self.runs, self._spans, strict=True):
                 cols = (inp.design0 if inp.design_k2 is None
                         else np.concatenate([inp.design0, inp.design_k2], axis=1))
-                stats.append(LagRunStatistics(cols, run.hitch_fx_N, sp))
+                # shared with every other simulator of this run and window (a fit's folds)
+                stats.append(shared_run_statistics(cols, run.hitch_fx_N, sp))
             self._lag_stats = stats
         return self._lag_stats
 

@@ -209,3 +209,23 @@ def test_swarm_best_and_polish_are_exact(reference_runs):
     print(f"\nswarm best: fast {solved.swarm.cost:.10g} N, exact {swarm_exact:.10g} N "
           f"(recorded error {solved.fast_path_cost_error:.2e}); polished {solved.cost_rms_N:.10g} "
           f"N, exact {polished_exact:.10g} N")
+
+
+def test_simulators_of_one_run_share_its_statistics(reference_runs):
+    """A fold's simulator reuses the statistics of the load case's (same run, columns and
+    window); another window or other columns do not, and the shared ones give the same
+    normal equations as freshly built ones."""
+    model = get_model("lagged")
+    theta_nl = np.array([[0.02, 0.7], [0.4, 1.3]])
+    whole = LoadCaseSimulator(model, reference_runs)
+    whole.normal_equations(theta_nl)
+    fold = LoadCaseSimulator(model, reference_runs[1:])
+    fold.normal_equations(theta_nl)
+    assert fold._lag_statistics()[0] is whole._lag_statistics()[1]
+    windowed = LoadCaseSimulator(model, reference_runs[1:], window_s=(0.0, 9.0))
+    assert windowed._lag_statistics()[0] is not whole._lag_statistics()[1]
+    legacy = LoadCaseSimulator(get_model("lagged", base="legacy"), reference_runs[1:])
+    assert legacy._lag_statistics()[0] is not whole._lag_statistics()[1]
+    exact = LoadCaseSimulator(model, reference_runs[1:], exact=True)
+    a, b = fold.normal_equations(theta_nl), exact.normal_equations_exact(theta_nl)
+    np.testing.assert_allclose(a.gram, b.gram, rtol=1e-9, atol=1e-10 * np.abs(b.gram).max())
