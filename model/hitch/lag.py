@@ -206,40 +206,43 @@ def foh_realization(wn_radps, zeta, dt_s: float) -> FohRealization:
     omc = _one_minus_c(wn, z, h)[:, 0]
     w, zz = wn[:, 0], z[:, 0]
     step_h = omc - zz * f_h                       # step response S(dt)
-    N = np.empty((w.size, 2, 2))
-    N[:, 0, 0], N[:, 0, 1] = step_h, -f_h
-    N[:, 1, 0], N[:, 1, 1] = f_h, omc + zz * f_h
+    # N = I - A = [[n00, n01], [n10, n11]], written out per particle (2 x 2 algebra in
+    # elementwise arrays: batched einsums of 2 x 2 matrices cost more than the arithmetic).
+    n00, n01, n10, n11 = step_h, -f_h, f_h, omc + zz * f_h
     wh = w * h
     D = 1.0 - (2.0 * zz * omc - (2.0 * zz * zz - 1.0) * f_h) / wh
     # Van Loan's hold terms in the scaled state: x[k+1] = A x[k] + G0 u[k] + G1 (u[k+1]-u[k]);
     # shifting the state by G1 u[k] makes the recursion causal with feedthrough D.
-    G0 = np.stack([step_h, f_h], axis=1)
-    G1 = np.stack([D, step_h / wh], axis=1)
-    B = G0 - np.einsum("pij,pj->pi", N, G1)
-    J = np.zeros((w.size, 2, 2))
-    J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = zz, 1.0, -1.0, -zz
-    JB = np.einsum("pij,pj->pi", J, B)
-    # Lyapunov in N: the unknowns q00, q01, q11 of the symmetric Gramian.
-    basis = np.zeros((3, 2, 2))
-    basis[0, 0, 0] = 1.0
-    basis[1, 0, 1] = basis[1, 1, 0] = 1.0
-    basis[2, 1, 1] = 1.0
+    g1_0, g1_1 = D, step_h / wh
+    b0 = step_h - (n00 * g1_0 + n01 * g1_1)       # B = G0 - N G1, G0 = (S(dt), wn s(dt))
+    b1 = f_h - (n10 * g1_0 + n11 * g1_1)
+    jb0, jb1 = zz * b0 + b1, -b0 - zz * b1        # J B, J = [[zeta, 1], [-1, -zeta]]
+    # Lyapunov in N, N'Q + QN - N'QN = e1 e1', for the unknowns q00, q01, q11 of the
+    # symmetric Gramian: rows (0, 0), (0, 1), (1, 1) of the left side.
     M = np.empty((w.size, 3, 3))
-    for col, E in enumerate(basis):
-        L = (np.einsum("pji,jk->pik", N, E) + np.einsum("ij,pjk->pik", E, N)
-             - np.einsum("pji,jk,pkl->pil", N, E, N))
-        M[:, 0, col], M[:, 1, col], M[:, 2, col] = L[:, 0, 0], L[:, 0, 1], L[:, 1, 1]
-    rhs = np.broadcast_to(np.array([1.0, 0.0, 0.0]), (w.size, 3))
-    q = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    M[:, 0, 0] = n00 * (2.0 - n00)
+    M[:, 0, 1] = 2.0 * n10 * (1.0 - n00)
+    M[:, 0, 2] = -n10 * n10
+    M[:, 1, 0] = n01 * (1.0 - n00)
+    M[:, 1, 1] = n00 + n11 - n00 * n11 - n10 * n01
+    M[:, 1, 2] = n10 * (1.0 - n11)
+    M[:, 2, 0] = -n01 * n01
+    M[:, 2, 1] = 2.0 * n01 * (1.0 - n11)
+    M[:, 2, 2] = n11 * (2.0 - n11)
+    rhs = np.zeros((w.size, 3, 1))
+    rhs[:, 0, 0] = 1.0
+    q00, q01, q11 = np.linalg.solve(M, rhs)[:, :, 0].T
     Q = np.empty((w.size, 2, 2))
-    Q[:, 0, 0], Q[:, 0, 1], Q[:, 1, 0], Q[:, 1, 1] = q[:, 0], q[:, 1], q[:, 1], q[:, 2]
-    A = np.eye(2)[None] - N
-    QB = np.einsum("pij,pj->pi", Q, B)
-    c_tilde = np.einsum("pi,pij->pj", QB, A)
-    c_tilde[:, 0] += D
-    rho0 = D * D + np.einsum("pi,pi->p", B, QB)
-    rho_c = np.einsum("pi,pi->p", c_tilde, B)
-    rho_s = np.einsum("pi,pi->p", c_tilde, JB)
+    Q[:, 0, 0], Q[:, 0, 1], Q[:, 1, 0], Q[:, 1, 1] = q00, q01, q01, q11
+    qb0, qb1 = q00 * b0 + q01 * b1, q01 * b0 + q11 * b1
+    # C~ = D e1' + B'QA with A = I - N
+    ct0 = D + qb0 * (1.0 - n00) - qb1 * n10
+    ct1 = -qb0 * n01 + qb1 * (1.0 - n11)
+    rho0 = D * D + b0 * qb0 + b1 * qb1
+    rho_c = ct0 * b0 + ct1 * b1
+    rho_s = ct0 * jb0 + ct1 * jb1
+    B = np.stack([b0, b1], axis=1)
+    JB = np.stack([jb0, jb1], axis=1)
     # Memory: where e^{-rate t} (1 + wn t), a bound on |c| and |wn s|, falls below the tolerance.
     root = np.sqrt(np.abs((zz - 1.0) * (zz + 1.0)))
     rate = np.where(zz < 1.0, zz * w, w / (zz + root))
