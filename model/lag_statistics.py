@@ -198,7 +198,7 @@ class LagRunStatistics:
             # state at the edge: B sum u c + JB sum u wn s, per column
             x = (real.B[:, None, :] * Sc[state_rows].T[:, :, None]
                  + real.JB[:, None, :] * Ss[state_rows].T[:, :, None])
-            tail = np.einsum("pia,pab,pjb->pij", x, real.Q, x)
+            tail = (x @ real.Q) @ x.transpose(0, 2, 1)  # x_i' Q x_j (matmul: einsum of three is slower)
             P_e = np.empty((P, k, k))
             P_e[:, iu, ju] = full - tail[:, iu, ju]
             P_e[:, ju, iu] = P_e[:, iu, ju]
