@@ -21,6 +21,15 @@ shared, so wall times carry other jobs' load and CPU times are the steadier figu
 ratios to the reference row, plus the lagged fits' cost of each load case, which the fast and
 the convolution rows must share. One BLAS thread.
 
+A second table gives, for one 20 t load case (three speeds) simulated at 40 Hz, 200 Hz, 1 kHz
+and 2 kHz, the CPU time of one swarm evaluation of the separable objective (40 particles,
+best of several repeats; the same positions at every rate: spread over the search box, and
+gathered near the optimum as a converged swarm is) by the fast normal equations and by the
+convolution, and the polish from the same start by variable projection
+(``optim.polish.profiled_polish``) and by least squares on the full residual
+(``optim.polish.polish``), with their costs: the fast path's cost per evaluation must not grow
+with the samples, and the variable projection must end no higher.
+
 Run: ``.venv/bin/python bench/bench_lag.py [--quick] [--keep DIR]``
 
 Measured with that command on the shared two-core machine (load average about 5, so walls run
@@ -70,6 +79,77 @@ def _run(command: list[str]) -> tuple[float, float]:
     return wall, cpu
 
 
+def _cpu_per_call(fn, *args, repeats: int = 5, min_s: float = 0.2) -> float:
+    """Best CPU seconds per call of ``fn(*args)`` over ``repeats`` rounds of at least
+    ``min_s`` each."""
+    fn(*args)
+    best = float("inf")
+    for _ in range(repeats):
+        n, t0 = 0, time.process_time()
+        while True:
+            fn(*args)
+            n += 1
+            if time.process_time() - t0 >= min_s:
+                break
+        best = min(best, (time.process_time() - t0) / n)
+    return best
+
+
+def _per_rate(quick: bool) -> None:
+    """The swarm's cost per evaluation and the polish against the sample rate (see the module
+    docstring); the convolution's evaluation only up to 200 Hz with ``quick``."""
+    import numpy as np
+
+    from model.hitch import get_model
+    from model.reference import simulate_braking
+    from model.run import build_run
+    from model.simulate import LoadCaseSimulator
+    from optim import pso
+    from optim.objective import ParameterLayout, SeparableObjective, SimulatorObjective
+    from optim.polish import polish, profiled_polish
+
+    model = get_model("lagged")
+    layout = ParameterLayout.build(model)
+    rng = np.random.default_rng(7)
+    print("\nper evaluation of 40 particles (CPU ms) and polish (CPU s), one 20 t load case, "
+          "window 0..9 s:")
+    print(f"{'rate':>7}  {'samples':>8}  {'fast, spread':>12}  {'fast, near':>10}  "
+          f"{'conv., near':>11}  {'VP polish':>9}  {'full polish':>11}  cost VP - full (N)")
+    for hz in (40, 200, 1000, 2000):
+        raws = simulate_braking([(20000.0, v) for v in (60.0, 80.0, 100.0)], interval_s=1.0 / hz)
+        runs = [build_run(r) for r in raws]
+        sim = LoadCaseSimulator(model, runs, window_s=(0.0, 9.0))
+        sep = SeparableObjective(model, sim, layout)
+        lo, hi = model.nonlinear_bounds(runs)
+        spread = np.column_stack([rng.uniform(lo[0], hi[0], 40), rng.uniform(lo[1], hi[1], 40)])
+        u = np.linspace(0.0, 1.0, 25)
+        grid = np.array([(hi[0] * a * a, lo[1] * (hi[1] / lo[1]) ** b) for a in u for b in u])
+        best = grid[int(np.argmin(sep(grid)))]
+        near = best * (1.0 + 0.05 * rng.standard_normal((40, 2)))
+        near[:, 0] = np.clip(near[:, 0], 0.0, hi[0])
+        near[:, 1] = np.clip(near[:, 1], lo[1], hi[1])
+        fast_spread = _cpu_per_call(sep, spread)
+        fast_near = _cpu_per_call(sep, near)
+        conv = ""
+        if not quick or hz <= 200:
+            exact = SeparableObjective(model, LoadCaseSimulator(model, runs, window_s=(0.0, 9.0),
+                                                                exact=True), layout)
+            conv = f"{_cpu_per_call(exact, near, repeats=2) * 1e3:11.2f}"
+        evaluator = SimulatorObjective(model, sim, layout)
+        blo, bhi = model.default_bounds(runs)
+        start = sep.assemble(best[None, :])[0]
+        bounded = np.isin(layout.free, model.nonlinear_index)
+        log = bounded & pso.log_scaled(blo, bhi)[layout.free]
+        t0 = time.process_time()
+        vp = profiled_polish(sep, evaluator, start, blo, bhi, log=log)
+        t_vp = time.process_time() - t0
+        t0 = time.process_time()
+        full = polish(evaluator, start, blo, bhi, bounded=bounded, log=log)
+        t_full = time.process_time() - t0
+        print(f"{hz:>5} Hz  {sim.n_windowed:8d}  {fast_spread * 1e3:12.2f}  {fast_near * 1e3:10.2f}"
+              f"  {conv:>11}  {t_vp:9.3f}  {t_full:11.3f}  {vp.cost_rms_N - full.cost_rms_N:+.3e}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true",
@@ -113,6 +193,7 @@ def main() -> None:
             cost = ", ".join(f"{c:.6f}" for c in costs) if "lagged" in label else ""
             print(f"{label:<{width}}  {wall:8.2f}  {wall / ref_wall:6.2f}  {cpu:8.2f}  "
                   f"{cpu / ref_cpu:6.2f}  {cost}")
+        _per_rate(args.quick)
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)
