@@ -120,6 +120,8 @@ class LagRunStatistics:
         U = np.ascontiguousarray(U[:, self._nz])
         k = self._nz.size
         self._pairs = [(i, j) for i in range(k) for j in range(i, k)]
+        self._iu = np.array([i for i, _ in self._pairs], dtype=int)
+        self._ju = np.array([j for _, j in self._pairs], dtype=int)
         rows: list[np.ndarray] = []
         self._edge_rows: list[tuple[int, slice, slice, np.ndarray]] = []
         for e in ([b, a] if a > 0 else [b]):
@@ -189,8 +191,7 @@ class LagRunStatistics:
         """The normal equations from the modal sums ``Sc``, ``Ss`` ``(n_seq, P)``."""
         P = real.wn.size
         m, nz, k = self.n_columns, self._nz, self._nz.size
-        iu = np.array([i for i, _ in self._pairs], dtype=int)
-        ju = np.array([j for _, j in self._pairs], dtype=int)
+        iu, ju = self._iu, self._ju
         VV = np.zeros((P, k, k))
         for sign, (_, pair_rows, state_rows, r0) in zip((1.0, -1.0), self._edge_rows, strict=False):
             full = (real.rho0[:, None] * r0[None, :] + real.rho_c[:, None] * Sc[pair_rows].T

@@ -233,28 +233,52 @@ PROFILE_FTOL = 1e-11
 fit's optimum, so a tighter tolerance only chases rounding, and the line search then fails)."""
 
 
-NEIGHBOUR_STEP = 1e-4
-"""Distance (scaled coordinates) of the points that decide whether a failed line search had
-converged (none lower) or stopped short (the polish goes on from the lowest)."""
+NEIGHBOUR_RADII = (1e-4, 1e-3, 1e-2)
+"""Distances (scaled coordinates) of the points that decide whether the search has converged
+(none lower) or stopped short (it goes on from the lowest)."""
+
+
+ZERO_SCALE = 1e-3
+"""A parameter whose bounds start at 0 (the lag's delay) is refined by ``asinh(x / s)`` with
+``s`` this fraction of its upper bound: linear near 0 (so 0 itself is an ordinary point) and
+logarithmic above ``s``, where a fit's delays lie (a few ms to tens of ms against a bound of
+about a second; on a linear scale they would fill a hundredth of the box)."""
 
 
 class _Scaled:
-    """The scaled coordinates of :func:`polish`: ``[lower, upper]`` to ``[-1, 1]``, by the
-    logarithm where ``log``."""
+    """The scaled coordinates of :func:`profiled_polish`: ``[lower, upper]`` to ``[-1, 1]``, by
+    the logarithm where ``log``, by ``asinh`` (:data:`ZERO_SCALE`) where the bounds start at
+    0, linearly otherwise."""
 
     def __init__(self, lower: np.ndarray, upper: np.ndarray, log: np.ndarray):
         self.log = np.asarray(log, bool)
+        self.zero = ~self.log & (lower == 0) & (upper > 0)
+        self.scale = np.where(self.zero, ZERO_SCALE * upper, 1.0)
         lo_s = np.where(self.log, np.log(np.where(self.log, lower, 1.0)), lower)
         hi_s = np.where(self.log, np.log(np.where(self.log, upper, 1.0)), upper)
+        hi_s = np.where(self.zero, np.arcsinh(upper / self.scale), hi_s)
         self.mid, self.half = 0.5 * (hi_s + lo_s), 0.5 * (hi_s - lo_s)
 
     def to_native(self, u: np.ndarray) -> np.ndarray:
         s = self.mid + self.half * u
-        return np.where(self.log, np.exp(np.where(self.log, s, 0.0)), s)
+        return np.where(self.log, np.exp(np.where(self.log, s, 0.0)),
+                        np.where(self.zero, self.scale * np.sinh(s), s))
 
     def to_unit(self, x: np.ndarray, lower: np.ndarray) -> np.ndarray:
-        s = np.where(self.log, np.log(np.where(self.log, np.maximum(x, lower), 1.0)), x)
+        s = np.where(self.log, np.log(np.where(self.log, np.maximum(x, lower), 1.0)),
+                     np.where(self.zero, np.arcsinh(np.maximum(x, 0.0) / self.scale), x))
         return np.clip((s - self.mid) / self.half, -1.0, 1.0)
+
+
+def _neighbours(u: np.ndarray, radii: tuple[float, ...]) -> np.ndarray:
+    """``u`` and the points at each of ``radii`` along every coordinate and every diagonal
+    (both signs), kept inside ``[-1, 1]``."""
+    d = u.size
+    dirs = [np.eye(d)[i] * sign for i in range(d) for sign in (1.0, -1.0)]
+    if d == 2:
+        dirs += [np.array([a, b]) / np.sqrt(2.0) for a in (1.0, -1.0) for b in (1.0, -1.0)]
+    pts = [u] + [u + r * v for r in radii for v in dirs]
+    return np.clip(np.array(pts), -1.0, 1.0)
 
 
 def _stencil(u: np.ndarray, h: float) -> np.ndarray:
@@ -349,34 +373,35 @@ def profiled_polish(
             return float("inf") if not np.isfinite(f[0]) else float(f[0]), np.zeros(u.size)
         return float(f[0]), _differences(f, pts)
 
-    u, success, message = u0, False, ""
-    for _ in range(3):
+    u, success, message, checked = u0, False, "", False
+    for _ in range(4):
         res = minimize(fun, u, jac=True, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * u0.size,
                        options={"maxiter": max_iterations, "ftol": PROFILE_FTOL, "gtol": 1e-9})
         u, success, message = np.clip(res.x, -1.0, 1.0), bool(res.success), str(res.message)
-        if success:
-            break
-        # A line search that fails near the optimum has met the profile's rounding (its
-        # gradient is differences of a cost known to about 1e-13): it has converged unless a
-        # neighbour is lower, and then it goes on from there.
-        pts = _stencil(u, NEIGHBOUR_STEP)
+        # L-BFGS-B stops on a small relative reduction, which a crawl along a curved valley
+        # also gives, and its line search fails where the gradient (differences of a cost
+        # known to about 1e-13) meets rounding: either way the point has converged only if
+        # no neighbour is lower, and else the search goes on from the lowest.
+        pts = _neighbours(u, NEIGHBOUR_RADII)
         f = profiled(pts)
         j = int(np.argmin(f))
         if not f[j] < f[0] * (1.0 - PROFILE_FTOL):
-            success = True
-            message += (f" (no point {NEIGHBOUR_STEP:g} away in the scaled box is lower: "
-                        "converged to rounding)")
+            checked = True
             break
         u = pts[j]
+    if checked and not success:
+        success = True
+        message += (" (no point within the neighbourhood checked is lower: converged to "
+                    "rounding)")
     x = scaled.to_native(u)
     theta = separable.assemble(x[None, :])[0]
-    theta, J, steps = _exact_refinement(separable, evaluator, theta, lin, nl, scaled,
-                                        lower[nl], upper[nl])
-    cost_after = evaluator.cost_full(theta)
+    # cost_after: the norm of the evaluator's residual there, as its cost_full computes it
+    theta, J, steps, cost_after = _exact_refinement(separable, evaluator, theta, lin, nl,
+                                                    scaled, lower[nl], upper[nl])
     accepted = bool(np.isfinite(cost_after) and cost_after <= cost_before)
     kept = theta if accepted else theta0
     if not accepted:
-        J = _exact_jacobian(separable, evaluator, kept, lin, nl, scaled, lower[nl])[0]
+        J = _exact_jacobian(separable, evaluator, kept, lin, nl, scaled, lower[nl])
     profiled_cost = float(separable(kept[nl][None, :])[0])
     names = ", ".join(layout.names[i] for i in separable.search_index)
     error = abs(profiled_cost - cost_after) / cost_after if accepted and cost_after > 0 else None
@@ -407,15 +432,15 @@ taken as the exact problem's stationary point (no step is tried)."""
 
 
 def _exact_jacobian(separable, evaluator, theta: np.ndarray, lin: np.ndarray, nl: np.ndarray,
-                    scaled: _Scaled, lower_nl: np.ndarray):
+                    scaled: _Scaled, lower_nl: np.ndarray) -> np.ndarray:
     """The weighted residual's Jacobian at ``theta`` (free layout order, native units): the
     weighted design columns for the linear coefficients, central differences of the
-    predictions for the nonlinear ones; with the design and target (:func:`_weighted_design`)."""
-    A, t = _weighted_design(separable, evaluator, theta, lin)
+    predictions for the nonlinear ones."""
+    A, _ = _weighted_design(separable, evaluator, theta, lin)
     J = np.empty((A.shape[0], theta.size))
     J[:, lin] = A
     J[:, nl] = _nonlinear_columns(evaluator, theta, nl, scaled, lower_nl)
-    return J, A, t
+    return J
 
 
 def _exact_refinement(separable, evaluator, theta: np.ndarray, lin: np.ndarray, nl: np.ndarray,
@@ -424,7 +449,7 @@ def _exact_refinement(separable, evaluator, theta: np.ndarray, lin: np.ndarray, 
     there, then Gauss-Newton on the exact residual while a step predicts a reduction above
     :data:`STATIONARY_RTOL` and achieves one (halved up to three times; nonlinear values kept in
     their bounds; the linear coefficients solved again at each new point, so the point stays
-    on the profile). Returns the point, the Jacobian there and the steps taken.
+    on the profile). Returns the point, the Jacobian there, the steps taken and the cost.
 
     Normally no step is taken: the predicted reduction certifies that the profile's minimum is
     the exact problem's stationary point. The steps matter where the profile is known only to
@@ -432,11 +457,15 @@ def _exact_refinement(separable, evaluator, theta: np.ndarray, lin: np.ndarray, 
     stops short in a narrow valley, which Gauss-Newton on the residual crosses.
     """
     def at(point: np.ndarray):
-        # the exact optimum of the linear coefficients at the point's nonlinear values
+        # the exact optimum of the linear coefficients at the point's nonlinear values, and
+        # the Jacobian there
         point = point.copy()
-        J, A, t = _exact_jacobian(separable, evaluator, point, lin, nl, scaled, lower_nl)
+        A, t = _weighted_design(separable, evaluator, point, lin)
         if lin.size:
             point[lin] = np.linalg.lstsq(A, t, rcond=None)[0]
+        J = np.empty((A.shape[0], point.size))
+        J[:, lin] = A
+        J[:, nl] = _nonlinear_columns(evaluator, point, nl, scaled, lower_nl)
         r = evaluator.residual(point)
         return point, J, r, float(r @ r)
 
@@ -460,7 +489,7 @@ def _exact_refinement(separable, evaluator, theta: np.ndarray, lin: np.ndarray, 
             break
         theta, J, r, sq = at(trial)
         steps += 1
-    return theta, J, steps
+    return theta, J, steps, float(np.sqrt(sq))
 
 
 def _weighted_design(separable, evaluator, theta_free: np.ndarray,
