@@ -32,15 +32,23 @@ with the samples, and the variable projection must end no higher.
 
 Run: ``.venv/bin/python bench/bench_lag.py [--quick] [--keep DIR]``
 
-Measured with that command on the shared two-core machine (load average about 5, so walls run
-2-3 times the CPU times)::
+Measured with that command on the shared two-core machine (load average about 2.5; the
+variable-projection polish of ``optim/polish.py`` in the fast rows, the full-residual polish in
+the convolution rows)::
 
     fit                           wall s   ratio     CPU s   ratio  cost per load case (N)
-    velocity, 40 Hz                 9.45    1.00      3.21    1.00
-    lagged, 40 Hz, fast            16.56    1.75      6.42    2.00  2238.048021, 3132.131365, 3256.214386
-    lagged, 40 Hz, convolution     42.43    4.49     17.47    5.45  2238.048021, 3132.131365, 3256.214386
-    lagged, 1 kHz, fast            30.42    3.22     12.87    4.01  2248.456283, 3220.199102, 3385.863958
-    lagged, 1 kHz, convolution   1090.63  115.39    478.36  149.20  2248.456283, 3220.199102, 3385.863958
+    velocity, 40 Hz                 0.80    1.00      0.79    1.00
+    lagged, 40 Hz, fast             1.94    2.41      1.89    2.40  2238.048021, 3132.131365, 3256.214386
+    lagged, 40 Hz, convolution      8.00    9.95      7.77    9.89  2238.048021, 3132.131365, 3256.214386
+    lagged, 1 kHz, fast             4.24    5.27      3.17    4.04  2248.456283, 3220.199102, 3385.863958
+    lagged, 1 kHz, convolution    363.56  452.41    271.53  345.62  2248.456283, 3220.199102, 3385.863958
+
+    per evaluation of 40 particles (CPU ms) and polish (CPU s), one 20 t load case, window 0..9 s:
+       rate   samples  fast, spread  fast, near  conv., near  VP polish  full polish  cost VP - full (N)
+       40 Hz      1083          1.06        0.79         8.66      0.015        0.020  +5.564e-09
+      200 Hz      5403          1.27        0.95        28.81      0.013        0.260  -7.879e-09
+     1000 Hz     27003          1.46        0.99       157.21      0.020        0.732  -6.257e-09
+     2000 Hz     54003          1.20        0.99       285.64      0.032        1.394  -5.500e-09
 """
 
 from __future__ import annotations

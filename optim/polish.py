@@ -318,8 +318,9 @@ def profiled_polish(
     simulator's normal equations, the lag's fast path); it is minimised by
     :func:`scipy.optimize.minimize` (L-BFGS-B: the nonlinear parameters are bounded, their
     few dimensions need no more than a quasi-Newton model, and each gradient is central
-    differences evaluated with the point in one batched call) in the scaled coordinates of
-    :func:`polish`. The result is evaluated once on the exact path: the free linear
+    differences evaluated with the point in one batched call) in scaled coordinates (each
+    bound pair mapped to ``[-1, 1]``: by the logarithm where ``log``, by ``asinh`` where the
+    bounds start at 0, :data:`ZERO_SCALE`). The result is evaluated once on the exact path: the free linear
     coefficients by least squares on the weighted lagged design at the polished nonlinear
     values (the exact optimum there), the cost by ``evaluator.cost_full`` (the simulator's
     predictions), and the Jacobian (design columns; central differences of the predictions
