@@ -434,7 +434,12 @@ class SeparableObjective(_Base):
         d = np.where(np.isfinite(d) & (d > 0), d, 1.0)
         Gs = np.where(ok[:, None, None], G / (d[:, :, None] * d[:, None, :]), np.eye(G.shape[1]))
         bs = np.where(ok[:, None], b / d, 0.0)
-        z = np.einsum("pij,pj->pi", np.linalg.pinv(Gs, rcond=_RCOND, hermitian=True), bs)
+        # The pseudo-inverse applied to b from one eigendecomposition, without forming it.
+        lam, U = np.linalg.eigh(Gs)
+        size = np.abs(lam)
+        keep = size > _RCOND * size.max(axis=1, keepdims=True)
+        inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
+        z = np.einsum("pij,pj->pi", U, inv * np.einsum("pji,pj->pi", U, bs))
         ms = c - 2.0 * np.einsum("pi,pi->p", z, bs) + np.einsum("pi,pij,pj->p", z, Gs, z)
         z[~ok] = np.nan
         ms[~ok] = np.nan
