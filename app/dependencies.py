@@ -17,6 +17,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.blobs import BlobStore
+from app.fit_files import FitFiles
 from app.problems import ProblemError
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
@@ -43,6 +44,8 @@ class Services:
     factory: sessionmaker[Session]
     blobs: BlobStore
     runner: JobRunner
+    files: FitFiles
+    """The fits' files in the store (reports, plot data, plots)."""
 
 
 def get_services(request: Request) -> Services:

@@ -20,6 +20,7 @@ __all__ = [
     "RunBytesLost",
     "StartupRefused",
     "StorageFull",
+    "StoredBytesDamaged",
     "StoreUnavailable",
     "UnknownChannel",
     "UnknownRuns",
@@ -46,6 +47,11 @@ class Conflict(AppError):
 
 class RunBytesLost(AppError):
     """A stored run's bytes are missing from or damaged in the data directory."""
+
+
+class StoredBytesDamaged(AppError):
+    """A fit's file in the store no longer hashes to the sha256 recorded when it was written:
+    refused, never served."""
 
 
 class StartupRefused(AppError):

@@ -51,6 +51,7 @@ from sqlalchemy.orm import Session, defer, sessionmaker
 from app.errors import Conflict, IdempotencyKeyReused, NotFound, StoreUnavailable
 from app.tables import (
     ACTIVE_STATUSES,
+    FitFileRow,
     FitRow,
     FitRunRow,
     FitUnitRow,
@@ -448,7 +449,8 @@ def record_progress(factory: sessionmaker[Session], fit_id: str, attempt: int, *
 
 
 def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
-            publish: Callable[[], None] | None = None, **values: Any) -> int:
+            publish: Callable[[], None] | None = None,
+            files: dict[str, tuple[str, int]] | None = None, **values: Any) -> int:
     now = utcnow()
     values.setdefault("finished_at", now)
     values.update(updated_at=now, owner=None, lease_until=None)
@@ -463,6 +465,12 @@ def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
             # A cluster fit's unit results served only to assemble its report.
             session.execute(update(FitUnitRow).where(FitUnitRow.fit_id.in_(ended))
                             .values(result=null()).execution_options(synchronize_session=False))
+        if ended and files is not None:
+            # What every read of the fit's files in the store is checked against.
+            session.execute(delete(FitFileRow).where(FitFileRow.fit_id.in_(ended)))
+            session.add_all([FitFileRow(fit_id=fit_id, path=path, sha256=sha, size_bytes=size)
+                             for fit_id in ended for path, (sha, size) in files.items()])
+            session.flush()
         if done and publish is not None:
             # Between the fenced UPDATE and its commit the row is locked (SQLite: the whole
             # database), so only the execution that holds the claim puts its files in place.
@@ -478,10 +486,12 @@ def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
 def finish_succeeded(factory: sessionmaker[Session], fit_id: str, attempt: int, *,
                      report: dict[str, Any], artifacts: list[str],
                      best_cost_rms_N: float | None,
-                     publish: Callable[[], None] | None = None) -> bool:
+                     publish: Callable[[], None] | None = None,
+                     files: dict[str, tuple[str, int]] | None = None) -> bool:
     """Record a running fit's report; ``False`` if the claim is not this execution's any more
-    (then ``publish``, which puts the report's files in place, is not called)."""
-    return _finish(factory, [(fit_id, attempt)], publish, status="succeeded", progress=1.0,
+    (then ``publish``, which puts the report's files in place, is not called). ``files``:
+    ``path -> (sha256, size)`` of the files ``publish`` puts in the store."""
+    return _finish(factory, [(fit_id, attempt)], publish, files, status="succeeded", progress=1.0,
                    report=report, artifacts=artifacts, best_cost_rms_N=best_cost_rms_N,
                    error=None) == 1
 

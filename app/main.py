@@ -25,6 +25,7 @@ from app.db import make_engine, make_sessionmaker, redacted_url, upgrade_databas
 from app.dependencies import Services, require_api_key
 from app.docs_pages import install_docs_pages
 from app.executors.local import LocalExecutor
+from app.fit_files import FitFiles
 from app.openapi import install_openapi, operation_id
 from app.problems import PROBLEM_MEDIA_TYPE, install_problem_handlers
 from app.routers import analysis, fits, fitted, health, models, runs, schemas
@@ -32,6 +33,7 @@ from app.runner import JobRunner
 from app.security_headers import SecurityHeaders
 from app.settings import Settings, get_settings
 from app.startup import clean_up, hold_sqlite, sweep
+from app.store import open_store
 from app.worker import WorkerConfig
 
 __all__ = ["create_app"]
@@ -76,10 +78,11 @@ def _prepare(settings: Settings) -> tuple[Services, IO[bytes] | None]:
         engine = make_engine(url)
         upgrade_database(engine)
         factory = make_sessionmaker(engine)
-        blobs = BlobStore(settings.blob_dir)
+        store = open_store(settings.resolved_store_url, endpoint_url=settings.store_endpoint_url)
+        blobs, files = BlobStore(store.child("blobs")), FitFiles(store)
         clean_up(factory, settings.fits_dir, analyses_dir=settings.analyses_dir, blobs=blobs,
-                 sole_server=sqlite_lock is not None, max_attempts=settings.max_attempts,
-                 max_age_s=settings.abandoned_after_s)
+                 files=files, sole_server=sqlite_lock is not None,
+                 max_attempts=settings.max_attempts, max_age_s=settings.abandoned_after_s)
     except BaseException:
         if sqlite_lock is not None:
             sqlite_lock.close()
@@ -87,19 +90,20 @@ def _prepare(settings: Settings) -> tuple[Services, IO[bytes] | None]:
     config = WorkerConfig(database_url=url, data_dir=str(settings.data_dir.resolve()),
                           progress_interval_s=settings.progress_interval_s,
                           fit_time_budget_s=settings.fit_time_budget_s,
-                          lease_s=settings.lease_s)
+                          lease_s=settings.lease_s, store_url=settings.store_url,
+                          store_endpoint_url=settings.store_endpoint_url)
     runner = JobRunner(
         factory, _executor(settings, config),
         lease_s=settings.lease_s, heartbeat_s=settings.heartbeat_s,
         max_attempts=settings.max_attempts,
         sweep=lambda: sweep(factory, settings.fits_dir, analyses_dir=settings.analyses_dir,
-                            blobs=blobs, max_age_s=settings.abandoned_after_s),
+                            blobs=blobs, files=files, max_age_s=settings.abandoned_after_s),
         sweep_interval_s=max(60.0, settings.abandoned_after_s / 4))
-    log.info("hitchfit %s: database %s, data in %s, fits on %s, replica %s", __version__,
-             redacted_url(url), settings.data_dir.resolve(), runner.executor.where(),
-             runner.owner)
+    log.info("hitchfit %s: database %s, data in %s, store %s, fits on %s, replica %s",
+             __version__, redacted_url(url), settings.data_dir.resolve(), store.url,
+             runner.executor.where(), runner.owner)
     return Services(settings=settings, engine=engine, factory=factory, blobs=blobs,
-                    runner=runner), sqlite_lock
+                    runner=runner, files=files), sqlite_lock
 
 
 def _executor(settings: Settings, config: WorkerConfig):

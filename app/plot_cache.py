@@ -1,21 +1,23 @@
-"""A finished fit's plots: drawn when first asked for, then kept in the fit's directory.
+"""A finished fit's plots: drawn when first asked for, then kept with the fit's files.
 
 A fit's worker draws no plot (:mod:`app.worker`): it writes ``plot-data.npz``, what every plot
 is drawn from, and lists each plot among the fit's artifacts. :func:`plot_file` answers a plot
-request with ``<fits>/<id>/plots/<name>.<png|svg>``, drawing it first when it is not there:
+request with ``fits/<id>/plots/<name>.<png|svg>`` of the store (:mod:`app.fit_files`: a
+directory or a bucket; the plot's bytes checked against the sha256 recorded when it was kept,
+a kept plot that fails drawn again), drawing it first when it is not there:
 
 - one draw per file per server: the request that finds the file missing takes a lock of that
   fit's file; a second request for it waits on the lock and then serves what the first drew.
   Requests for other plots draw in turn: matplotlib's math-text parser is one per process and
   breaks when two threads use it at once, so every draw of the process holds
   :func:`optim.figures.drawing` (most of a draw holds the GIL anyway);
-- several servers on one data directory (docs/replicas.md) may draw the same plot at once:
-  each writes its bytes under a scratch name that says who wrote it (:mod:`app.scratch`) and
-  renames it into place, so a reader sees a whole file or none, and the second rename puts
-  the same bytes in place of the first's;
+- several servers on one store (docs/replicas.md) may draw the same plot at once: each puts
+  its bytes whole (a directory: under a scratch name that says who wrote it, :mod:`app.scratch`,
+  renamed into place; a bucket: one PUT), so a reader sees a whole file or none, and the
+  second puts the same bytes in place of the first's;
 - a plot file that is lost (deleted, a cleaned cache) is drawn again on its next request; a
   fit whose ``plot-data.npz`` is lost can draw nothing more (:class:`app.errors.NotFound`);
-- the cache is the fit's directory, so whatever removes a fit's directory removes its plots.
+- the cache is the fit's files, so whatever removes a fit's files removes its plots.
 
 Drawing happens in the request's thread: the plot route is a plain function, which FastAPI
 runs in its thread pool, off the event loop.
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import os
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -32,10 +35,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from app import scratch
-from app.errors import NotFound
+from sqlalchemy.orm import Session, sessionmaker
 
-__all__ = ["Plot", "plot_file"]
+from app import scratch
+from app.errors import NotFound, StoredBytesDamaged
+from app.fit_files import FitFiles
+
+__all__ = ["Plot", "StoredFit", "plot_file"]
 
 log = logging.getLogger("hitchfit.app")
 
@@ -44,7 +50,8 @@ _SCRATCH = ".partial-"
 
 @dataclass(frozen=True)
 class Plot:
-    """A plot ready to serve: its file, or its bytes when the file could not be written.
+    """A plot ready to serve: its bytes (read back checked, or just drawn), or its file (a
+    fit directory's, unchecked); ``path`` is its file when there is one.
 
     ``drawn_s`` is how long this request spent drawing it (``None``: it was there already, or
     another request drew it while this one waited).
@@ -89,9 +96,21 @@ _REUSABLE: dict[str, object] = {}
 """Plot kind -> the figure last drawn of that kind; used only under optim.figures.drawing()."""
 
 
-def plot_file(fit_dir: Path, file_name: str, *, abandoned_after_s: float = 3600.0) -> Plot:
-    """Plot ``file_name`` (``<name>.png`` or ``<name>.svg``) of the fit in ``fit_dir``, drawn
-    from its ``plot-data.npz`` if it is not in ``fit_dir/plots`` yet.
+@dataclass(frozen=True)
+class StoredFit:
+    """A finished fit whose files are in the store (:mod:`app.fit_files`): its plot data and
+    its plots are read back checked against their sha256, and plots drawn are kept there."""
+
+    files: FitFiles
+    factory: sessionmaker[Session]
+    fit_id: str
+
+
+def plot_file(fit: Path | StoredFit, file_name: str, *, abandoned_after_s: float = 3600.0
+              ) -> Plot:
+    """Plot ``file_name`` (``<name>.png`` or ``<name>.svg``) of ``fit``, drawn from its
+    ``plot-data.npz`` if it is not kept yet: a fit directory (its ``plots/``), or a
+    :class:`StoredFit`.
 
     ``abandoned_after_s``: scratch files of draws that did not finish (a server killed while
     drawing) older than this are removed when the fit's next plot is drawn.
@@ -100,17 +119,20 @@ def plot_file(fit_dir: Path, file_name: str, *, abandoned_after_s: float = 3600.
     ------
     NotFound
         The plot is not drawn and the fit's plot data is gone or unreadable.
+    StoredBytesDamaged
+        The fit's plot data in the store is not what was written (a kept plot that is not is
+        drawn again instead).
     """
+    if isinstance(fit, StoredFit):
+        return _stored_plot(fit, file_name, abandoned_after_s)
+    fit_dir = fit
     target = fit_dir / "plots" / file_name
     if target.is_file():
         return Plot(target)
     with _LOCKS.hold(str(target.resolve())):
         if target.is_file():  # drawn by the request this one waited for
             return Plot(target)
-        t0 = time.perf_counter()
-        content = _draw(fit_dir, file_name)
-        drawn_s = time.perf_counter() - t0
-        log.info("drew plot %s of fit %s in %.2f s", file_name, fit_dir.name, drawn_s)
+        content, drawn_s = _timed_draw(fit_dir, file_name)
         try:
             _store(target, content, abandoned_after_s)
         except OSError as exc:
@@ -119,6 +141,55 @@ def plot_file(fit_dir: Path, file_name: str, *, abandoned_after_s: float = 3600.
             log.warning("cannot keep plot %s of fit %s: %s", file_name, fit_dir.name, exc)
             return Plot(None, content, drawn_s)
         return Plot(target, None, drawn_s)
+
+
+def _timed_draw(fit_dir: Path, file_name: str) -> tuple[bytes, float]:
+    t0 = time.perf_counter()
+    content = _draw(fit_dir, file_name)
+    drawn_s = time.perf_counter() - t0
+    log.info("drew plot %s of fit %s in %.2f s", file_name, fit_dir.name, drawn_s)
+    return content, drawn_s
+
+
+def _kept(fit: StoredFit, rel: str) -> bytes | None:
+    try:
+        return fit.files.read(fit.factory, fit.fit_id, rel)
+    except StoredBytesDamaged as exc:
+        # A cache entry: never served damaged, drawn again from the (checked) plot data.
+        log.warning("%s; drawing it again", exc)
+        fit.files.forget(fit.factory, fit.fit_id, rel)
+        return None
+
+
+def _stored_plot(fit: StoredFit, file_name: str, abandoned_after_s: float) -> Plot:
+    from optim.plots import PLOT_DATA_FILE
+
+    rel = f"plots/{file_name}"
+    local = fit.files.directory(fit.fit_id)
+    path = None if local is None else local / rel
+    content = _kept(fit, rel)
+    if content is not None:
+        return Plot(path, content)
+    with _LOCKS.hold(fit.files.name(fit.fit_id, rel)):
+        content = _kept(fit, rel)
+        if content is not None:  # drawn by the request this one waited for
+            return Plot(path, content)
+        with tempfile.TemporaryDirectory(prefix="hitchfit-plot-") as tmp:
+            # The plot data, checked against its sha256, where the drawing reads it.
+            fit_dir = Path(tmp) / fit.fit_id
+            fit_dir.mkdir()
+            data = fit.files.read(fit.factory, fit.fit_id, PLOT_DATA_FILE)
+            if data is not None:
+                (fit_dir / PLOT_DATA_FILE).write_bytes(data)
+            content, drawn_s = _timed_draw(fit_dir, file_name)
+        try:
+            if local is not None:
+                _sweep_scratch(local / "plots", abandoned_after_s)
+            fit.files.keep(fit.factory, fit.fit_id, rel, content)
+        except OSError as exc:
+            log.warning("cannot keep plot %s of fit %s: %s", file_name, fit.fit_id, exc)
+            return Plot(None, content, drawn_s)
+        return Plot(path, content, drawn_s)
 
 
 def _draw(fit_dir: Path, file_name: str) -> bytes:
@@ -138,17 +209,23 @@ def _draw(fit_dir: Path, file_name: str) -> bytes:
             _REUSABLE[kind] = fig
             return content
     except (PlotDataError, KeyError) as exc:
-        reason = ("its plot data is gone from the data directory" if not source.exists()
+        reason = ("its plot data is gone from the store" if not source.exists()
                   else f"its plot data cannot be read ({exc})")
         raise NotFound(f"fit {fit_dir.name}'s plot {file_name} is not drawn yet and cannot be: "
                        f"{reason}; fit again") from None
 
 
-def _store(target: Path, content: bytes, abandoned_after_s: float) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    for other in target.parent.iterdir():
+def _sweep_scratch(directory: Path, abandoned_after_s: float) -> None:
+    if not directory.is_dir():
+        return
+    for other in directory.iterdir():
         if _SCRATCH in other.name and scratch.abandoned(other, abandoned_after_s):
             other.unlink(missing_ok=True)
+
+
+def _store(target: Path, content: bytes, abandoned_after_s: float) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    _sweep_scratch(target.parent, abandoned_after_s)
     # Unique per server: within one, the lock lets one thread at a time write this file.
     part = target.with_name(f"{target.name}{_SCRATCH}{scratch.tag()}")
     try:

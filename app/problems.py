@@ -23,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from app import errors
+from app.store import StoreError
 from model.errors import RunFormatError
 from model.formats.zipped import UnsafeZipError, ZipLimitError, ZipRefusedError
 from optim.result import FitInputError
@@ -124,6 +125,7 @@ _DOMAIN: list[tuple[type[Exception], int, str, str | None]] = [
     (errors.NotFound, 404, "not-found", None),
     (errors.Conflict, 409, "conflict", None),
     (errors.RunBytesLost, 409, "run-bytes-lost", "Stored run bytes lost"),
+    (errors.StoredBytesDamaged, 409, "stored-bytes-damaged", "Stored bytes damaged"),
     (errors.UploadRejected, 422, "upload", None),
     (errors.UnknownChannel, 422, "unknown-channel", None),
     (errors.UnknownRuns, 422, "unknown-run", None),
@@ -210,6 +212,13 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     for cls in (RunFormatError, FitInputError, errors.AppError):
         app.add_exception_handler(cls, _domain)
+
+    @app.exception_handler(StoreError)
+    async def _store(request: Request, exc: StoreError) -> JSONResponse:
+        # The bucket or shared directory is away: nothing the request can change.
+        return problem_response(503, f"{exc}; retry when the store answers (see GET /health)",
+                                kind="store-unavailable", title="Store unavailable",
+                                instance=request.url.path)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

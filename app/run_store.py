@@ -326,8 +326,8 @@ def delete_run(session: Session, row: RunRow) -> list[str]:
 def rebuild_run(row: RunRow, blobs: BlobStore) -> Run:
     """The :class:`Run` of a stored row, read again from its bytes.
 
-    Raises :class:`~app.errors.RunBytesLost` naming the run and file when a blob is missing from
-    the data directory or damaged there (an upload of the same bytes restores it).
+    Raises :class:`~app.errors.RunBytesLost` naming the run, file and object when a blob is
+    missing from the store or damaged there (an upload of the same bytes restores it).
     """
     files: dict[str, bytes] = {}
     for f in row.files:
@@ -335,13 +335,14 @@ def rebuild_run(row: RunRow, blobs: BlobStore) -> Run:
             files[f.name] = blobs.get(f.sha256)
         except (OSError, DamagedBlobError) as exc:
             state = "damaged in" if isinstance(exc, DamagedBlobError) else "missing from"
-            log.error("run %s: blob %s of %s is %s the data directory", row.id, f.sha256, f.name,
-                      state)
+            log.error("run %s: blob %s of %s is %s the store", row.id, f.sha256, f.name, state)
             names = " + ".join(g.name for g in row.files)
+            where = blobs.name(f.sha256)
             raise RunBytesLost(
                 f"the stored bytes of run {row.id} ({row.name}) are {state} the server's "
-                f"data directory (file {f.name}); upload {names} again to restore them, or "
-                f"delete the run (DELETE /runs/{row.id})", run_id=row.id, file=f.name) from exc
+                f"store (file {f.name}, object {where}, sha256 {f.sha256}), not used; "
+                f"upload {names} again to restore them, or delete the run "
+                f"(DELETE /runs/{row.id})", run_id=row.id, file=f.name, object=where) from exc
     return _read(files, dict(row.build_options or {}))
 
 

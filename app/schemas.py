@@ -348,7 +348,7 @@ class ExecutorHealth(BaseModel):
 class Health(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "status": "ok", "version": "0.1.0",
-        "database": {"ok": True, "backend": "sqlite", "revision": "0004", "error": None},
+        "database": {"ok": True, "backend": "sqlite", "revision": "0005", "error": None},
         "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
         "storage": {"ok": True, "data_dir": {"path": "/srv/hitchfit-data", "writable": True,
                                              "free_bytes": 52613349376, "error": None},

@@ -91,6 +91,16 @@ class Settings(BaseSettings):
         description="Temporary files and unreferenced blobs in the data directory older than "
         "this (seconds) are removed as abandoned, whoever wrote them.",
     )
+    store_url: str | None = Field(
+        None,
+        description="Where uploaded bytes, fit reports and plots are kept: a directory (default "
+        "the data directory; with a Dask cluster one every machine mounts) or an "
+        "S3-compatible bucket, `s3://bucket/prefix` (the `[s3]` extra; credentials from the "
+        "standard AWS environment variables). docs/cluster.md.")
+    store_endpoint_url: str | None = Field(
+        None,
+        description="The server of an `s3://` store when it is not AWS (MinIO, Ceph, ...), e.g. "
+        "`http://minio:9000`.")
     dask_scheduler: str | None = Field(
         None,
         description="Address of a Dask scheduler (`tcp://host:8786`, `tls://...`) to run fits on, "
@@ -144,6 +154,11 @@ class Settings(BaseSettings):
                              "expire between heartbeats")
         return value
 
+    @field_validator("store_url", "store_endpoint_url")
+    @classmethod
+    def _blank_is_unset(cls, value: str | None) -> str | None:
+        return value.strip() or None if value is not None else None
+
     @field_validator("dask_scheduler")
     @classmethod
     def _scheduler_address(cls, value: str | None) -> str | None:
@@ -190,6 +205,11 @@ class Settings(BaseSettings):
     @property
     def max_unzipped_bytes(self) -> int:
         return int(self.max_unzipped_mb * 1024 * 1024)
+
+    @property
+    def resolved_store_url(self) -> str:
+        """The store: :attr:`store_url`, defaulting to the data directory."""
+        return self.store_url or str(self.data_dir.resolve())
 
     @property
     def blob_dir(self) -> Path:

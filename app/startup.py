@@ -9,7 +9,8 @@ neighbour (another server on the same database or data directory) may still be u
 - half-written report directories (``<fits>/<id>.partial-<tag>``), half-written analyses and
   temporary blob files are removed once provably abandoned (:mod:`app.scratch`: older than
   ``HITCHFIT_ABANDONED_AFTER_S``, or written by a process that no longer exists on this host);
-  blob files that no run references, once older than that age.
+  blob files that no run references, once older than that age; a fit's files in the store
+  (``HITCHFIT_STORE_URL``, a directory or a bucket) whose fit has no row, once that old.
 
 :func:`sweep` is the file part alone; the runner's heartbeat calls it now and then.
 """
@@ -20,6 +21,7 @@ import fcntl
 import logging
 import os
 import shutil
+import time
 from pathlib import Path
 from typing import IO
 
@@ -29,7 +31,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from app import fit_store, scratch
 from app.blobs import BlobStore
 from app.errors import StartupRefused
-from app.tables import RunFileRow
+from app.fit_files import FitFiles
+from app.tables import FitRow, RunFileRow
 
 __all__ = ["clean_up", "hold_sqlite", "sweep"]
 
@@ -82,17 +85,24 @@ def _remove_partials(directory: Path | None, max_age_s: float) -> int:
 
 
 def sweep(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Path | None = None,
-          blobs: BlobStore | None = None, max_age_s: float) -> dict[str, int]:
-    """Remove the provably abandoned files of the data directory (see the module docstring).
+          blobs: BlobStore | None = None, files: FitFiles | None = None,
+          max_age_s: float) -> dict[str, int]:
+    """Remove the provably abandoned files of the data directory and the store (see the module
+    docstring).
 
     Returns
     -------
     dict
-        How many partial directories (``partials``) and blob or temporary files (``blobs``)
-        were removed.
+        How many partial directories (``partials``), blob or temporary files (``blobs``) and
+        fits' files in the store that no fit owns (``fit_files``) were removed.
     """
+    local_fits = files.directory("x").parent if files is not None and files.local else None
     counts = {"partials": _remove_partials(fits_dir, max_age_s)
-              + _remove_partials(analyses_dir, max_age_s), "blobs": 0}
+              + (_remove_partials(local_fits, max_age_s)
+                 if local_fits is not None and local_fits != fits_dir else 0)
+              + _remove_partials(analyses_dir, max_age_s), "blobs": 0, "fit_files": 0}
+    if files is not None:
+        counts["fit_files"] = _sweep_fit_files(factory, files, max_age_s)
     if blobs is not None:
         def referenced() -> set[str]:
             with factory() as session:
@@ -106,8 +116,27 @@ def sweep(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Path 
     return counts
 
 
+def _sweep_fit_files(factory: sessionmaker[Session], files: FitFiles, max_age_s: float) -> int:
+    """Remove the files of fits that have no row (their fit is gone: only a fit's success
+    publishes its files, under its row), once older than ``max_age_s``."""
+    now = time.time()
+    old = {fid for fid, mtime in files.fit_ids().items() if now - mtime > max_age_s}
+    if not old:
+        return 0
+    with factory() as session:
+        known = set(session.scalars(select(FitRow.id).where(FitRow.id.in_(sorted(old)))))
+    gone = sorted(old - known)
+    for fid in gone:
+        files.delete(fid)
+    if gone:
+        log.info("removed the files of %d fit(s) that no longer exist from the store %s",
+                 len(gone), files.store.url)
+    return len(gone)
+
+
 def clean_up(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Path | None = None,
-             blobs: BlobStore | None = None, sole_server: bool = True, max_attempts: int = 3,
+             blobs: BlobStore | None = None, files: FitFiles | None = None,
+             sole_server: bool = True, max_attempts: int = 3,
              max_age_s: float = 3600.0) -> dict[str, int]:
     """Recover from the previous server's end (see the module docstring).
 
@@ -129,6 +158,6 @@ def clean_up(factory: sessionmaker[Session], fits_dir: Path, *, analyses_dir: Pa
         log.warning("%d fit(s) were running when the previous server stopped: %d queued again, "
                     "%d failed (attempts used up)", counts["requeued"] + counts["failed"],
                     counts["requeued"], counts["failed"])
-    counts.update(sweep(factory, fits_dir, analyses_dir=analyses_dir, blobs=blobs,
+    counts.update(sweep(factory, fits_dir, analyses_dir=analyses_dir, blobs=blobs, files=files,
                         max_age_s=max_age_s))
     return counts

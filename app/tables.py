@@ -183,3 +183,17 @@ class FitUnitRow(Base):
     run_ids: Mapped[list[Any] | None] = mapped_column(JSON)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     updated_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+class FitFileRow(Base):
+    """A file of a fit in the store (``fits/<id>/<path>``: its reports, plot data and the plots
+    drawn since) and the sha256 every read of it is checked against (app.fit_files)."""
+
+    __tablename__ = "fit_files"
+
+    fit_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("fits.id", ondelete="CASCADE"), primary_key=True
+    )
+    path: Mapped[str] = mapped_column(String(255), primary_key=True)
+    sha256: Mapped[str] = mapped_column(String(64))
+    size_bytes: Mapped[int] = mapped_column(Integer)

@@ -33,10 +33,11 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app import fit_store, scratch
+from app import fit_store
 from app.blobs import BlobStore
 from app.db import make_engine, make_sessionmaker
 from app.errors import RunBytesLost
+from app.fit_files import FitFiles, digests
 from app.storage import NO_SPACE_ERRNOS, storage_full
 from app.tables import utcnow
 from model.jsonsafe import json_safe
@@ -58,6 +59,16 @@ class WorkerConfig:
     fit_time_budget_s: float | None = None
     lease_s: float = 30.0
     """The fit's lease a unit on a cluster renews with its progress (the server's lease)."""
+    store_url: str | None = None
+    """The store of the runs' bytes and the fits' files (:mod:`app.store`); default
+    ``data_dir``. Workers open it themselves: its credentials are their environment's."""
+    store_endpoint_url: str | None = None
+
+    def open_store(self):
+        """The :class:`app.store.Store` this configuration names."""
+        from app.store import open_store
+
+        return open_store(self.store_url or self.data_dir, endpoint_url=self.store_endpoint_url)
 
 
 def pooled_cost_rms_N(report_dict: dict[str, Any]) -> float | None:
@@ -125,14 +136,20 @@ def warm_worker() -> int:
 
 
 def _worker_db(config: WorkerConfig) -> tuple[sessionmaker[Session], BlobStore]:
-    key = (config.database_url, config.data_dir)
+    key = (config.database_url, config.data_dir, config.store_url, config.store_endpoint_url)
     if _WORKER.get("key") != key:
         if _WORKER.get("engine") is not None:
             _WORKER["engine"].dispose()
         engine = make_engine(config.database_url)
+        store = config.open_store()
         _WORKER.update(key=key, engine=engine, factory=make_sessionmaker(engine),
-                       blobs=BlobStore(Path(config.data_dir) / "blobs"))
+                       blobs=BlobStore(store.child("blobs")), files=FitFiles(store))
     return _WORKER["factory"], _WORKER["blobs"]
+
+
+def _fit_files(config: WorkerConfig) -> FitFiles:
+    _worker_db(config)
+    return _WORKER["files"]
 
 
 def _server_gone() -> bool:
@@ -336,8 +353,9 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
 
     claim = fit_store.ClaimedFit(job_id, attempt)
     writer = _ProgressWriter(factory, job_id, attempt, config.progress_interval_s)
-    out_root = Path(config.data_dir) / "fits"
-    partial = out_root / f"{job_id}.partial-{scratch.tag()}"
+    files = _fit_files(config)
+    out_root = files.scratch_root(job_id)
+    partial = files.partial(job_id)
     try:
         t_read = time.perf_counter()
         runs, options = _inputs(job, blobs, config.fit_time_budget_s)
@@ -351,7 +369,7 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
         artifacts, report_dict = _written(report, runs, partial)
     except Exception as exc:
         return _ended_by(exc, factory, claim, writer.reason, partial, out_root)
-    return _publish(factory, job_id, attempt, out_root, partial, report_dict, artifacts)
+    return _publish(factory, files, job_id, attempt, partial, report_dict, artifacts)
 
 
 def _written(report, runs, partial: Path) -> tuple[list[str], dict[str, Any]]:
@@ -375,14 +393,15 @@ def _stopped(factory: sessionmaker[Session], job_id: str, attempt: int,
 
 
 def _ended_by(exc: Exception, factory: sessionmaker[Session], claim: fit_store.ClaimedFit,
-              reason: str | None, partial: Path, out_root: Path) -> str:
+              reason: str | None, partial: Path | None, out_root: Path | str) -> str:
     """Record what an execution that raised ``exc`` ends its fit as (its files written aside
     removed), and return that: stopped by its progress callback (``reason``), refused input,
     a disk that took no more, or a bug."""
     from model.errors import RunFormatError
     from optim.fit import FitCancelled, FitInputError
 
-    shutil.rmtree(partial, ignore_errors=True)
+    if partial is not None:
+        shutil.rmtree(partial, ignore_errors=True)
     if isinstance(exc, FitCancelled):
         return _stopped(factory, claim.id, claim.attempt, reason)
     if isinstance(exc, FitInputError | RunFormatError | RunBytesLost):
@@ -404,20 +423,16 @@ def _internal_error(factory: sessionmaker[Session], claim: fit_store.ClaimedFit,
                    "bug in hitchfit, please report it with the fit id")
 
 
-def _publish(factory: sessionmaker[Session], job_id: str, attempt: int, out_root: Path,
+def _publish(factory: sessionmaker[Session], files: FitFiles, job_id: str, attempt: int,
              partial: Path, report_dict: dict[str, Any], artifacts: list[str]) -> str:
-    """Record the fit succeeded and rename its files into place, under the claim."""
-
-    def publish() -> None:
-        final = out_root / job_id
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(partial, final)
-
+    """Record the fit succeeded and put its files in the store (with their sha256), under the
+    claim."""
     try:
         ok = fit_store.finish_succeeded(factory, job_id, attempt, report=report_dict,
                                         artifacts=artifacts,
                                         best_cost_rms_N=pooled_cost_rms_N(report_dict),
-                                        publish=publish)
+                                        publish=lambda: files.publish(job_id, partial),
+                                        files=digests(partial))
     finally:
         shutil.rmtree(partial, ignore_errors=True)  # still there unless published
     return "succeeded" if ok else "stale"
@@ -541,8 +556,9 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
     claim = fit_store.ClaimedFit(job_id, attempt)
     writer = _UnitProgressWriter(factory, job_id, attempt, unit, started.token, config,
                                  n_units=started.n_units)
-    out_root = Path(config.data_dir) / "fits"
-    partial = out_root / f"{job_id}.partial-{scratch.tag()}"
+    files = _fit_files(config)
+    out_root = files.scratch_root(job_id)
+    partial: Path | None = None
     try:
         with _UnitHeartbeat(writer):
             if started.done:
@@ -566,10 +582,11 @@ def execute_unit(job_id: str, attempt: int, unit: int, config: WorkerConfig) -> 
             report = assemble_report(plan_fit(runs, options), [unit_result(d) for d in results],
                                      elapsed_s=elapsed,
                                      warnings=[d["note"] for d in results if d.get("note")])
+            partial = files.partial(job_id)
             artifacts, report_dict = _written(report, runs, partial)
     except Exception as exc:
         return _ended_by(exc, factory, claim, writer.reason, partial, out_root)
-    return _publish(factory, job_id, attempt, out_root, partial, report_dict, artifacts)
+    return _publish(factory, files, job_id, attempt, partial, report_dict, artifacts)
 
 
 def _failed(factory: sessionmaker[Session], claim: fit_store.ClaimedFit, error: str) -> str:

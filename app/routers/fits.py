@@ -24,7 +24,6 @@ from app.openapi import BINARY
 from app.problems import JSON_BODY_EXAMPLES, ProblemError, problem_responses
 from app.schemas import FitOut, FitReport, FitRequest, FitStatus
 from app.security_headers import content_disposition
-from app.settings import Settings
 from app.signing import sign_report_links
 from app.tables import FitRow
 
@@ -189,11 +188,11 @@ def _require_succeeded(row: FitRow) -> None:
                        fit_status=row.status)
 
 
-def _artifact_path(settings: Settings, row: FitRow, relative: str):
+def _artifact(services: ServicesDep, row: FitRow, relative: str) -> bytes | None:
+    """A file of the fit's from the store, checked against its sha256 (``None``: not there)."""
     if relative not in set(row.artifacts or []):
         return None
-    path = settings.fits_dir / row.id / relative
-    return path if path.is_file() else None
+    return services.files.read(services.factory, row.id, relative)
 
 
 @router.get(
@@ -218,25 +217,26 @@ def _artifact_path(settings: Settings, row: FitRow, relative: str):
 def get_report(
     fit_id: FitId,
     session: SessionDep,
+    services: ServicesDep,
     settings: SettingsDep,
     fmt: Annotated[Literal["json", "md", "html", "csv"], Query(alias="format")] = "json",
 ) -> Response:
     row = fit_store.get(session, fit_id)
     _require_succeeded(row)
     fname, media = REPORT_FILES[fmt]
-    path = _artifact_path(settings, row, fname)
+    content = _artifact(services, row, fname)
     saved_as = {"Content-Disposition": content_disposition(f"hitchfit-{row.id}-{fname}")}
-    if path is None:
+    if content is None:
         if fmt == "json" and row.report is not None:
             return JSONResponse(row.report, headers=saved_as)
         raise ProblemError(404, f"fit {fit_id} has no {fname} (its report files are gone from "
-                           "the data directory); fit again", kind="not-found")
+                           "the store); fit again", kind="not-found")
     if fmt == "html" and settings.api_key:
         # the browser fetches the images without the key header: sign their links
-        html = sign_report_links(path.read_text(encoding="utf-8"), fit_id,
+        html = sign_report_links(content.decode("utf-8"), fit_id,
                                  settings.api_key.get_secret_value())
         return Response(html, media_type=media, headers=saved_as)
-    return FileResponse(path, media_type=media, headers=saved_as)
+    return Response(content, media_type=media, headers=saved_as)
 
 
 @router.get(
@@ -268,12 +268,12 @@ def get_plot(
         have = [n.removeprefix("plots/") for n in artifacts if n.startswith("plots/")]
         raise ProblemError(404, f"fit {fit_id} has no plot {name!r}; it has: "
                            f"{', '.join(sorted(have)) or 'none'}", kind="not-found")
-    plot = plot_cache.plot_file(settings.fits_dir / row.id, name,
-                                abandoned_after_s=settings.abandoned_after_s)
+    plot = plot_cache.plot_file(plot_cache.StoredFit(services.files, services.factory, row.id),
+                                name, abandoned_after_s=settings.abandoned_after_s)
     media = "image/svg+xml" if name.endswith(".svg") else "image/png"
     headers = {"Content-Disposition": content_disposition(f"hitchfit-{row.id}-{name}")}
     if plot.drawn_s is not None:
         headers["Server-Timing"] = f"draw;dur={plot.drawn_s * 1e3:.1f}"
-    if plot.path is None:
+    if plot.content is not None:
         return Response(plot.content, media_type=media, headers=headers)
     return FileResponse(plot.path, media_type=media, headers=headers)

@@ -22,7 +22,7 @@ def test_put_names_blobs_by_sha256_and_dedupes(tmp_path):
     assert store.get(digest) == data
     assert store.put(data) == digest
     assert list(store) == [digest]
-    assert list((tmp_path / "blobs" / "tmp").iterdir()) == []
+    assert [p for p in (tmp_path / "blobs").rglob("*") if ".partial-" in p.name] == []
 
 
 def test_paths_only_from_digests(tmp_path):
@@ -42,7 +42,7 @@ def test_sweep_removes_only_what_is_provably_abandoned(tmp_path):
     keep, drop, young = store.put(b"keep"), store.put(b"drop"), store.put(b"young")
     for digest in (keep, drop):
         _age(store.path(digest), 7200)
-    tmp = tmp_path / "tmp"
+    tmp = tmp_path / "tmp"  # where servers before app.store wrote their puts
     host = scratch.tag().split("@")[1]
     pid_max = int(Path("/proc/sys/kernel/pid_max").read_text())
     dead = next(p for p in range(pid_max - 1, 1, -1) if not Path(f"/proc/{p}").exists())

@@ -37,7 +37,7 @@ def test_health_reports_database_and_workers(client):
     assert r.status_code == 200
     body = r.json()
     assert body["status"] == "ok"
-    assert body["database"]["ok"] and body["database"]["revision"] == "0004"
+    assert body["database"]["ok"] and body["database"]["revision"] == "0005"
     assert body["database"]["backend"] in ("sqlite", "postgresql")
     assert body["workers"] == {"ok": True, "configured": 1, "running": 0, "queued": 0,
                                "pool": "ok"}
