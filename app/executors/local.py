@@ -46,6 +46,9 @@ class LocalExecutor:
 
     def _new_pool(self) -> ProcessPoolExecutor:
         env = {"MPLBACKEND": "Agg"}
+        # The store's credentials as the server has them now: the fork server, and so every
+        # worker it forks, may have been started before they were set.
+        env.update({k: v for k, v in os.environ.items() if k.startswith("AWS_")})
         pool = ProcessPoolExecutor(max_workers=self.capacity, mp_context=_mp_context(),
                                    initializer=init_worker, initargs=(env, os.getpid()))
         if self.warm:
