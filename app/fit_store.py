@@ -73,6 +73,8 @@ __all__ = [
     "count_queued",
     "create",
     "find_by_idempotency_key",
+    "expired_unit_claims",
+    "extend_leases",
     "finish_cancelled",
     "finish_unit",
     "finish_failed",
@@ -357,6 +359,35 @@ def reap(factory: sessionmaker[Session], *, max_attempts: int,
         }
         session.commit()
     return out
+
+
+def expired_unit_claims(factory: sessionmaker[Session]) -> list[ClaimedFit]:
+    """Running fits spread over a cluster (with unit rows of their claim) whose lease expired
+    and whose cancel nobody asked: those whose units may still be queued on the cluster."""
+    with factory() as session:
+        has_units = select(FitUnitRow.fit_id).where(FitUnitRow.fit_id == FitRow.id,
+                                                    FitUnitRow.fit_attempt == FitRow.attempt)
+        rows = session.execute(select(FitRow.id, FitRow.attempt).where(
+            FitRow.status == "running", _expired(session), FitRow.cancel_requested.is_(False),
+            has_units.exists())).all()
+    return [ClaimedFit(fid, attempt) for fid, attempt in rows]
+
+
+def extend_leases(factory: sessionmaker[Session], claims: Sequence[ClaimedFit], *,
+                  lease_s: float) -> list[str]:
+    """Extend the leases of ``claims`` whoever owns them (their units are known to be queued
+    on the cluster: the fit is not lost); returns the fit ids extended."""
+    if not claims:
+        return []
+    with factory() as session:
+        ids = list(session.scalars(
+            update(FitRow).where(FitRow.status == "running", FitRow.cancel_requested.is_(False),
+                                 or_(*(and_(FitRow.id == c.id, FitRow.attempt == c.attempt)
+                                       for c in claims)))
+            .values(lease_until=_lease_end(session, lease_s))
+            .returning(FitRow.id).execution_options(synchronize_session=False)))
+        session.commit()
+    return ids
 
 
 def recover_at_start_up(factory: sessionmaker[Session], *, sole_server: bool,
@@ -729,6 +760,27 @@ def _complete(session: Session, fit_id: str, attempt: int) -> list[dict[str, Any
 
 # -- the client's cancel ----------------------------------------------------------------------
 
+def _cancel_unstarted(session: Session, fit_id: str, now: datetime) -> bool:
+    """Cancel at once a running cluster fit none of whose units has started (all wait in the
+    scheduler's queue, or are done): no execution is there to see the flag. The fit's row is
+    locked meanwhile, as :func:`start_unit` locks it, so a unit starting now either finds the
+    fit cancelled or is seen running here."""
+    row = session.scalar(select(FitRow).where(FitRow.id == fit_id, FitRow.status == "running")
+                         .with_for_update().execution_options(populate_existing=True))
+    if row is None:
+        return False
+    states = list(session.scalars(select(FitUnitRow.status).where(
+        FitUnitRow.fit_id == fit_id, FitUnitRow.fit_attempt == row.attempt)))
+    if not states or "running" in states:
+        return False
+    done = _update(session, *_held(fit_id, row.attempt), status="cancelled",
+                   cancel_requested=True, cancel_reason="user", owner=None, lease_until=None,
+                   finished_at=now, updated_at=now)
+    session.execute(update(FitUnitRow).where(FitUnitRow.fit_id == fit_id).values(result=null())
+                    .execution_options(synchronize_session=False))
+    return bool(done)
+
+
 def cancel(factory: sessionmaker[Session], fit_id: str
            ) -> tuple[FitRow, Literal["cancelled", "cancelling"]]:
     """Cancel fit ``fit_id``: a queued fit is cancelled at once; a running one is asked to stop
@@ -754,6 +806,10 @@ def cancel(factory: sessionmaker[Session], fit_id: str
                 return row, "cancelled"
             # it started meanwhile: cancel it running
         if row.status == "running":
+            if _cancel_unstarted(session, fit_id, now):
+                session.commit()
+                session.refresh(row)
+                return row, "cancelled"
             _update(session, FitRow.id == fit_id, FitRow.status == "running",
                     cancel_requested=True, cancel_reason="user", updated_at=now)
             session.commit()

@@ -329,6 +329,16 @@ class JobRunner:
                 # Its worker learns on its next fenced write and stops; nothing it writes counts.
                 log.warning("lost the lease on fit %s (attempt %d): another replica took it",
                             lost.id, lost.attempt)
+        live = getattr(self.executor, "live", None)
+        if live is not None:
+            # A cluster fit whose server died while its units wait in the scheduler's queue
+            # is not lost: they run (renewing the lease) and record it. Keep it from the reaper.
+            expired = fit_store.expired_unit_claims(self.factory)
+            kept = fit_store.extend_leases(self.factory, list(live(expired)),
+                                           lease_s=self.lease_s) if expired else []
+            if kept:
+                log.info("fit(s) %s: their server stopped renewing their leases, but their "
+                         "units are queued on the cluster; kept running", ", ".join(kept))
         reaped = fit_store.reap(self.factory, max_attempts=self.max_attempts)
         for what, ids in reaped.items():
             if ids:

@@ -41,13 +41,19 @@ from app.executors import ClusterLost, ExecutorUnavailable, UnitLost, WorkUnit
 from app.worker import WorkerConfig, execute_unit, plan_units, warm_worker
 
 __all__ = ["ClusterRefused", "DaskExecutor", "compare_versions", "dask_setup", "fit_on_cluster",
-           "security_from", "versions"]
+           "security_from", "unit_key_prefix", "versions"]
 
 log = logging.getLogger("hitchfit.jobs")
 
 VERSIONED = ("hitchfit", "numpy", "dask", "distributed")
 """Packages whose versions must agree between the server and every worker: the unit's code and
 the arrays it computes with (Python's own version is compared too)."""
+
+
+def unit_key_prefix(fit_id: str, attempt: int) -> str:
+    """The start of the Dask keys of claim ``attempt``'s units of fit ``fit_id`` (the unit's
+    index follows)."""
+    return f"hitchfit-fit-{fit_id}-claim-{attempt}-unit-"
 
 
 def versions() -> dict[str, str]:
@@ -249,7 +255,7 @@ class DaskExecutor:
         try:
             for i in todo:
                 fut = client.submit(execute_unit, unit.fit_id, unit.attempt, i, self.config,
-                                    key=f"hitchfit-fit-{unit.fit_id}-claim-{unit.attempt}-unit-{i}",
+                                    key=f"{unit_key_prefix(unit.fit_id, unit.attempt)}{i}",
                                     pure=False)
                 # Runs even if this server, and with it its client, goes away.
                 fire_and_forget(fut)
@@ -328,6 +334,30 @@ class DaskExecutor:
 
     def where(self) -> str:
         return f"Dask cluster at {self.address}"
+
+    def live(self, claims: list[Any]) -> set[Any]:
+        """Those of ``claims`` (:class:`~app.fit_store.ClaimedFit` s of any replica) that still
+        have units on the cluster, queued or running: their fits are not lost, whoever
+        submitted them (the units renew the lease once they run, and record the outcome)."""
+        if not claims:
+            return set()
+        client = self._client
+        if client is None or client.status != "running":
+            return set()
+        prefixes = {unit_key_prefix(c.id, c.attempt): c for c in claims}
+
+        def on_scheduler(prefixes: list[str], dask_scheduler: Any = None) -> list[str]:
+            # Pickled by value (a local function): the scheduler need not import hitchfit.
+            keys = [k for k in dask_scheduler.tasks if isinstance(k, str)]
+            return [p for p in prefixes if any(k.startswith(p) for k in keys)]
+
+        try:
+            found = client.run_on_scheduler(on_scheduler, list(prefixes))
+        except Exception as exc:  # the scheduler is away: nothing is known to live
+            log.warning("cannot ask the Dask scheduler at %s for queued units: %s",
+                        self.address, exc)
+            return set()
+        return {prefixes[p] for p in found}
 
     def describe(self) -> dict[str, Any]:
         client = self._client
