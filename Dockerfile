@@ -19,7 +19,7 @@ COPY pyproject.toml README.md ./
 COPY model ./model
 COPY optim ./optim
 COPY app ./app
-RUN /opt/hitchfit/bin/pip install --no-cache-dir ".[dask]"
+RUN /opt/hitchfit/bin/pip install --no-cache-dir ".[dask,s3]"
 
 # -- run: the virtual environment on a clean slim image, as an unprivileged user --------------
 FROM python:3.11-slim

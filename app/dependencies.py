@@ -22,6 +22,7 @@ from app.problems import ProblemError
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
 from app.signing import valid_plot_signature
+from app.store import Store
 
 __all__ = [
     "BlobsDep",
@@ -46,6 +47,8 @@ class Services:
     runner: JobRunner
     files: FitFiles
     """The fits' files in the store (reports, plot data, plots)."""
+    store: Store | None = None
+    """The store (``HITCHFIT_STORE_URL``) itself."""
 
 
 def get_services(request: Request) -> Services:

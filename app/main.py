@@ -103,7 +103,7 @@ def _prepare(settings: Settings) -> tuple[Services, IO[bytes] | None]:
              __version__, redacted_url(url), settings.data_dir.resolve(), store.url,
              runner.executor.where(), runner.owner)
     return Services(settings=settings, engine=engine, factory=factory, blobs=blobs,
-                    runner=runner, files=files), sqlite_lock
+                    runner=runner, files=files, store=store), sqlite_lock
 
 
 def _executor(settings: Settings, config: WorkerConfig):

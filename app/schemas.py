@@ -323,11 +323,15 @@ class DirectoryHealth(BaseModel):
 
 
 class StorageHealth(BaseModel):
-    ok: bool = Field(..., description="Every directory below is writable.")
+    ok: bool = Field(..., description="Every directory (and the store) below is writable.")
     data_dir: DirectoryHealth
     database_dir: DirectoryHealth | None = Field(
         None, description="The SQLite database's directory, when it is not the data directory "
         "(absent for PostgreSQL, whose disk is the database server's).")
+    store: DirectoryHealth | None = Field(
+        None, description="The store of uploaded bytes, reports and plots "
+        "(HITCHFIT_STORE_URL), when it is not the data directory: a shared directory or a "
+        "bucket (`path` its URL; an object was put and deleted).")
 
 
 class ExecutorHealth(BaseModel):

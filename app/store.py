@@ -33,7 +33,7 @@ from typing import Any
 
 from app import scratch
 
-__all__ = ["FsspecStore", "LocalStore", "Store", "StoreError", "is_url", "open_store"]
+__all__ = ["FsspecStore", "LocalStore", "Store", "StoreError", "is_url", "open_store", "probe"]
 
 SCRATCH = ".partial-"
 """In the name of a local object being written (``<name>.partial-<writer's tag>-<random>``)."""
@@ -282,6 +282,24 @@ class FsspecStore(Store):
         # An object's time is its last PUT: put its bytes again.
         with contextlib.suppress(FileNotFoundError):
             self.put(key, self.get(key))
+
+
+def probe(store: Store) -> dict:
+    """Whether ``store`` takes a write: a small object put and deleted (``{"path", "writable",
+    "free_bytes", "error"}``, as :func:`app.storage.probe` for a directory)."""
+    if isinstance(store, LocalStore):
+        from app.storage import probe as probe_directory
+
+        return probe_directory(store.root)
+    out: dict = {"path": store.url, "writable": False, "free_bytes": None, "error": None}
+    key = f".health-probe-{scratch.tag()}"
+    try:
+        store.put(key, b"\0")
+        store.delete(key)
+        out["writable"] = True
+    except Exception as exc:  # any failure of the store is what the probe reports
+        out["error"] = f"{type(exc).__name__}: {exc}"
+    return out
 
 
 def open_store(location: str | os.PathLike, *, endpoint_url: str | None = None) -> Store:

@@ -60,10 +60,19 @@ def health(services: ServicesDep) -> JSONResponse:
 
 
 def _storage(services) -> dict:
+    from app.store import LocalStore
+    from app.store import probe as probe_store
+
     data_dir = Path(services.settings.data_dir).resolve()
     out = {"data_dir": probe(data_dir), "database_dir": None}
     db_file = database_file(services.engine)
     if db_file is not None and db_file.resolve().parent != data_dir:
         out["database_dir"] = probe(db_file.resolve().parent)
-    out["ok"] = all(d["writable"] for d in (out["data_dir"], out["database_dir"]) if d)
+    store = services.store
+    out["store"] = None
+    if store is not None and (not isinstance(store, LocalStore)
+                              or store.root.resolve() != data_dir):
+        out["store"] = probe_store(store)
+    out["ok"] = all(d["writable"] for d in (out["data_dir"], out["database_dir"], out["store"])
+                    if d)
     return out

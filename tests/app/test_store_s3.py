@@ -154,6 +154,9 @@ def _problem(resp, status: int) -> dict:
 def test_upload_fit_report_plots_and_damage_through_the_api_on_s3(s3_client, bucket,
                                                                    s3_endpoint, tmp_path):
     client = s3_client()
+    storage = client.get("/health").json()["storage"]
+    assert storage["ok"] and storage["store"] == {"path": bucket, "writable": True,
+                                                  "free_bytes": None, "error": None}
     run_ids, fit = _fit_through_the_api(client, tmp_path)
     objects = _objects(bucket, s3_endpoint)
     fit_id = fit["id"]
