@@ -20,7 +20,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -101,8 +101,8 @@ class FitFiles:
         with factory() as session:
             row = session.get(FitFileRow, (fit_id, path))
             expected = None if row is None else row.sha256
-            legacy = row is None and not session.scalar(
-                select(FitFileRow.path).where(FitFileRow.fit_id == fit_id).limit(1))
+            # Every fit published since fit_files has a row for its report.json.
+            legacy = row is None and session.get(FitFileRow, (fit_id, "report.json")) is None
         if expected is None and not (legacy and self.local):
             return None
         try:
