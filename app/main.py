@@ -90,7 +90,7 @@ def _prepare(settings: Settings) -> tuple[Services, IO[bytes] | None]:
     config = WorkerConfig(database_url=url, data_dir=str(settings.data_dir.resolve()),
                           progress_interval_s=settings.progress_interval_s,
                           fit_time_budget_s=settings.fit_time_budget_s,
-                          lease_s=settings.lease_s, store_url=settings.store_url,
+                          lease_s=settings.lease_s, store_url=settings.resolved_store_url,
                           store_endpoint_url=settings.store_endpoint_url)
     runner = JobRunner(
         factory, _executor(settings, config),

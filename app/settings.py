@@ -208,8 +208,12 @@ class Settings(BaseSettings):
 
     @property
     def resolved_store_url(self) -> str:
-        """The store: :attr:`store_url`, defaulting to the data directory."""
-        return self.store_url or str(self.data_dir.resolve())
+        """The store: :attr:`store_url` (a path made absolute: workers elsewhere open it too),
+        defaulting to the data directory."""
+        if self.store_url and "://" in self.store_url and not self.store_url.startswith("file://"):
+            return self.store_url
+        return str(Path(self.store_url.removeprefix("file://")).resolve()) if self.store_url \
+            else str(self.data_dir.resolve())
 
     @property
     def blob_dir(self) -> Path:
