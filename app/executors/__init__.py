@@ -90,6 +90,11 @@ class Executor(Protocol):
         """``None`` when units can be sent now; else why not (no workers, mismatched versions),
         and the runner leaves the fits queued. Optional: an executor without it is ready."""
 
+    def live(self, claims: list) -> set:
+        """Those of ``claims`` (any replica's, their leases expired) whose units are still
+        queued or running where this executor sends them: the reaper extends their leases
+        instead of taking them for lost. Optional (detached executors only)."""
+
     def describe(self) -> dict:
         """The executor for ``GET /health``: ``backend``, ``scheduler``, ``workers``,
         ``versions``, ``ok``, ``error``. Optional."""
