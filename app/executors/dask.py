@@ -50,6 +50,16 @@ VERSIONED = ("hitchfit", "numpy", "dask", "distributed")
 the arrays it computes with (Python's own version is compared too)."""
 
 
+def _collect_failed_clients() -> None:
+    """Collect now a ``Client`` whose construction failed (called once its exception, whose
+    traceback holds it, is gone). Left to a later garbage collection, its ``__del__`` closes it
+    from wherever that collection runs; inside Dask's own loop start-up (a ``LocalCluster``
+    being made) that close waits on the lock the start-up holds, for ever (seen in the tests)."""
+    import gc
+
+    gc.collect()
+
+
 def unit_key_prefix(fit_id: str, attempt: int) -> str:
     """The start of the Dask keys of claim ``attempt``'s units of fit ``fit_id`` (the unit's
     index follows)."""
@@ -168,14 +178,18 @@ class DaskExecutor:
                 self._close(old)
             from distributed import Client
 
+            failure = None
             try:
                 self._client = Client(self.address, security=self.security,
                                       timeout=self.connect_timeout_s, set_as_default=False,
                                       name="hitchfit-server")
             except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
-                self._error = (f"cannot reach the Dask scheduler at {self.address}: "
-                               f"{str(exc).strip() or type(exc).__name__}")
-                raise ExecutorUnavailable(self._error) from exc
+                failure = (f"cannot reach the Dask scheduler at {self.address}: "
+                           f"{str(exc).strip() or type(exc).__name__}")
+            if failure is not None:
+                _collect_failed_clients()
+                self._error = failure
+                raise ExecutorUnavailable(failure)
             self._checked = None
             return self._client
 
@@ -446,12 +460,16 @@ def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], o
 
     t0 = time.perf_counter()
     plan = plan_fit(runs, options)
+    failure = None
     try:
         client = Client(address, security=security, timeout=connect_timeout_s, set_as_default=False,
                         name="hitchfit-fit")
     except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
-        raise ClusterRefused(f"cannot reach the Dask scheduler at {address}: "
-                             f"{str(exc).strip() or type(exc).__name__}") from None
+        failure = (f"cannot reach the Dask scheduler at {address}: "
+                   f"{str(exc).strip() or type(exc).__name__}")
+    if failure is not None:
+        _collect_failed_clients()
+        raise ClusterRefused(failure)
     try:
         try:
             client.wait_for_workers(1, timeout=wait_for_workers_s)

@@ -199,17 +199,21 @@ def test_scheduler_killed_mid_fit_the_fit_runs_again_and_succeeds(apps, cluster,
     _until("a unit running", lambda: "running" in _units(engine, fit_id))
     first = _row(engine, fit_id)
 
+    t0 = time.monotonic()
     cluster.kill_scheduler()
+    # Meanwhile the fit is back in the queue, never left running on a cluster that lost it.
+    _until("the fit given back", lambda: _row(engine, fit_id)["status"] == "queued", 30, 0.05)
+    queued_s = time.monotonic() - t0
     # The workers exit once their scheduler is gone; a supervisor starts everything again.
     with contextlib.suppress(subprocess.TimeoutExpired):
         cluster.workers.wait(timeout=60)
     _group(cluster.workers, signal.SIGKILL)
-    # Meanwhile the fit is back in the queue, never left running on a cluster that lost it.
-    _until("the fit given back", lambda: _row(engine, fit_id)["status"] == "queued", 30)
     cluster.start_scheduler()
     cluster.start_workers()
 
     fit = wait_for_fit(client, fit_id, timeout_s=240)
+    print(f"queued again {queued_s:.2f} s after the scheduler's SIGKILL; succeeded "
+          f"{time.monotonic() - t0:.1f} s after it (new scheduler and workers included)")
     assert fit["status"] == "succeeded", fit
     after = _row(engine, fit_id)
     assert after["attempt"] > first["attempt"]  # claimed again after the loss
