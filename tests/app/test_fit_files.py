@@ -86,3 +86,25 @@ def test_local_puts_are_whole_and_keys_cannot_escape(tmp_path):
     for bad in ("../x", "a//b", "/etc/passwd", ""):
         with pytest.raises(ValueError, match="store key"):
             store.put(bad, b"")
+
+
+def test_a_report_changed_in_the_data_directory_is_a_409_naming_it(make_client, data_dir,
+                                                                   tmp_path):
+    from service_helpers import upload, wait_for_fit, write_synthetic
+
+    client = make_client()
+    paths = write_synthetic(tmp_path / "in", "BR10060", 10000, 60, seed=1)
+    run_id = upload(client, [(p.name, p.read_bytes()) for p in paths]).json()["id"]
+    resp = client.post("/fits", json={"run_ids": [run_id], "model": "velocity", "compare": [],
+                                      "cross_validate": False,
+                                      "pso": {"particles": 8, "iterations": 5, "restarts": 1}})
+    fit = wait_for_fit(client, resp.json()["id"])
+    assert fit["status"] == "succeeded", fit
+    md = data_dir / "fits" / fit["id"] / "report.md"
+    assert client.get(f"/fits/{fit['id']}/report", params={"format": "md"}).text == md.read_text()
+    md.write_text("# edited by hand\n")
+    resp = client.get(f"/fits/{fit['id']}/report", params={"format": "md"})
+    assert resp.status_code == 409 and resp.headers["content-type"] == "application/problem+json"
+    problem = resp.json()
+    assert problem["type"].endswith("stored-bytes-damaged") and problem["object"] == str(md)
+    assert str(md) in problem["detail"] and "edited by hand" not in resp.text
