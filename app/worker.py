@@ -355,7 +355,7 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
     writer = _ProgressWriter(factory, job_id, attempt, config.progress_interval_s)
     files = _fit_files(config)
     out_root = files.scratch_root(job_id)
-    partial = files.partial(job_id)
+    partial: Path | None = None
     try:
         t_read = time.perf_counter()
         runs, options = _inputs(job, blobs, config.fit_time_budget_s)
@@ -366,6 +366,7 @@ def _execute_fit(job_id: str, attempt: int, config: WorkerConfig) -> str:
         for lc in report.load_cases + ([report.across_payload.fit] if report.across_payload
                                        else []):
             lc.executor = dict(where)
+        partial = files.partial(job_id)  # a full disk here is the fit's outcome too
         artifacts, report_dict = _written(report, runs, partial)
     except Exception as exc:
         return _ended_by(exc, factory, claim, writer.reason, partial, out_root)
