@@ -17,10 +17,12 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.blobs import BlobStore
+from app.fit_files import FitFiles
 from app.problems import ProblemError
 from app.runner import JobRunner
 from app.settings import Settings, get_settings
 from app.signing import valid_plot_signature
+from app.store import Store
 
 __all__ = [
     "BlobsDep",
@@ -43,6 +45,10 @@ class Services:
     factory: sessionmaker[Session]
     blobs: BlobStore
     runner: JobRunner
+    files: FitFiles
+    """The fits' files in the store (reports, plot data, plots)."""
+    store: Store | None = None
+    """The store (``HITCHFIT_STORE_URL``) itself."""
 
 
 def get_services(request: Request) -> Services:

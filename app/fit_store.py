@@ -51,6 +51,7 @@ from sqlalchemy.orm import Session, defer, sessionmaker
 from app.errors import Conflict, IdempotencyKeyReused, NotFound, StoreUnavailable
 from app.tables import (
     ACTIVE_STATUSES,
+    FitFileRow,
     FitRow,
     FitRunRow,
     FitUnitRow,
@@ -72,6 +73,8 @@ __all__ = [
     "count_queued",
     "create",
     "find_by_idempotency_key",
+    "expired_unit_claims",
+    "extend_leases",
     "finish_cancelled",
     "finish_unit",
     "finish_failed",
@@ -358,6 +361,35 @@ def reap(factory: sessionmaker[Session], *, max_attempts: int,
     return out
 
 
+def expired_unit_claims(factory: sessionmaker[Session]) -> list[ClaimedFit]:
+    """Running fits spread over a cluster (with unit rows of their claim) whose lease expired
+    and whose cancel nobody asked: those whose units may still be queued on the cluster."""
+    with factory() as session:
+        has_units = select(FitUnitRow.fit_id).where(FitUnitRow.fit_id == FitRow.id,
+                                                    FitUnitRow.fit_attempt == FitRow.attempt)
+        rows = session.execute(select(FitRow.id, FitRow.attempt).where(
+            FitRow.status == "running", _expired(session), FitRow.cancel_requested.is_(False),
+            has_units.exists())).all()
+    return [ClaimedFit(fid, attempt) for fid, attempt in rows]
+
+
+def extend_leases(factory: sessionmaker[Session], claims: Sequence[ClaimedFit], *,
+                  lease_s: float) -> list[str]:
+    """Extend the leases of ``claims`` whoever owns them (their units are known to be queued
+    on the cluster: the fit is not lost); returns the fit ids extended."""
+    if not claims:
+        return []
+    with factory() as session:
+        ids = list(session.scalars(
+            update(FitRow).where(FitRow.status == "running", FitRow.cancel_requested.is_(False),
+                                 or_(*(and_(FitRow.id == c.id, FitRow.attempt == c.attempt)
+                                       for c in claims)))
+            .values(lease_until=_lease_end(session, lease_s))
+            .returning(FitRow.id).execution_options(synchronize_session=False)))
+        session.commit()
+    return ids
+
+
 def recover_at_start_up(factory: sessionmaker[Session], *, sole_server: bool,
                         max_attempts: int) -> dict[str, list[str]]:
     """Start-up: touch only what this server provably owned.
@@ -448,7 +480,8 @@ def record_progress(factory: sessionmaker[Session], fit_id: str, attempt: int, *
 
 
 def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
-            publish: Callable[[], None] | None = None, **values: Any) -> int:
+            publish: Callable[[], None] | None = None,
+            files: dict[str, tuple[str, int]] | None = None, **values: Any) -> int:
     now = utcnow()
     values.setdefault("finished_at", now)
     values.update(updated_at=now, owner=None, lease_until=None)
@@ -463,6 +496,12 @@ def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
             # A cluster fit's unit results served only to assemble its report.
             session.execute(update(FitUnitRow).where(FitUnitRow.fit_id.in_(ended))
                             .values(result=null()).execution_options(synchronize_session=False))
+        if ended and files is not None:
+            # What every read of the fit's files in the store is checked against.
+            session.execute(delete(FitFileRow).where(FitFileRow.fit_id.in_(ended)))
+            session.add_all([FitFileRow(fit_id=fit_id, path=path, sha256=sha, size_bytes=size)
+                             for fit_id in ended for path, (sha, size) in files.items()])
+            session.flush()
         if done and publish is not None:
             # Between the fenced UPDATE and its commit the row is locked (SQLite: the whole
             # database), so only the execution that holds the claim puts its files in place.
@@ -478,10 +517,12 @@ def _finish(factory: sessionmaker[Session], claims: Sequence[tuple[str, int]],
 def finish_succeeded(factory: sessionmaker[Session], fit_id: str, attempt: int, *,
                      report: dict[str, Any], artifacts: list[str],
                      best_cost_rms_N: float | None,
-                     publish: Callable[[], None] | None = None) -> bool:
+                     publish: Callable[[], None] | None = None,
+                     files: dict[str, tuple[str, int]] | None = None) -> bool:
     """Record a running fit's report; ``False`` if the claim is not this execution's any more
-    (then ``publish``, which puts the report's files in place, is not called)."""
-    return _finish(factory, [(fit_id, attempt)], publish, status="succeeded", progress=1.0,
+    (then ``publish``, which puts the report's files in place, is not called). ``files``:
+    ``path -> (sha256, size)`` of the files ``publish`` puts in the store."""
+    return _finish(factory, [(fit_id, attempt)], publish, files, status="succeeded", progress=1.0,
                    report=report, artifacts=artifacts, best_cost_rms_N=best_cost_rms_N,
                    error=None) == 1
 
@@ -719,6 +760,27 @@ def _complete(session: Session, fit_id: str, attempt: int) -> list[dict[str, Any
 
 # -- the client's cancel ----------------------------------------------------------------------
 
+def _cancel_unstarted(session: Session, fit_id: str, now: datetime) -> bool:
+    """Cancel at once a running cluster fit none of whose units has started (all wait in the
+    scheduler's queue, or are done): no execution is there to see the flag. The fit's row is
+    locked meanwhile, as :func:`start_unit` locks it, so a unit starting now either finds the
+    fit cancelled or is seen running here."""
+    row = session.scalar(select(FitRow).where(FitRow.id == fit_id, FitRow.status == "running")
+                         .with_for_update().execution_options(populate_existing=True))
+    if row is None:
+        return False
+    states = list(session.scalars(select(FitUnitRow.status).where(
+        FitUnitRow.fit_id == fit_id, FitUnitRow.fit_attempt == row.attempt)))
+    if not states or "running" in states:
+        return False
+    done = _update(session, *_held(fit_id, row.attempt), status="cancelled",
+                   cancel_requested=True, cancel_reason="user", owner=None, lease_until=None,
+                   finished_at=now, updated_at=now)
+    session.execute(update(FitUnitRow).where(FitUnitRow.fit_id == fit_id).values(result=null())
+                    .execution_options(synchronize_session=False))
+    return bool(done)
+
+
 def cancel(factory: sessionmaker[Session], fit_id: str
            ) -> tuple[FitRow, Literal["cancelled", "cancelling"]]:
     """Cancel fit ``fit_id``: a queued fit is cancelled at once; a running one is asked to stop
@@ -744,6 +806,10 @@ def cancel(factory: sessionmaker[Session], fit_id: str
                 return row, "cancelled"
             # it started meanwhile: cancel it running
         if row.status == "running":
+            if _cancel_unstarted(session, fit_id, now):
+                session.commit()
+                session.refresh(row)
+                return row, "cancelled"
             _update(session, FitRow.id == fit_id, FitRow.status == "running",
                     cancel_requested=True, cancel_reason="user", updated_at=now)
             session.commit()

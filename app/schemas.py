@@ -340,11 +340,15 @@ class DirectoryHealth(BaseModel):
 
 
 class StorageHealth(BaseModel):
-    ok: bool = Field(..., description="Every directory below is writable.")
+    ok: bool = Field(..., description="Every directory (and the store) below is writable.")
     data_dir: DirectoryHealth
     database_dir: DirectoryHealth | None = Field(
         None, description="The SQLite database's directory, when it is not the data directory "
         "(absent for PostgreSQL, whose disk is the database server's).")
+    store: DirectoryHealth | None = Field(
+        None, description="The store of uploaded bytes, reports and plots "
+        "(HITCHFIT_STORE_URL), when it is not the data directory: a shared directory or a "
+        "bucket (`path` its URL; an object was put and deleted).")
 
 
 class ExecutorHealth(BaseModel):
@@ -365,7 +369,7 @@ class ExecutorHealth(BaseModel):
 class Health(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "status": "ok", "version": "0.1.0",
-        "database": {"ok": True, "backend": "sqlite", "revision": "0004", "error": None},
+        "database": {"ok": True, "backend": "sqlite", "revision": "0005", "error": None},
         "workers": {"ok": True, "configured": 2, "running": 1, "queued": 0, "pool": "ok"},
         "storage": {"ok": True, "data_dir": {"path": "/srv/hitchfit-data", "writable": True,
                                              "free_bytes": 52613349376, "error": None},

@@ -41,13 +41,29 @@ from app.executors import ClusterLost, ExecutorUnavailable, UnitLost, WorkUnit
 from app.worker import WorkerConfig, execute_unit, plan_units, warm_worker
 
 __all__ = ["ClusterRefused", "DaskExecutor", "compare_versions", "dask_setup", "fit_on_cluster",
-           "security_from", "versions"]
+           "security_from", "unit_key_prefix", "versions"]
 
 log = logging.getLogger("hitchfit.jobs")
 
 VERSIONED = ("hitchfit", "numpy", "dask", "distributed")
 """Packages whose versions must agree between the server and every worker: the unit's code and
 the arrays it computes with (Python's own version is compared too)."""
+
+
+def _collect_failed_clients() -> None:
+    """Collect now a ``Client`` whose construction failed (called once its exception, whose
+    traceback holds it, is gone). Left to a later garbage collection, its ``__del__`` closes it
+    from wherever that collection runs; inside Dask's own loop start-up (a ``LocalCluster``
+    being made) that close waits on the lock the start-up holds, for ever (seen in the tests)."""
+    import gc
+
+    gc.collect()
+
+
+def unit_key_prefix(fit_id: str, attempt: int) -> str:
+    """The start of the Dask keys of claim ``attempt``'s units of fit ``fit_id`` (the unit's
+    index follows)."""
+    return f"hitchfit-fit-{fit_id}-claim-{attempt}-unit-"
 
 
 def versions() -> dict[str, str]:
@@ -162,14 +178,18 @@ class DaskExecutor:
                 self._close(old)
             from distributed import Client
 
+            failure = None
             try:
                 self._client = Client(self.address, security=self.security,
                                       timeout=self.connect_timeout_s, set_as_default=False,
                                       name="hitchfit-server")
             except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
-                self._error = (f"cannot reach the Dask scheduler at {self.address}: "
-                               f"{str(exc).strip() or type(exc).__name__}")
-                raise ExecutorUnavailable(self._error) from exc
+                failure = (f"cannot reach the Dask scheduler at {self.address}: "
+                           f"{str(exc).strip() or type(exc).__name__}")
+            if failure is not None:
+                _collect_failed_clients()
+                self._error = failure
+                raise ExecutorUnavailable(failure)
             self._checked = None
             return self._client
 
@@ -249,7 +269,7 @@ class DaskExecutor:
         try:
             for i in todo:
                 fut = client.submit(execute_unit, unit.fit_id, unit.attempt, i, self.config,
-                                    key=f"hitchfit-fit-{unit.fit_id}-claim-{unit.attempt}-unit-{i}",
+                                    key=f"{unit_key_prefix(unit.fit_id, unit.attempt)}{i}",
                                     pure=False)
                 # Runs even if this server, and with it its client, goes away.
                 fire_and_forget(fut)
@@ -328,6 +348,30 @@ class DaskExecutor:
 
     def where(self) -> str:
         return f"Dask cluster at {self.address}"
+
+    def live(self, claims: list[Any]) -> set[Any]:
+        """Those of ``claims`` (:class:`~app.fit_store.ClaimedFit` s of any replica) that still
+        have units on the cluster, queued or running: their fits are not lost, whoever
+        submitted them (the units renew the lease once they run, and record the outcome)."""
+        if not claims:
+            return set()
+        client = self._client
+        if client is None or client.status != "running":
+            return set()
+        prefixes = {unit_key_prefix(c.id, c.attempt): c for c in claims}
+
+        def on_scheduler(prefixes: list[str], dask_scheduler: Any = None) -> list[str]:
+            # Pickled by value (a local function): the scheduler need not import hitchfit.
+            keys = [k for k in dask_scheduler.tasks if isinstance(k, str)]
+            return [p for p in prefixes if any(k.startswith(p) for k in keys)]
+
+        try:
+            found = client.run_on_scheduler(on_scheduler, list(prefixes))
+        except Exception as exc:  # the scheduler is away: nothing is known to live
+            log.warning("cannot ask the Dask scheduler at %s for queued units: %s",
+                        self.address, exc)
+            return set()
+        return {prefixes[p] for p in found}
 
     def describe(self) -> dict[str, Any]:
         client = self._client
@@ -416,12 +460,16 @@ def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], o
 
     t0 = time.perf_counter()
     plan = plan_fit(runs, options)
+    failure = None
     try:
         client = Client(address, security=security, timeout=connect_timeout_s, set_as_default=False,
                         name="hitchfit-fit")
     except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
-        raise ClusterRefused(f"cannot reach the Dask scheduler at {address}: "
-                             f"{str(exc).strip() or type(exc).__name__}") from None
+        failure = (f"cannot reach the Dask scheduler at {address}: "
+                   f"{str(exc).strip() or type(exc).__name__}")
+    if failure is not None:
+        _collect_failed_clients()
+        raise ClusterRefused(failure)
     try:
         try:
             client.wait_for_workers(1, timeout=wait_for_workers_s)
