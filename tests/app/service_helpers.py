@@ -169,6 +169,18 @@ LONG_FIT = {"model": "lagged", "pso": {"particles": 200, "iterations": 10000, "r
 """A fit long enough to be caught running, and never stopping early by itself (the tests that
 start it cancel it, shut its server down or kill it)."""
 
+QUICK_FIT = {"model": "velocity", "compare": [], "cross_validate": False,
+             "pso": {"particles": 8, "iterations": 10, "restarts": 1, "seed": 2}}
+"""A fit over in a moment."""
+
+FEW_SECONDS_FIT = {"model": "velocity", "compare": ["legacy"], "cross_validate": True,
+                   "pso": {"particles": 40, "iterations": 10000, "restarts": 3, "seed": 5,
+                           "ftol": 0, "stall_iterations": 10000}}
+"""A fit that lasts a few seconds (about 4 s on an idle two-core machine; 10000 is the service's iteration cap) and then succeeds: its
+swarms cannot stop early, so its length is set by the iteration count, not by how fast the
+engine evaluates a linear model (its cost no longer grows with the samples); long enough to see
+progress between 0 and 1, or to kill a worker or the scheduler in the middle of it."""
+
 FINISHED = ("succeeded", "failed", "cancelled")
 
 

@@ -19,7 +19,9 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from service_helpers import (
+    FEW_SECONDS_FIT,
     LONG_FIT,
+    QUICK_FIT,
     postgres_schema_url,
     require_module,
     upload,
@@ -35,13 +37,6 @@ distributed = require_module(
     "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
-
-QUICK = {"model": "velocity", "compare": [], "cross_validate": False,
-         "pso": {"particles": 8, "iterations": 10, "restarts": 1, "seed": 2}}
-MEDIUM = {"model": "velocity", "compare": ["legacy"], "cross_validate": True,
-          "pso": {"particles": 40, "iterations": 150, "restarts": 2, "seed": 5, "ftol": 0,
-                  "stall_iterations": 1000}}
-"""A few seconds on two workers: long enough to kill a worker in the middle of it."""
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +121,7 @@ def test_happy_path_progress_rises_and_each_load_case_says_where_it_ran(replicas
                                                                        request, pg_url):
     a, b = replicas()
     ids = runs(a)
-    fit_id = b.post("/fits", json={"run_ids": ids, **MEDIUM}).json()["id"]
+    fit_id = b.post("/fits", json={"run_ids": ids, **FEW_SECONDS_FIT}).json()["id"]
     seen = []
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -213,7 +208,7 @@ def test_worker_sigkill_mid_fit_reruns_the_unit_or_fails_clearly(replicas, runs,
                                                                  pg_url, request):
     a, b = replicas()
     ids = runs(a)
-    fit_id = b.post("/fits", json={"run_ids": ids, **MEDIUM}).json()["id"]
+    fit_id = b.post("/fits", json={"run_ids": ids, **FEW_SECONDS_FIT}).json()["id"]
     _kill_a_worker(backend, pg_url, fit_id, request)
     body = wait_for_fit(b, fit_id, timeout_s=180)
     if backend == "dask":
@@ -237,7 +232,7 @@ def test_the_report_equals_a_local_fit_with_the_same_seed(replicas, runs, tmp_pa
 
     a, b = replicas()
     ids = runs(a)
-    request = {"run_ids": ids, **MEDIUM}
+    request = {"run_ids": ids, **FEW_SECONDS_FIT}
     body = wait_for_fit(b, b.post("/fits", json=request).json()["id"], timeout_s=180)
     assert body["status"] == "succeeded", body.get("error")
     served = body["report"]
@@ -268,7 +263,7 @@ def test_a_mismatched_cluster_gets_no_fits_and_health_says_why(pg_url, tmp_path,
     settings = Settings(data_dir=tmp_path / "data", database_url=pg_url, progress_interval_s=0.05,
                         dask_scheduler=client.scheduler.address, lease_s=3.0, heartbeat_s=0.3)
     with TestClient(create_app(settings)) as c:
-        fit_id = c.post("/fits", json={"run_ids": runs(c), **QUICK}).json()["id"]
+        fit_id = c.post("/fits", json={"run_ids": runs(c), **QUICK_FIT}).json()["id"]
         time.sleep(2.0)
         assert c.get(f"/fits/{fit_id}").json()["status"] == "queued"
         health = c.get("/health")
@@ -287,7 +282,7 @@ def test_the_model_across_payloads_is_one_more_unit_reading_every_run(replicas, 
 
     a, b = replicas()
     ids = runs(a)
-    body = wait_for_fit(b, b.post("/fits", json={"run_ids": ids, **QUICK,
+    body = wait_for_fit(b, b.post("/fits", json={"run_ids": ids, **QUICK_FIT,
                                                  "payload_model": "linear"}).json()["id"],
                         timeout_s=180)
     assert body["status"] == "succeeded", body.get("error")

@@ -25,7 +25,9 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from service_helpers import (
+    FEW_SECONDS_FIT,
     LONG_FIT,
+    QUICK_FIT,
     hitchfit_exe,
     postgres_schema_url,
     require_module,
@@ -42,12 +44,6 @@ distributed = require_module(
     "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
-
-QUICK = {"model": "velocity", "compare": [], "cross_validate": False,
-         "pso": {"particles": 8, "iterations": 10, "restarts": 1, "seed": 2}}
-MEDIUM = {"model": "velocity", "compare": ["legacy"], "cross_validate": True,
-          "pso": {"particles": 40, "iterations": 300, "restarts": 2, "seed": 5, "ftol": 0,
-                  "stall_iterations": 1000}}
 
 
 def _free_port() -> int:
@@ -195,7 +191,7 @@ def test_scheduler_killed_mid_fit_the_fit_runs_again_and_succeeds(apps, cluster,
                                                                    tmp_path):
     engine = create_engine(pg_url)
     client = apps()
-    fit_id = _start(client, _runs(client, tmp_path), MEDIUM)
+    fit_id = _start(client, _runs(client, tmp_path), FEW_SECONDS_FIT)
     _until("a unit running", lambda: "running" in _units(engine, fit_id))
     first = _row(engine, fit_id)
 
@@ -227,7 +223,7 @@ def test_cancel_of_a_fit_whose_units_wait_in_the_scheduler_queue(apps, pg_url, t
     run_ids = _runs(b, tmp_path)
     busy = _start(b, run_ids, LONG_FIT)  # two units: both workers
     _until("both units running", lambda: _units(engine, busy) == ["running", "running"])
-    waiting = _start(b, run_ids, QUICK)
+    waiting = _start(b, run_ids, QUICK_FIT)
     _until("its units queued on the cluster",
            lambda: _row(engine, waiting)["status"] == "running"
            and _units(engine, waiting) == ["queued", "queued"])
@@ -255,7 +251,7 @@ def test_units_queued_on_the_cluster_keep_their_fit_when_no_replica_renews_it(ap
     run_ids = _runs(a, tmp_path)
     busy = _start(a, run_ids, LONG_FIT)
     _until("both units running", lambda: _units(engine, busy) == ["running", "running"])
-    waiting = _start(a, run_ids, QUICK)
+    waiting = _start(a, run_ids, QUICK_FIT)
     _until("its units queued on the cluster",
            lambda: _row(engine, waiting)["status"] == "running"
            and _units(engine, waiting) == ["queued", "queued"])
