@@ -26,13 +26,14 @@ import zlib
 from collections.abc import Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.ticker import FixedFormatter, FixedLocator, NullLocator
-from matplotlib.transforms import blended_transform_factory
+
+# matplotlib is imported where a figure is made, not here: a fit that draws nothing (the service's
+# workers, `hitchfit fit --no-plots`) writes its plot data without paying for matplotlib's import.
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = [
     "DPI",
@@ -60,6 +61,9 @@ def new_figure(width_in: float, height_in: float) -> Figure:
     # No layout engine: constrained layout re-measured every text of the figure on each save
     # (half the time of a plot); the frames below put fixed margins, in inches, where the
     # labels go instead.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width_in, height_in), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
@@ -103,6 +107,8 @@ def pin_axis_labels(fig: Figure, axes) -> None:
     :func:`_room_for_tick_labels` widens a margin they stay put and the tick labels move away
     from them.
     """
+    from matplotlib.transforms import blended_transform_factory
+
     for ax in axes:
         ax.yaxis.set_label_coords(YLABEL_FROM_LEFT_IN, 0.5, transform=blended_transform_factory(
             fig.dpi_scale_trans, ax.transAxes))
@@ -314,6 +320,8 @@ def _ticks_fixed(fig: Figure):
     text included) until the block ends, when the automatic ones come back. Same ticks, same
     labels, same bytes.
     """
+    from matplotlib.ticker import FixedFormatter, FixedLocator, NullLocator
+
     saved: dict[int, tuple] = {}
     drawn: dict[int, list[str]] = {}  # id(axis) -> labels of its major ticks in view
     for ax in fig.axes:
@@ -381,6 +389,9 @@ def figure_bytes(fig: Figure, formats: Sequence[str] = PLOT_FORMATS) -> dict[str
     positions and labels and the decimated data are shared by the two. Only the formats asked
     for are drawn. From several threads, build and save each figure under :func:`drawing`.
     """
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     unknown = [f for f in formats if f not in PLOT_FORMATS]
     if unknown:
         raise ValueError(f"unknown plot format(s) {', '.join(map(repr, unknown))}; expected "

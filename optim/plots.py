@@ -53,10 +53,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from model.hitch import get_model
 from model.run import Run
@@ -75,6 +74,9 @@ from optim.figures import (
     reused,
     save_figure,
 )
+
+if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn (optim/figures.py)
+    from matplotlib.figure import Figure
 
 __all__ = [
     "COEFFICIENTS",
