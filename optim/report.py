@@ -247,9 +247,12 @@ def _fit_statistics(lc: LoadCaseFit) -> Table:
         rows.append(("PSO best before polish", f"{fmt_sci(lc.pso_cost_rms_N, 7)} N"))
     if lc.polish is not None:
         p = lc.polish
-        rows.append(("polish (least squares from the PSO best)",
+        # The message says which polish ran (a linear least-squares solve, Gauss-Newton on the
+        # exact residual, or the lag's variable projection with its error against the exact cost).
+        rows.append(("polish from the PSO best",
                      f"{'accepted' if p.accepted else 'rejected'}, {p.nfev} evaluations, "
-                     f"{fmt_sci(p.cost_before_rms_N, 7)} -> {fmt_sci(p.cost_after_rms_N, 7)} N"))
+                     f"{fmt_sci(p.cost_before_rms_N, 7)} -> {fmt_sci(p.cost_after_rms_N, 7)} N"
+                     + (f"; {p.message}" if p.message else "")))
     rows.append(("PSO", f"{pso.particles} particles, {pso.restarts} restarts, "
                  f"{pso.iterations_run} iterations in all, seed {pso.seed}"
                  + (f", {pso.mode}" if pso.mode else "")
