@@ -78,3 +78,25 @@ def test_the_fitted_model_section_predicts_25_t_and_octave_agrees(tmp_path):
     peak = max(abs(float(line.split(",")[2]))
                for line in (tmp_path / "pred" / "BR25080.csv").read_text().splitlines()[1:])
     assert difference <= 1e-9 * peak, (difference, peak)
+
+
+def test_the_loop_section_fits_output_error_never_worse_in_the_loop(tmp_path):
+    """The README's "fitted model in the loop" commands as pasted."""
+    import json
+
+    text = README.read_text()
+    start = text.index("## The fitted model in the loop")
+    section = text[start:text.index("\n## ", start + 10)]
+    (sh,) = re.findall(r"```sh\n(.*?)```", section, flags=re.S)
+    env = {**os.environ, "PATH": f"{Path(hitchfit_exe()).parent}:{os.environ['PATH']}"}
+    done = subprocess.run(["bash", "-euo", "pipefail", "-c", sh], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=900, check=False)
+    assert done.returncode == 0, f"{sh}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
+    report = json.loads((tmp_path / "fit-oe" / "report.json").read_text())
+    assert report["settings"]["objective"] == "output-error"
+    for lc in report["load_cases"]:
+        oe = lc["output_error"]
+        assert oe["cost_output_error"] <= oe["cost_equation_error"]
+        assert lc["closed_loop"]["available"] and lc["closed_loop"]["summary"]["stable"] == 3
+        assert all(p["closed_loop"]["stable"] for p in lc["per_run"])
+    assert (tmp_path / "fit-oe" / "plots" / "closed_loop_20000kg.png").is_file()
