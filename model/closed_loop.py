@@ -583,6 +583,7 @@ def _run_loop(force, inp: LoopInputs) -> LoopResult:
 # ----------------------------------------------------------------------------- fast path
 
 _CHUNK = 256  # samples whose coefficients are formed at once: bounded memory at 1 kHz
+_CHUNK_BYTES = 16 << 20  # the compiled loop's chunks: as many samples as fit in this
 _NEWTON_MAX = 12
 _STATE_PROBES = ("speed", "displacement", "accel")
 _AFFINE_TOLERANCE = 1e-9
@@ -803,320 +804,121 @@ class _FastForce:
             out.append((c0, cv, cx, ca))
         return out
 
+    @property
+    def n_blocks(self) -> int:
+        return len(self.blocks)
 
-def _run_fast(force: _FastForce, inp: LoopInputs) -> LoopResult:
-    """The loop of :func:`_run_loop` with the force in its loop form: per step a few ``(P, R)``
-    operations, the acceleration from a quadratic (one block) or a scalar Newton iteration
-    (a blend of two), exactly the scheme, stop and instability rules of the generic path."""
+    def coefficient_array(self, k0: int, k1: int) -> np.ndarray:
+        """The coefficients of :meth:`coefficients` as one ``(blocks, 4, R, k1 - k0, P)`` array
+        (``c0, cv, cx, ca``), the layout the compiled kernel reads."""
+        t, inp = self.tables, self.inp
+        out = np.zeros((len(self.blocks), 4, self.R, k1 - k0, self.P))
+        cf = np.empty((self.R, k1 - k0, self.P))
+        for b, L in enumerate(self.blocks):
+            Lt = np.ascontiguousarray(L.transpose(1, 2, 0))   # (R, m, P): one product per run
+            np.matmul(t.base[:, k0:k1], Lt, out=out[b, 0])
+            for i, state in ((1, "speed"), (2, "displacement"), (3, "accel")):
+                if state in t.unit:
+                    np.matmul(t.unit[state][:, k0:k1], Lt, out=out[b, i])
+            np.matmul(t.unit["fz"][:, k0:k1], Lt, out=cf)
+            if self.k2 is None:
+                out[b, 0] += cf * inp.hitch_fz_N[:, k0:k1, None]
+            else:
+                out[b, 0] += cf * inp.fz_static_N[:, None, None]
+                out[b, 3] -= cf * (self.k2[None, None, :] * inp.fz_gain[:, None, None])
+        return out
+
+
+def _logistic_width(weight) -> float | None:
+    """``1 / width`` when a loop form's blend weight is the logistic ``1 / (1 + exp(a / width))``
+    (two-mode's), the blend the compiled kernel evaluates; ``None`` for any other weight."""
+    w1 = float(np.asarray(weight(np.array([1.0]))[0]).ravel()[0])
+    if not 0.0 < w1 < 1.0:
+        return None
+    inv_width = math.log(1.0 / w1 - 1.0)
+    probe = np.concatenate([np.linspace(-_ACCEL_LIMIT, _ACCEL_LIMIT, 401), [0.0, 1e-3, -1e-3]])
+    w, dw = (np.asarray(z, dtype=np.float64).ravel() for z in weight(probe.copy()))
+    w_ref = 1.0 / (1.0 + np.exp(probe * inv_width))
+    dw_ref = (w_ref * w_ref - w_ref) * inv_width
+    if not (np.all(np.abs(w - w_ref) <= 1e-12)
+            and np.all(np.abs(dw - dw_ref) <= 1e-12 * (1.0 + abs(inv_width)))):
+        return None
+    return inv_width
+
+
+def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
+    """The loop of :func:`_run_loop` with the force in its loop form, stepped by the compiled
+    kernel (:func:`model.loop_kernel.run_chunk`): the coefficients are formed here in numpy per
+    chunk of samples, the time loop (the scheme, stop and instability rules of the generic path;
+    the acceleration from a quadratic for one block, Newton for a blend) runs compiled."""
+    from model.loop_kernel import run_chunk
+
     P, R, n = force.P, inp.n_runs, inp.n_max
     m = inp.mass_kg
     cd, cr = inp.drag_coef, inp.rolling_coef
     normal_static = m * G0 * math.cos(inp.grade_rad)
-    tol = _RESIDUAL_TOLERANCE * m
-    tight = 1e-8 * m
-    min_dr = 1e-3 * m
-    blend = force.blend
     lag = force.lag
+    blend = force.blend is not None
+    inv_width = 0.0
+    if blend:
+        inv_width = _logistic_width(force.blend)
+        if inv_width is None:
+            raise ValueError("the closed loop's compiled kernel blends two blocks by a logistic "
+                             "weight 1 / (1 + exp(a / width)); this model's loop form has another")
     fz0_lt, fz1_lt = force.fz_terms()
-
-    out_v = np.empty((n, P, R))
-    out_x = np.empty((n, P, R))
-    out_a = np.empty((n, P, R))
-    out_f = np.empty((n, P, R))
-    reason = np.zeros((P, R), dtype=np.int8)
-    unstable_at = np.full((P, R), np.nan)
-    max_res = np.zeros((P, R))
 
     steps = np.arange(n)[:, None] < inp.n_samples[None, :]
     HV = np.where(steps, 0.5 * inp.dt_s[None, :], 0.0)       # (n, R) half steps
     HV[0] = 0.0
     HV2 = HV * HV
-    Q = inp.tyre_fx_N.T - inp.grade_force_N                   # (n, R) drive less the grade
-    FZM = inp.hitch_fz_N.T if inp.hitch_fz_N is not None else None
+    Q = np.array(inp.tyre_fx_N.T - inp.grade_force_N, order="C")   # drive less the grade
+    NK1 = np.zeros((P, R))
+    if not cr:
+        NK0 = np.zeros((n, R))
+    elif fz1_lt is not None:
+        NK0 = np.array(np.broadcast_to(normal_static + fz0_lt[None, :], (n, R)))
+        NK1 = np.array(np.broadcast_to(fz1_lt, (P, R)), dtype=np.float64)
+    else:
+        NK0 = np.array(normal_static + inp.hitch_fz_N.T, order="C")
+    if lag is None:
+        lag_on = False
+        lagA, lagB, lagC = np.zeros((1, 1, 0, 0)), np.zeros((1, 1, 0)), np.zeros((1, 1, 0))
+        lagD = np.ones((1, 1))
+        order = 0
+    else:
+        lag_on = True
+        lagA, lagB, lagC, lagD = (np.array(z, dtype=np.float64) for z in (lag.A, lag.B, lag.C,
+                                                                           lag.D))
+        order = lag.order
 
-    def normal_terms(k):
-        """Rolling resistance's normal load as ``N0 + N1 a``."""
-        if fz1_lt is not None:
-            return normal_static + fz0_lt[None, :], fz1_lt
-        return normal_static + FZM[k][None, :], 0.0
-
-    def residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk):
-        """r(a) and dr/da of the blend's balance, elementwise, and the weight and set difference
-        ``w``, ``g`` (the static force is ``U0t + St a + w g``). ``MS = m1 + D St`` and
-        ``K0 = D U0t + E - q`` are the parts that do not depend on ``a``."""
-        w, dw = blend(a)
-        g = dU0 + dS * a
-        vv = V0 + hv * a
-        av = np.abs(vv)
-        if lag is None:
-            r = MS * a + K0 + w * g + (cd * vv) * av
-            dr = MS + w * dS + dw * g + av * (2.0 * cd * hv)
-        else:
-            r = MS * a + K0 + D * (w * g) + (cd * vv) * av
-            dr = MS + D * (w * dS + dw * g) + av * (2.0 * cd * hv)
-        if cr:
-            sv = np.sign(vv)
-            r = r + cr * (nk[0] + nk[1] * a) * sv
-            dr = dr + cr * nk[1] * sv
-        return r, dr, w, g
-
-    def solve_affine(V0, hv, hv2, q, U0, S, D, E, nk):
-        """The force balance with the drag on the trapezoid's speed, a quadratic in ``a``."""
-        if lag is None:
-            M1 = m + S
-            C0 = U0 - q
-        else:
-            M1 = m + D * S
-            C0 = D * U0 + E - q
-        # the drag's branch from the speed without it; corrected below where that is wrong
-        sigma = np.copysign(1.0, V0 - hv * (C0 / M1))
-
-        def root(sigma):
-            sV = (sigma * cd) * V0
-            A2 = (sigma * cd) * hv2
-            A1 = M1 + (2.0 * hv) * sV
-            A0 = C0 + sV * V0
-            if cr:
-                A1 = A1 + sigma * cr * nk[1]
-                A0 = A0 + sigma * cr * nk[0]
-            # the root continuous with the linear one as the drag vanishes, without cancellation
-            return -2.0 * A0 / (A1 + np.sqrt(A1 * A1 - 4.0 * A2 * A0)), A1, A2
-
-        a, A1, A2 = root(sigma)
-        v_new = V0 + hv * a
-        wrong = sigma * v_new < 0.0
-        if wrong.any():
-            a2, B1, B2 = root(-sigma)
-            a = np.where(wrong, a2, a)
-            A1, A2 = np.where(wrong, B1, A1), np.where(wrong, B2, A2)
-            v_new = V0 + hv * a
-        dr = A1 + 2.0 * A2 * a
-        bad = None if dr.min() > min_dr else ~(dr > min_dr)
-        return a, v_new, U0 + S * a, None, bad
-
-    def solve_blend(a0, skip, V0, hv, q, U0t, St, dU0, dS, D, E, nk):
-        a = a0
-        todo = np.ones((P, R), dtype=bool) if skip is None else ~skip
-        if lag is None:
-            MS, K0 = m + St, U0t - q
-        else:
-            MS, K0 = m + D * St, D * U0t + E - q
-        # Newton to a residual far below the tolerance that flags a failure. An element that
-        # converged, or whose balance lost its slope, no longer moves, so the next evaluation
-        # gives it the same values: the last evaluation holds for every element, and a
-        # particle's result does not depend on the swarm it is in.
-        for _ in range(_NEWTON_MAX):
-            r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
-            move = (np.abs(r) > tight) & (dr > min_dr)
-            if skip is not None:
-                move &= todo
-            if not move.any():
-                break
-            a = a - np.where(move, r / dr, 0.0)
-        else:
-            r, dr, w, g = residual_parts(a, V0, hv, MS, K0, dU0, dS, D, nk)
-        u = U0t + St * a + w * g
-        res = np.abs(r)
-        if skip is not None:        # a tractor held at rest was not solved: nothing to flag
-            res = np.where(todo, res, 0.0)
-            dr = np.where(todo, dr, m)
-        if res.max() <= tight and dr.min() > min_dr:
-            return a, u, res, None      # every element converged (the usual step)
-        bad = ~(dr > min_dr) & ~(res <= tight) & todo
-        failed = todo & (~(res <= tol) | bad)
-        if failed.any():
-            # A steep blend can fold the force balance: bisection finds a root where Newton
-            # cannot follow one (the generic path's rule), on those elements alone.
-            i = np.nonzero(failed)
-            V0s, MSs, K0s, dU0s, dSs, Ds, U0ts, Sts = (
-                np.broadcast_to(x, (P, R))[i] for x in (V0, MS, K0, dU0, dS, D, U0t, St))
-            hv_sub = np.broadcast_to(hv, (P, R))[i]
-            nk_sub = tuple(np.broadcast_to(x, (P, R))[i] for x in nk) if cr else nk
-
-            def rsub(aa):
-                return residual_parts(aa, V0s, hv_sub, MSs, K0s, dU0s, dSs, Ds, nk_sub)
-
-            lo = np.full(i[0].size, -_ACCEL_LIMIT)
-            hi = np.full(i[0].size, _ACCEL_LIMIT)
-            bracketed = (rsub(lo)[0] < 0) & (rsub(hi)[0] > 0)
-            for _ in range(_BISECTIONS):
-                mid = 0.5 * (lo + hi)
-                neg = rsub(mid)[0] < 0
-                lo = np.where(neg, mid, lo)
-                hi = np.where(neg, hi, mid)
-            a_b = 0.5 * (lo + hi)
-            _r, _d, w_b, g_b = rsub(a_b)
-            ii = (i[0][bracketed], i[1][bracketed])
-            a = a.copy()    # never the caller's state
-            a[ii] = a_b[bracketed]
-            u[ii] = (U0ts + Sts * a_b + w_b * g_b)[bracketed]
-            res[ii] = 0.0
-            bad[ii] = False
-        return a, u, res, bad
-
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        v = np.broadcast_to(inp.signals["speed"][:, 0], (P, R)).copy()
-        x = np.zeros((P, R))
-        a = np.zeros((P, R))
-        f = np.zeros((P, R))
-        u = np.zeros((P, R))
-        active = np.ones((P, R), dtype=bool)
-        all_active = True
-        stopped = np.zeros((P, R), dtype=bool)
-        any_stopped = False
-        first_bad = np.full((P, R), n)
-        no_bad = np.zeros((P, R), dtype=bool)
-        out_rest = np.zeros((n, P, R), dtype=bool)
-        if lag is not None:
-            # the recursion by components: a few (P, R) operations, no batched 2x2 products
-            r_lag = lag.order
-            state = [np.zeros((P, R)) for _ in range(r_lag)]
-            u0 = np.zeros((P, R))
-            rest_part = u0
-            Cs = [lag.C[:, :, i] for i in range(r_lag)]
-            first_only = bool(np.all(lag.C[:, :, 0] == 1.0) and np.all(lag.C[:, :, 1:] == 0.0))
-            As = [[lag.A[:, :, i, j] for j in range(r_lag)] for i in range(r_lag)]
-            Bs = [lag.B[:, :, i] for i in range(r_lag)]
-        coeffs = None
-        k0 = 0
-        for k in range(n):
-            if coeffs is None or k >= k0 + _CHUNK:
-                k0 = k
-                k1 = min(n, k0 + _CHUNK)
-                coeffs = force.coefficients(k0, k1)
-                hvc = HV[k0:k1, None, :]
-                slopes = [ca + hvc * (cv + hvc * cx) for (_c0, cv, cx, ca) in coeffs]
-            j = k - k0
-            hv, hv2, q = HV[k], HV2[k], Q[k]
-            held = inp.braked[None, :, k]
-            V0 = v + hv * a
-            X0 = x + hv * (v + V0)
-            U0s = [c0[j] + cv[j] * V0 + cx[j] * X0 for (c0, cv, cx, _ca) in coeffs]
-            Ss = [s[j] for s in slopes]
-            if lag is None or k == 0:
-                D, E = 1.0, 0.0    # at the first sample the lag rests on the static force
-            else:
-                D = lag.D
-                if first_only:
-                    E = rest_part + state[0]
-                else:
-                    E = rest_part
-                    for c, si in zip(Cs, state, strict=True):
-                        E = E + c * si
-            nk = normal_terms(k) if cr else (0.0, 0.0)
-            if blend is None:
-                a_new, v_new, u_new, res, bad = solve_affine(V0, hv, hv2, q, U0s[0], Ss[0], D,
-                                                             E, nk)
-            else:
-                # a tractor held at rest stays there whatever the balance says: not solved
-                skip = ~active | (stopped & held) if (any_stopped or not all_active) else None
-                dU0, dS = U0s[0] - U0s[1], Ss[0] - Ss[1]
-                a_new, u_new, res, bad = solve_blend(a, skip, V0, hv, q, U0s[1], Ss[1], dU0,
-                                                     dS, D, E, nk)
-                v_new = V0 + hv * a_new
-            if bad is None:
-                bad = no_bad
-            x_new = X0 + hv2 * a_new
-            if k == 0:
-                bad = bad | ~np.isfinite(a_new)
-                reason[bad] = 2
-                unstable_at[bad] = np.broadcast_to(inp.time_s[:, 0], (P, R))[bad]
-                first_bad[bad] = 0
-                active &= ~bad
-                all_active = bool(active.all())
-                a, u = np.where(active, a_new, a), np.where(active, u_new, u)
-                f = u.copy()
-                if lag is not None:
-                    u0 = u.copy()
-                    rest_part = (1.0 - lag.D) * u0
-            else:
-                if any_stopped or v_new.min() <= 0.0:
-                    # stop: speed crosses zero from above while the brakes hold the tractor
-                    # (a stopped tractor has v = 0, so it cannot cross again while held)
-                    crossing = (v > 0) & (v_new <= 0) & held
-                    still = stopped & held
-                    if crossing.any():
-                        frac = np.where(crossing, v / np.where(crossing, v - v_new, 1.0), 1.0)
-                        x_new = np.where(crossing, x + hv * v * frac, x_new)
-                    # a tractor held at rest does not creep: its displacement stays
-                    x_new = np.where(still, x, x_new)
-                    stopped = still | crossing
-                    any_stopped = bool(stopped.any())
-                    if any_stopped:
-                        out_rest[k] = stopped
-                        # at rest the static force is the columns at zero speed and
-                        # acceleration (a blend's weights at a = 0)
-                        rest = [c0[j] + cx[j] * x_new for (c0, _cv, cx, _ca) in coeffs]
-                        if blend is None:
-                            u_rest = rest[0]
-                        else:
-                            w0 = float(blend(np.zeros(1))[0][0])
-                            u_rest = rest[1] + w0 * (rest[0] - rest[1])
-                        a_new = np.where(stopped, 0.0, a_new)
-                        v_new = np.where(stopped, 0.0, v_new)
-                        u_new = np.where(stopped, u_rest, u_new)
-                        if res is not None:
-                            res = np.where(stopped, 0.0, res)
-                        bad = bad & ~stopped
-                f_new = u_new if lag is None else D * u_new + E
-                trouble = not (np.abs(a_new).max() <= _ACCEL_LIMIT
-                               and np.abs(v_new).max() <= _SPEED_LIMIT) or (
-                    bad is not no_bad and bool(bad.any())) or (
-                    res is not None and not res.max() <= tol)
-                if trouble:
-                    diverged = ~((np.abs(v_new) <= _SPEED_LIMIT)
-                                 & (np.abs(a_new) <= _ACCEL_LIMIT) & np.isfinite(x_new))
-                    failed = no_bad if res is None else (res > tol) & ~diverged & ~bad
-                    newly = active & (diverged | bad | failed)
-                    if newly.any():
-                        reason[newly & diverged] = 1
-                        reason[newly & bad & ~diverged] = 2
-                        reason[newly & failed] = 3
-                        unstable_at[newly] = inp.time_s[np.nonzero(newly)[1], k]
-                        first_bad[newly] = k
-                        active &= ~newly
-                        all_active = False
-                if all_active:
-                    v, x, a, f, u = v_new, x_new, a_new, f_new, u_new
-                else:
-                    # frozen particles keep their last good state: nothing grows or overflows
-                    v = np.where(active, v_new, v)
-                    x = np.where(active, x_new, x)
-                    a = np.where(active, a_new, a)
-                    f = np.where(active, f_new, f)
-                    u = np.where(active, u_new, u)
-            if lag is not None:
-                wk = u - u0
-                new_state = []
-                for Ai, Bi in zip(As, Bs, strict=True):
-                    si = Bi * wk
-                    for Aij, sj in zip(Ai, state, strict=True):
-                        si = si + Aij * sj
-                    new_state.append(si)
-                state = new_state if all_active else [np.where(active, sn, so) for sn, so in
-                                                      zip(new_state, state, strict=True)]
-            out_v[k], out_x[k], out_a[k], out_f[k] = v, x, a, f
-        max_res = _max_residual(inp, out_v, out_x, out_a, out_f, out_rest, first_bad, fz0_lt,
-                                fz1_lt)
-    def pra(arr):
-        return np.ascontiguousarray(arr.transpose(1, 2, 0))
-
-    return LoopResult(pra(out_v), pra(out_x), pra(out_a), pra(out_f), reason == 0, reason,
-                      unstable_at, max_res, inp)
-
-
-def _max_residual(inp, v, x, a, f, at_rest, first_bad, fz0, fz1) -> np.ndarray:
-    """Largest force-balance residual per (particle, run) over the samples solved: moving and
-    before the loop went unstable, on the stored ``(n, P, R)`` trajectories."""
-    m, cd, cr = inp.mass_kg, inp.drag_coef, inp.rolling_coef
-    r = m * a - (inp.tyre_fx_N.T - inp.grade_force_N)[:, None, :] + cd * v * np.abs(v) + f
-    if cr:
-        normal = m * G0 * math.cos(inp.grade_rad) + (
-            inp.hitch_fz_N.T[:, None, :] if fz1 is None else fz0[None, None, :] + fz1[None] * a)
-        r = r + cr * normal * np.sign(v)
-    k = np.arange(v.shape[0])[:, None, None]
-    solved = ~at_rest & (k < first_bad[None]) & np.isfinite(r)
-    return np.max(np.where(solved, np.abs(r), 0.0), axis=0)
+    out_v = np.empty((P, R, n))
+    out_x = np.empty((P, R, n))
+    out_a = np.empty((P, R, n))
+    out_f = np.empty((P, R, n))
+    # writable C arrays throughout: one compiled specialisation of the kernel
+    v = np.array(np.broadcast_to(inp.signals["speed"][:, 0], (P, R)), dtype=np.float64)
+    x, a, f, u = (np.zeros((P, R)) for _ in range(4))
+    active = np.ones((P, R), dtype=np.bool_)
+    stopped = np.zeros((P, R), dtype=np.bool_)
+    reason = np.zeros((P, R), dtype=np.int8)
+    unstable_at = np.full((P, R), np.nan)
+    first_bad = np.full((P, R), n, dtype=np.int64)
+    s_lag = np.zeros((P, R, order))
+    u0, rest, max_res = (np.zeros((P, R)) for _ in range(3))
+    braked = np.array(inp.braked, dtype=np.bool_)
+    time_s = np.array(inp.time_s, dtype=np.float64)
+    # samples per chunk: the coefficient arrays stay within a few megabytes
+    chunk = int(min(n, max(_CHUNK, _CHUNK_BYTES // (8 * 4 * force.n_blocks * R * P))))
+    for k0 in range(0, n, chunk):
+        k1 = min(n, k0 + chunk)
+        coef = force.coefficient_array(k0, k1)
+        run_chunk(k0, k1, coef, HV, HV2, Q, braked, time_s, NK0, NK1,
+                  m, cd, cr, _RESIDUAL_TOLERANCE * m, 1e-8 * m, 1e-3 * m,
+                  _ACCEL_LIMIT, _SPEED_LIMIT, blend, inv_width, _NEWTON_MAX, _BISECTIONS,
+                  lag_on, lagA, lagB, lagC, lagD,
+                  v, x, a, f, u, active, stopped, reason, unstable_at, first_bad,
+                  s_lag, u0, rest, max_res, out_v, out_x, out_a, out_f)
+    return LoopResult(out_v, out_x, out_a, out_f, reason == 0, reason, unstable_at, max_res, inp)
 
 
 class _MeasuredFast:
@@ -1132,10 +934,17 @@ class _MeasuredFast:
     def fz_terms(self):
         return None, None
 
+    n_blocks = 1
+
     def coefficients(self, k0: int, k1: int):
         c0 = self.fxh[:, k0:k1].T[:, None, :].copy()
         zero = np.zeros_like(c0)
         return [(c0, zero, zero, zero)]
+
+    def coefficient_array(self, k0: int, k1: int) -> np.ndarray:
+        out = np.zeros((1, 4, self.inp.n_runs, k1 - k0, 1))
+        out[0, 0, :, :, 0] = self.fxh[:, k0:k1]
+        return out
 
 
 METHODS = ("fast", "generic")
@@ -1187,7 +996,7 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
                          "model))")
     if method == "fast":
         tables = _tables_for(model, form, inputs)
-        if tables.affine:
+        if tables.affine and (form.weight is None or _logistic_width(form.weight) is not None):
             return _run_fast(_FastForce(model, form, tables, theta, inputs), inputs)
     _check_generic(model)
     return _run_loop(_ModelForce(model, theta, inputs), inputs)
