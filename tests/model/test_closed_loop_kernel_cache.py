@@ -1,0 +1,94 @@
+"""The compiled loop kernel where the package cannot be written to (a container's read-only
+install, a user without a home directory): it still runs, caches its compiled code in a writable
+directory, a second process loads it from there instead of compiling, and no warning escapes.
+
+Each case runs a fresh interpreter (``-W error``) on a copy of the ``model`` package whose
+``__pycache__`` cannot be created (a file stands in its place) and whose ``HOME`` is not a
+directory, so numba's own cache locations (next to the source, the user's cache directory) are
+all unusable: without the module's choice of a cache directory numba refuses ``cache=True`` at
+import.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+SCRIPT = r"""
+import json, sys
+import numpy as np
+from model import loop_kernel
+from model.closed_loop import prepare_loop, simulate_loop
+from model.hitch import get_model
+from model.reference import simulate_braking
+from model.run import build_run
+
+runs = [build_run(r) for r in simulate_braking([(10000.0, 60.0)], interval_s=0.05)]
+model = get_model("two-mode")
+inp = prepare_loop(runs, model)
+theta = np.zeros((2, model.n_params))
+res = simulate_loop(inp, model, theta)
+print(json.dumps({
+    "file": loop_kernel.__file__,
+    "caching": loop_kernel.CACHING,
+    "cache_dir": loop_kernel.CACHE_DIR,
+    "hits": sum(loop_kernel.run_chunk.stats.cache_hits.values()),
+    "misses": sum(loop_kernel.run_chunk.stats.cache_misses.values()),
+    "stable": bool(res.stable.all()),
+    "final_speed": float(res.speed_mps[0, 0, -1]),
+}))
+"""
+
+
+def _read_only_copy(tmp_path: Path) -> Path:
+    pkg = tmp_path / "pkg"
+    shutil.copytree(ROOT / "model", pkg / "model",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for d in [pkg / "model", *[p for p in (pkg / "model").rglob("*") if p.is_dir()]]:
+        (d / "__pycache__").write_text("not a directory")
+    for p in sorted(pkg.rglob("*"), reverse=True):
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    return pkg
+
+
+def _run(pkg: Path, tmp: Path, home: Path) -> dict:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME", "PYTHONPATH")}
+    env.update(PYTHONPATH=str(pkg), TMPDIR=str(tmp), HOME=str(home), PYTHONDONTWRITEBYTECODE="1")
+    done = subprocess.run([sys.executable, "-W", "error", "-c", SCRIPT], cwd=pkg, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == "", done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_kernel_caches_in_a_writable_directory_when_the_package_is_read_only(tmp_path):
+    pkg = _read_only_copy(tmp_path)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    home = not_a_dir / "home"   # no home directory can be made here
+
+    first = _run(pkg, tmp, home)
+    assert Path(first["file"]).resolve().is_relative_to(pkg.resolve())  # the copy ran, not ours
+    assert first["caching"] is True
+    assert Path(first["cache_dir"]).resolve().is_relative_to(tmp.resolve())
+    assert first["stable"] and 0.0 <= first["final_speed"] < 20.0
+    assert first["misses"] >= 1 and first["hits"] == 0
+    assert any(Path(first["cache_dir"]).rglob("*.nbi")), "nothing was cached"
+
+    second = _run(pkg, tmp, home)   # a new process: loads the compiled kernel, compiles nothing
+    assert second["hits"] >= 1 and second["misses"] == 0
+    assert second["final_speed"] == first["final_speed"]
+    assert not any((pkg / "model").rglob("*.nbi"))
