@@ -876,8 +876,8 @@ def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
     if not cr:
         NK0 = np.zeros((n, R))
     elif fz1_lt is not None:
-        NK0 = np.array(np.broadcast_to(normal_static + fz0_lt[None, :], (n, R)))
-        NK1 = np.array(np.broadcast_to(fz1_lt, (P, R)), dtype=np.float64)
+        NK0 = np.array(np.broadcast_to(normal_static + fz0_lt[None, :], (n, R)), order="C")
+        NK1 = np.array(np.broadcast_to(fz1_lt, (P, R)), dtype=np.float64, order="C")
     else:
         NK0 = np.array(normal_static + inp.hitch_fz_N.T, order="C")
     if lag is None:
@@ -887,8 +887,8 @@ def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
         order = 0
     else:
         lag_on = True
-        lagA, lagB, lagC, lagD = (np.array(z, dtype=np.float64) for z in (lag.A, lag.B, lag.C,
-                                                                           lag.D))
+        lagA, lagB, lagC, lagD = (np.array(z, dtype=np.float64, order="C")
+                                  for z in (lag.A, lag.B, lag.C, lag.D))
         order = lag.order
 
     out_v = np.empty((P, R, n))
@@ -896,7 +896,8 @@ def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
     out_a = np.empty((P, R, n))
     out_f = np.empty((P, R, n))
     # writable C arrays throughout: one compiled specialisation of the kernel
-    v = np.array(np.broadcast_to(inp.signals["speed"][:, 0], (P, R)), dtype=np.float64)
+    v = np.array(np.broadcast_to(inp.signals["speed"][:, 0], (P, R)), dtype=np.float64,
+                 order="C")
     x, a, f, u = (np.zeros((P, R)) for _ in range(4))
     active = np.ones((P, R), dtype=np.bool_)
     stopped = np.zeros((P, R), dtype=np.bool_)
@@ -905,8 +906,8 @@ def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
     first_bad = np.full((P, R), n, dtype=np.int64)
     s_lag = np.zeros((P, R, order))
     u0, rest, max_res = (np.zeros((P, R)) for _ in range(3))
-    braked = np.array(inp.braked, dtype=np.bool_)
-    time_s = np.array(inp.time_s, dtype=np.float64)
+    braked = np.array(inp.braked, dtype=np.bool_, order="C")
+    time_s = np.array(inp.time_s, dtype=np.float64, order="C")
     # samples per chunk: the coefficient arrays stay within a few megabytes
     chunk = int(min(n, max(_CHUNK, _CHUNK_BYTES // (8 * 4 * force.n_blocks * R * P))))
     for k0 in range(0, n, chunk):

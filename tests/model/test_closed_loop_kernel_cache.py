@@ -92,3 +92,31 @@ def test_kernel_caches_in_a_writable_directory_when_the_package_is_read_only(tmp
     assert second["hits"] >= 1 and second["misses"] == 0
     assert second["final_speed"] == first["final_speed"]
     assert not any((pkg / "model").rglob("*.nbi"))
+
+
+def test_every_kind_of_loop_runs_one_compiled_specialisation():
+    """Swarms and single particles, one block and a blend, a lag, load-transfer F_zh, rolling
+    resistance and the measured replay all call the kernel with the same argument types: each
+    new specialisation would cost a compilation in every process."""
+    import numpy as np
+
+    from model import loop_kernel
+    from model.closed_loop import prepare_loop, replay_measured, simulate_loop
+    from model.hitch import get_model
+    from model.reference import simulate_braking
+    from model.run import build_run
+
+    runs = [build_run(r) for r in simulate_braking([(10000.0, 60.0), (20000.0, 80.0)],
+                                                   interval_s=0.05)]
+    for name, options, rolling in (("velocity", {}, False), ("two-mode", {}, True),
+                                   ("lagged", {}, False),
+                                   ("velocity", {"fz_source": "load-transfer"}, True)):
+        model = get_model(name, **options)
+        inp = prepare_loop(runs, model, rolling_resistance=rolling)
+        for P in (1, 3):
+            theta = np.zeros((P, model.n_params))
+            if model.uses_load_transfer:
+                theta[:, -1] = 1.0
+            simulate_loop(inp, model, theta)
+    replay_measured(runs)
+    assert len(loop_kernel.run_chunk.signatures) == 1
