@@ -1,18 +1,23 @@
 """Closed-loop swarm evaluation: the fast path over particles x runs against particle by particle
-and against the generic per-step path.
+and against the generic per-step path; the compiled kernel's first call in a fresh process.
 
 The nine reference runs (10/20/30 t x 60/80/100 km/h, 12 s, from :mod:`model.reference`) at 40 Hz
 and at 1 kHz; 40 particles scattered by 5 % about the equation-error optimum of each model (measured
 F_zh; ``lagged`` at tau 0.1 s, zeta 0.7). One swarm evaluation is
 :func:`model.closed_loop.simulate_loop` of the whole swarm over the nine runs (mode ``tyre-forces``,
-the fast path: the model's loop form). "per particle" calls it once per particle (the same code with
-a swarm of one, so the ratio is what the vectorisation over particles buys); "generic" is the
+the fast path: the model's loop form, its time loop compiled by numba in
+:mod:`model.loop_kernel`). "per particle" calls it once per particle (the same code with a swarm
+of one: a report's closed loop is one such call per model and load case); "generic" is the
 swarm on the generic per-step path (``method="generic"``: the design columns evaluated at every
 step, the code before the loop form; static models only). At 1 kHz the per-particle side is
 timed on ``--subset`` particles and scaled to the swarm (the table says so); the generic side is
 timed once. All sides are checked to agree. ``--brake-pressure`` adds the same evaluation in mode
 ``brake-pressure`` (the reference tractor driven by the brake signal) at 40 Hz. Times are the
 best of ``--repeat`` runs, on one BLAS thread (``--threads`` to change).
+
+``--first-call`` prints instead what a fresh process pays before its first loop: importing the
+kernel (numba with it), and the first call's extra time over the second, with an empty numba cache
+(compilation) and with the cache that run left (loading), each in a new interpreter.
 
 ``--consistency`` prints instead the replay of the measured F_xh against the record, in both modes
 (the figures ``tests/model/test_closed_loop.py`` and ``test_closed_loop_brake.py`` state their
@@ -95,6 +100,51 @@ def consistency() -> None:
                   f"{ds:.4f} |")
 
 
+_FIRST_CALL = r"""
+import json, time
+t0 = time.perf_counter()
+import numpy as np
+from model.closed_loop import prepare_loop, simulate_loop
+from model.hitch import get_model
+from model.reference import simulate_braking
+from model.run import build_run
+t1 = time.perf_counter()
+import model.loop_kernel
+t2 = time.perf_counter()
+runs = [build_run(r) for r in simulate_braking([(10000.0, 60.0)], interval_s=0.025)]
+model = get_model("two-mode")
+inp = prepare_loop(runs, model)
+theta = np.zeros((1, model.n_params))
+times = []
+for _ in range(2):
+    t = time.perf_counter()
+    simulate_loop(inp, model, theta)
+    times.append(time.perf_counter() - t)
+print(json.dumps({"import_model_s": t1 - t0, "import_kernel_s": t2 - t1,
+                  "first_s": times[0], "second_s": times[1]}))
+"""
+
+
+def first_call() -> None:
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    print("| process | import model.closed_loop (s) | then import model.loop_kernel (s) | "
+          "first loop less second (s) | second loop (s) |")
+    print("|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(root))
+        for label in ("empty cache (compiles)", "cache from the run above (loads)"):
+            out = subprocess.run([sys.executable, "-c", _FIRST_CALL], env=env, cwd=root,
+                                 check=True, capture_output=True, text=True).stdout
+            t = json.loads(out.strip().splitlines()[-1])
+            print(f"| {label} | {t['import_model_s']:.3f} | {t['import_kernel_s']:.3f} | "
+                  f"{t['first_s'] - t['second_s']:.3f} | {t['second_s']:.4f} |", flush=True)
+
+
 def _agree(name, label, res, other, what, tol_v):
     if not np.allclose(other.speed_mps, res.speed_mps, rtol=0, atol=tol_v):
         raise SystemExit(f"{name} {label}: the {what} differs from the swarm "
@@ -113,9 +163,14 @@ def main() -> None:
     parser.add_argument("--brake-pressure", action="store_true",
                         help="also time mode brake-pressure at 40 Hz")
     parser.add_argument("--consistency", action="store_true")
+    parser.add_argument("--first-call", action="store_true",
+                        help="time the kernel's compilation and cache load in fresh processes")
     args = parser.parse_args()
     if args.consistency:
         consistency()
+        return
+    if args.first_call:
+        first_call()
         return
     P = args.particles
     print(f"closed-loop swarm evaluation: {P} particles x 9 runs of 12 s, measured F_zh, "
