@@ -120,3 +120,43 @@ def test_every_kind_of_loop_runs_one_compiled_specialisation():
             simulate_loop(inp, model, theta)
     replay_measured(runs)
     assert len(loop_kernel.run_chunk.signatures) == 1
+
+
+def _loop_in_worker(theta_rows):
+    import numpy as np
+
+    from model.closed_loop import prepare_loop, simulate_loop
+    from model.hitch import get_model
+    from model.reference import simulate_braking
+    from model.run import build_run
+
+    runs = [build_run(r) for r in simulate_braking([(20000.0, 80.0)], interval_s=0.05)]
+    model = get_model("two-mode")
+    res = simulate_loop(prepare_loop(runs, model), model, np.asarray(theta_rows))
+    return res.speed_mps, res.hitch_fx_N, res.reason
+
+
+@pytest.mark.slow
+def test_the_kernel_in_process_pool_workers_and_threads_gives_the_callers_result():
+    """Spawned worker processes (as a process pool or a Dask worker starts them) each load the
+    compiled kernel themselves; threads share one (it releases the GIL); the results are the
+    caller's, particle by particle."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    import numpy as np
+
+    from model.hitch import get_model
+
+    model = get_model("two-mode")
+    rng = np.random.default_rng(4)
+    theta = rng.normal(0.0, 50.0, (4, model.n_params))
+    here = _loop_in_worker(theta)
+    chunks = [theta[:2], theta[2:]]
+    with cf.ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        spawned = list(pool.map(_loop_in_worker, chunks))
+    with cf.ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(_loop_in_worker, chunks))
+    for results in (spawned, threaded):
+        for i, part in enumerate(np.concatenate([r[i] for r in results]) for i in range(3)):
+            np.testing.assert_array_equal(part, here[i])
