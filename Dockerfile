@@ -25,12 +25,15 @@ RUN /opt/hitchfit/bin/pip install --no-cache-dir ".[dask,s3]"
 FROM python:3.11-slim
 # MPLBACKEND: no display in a container. LOG_CFG: pyswarms otherwise reconfigures the root logger
 # and writes report.log into the working directory (failing where that is read-only).
-# MPLCONFIGDIR: matplotlib's cache in a directory any --user can write.
+# MPLCONFIGDIR: matplotlib's cache in a directory any --user can write. NUMBA_CACHE_DIR: the
+# closed loop's compiled kernel cached there too (the package directory is read-only), so a
+# container compiles it once, not in every process.
 ENV PATH=/opt/hitchfit/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     MPLBACKEND=Agg \
     MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba-cache \
     LOG_CFG=/opt/hitchfit/pyswarms-logging.yaml \
     HITCHFIT_DATA_DIR=/var/lib/hitchfit \
     HITCHFIT_PORT=8000

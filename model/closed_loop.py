@@ -2,8 +2,9 @@
 
 The equation-error fit evaluates a hitch model on the recorded motion. In use the model
 *replaces* the semitrailer: its force moves the tractor, which changes the force. This module
-runs that loop for every particle of a swarm and every run of a load case in one numpy
-integration over ``(particles, runs)``.
+runs that loop for every particle of a swarm and every run of a load case in one call over
+``(particles, runs)``: the coefficients formed in numpy, the time loop compiled
+(:mod:`model.loop_kernel`).
 
 Mode ``tyre-forces``
 --------------------
@@ -45,9 +46,10 @@ F_xh(v(a), x(a), a)``, with ``v(a)``, ``x(a)`` from the rule above.
 Fast path (default): the model's loop form (:meth:`model.hitch.HitchModel.loop_form`), design
 columns affine in the states in one block or two blended by ``w(a)``, is evaluated once per load
 case at unit states (checked affine on the recorded states) and contracted with the swarm's
-coefficients per chunk of samples, so a step is a handful of ``(particles, runs)`` operations: one
-block's balance is a quadratic in ``a`` (the drag), solved in closed form; a blend takes a scalar
-Newton iteration, with bisection where a steep blend folds the balance. Output dynamics (the
+coefficients per chunk of samples in numpy; the time loop runs in the compiled kernel of
+:mod:`model.loop_kernel`, per element and step: one block's balance is a quadratic in ``a`` (the
+drag), solved in closed form; a (logistic) blend takes a scalar Newton iteration, with bisection
+where a steep blend folds the balance. Output dynamics (the
 ``lagged`` model's lag) are carried as a state-space recursion per particle and run, its direct
 feed-through keeping the step affine in ``a``. Generic path (``method="generic"``, the reference):
 the model's design columns at every step, a secant per Newton step. ``docs/closed-loop.md``
@@ -968,7 +970,8 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
         Coefficients in the order of ``model.param_names``.
     method
         ``"fast"`` (default): the model's loop form, its columns evaluated once before the time
-        loop; a model whose columns turn out not to be affine in the states falls back to the
+        loop, which runs compiled (:mod:`model.loop_kernel`); a model whose columns turn out not
+        to be affine in the states, or whose blend weight is not a logistic, falls back to the
         generic path. ``"generic"``: the design columns evaluated at every step (static models
         only), the reference.
 
@@ -997,8 +1000,14 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
                          "model))")
     if method == "fast":
         tables = _tables_for(model, form, inputs)
-        if tables.affine and (form.weight is None or _logistic_width(form.weight) is not None):
+        logistic = form.weight is None or _logistic_width(form.weight) is not None
+        if tables.affine and logistic:
             return _run_fast(_FastForce(model, form, tables, theta, inputs), inputs)
+        if not logistic and model.n_dynamic:
+            raise ValueError(
+                f"hitch model {model.name!r}: its loop form blends two blocks by a weight that is "
+                "not the logistic 1 / (1 + exp(a / width)) the compiled loop evaluates, and the "
+                "generic per-step loop runs static models only")
     _check_generic(model)
     return _run_loop(_ModelForce(model, theta, inputs), inputs)
 

@@ -20,7 +20,8 @@ Caching: compiled code is cached on disk (``cache=True``) so a new process loads
 compiling. numba writes its cache next to this file when it can; in a container the package is
 usually read-only, so when ``NUMBA_CACHE_DIR`` is not set and this directory cannot be written
 to, the cache goes to the user's cache directory or, failing that, the temporary directory; if
-none is writable the kernel is compiled per process without a cache. The kernel releases the GIL
+none is writable (or ``NUMBA_CACHE_DIR`` names a directory that is not) the kernel is compiled
+per process without a cache. The kernel releases the GIL
 (``nogil``), so threads of one worker run loops in parallel; each process compiles or loads it
 once, on the first call.
 """
@@ -47,9 +48,14 @@ def _writable(path: Path) -> bool:
 
 def _cache_dir() -> Path | None:
     """Where numba's cache goes: ``None`` for numba's own choice (next to this file, or
-    ``NUMBA_CACHE_DIR`` when set), else a writable directory; raises ``LookupError`` if none."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return None
+    ``NUMBA_CACHE_DIR`` when set), else a writable directory; raises ``LookupError`` if none
+    (or if ``NUMBA_CACHE_DIR`` is set to one that cannot be written to: the user chose it, so it
+    is not replaced, and numba would refuse to cache)."""
+    given = os.environ.get("NUMBA_CACHE_DIR")
+    if given:
+        if _writable(Path(given)):
+            return None
+        raise LookupError(f"NUMBA_CACHE_DIR {given} cannot be written to")
     here = Path(__file__).resolve().parent
     if _writable(here / "__pycache__"):
         return None

@@ -60,10 +60,11 @@ def _read_only_copy(tmp_path: Path) -> Path:
     return pkg
 
 
-def _run(pkg: Path, tmp: Path, home: Path) -> dict:
+def _run(pkg: Path, tmp: Path, home: Path, **extra: str) -> dict:
     env = {k: v for k, v in os.environ.items()
            if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME", "PYTHONPATH")}
-    env.update(PYTHONPATH=str(pkg), TMPDIR=str(tmp), HOME=str(home), PYTHONDONTWRITEBYTECODE="1")
+    env.update(PYTHONPATH=str(pkg), TMPDIR=str(tmp), HOME=str(home), PYTHONDONTWRITEBYTECODE="1",
+               **extra)
     done = subprocess.run([sys.executable, "-W", "error", "-c", SCRIPT], cwd=pkg, env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
@@ -92,6 +93,19 @@ def test_kernel_caches_in_a_writable_directory_when_the_package_is_read_only(tmp
     assert second["hits"] >= 1 and second["misses"] == 0
     assert second["final_speed"] == first["final_speed"]
     assert not any((pkg / "model").rglob("*.nbi"))
+
+
+@pytest.mark.slow
+def test_a_numba_cache_dir_that_cannot_be_written_turns_caching_off_without_a_warning(tmp_path):
+    pkg = _read_only_copy(tmp_path)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    out = _run(pkg, tmp, not_a_dir / "home", NUMBA_CACHE_DIR=str(not_a_dir / "cache"))
+    assert out["caching"] is False and out["cache_dir"] is None
+    assert out["stable"] and out["hits"] == 0
+    assert not any(tmp.rglob("*.nbi"))
 
 
 def test_every_kind_of_loop_runs_one_compiled_specialisation():
