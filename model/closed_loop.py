@@ -834,13 +834,16 @@ class _FastForce:
 def _logistic_width(weight) -> float | None:
     """``1 / width`` when a loop form's blend weight is the logistic ``1 / (1 + exp(a / width))``
     (two-mode's), the blend the compiled kernel evaluates; ``None`` for any other weight."""
-    w1 = float(np.asarray(weight(np.array([1.0]))[0]).ravel()[0])
-    if not 0.0 < w1 < 1.0:
+    # the logistic's slope at a = 0 is -1 / (4 width)
+    inv_width = -4.0 * float(np.asarray(weight(np.zeros(1))[1]).ravel()[0])
+    if not (inv_width > 0.0 and math.isfinite(inv_width)):
         return None
-    inv_width = math.log(1.0 / w1 - 1.0)
-    probe = np.concatenate([np.linspace(-_ACCEL_LIMIT, _ACCEL_LIMIT, 401), [0.0, 1e-3, -1e-3]])
+    probe = np.concatenate([np.linspace(-_ACCEL_LIMIT, _ACCEL_LIMIT, 401),
+                            np.array([1e-3, 0.1, 0.3, 1.0, 3.0]) / inv_width])
+    probe = np.concatenate([probe, -probe])
     w, dw = (np.asarray(z, dtype=np.float64).ravel() for z in weight(probe.copy()))
-    w_ref = 1.0 / (1.0 + np.exp(probe * inv_width))
+    with np.errstate(over="ignore"):   # a steep logistic's exp overflows to a weight of 0
+        w_ref = 1.0 / (1.0 + np.exp(probe * inv_width))
     dw_ref = (w_ref * w_ref - w_ref) * inv_width
     if not (np.all(np.abs(w - w_ref) <= 1e-12)
             and np.all(np.abs(dw - dw_ref) <= 1e-12 * (1.0 + abs(inv_width)))):
