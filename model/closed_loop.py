@@ -603,6 +603,32 @@ class _FormTables:
     base: np.ndarray
     unit: dict[str, np.ndarray]
     affine: bool
+    stacked: dict = field(default_factory=dict, repr=False)
+    """By F_zh source, the tables the compiled loop's coefficients are contracted from
+    (:func:`_stacked_tables`), made on first use."""
+
+
+def _stacked_tables(t: _FormTables, inp: LoopInputs) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(R, 4, n, m)`` columns of the force's ``c0, cv, cx, ca`` (F_zh folded in: the measured
+    channel, or the load transfer's static part) and, for the load transfer, the ``(R, n, m)``
+    F_zh columns whose ``-K2 gain a`` part depends on the particle; once per load case, so a
+    swarm evaluation contracts them with the coefficients in one matrix product per run."""
+    key = "measured" if inp.hitch_fz_N is not None else "load-transfer"
+    out = t.stacked.get(key)
+    if out is None:
+        R, n, m = t.base.shape
+        S = np.zeros((R, 4, n, m))
+        if inp.hitch_fz_N is not None:
+            S[:, 0] = t.base + t.unit["fz"] * inp.hitch_fz_N[:, :, None]
+            F = None
+        else:
+            S[:, 0] = t.base + t.unit["fz"] * inp.fz_static_N[:, None, None]
+            F = t.unit["fz"]
+        for i, state in ((1, "speed"), (2, "displacement"), (3, "accel")):
+            if state in t.unit:
+                S[:, i] = t.unit[state]
+        out = t.stacked[key] = (S, F)
+    return out
 
 
 def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
@@ -811,23 +837,20 @@ class _FastForce:
         return len(self.blocks)
 
     def coefficient_array(self, k0: int, k1: int) -> np.ndarray:
-        """The coefficients of :meth:`coefficients` as one ``(blocks, 4, R, k1 - k0, P)`` array
-        (``c0, cv, cx, ca``), the layout the compiled kernel reads."""
-        t, inp = self.tables, self.inp
-        out = np.zeros((len(self.blocks), 4, self.R, k1 - k0, self.P))
-        cf = np.empty((self.R, k1 - k0, self.P))
+        """The coefficients of :meth:`coefficients` as one ``(blocks, R, 4, k1 - k0, P)`` array
+        (``c0, cv, cx, ca``), the layout the compiled kernel reads: one matrix product per block
+        and run."""
+        S, F = _stacked_tables(self.tables, self.inp)
+        R, P, kc, m = self.R, self.P, k1 - k0, S.shape[-1]
+        X = (S if (k0, k1) == (0, S.shape[2]) else np.ascontiguousarray(S[:, :, k0:k1]))
+        X = X.reshape(R, 4 * kc, m)
+        out = np.empty((len(self.blocks), R, 4, kc, P))
         for b, L in enumerate(self.blocks):
-            Lt = np.ascontiguousarray(L.transpose(1, 2, 0))   # (R, m, P): one product per run
-            np.matmul(t.base[:, k0:k1], Lt, out=out[b, 0])
-            for i, state in ((1, "speed"), (2, "displacement"), (3, "accel")):
-                if state in t.unit:
-                    np.matmul(t.unit[state][:, k0:k1], Lt, out=out[b, i])
-            np.matmul(t.unit["fz"][:, k0:k1], Lt, out=cf)
-            if self.k2 is None:
-                out[b, 0] += cf * inp.hitch_fz_N[:, k0:k1, None]
-            else:
-                out[b, 0] += cf * inp.fz_static_N[:, None, None]
-                out[b, 3] -= cf * (self.k2[None, None, :] * inp.fz_gain[:, None, None])
+            Lt = np.ascontiguousarray(L.transpose(1, 2, 0))   # (R, m, P)
+            np.matmul(X, Lt, out=out[b].reshape(R, 4 * kc, P))
+            if F is not None:
+                out[b, :, 3] -= np.matmul(F[:, k0:k1], Lt) * (
+                    self.k2[None, None, :] * self.inp.fz_gain[:, None, None])
         return out
 
 
@@ -948,8 +971,8 @@ class _MeasuredFast:
         return [(c0, zero, zero, zero)]
 
     def coefficient_array(self, k0: int, k1: int) -> np.ndarray:
-        out = np.zeros((1, 4, self.inp.n_runs, k1 - k0, 1))
-        out[0, 0, :, :, 0] = self.fxh[:, k0:k1]
+        out = np.zeros((1, self.inp.n_runs, 4, k1 - k0, 1))
+        out[0, :, 0, :, 0] = self.fxh[:, k0:k1]
         return out
 
 

@@ -143,7 +143,7 @@ def run_chunk(k0, k1, coef, HV, HV2, Q, braked, time_s, NK0, NK1,
     k0, k1
         The samples of this chunk.
     coef
-        ``(blocks, 4, R, k1 - k0, P)``: per block ``c0, cv, cx, ca``, the static force
+        ``(blocks, R, 4, k1 - k0, P)``: per block ``c0, cv, cx, ca``, the static force
         ``c0 + cv v + cx x + ca a`` at each sample (F_zh folded in).
     HV, HV2, Q
         ``(n, R)`` half step (0 at the first sample and past a run's end), its square, and the
@@ -204,10 +204,10 @@ def run_chunk(k0, k1, coef, HV, HV2, Q, braked, time_s, NK0, NK1,
                 nk0 = NK0[k, r] if cr != 0.0 else 0.0
                 V0 = v + hv * a
                 X0 = x + hv * (v + V0)
-                c0a = coef[0, 0, r, j, p]
-                cva = coef[0, 1, r, j, p]
-                cxa = coef[0, 2, r, j, p]
-                caa = coef[0, 3, r, j, p]
+                c0a = coef[0, r, 0, j, p]
+                cva = coef[0, r, 1, j, p]
+                cxa = coef[0, r, 2, j, p]
+                caa = coef[0, r, 3, j, p]
                 U0a = c0a + cva * V0 + cxa * X0
                 Sa = caa + hv * (cva + hv * cxa)
                 if lag and k > 0:
@@ -236,10 +236,10 @@ def run_chunk(k0, k1, coef, HV, HV2, Q, braked, time_s, NK0, NK1,
                     bad = not (dr > min_dr)
                     u_new = U0a + Sa * a_new
                 else:
-                    c0b = coef[1, 0, r, j, p]
-                    cvb = coef[1, 1, r, j, p]
-                    cxb = coef[1, 2, r, j, p]
-                    cab = coef[1, 3, r, j, p]
+                    c0b = coef[1, r, 0, j, p]
+                    cvb = coef[1, r, 1, j, p]
+                    cxb = coef[1, r, 2, j, p]
+                    cab = coef[1, r, 3, j, p]
                     U0t = c0b + cvb * V0 + cxb * X0
                     St = cab + hv * (cvb + hv * cxb)
                     dU0 = U0a - U0t
@@ -322,7 +322,7 @@ def run_chunk(k0, k1, coef, HV, HV2, Q, braked, time_s, NK0, NK1,
                         # (a blend's weights at a = 0)
                         u_rest = c0a + cxa * x_new
                         if blend:
-                            rest_b = coef[1, 0, r, j, p] + coef[1, 2, r, j, p] * x_new
+                            rest_b = coef[1, r, 0, j, p] + coef[1, r, 2, j, p] * x_new
                             u_rest = rest_b + w0 * (u_rest - rest_b)
                         a_new = 0.0
                         v_new = 0.0
