@@ -797,6 +797,9 @@ class _FastForce:
         self.blocks = [np.ascontiguousarray(np.broadcast_to(lin_r[:, :, idx], (self.P, self.R,
                                                                              idx.size)))
                        for idx in form.blocks]
+        # the same coefficients on every run: one matrix product over all runs and samples
+        self.shared = (None if form.coefficient_map is not None else
+                       [np.ascontiguousarray(lin[:, idx].T) for idx in form.blocks])
         self.k2 = None
         if model.uses_load_transfer:
             _, self.k2 = model.split_nonlinear(theta[:, model.nonlinear_index])
@@ -846,8 +849,12 @@ class _FastForce:
         X = X.reshape(R, 4 * kc, m)
         out = np.empty((len(self.blocks), R, 4, kc, P))
         for b, L in enumerate(self.blocks):
-            Lt = np.ascontiguousarray(L.transpose(1, 2, 0))   # (R, m, P)
-            np.matmul(X, Lt, out=out[b].reshape(R, 4 * kc, P))
+            if self.shared is not None:
+                Lt = self.shared[b]                                # (m, P)
+                np.matmul(X.reshape(R * 4 * kc, m), Lt, out=out[b].reshape(R * 4 * kc, P))
+            else:
+                Lt = np.ascontiguousarray(L.transpose(1, 2, 0))   # (R, m, P)
+                np.matmul(X, Lt, out=out[b].reshape(R, 4 * kc, P))
             if F is not None:
                 out[b, :, 3] -= np.matmul(F[:, k0:k1], Lt) * (
                     self.k2[None, None, :] * self.inp.fz_gain[:, None, None])
