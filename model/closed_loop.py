@@ -861,24 +861,15 @@ class _FastForce:
         return out
 
 
-def _logistic_width(weight) -> float | None:
-    """``1 / width`` when a loop form's blend weight is the logistic ``1 / (1 + exp(a / width))``
-    (two-mode's), the blend the compiled kernel evaluates; ``None`` for any other weight."""
-    # the logistic's slope at a = 0 is -1 / (4 width)
-    inv_width = -4.0 * float(np.asarray(weight(np.zeros(1))[1]).ravel()[0])
-    if not (inv_width > 0.0 and math.isfinite(inv_width)):
+def _logistic_width(form: LoopForm) -> float | None:
+    """``1 / width`` of a loop form's blend when it declares it the logistic the compiled kernel
+    evaluates (``LoopForm.logistic_width_mps2``); ``None`` for any other weight."""
+    width = form.logistic_width_mps2
+    if form.weight is None or width is None:
         return None
-    probe = np.concatenate([np.linspace(-_ACCEL_LIMIT, _ACCEL_LIMIT, 401),
-                            np.array([1e-3, 0.1, 0.3, 1.0, 3.0]) / inv_width])
-    probe = np.concatenate([probe, -probe])
-    w, dw = (np.asarray(z, dtype=np.float64).ravel() for z in weight(probe.copy()))
-    with np.errstate(over="ignore"):   # a steep logistic's exp overflows to a weight of 0
-        w_ref = 1.0 / (1.0 + np.exp(probe * inv_width))
-    dw_ref = (w_ref * w_ref - w_ref) * inv_width
-    if not (np.all(np.abs(w - w_ref) <= 1e-12)
-            and np.all(np.abs(dw - dw_ref) <= 1e-12 * (1.0 + abs(inv_width)))):
-        return None
-    return inv_width
+    if not (width > 0.0 and math.isfinite(width)):
+        raise ValueError(f"a loop form's logistic blend width must be positive, got {width!r}")
+    return 1.0 / float(width)
 
 
 def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
@@ -896,7 +887,7 @@ def _run_fast(force: _FastForce | _MeasuredFast, inp: LoopInputs) -> LoopResult:
     blend = force.blend is not None
     inv_width = 0.0
     if blend:
-        inv_width = _logistic_width(force.blend)
+        inv_width = _logistic_width(force.form)
         if inv_width is None:
             raise ValueError("the closed loop's compiled kernel blends two blocks by a logistic "
                              "weight 1 / (1 + exp(a / width)); this model's loop form has another")
@@ -1033,7 +1024,7 @@ def simulate_loop(inputs: LoopInputs, model: HitchModel, theta: np.ndarray, *,
                          "model))")
     if method == "fast":
         tables = _tables_for(model, form, inputs)
-        logistic = form.weight is None or _logistic_width(form.weight) is not None
+        logistic = form.weight is None or _logistic_width(form) is not None
         if tables.affine and logistic:
             return _run_fast(_FastForce(model, form, tables, theta, inputs), inputs)
         if not logistic and model.n_dynamic:

@@ -196,6 +196,10 @@ class LoopForm:
         coefficients of the columns.
     weight
         ``None`` for one block; for two, ``weight(a) -> (w, dw/da)``, the first block's weight.
+    logistic_width_mps2
+        When ``weight`` is the logistic ``1 / (1 + exp(a / width))`` (two-mode's), its width: the
+        compiled loop evaluates that blend itself. ``None`` for any other weight, which the
+        generic per-step loop evaluates through ``weight``.
     coefficient_map
         ``None`` when the run's coefficient vector is the model's linear coefficients; else
         ``coefficient_map(run) -> (n_linear, k)`` matrix ``M`` with the run's coefficients
@@ -206,6 +210,7 @@ class LoopForm:
     roles: tuple[str, ...]
     blocks: tuple[np.ndarray, ...]
     weight: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    logistic_width_mps2: float | None = None
     coefficient_map: Callable[[Run], np.ndarray] | None = None
 
 

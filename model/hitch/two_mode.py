@@ -83,7 +83,7 @@ class TwoModeModel(HitchModel):
             return w, (w * w - w) * inv_width
 
         return LoopForm(velocity_columns, VELOCITY_ROLES, (np.arange(k), np.arange(k, 2 * k)),
-                        weight)
+                        weight, logistic_width_mps2=width)
 
     def nests(self) -> tuple[Nesting, ...]:
         # The two weights sum to 1, so equal sets predict what one velocity set predicts.

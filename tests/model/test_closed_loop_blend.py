@@ -1,5 +1,5 @@
-"""The blend in the compiled loop: the kernel evaluates a logistic weight, recognised from the loop
-form's weight function (two-mode's at any width); any other weight runs on the generic path
+"""The blend in the compiled loop: the kernel evaluates the logistic weight a loop form declares
+(``logistic_width_mps2``, two-mode's at any width); any other weight runs on the generic path
 (static models) or is refused (a model with output dynamics), never on a wrong weight."""
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ class _AtanBlend(TwoModeModel):
         def weight(a):
             return self._weight(a), -1.0 / (np.pi * width * (1.0 + (a / width) ** 2))
 
-        return dataclasses.replace(super().loop_form(), weight=weight)
+        return dataclasses.replace(super().loop_form(), weight=weight, logistic_width_mps2=None)
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +57,19 @@ def _theta(model, runs, P=3, seed=2):
 
 
 @pytest.mark.parametrize("width", [0.05, 0.2, 0.5, 3.0])
-def test_two_modes_logistic_is_recognised_at_its_width(width):
+def test_two_modes_declared_logistic_is_its_weight(width):
     form = TwoModeModel(blend_width_mps2=width).loop_form()
-    assert _logistic_width(form.weight) == pytest.approx(1.0 / width, rel=1e-12)
-    assert _logistic_width(_AtanBlend(blend_width_mps2=width).loop_form().weight) is None
+    inv_width = _logistic_width(form)
+    assert inv_width == pytest.approx(1.0 / width, rel=1e-15)
+    # what the kernel will evaluate is the weight the generic path evaluates, slope included
+    a = np.concatenate([np.linspace(-100.0, 100.0, 401), np.array([1e-3, 0.1, 1.0, 3.0]) * width])
+    w, dw = form.weight(a.copy())
+    with np.errstate(over="ignore"):
+        w_ref = 1.0 / (1.0 + np.exp(a * inv_width))
+    np.testing.assert_allclose(w, w_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(dw, (w_ref * w_ref - w_ref) * inv_width, rtol=0,
+                               atol=1e-12 * (1.0 + inv_width))
+    assert _logistic_width(_AtanBlend(blend_width_mps2=width).loop_form()) is None
 
 
 @pytest.mark.parametrize("width", [0.05, 0.1])
