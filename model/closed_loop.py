@@ -605,7 +605,9 @@ class _FormTables:
     affine: bool
     stacked: dict = field(default_factory=dict, repr=False)
     """By F_zh source, the tables the compiled loop's coefficients are contracted from
-    (:func:`_stacked_tables`), made on first use."""
+    (:func:`_stacked_tables`), made on second use (a swarm's next evaluation)."""
+    used: set = field(default_factory=set, repr=False)
+    """F_zh sources these tables were contracted for once already."""
 
 
 def _stacked_tables(t: _FormTables, inp: LoopInputs) -> tuple[np.ndarray, np.ndarray | None]:
@@ -631,41 +633,53 @@ def _stacked_tables(t: _FormTables, inp: LoopInputs) -> tuple[np.ndarray, np.nda
     return out
 
 
+_AFFINE_CHECK_ROWS = 8192
+"""Samples (spread evenly over every run) at which a loop form is checked to be affine."""
+
+
 def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
     R, n = inp.n_runs, inp.n_max
     rows = R * n
     open_sig = {role: inp.signals[role].reshape(rows) for role in form.roles
                 if role not in _STATE_ROLES}
 
-    def cols(state: dict[str, np.ndarray | float], fz: np.ndarray | float) -> np.ndarray:
-        sig = dict(open_sig)
+    def cols(state: dict[str, np.ndarray | float], fz: np.ndarray | float,
+             at: np.ndarray | None = None) -> np.ndarray:
+        """The columns at ``state`` on every sample, ``(R, n, m)``, or on the rows ``at``."""
+        k = rows if at is None else at.size
+        sig = {role: (v if at is None else v[at]) for role, v in open_sig.items()}
         for role in _STATE_ROLES:
             if role in form.roles:
                 sig[role] = np.broadcast_to(np.asarray(state.get(role, 0.0), dtype=np.float64),
-                                            (rows,)).copy()
+                                            (k,)).copy()
         out = np.asarray(form.columns(sig, np.broadcast_to(np.asarray(fz, dtype=np.float64),
-                                                           (rows,)).copy()), dtype=np.float64)
-        return out.reshape(R, n, -1)
+                                                           (k,)).copy()), dtype=np.float64)
+        return out.reshape(R, n, -1) if at is None else out.reshape(k, -1)
 
     base = cols({}, 0.0)
     unit = {s: cols({s: 1.0}, 0.0) - base for s in _STATE_PROBES if s in form.roles}
     unit["fz"] = cols({}, 1.0) - base
     # Affine, not merely linear along each axis: the columns at the recorded states (all at once,
-    # so a product of two states shows) must be the sum of the unit changes.
+    # so a product of two states shows) must be the sum of the unit changes. Checked on samples
+    # spread over every run (a structural property of the columns; checking all of them at 1 kHz
+    # cost as much as the loop tables themselves).
     affine = True
     recorded = {s: inp.signals[s].reshape(rows) for s in _STATE_PROBES
                 if s in form.roles and s in inp.signals}
     if len(recorded) == len([s for s in _STATE_PROBES if s in form.roles]):
+        at = np.arange(0, rows, max(1, rows // _AFFINE_CHECK_ROWS))
         fz_rec = (inp.hitch_fz_N if inp.hitch_fz_N is not None
                   else inp.fz_static_N[:, None] - inp.fz_gain[:, None] * inp.signals.get(
-                      "accel", np.zeros((R, n)))).reshape(rows)
+                      "accel", np.zeros((R, n)))).reshape(rows)[at]
+        flat = {s: u.reshape(rows, -1)[at] for s, u in unit.items()}
+        base_at = base.reshape(rows, -1)[at]
         for scale in (1.0, -0.7):
-            state = {s: scale * v for s, v in recorded.items()}
+            state = {s: scale * v[at] for s, v in recorded.items()}
             fz = 1.3 * scale * fz_rec
-            direct = cols(state, fz)
-            composed = base + unit["fz"] * fz.reshape(R, n, 1)
+            direct = cols(state, fz, at)
+            composed = base_at + flat["fz"] * fz[:, None]
             for s, v in state.items():
-                composed = composed + unit[s] * v.reshape(R, n, 1)
+                composed = composed + flat[s] * v[:, None]
             size = np.abs(direct) + np.abs(composed) + 1.0
             if np.any(np.abs(direct - composed) > _AFFINE_TOLERANCE * size):
                 affine = False
@@ -843,7 +857,15 @@ class _FastForce:
         """The coefficients of :meth:`coefficients` as one ``(blocks, R, 4, k1 - k0, P)`` array
         (``c0, cv, cx, ca``), the layout the compiled kernel reads: one matrix product per block
         and run."""
-        S, F = _stacked_tables(self.tables, self.inp)
+        t = self.tables
+        key = "measured" if self.inp.hitch_fz_N is not None else "load-transfer"
+        if key not in t.stacked and key not in t.used:
+            # A single loop (a report's closed-loop scores) contracts the tables as they are:
+            # stacking them costs a copy four times their size, worth it only for a swarm that
+            # contracts them again at every iteration.
+            t.used.add(key)
+            return self._coefficients_direct(k0, k1)
+        S, F = _stacked_tables(t, self.inp)
         R, P, kc, m = self.R, self.P, k1 - k0, S.shape[-1]
         X = (S if (k0, k1) == (0, S.shape[2]) else np.ascontiguousarray(S[:, :, k0:k1]))
         X = X.reshape(R, 4 * kc, m)
@@ -858,6 +880,27 @@ class _FastForce:
             if F is not None:
                 out[b, :, 3] -= np.matmul(F[:, k0:k1], Lt) * (
                     self.k2[None, None, :] * self.inp.fz_gain[:, None, None])
+        return out
+
+
+    def _coefficients_direct(self, k0: int, k1: int) -> np.ndarray:
+        """:meth:`coefficient_array` contracted table by table, without the stacked copy."""
+        t, inp = self.tables, self.inp
+        R, P, kc = self.R, self.P, k1 - k0
+        out = np.zeros((len(self.blocks), R, 4, kc, P))
+        tables = (t.base, t.unit.get("speed"), t.unit.get("displacement"), t.unit.get("accel"))
+        for b, L in enumerate(self.blocks):
+            Lt = (self.shared[b] if self.shared is not None
+                  else np.ascontiguousarray(L.transpose(1, 2, 0)))   # (m, P) or (R, m, P)
+            for i, X in enumerate(tables):
+                if X is not None:
+                    out[b, :, i] = np.matmul(X[:, k0:k1], Lt)
+            cf = np.matmul(t.unit["fz"][:, k0:k1], Lt)               # (R, kc, P)
+            if inp.hitch_fz_N is not None:
+                out[b, :, 0] += cf * inp.hitch_fz_N[:, k0:k1, None]
+            else:
+                out[b, :, 0] += cf * inp.fz_static_N[:, None, None]
+                out[b, :, 3] -= cf * (self.k2[None, None, :] * inp.fz_gain[:, None, None])
         return out
 
 
