@@ -593,11 +593,12 @@ _AFFINE_TOLERANCE = 1e-9
 
 @dataclass(frozen=True, eq=False)
 class _FormTables:
-    """A loop form's columns at unit states, every sample of every run: ``(R, n, m)`` each.
+    """A loop form's columns at unit states, every sample of every run.
 
-    ``base`` at zero speed, displacement, acceleration and F_zh; ``unit[s]`` the change per unit
-    of state ``s`` (``"speed"``, ``"displacement"``, ``"accel"``, ``"fz"``), exact because the
-    columns are affine (checked on the recorded states).
+    ``base`` ``(R, n, m)`` at zero speed, displacement, acceleration and F_zh; ``unit[s]`` the
+    change per unit of state ``s`` (``"speed"``, ``"displacement"``, ``"accel"``, ``"fz"``),
+    exact because the columns are affine (checked on the recorded states): ``(R, n, m)``, or
+    ``(1, 1, m)`` when it is the same on every sample (:func:`_samples` slices either).
     """
 
     base: np.ndarray
@@ -608,6 +609,11 @@ class _FormTables:
     (:func:`_stacked_tables`), made on second use (a swarm's next evaluation)."""
     used: set = field(default_factory=set, repr=False)
     """F_zh sources these tables were contracted for once already."""
+
+
+def _samples(X: np.ndarray, k0: int, k1: int) -> np.ndarray:
+    """Samples ``k0:k1`` of a table, ``(R, n, m)`` or one constant row ``(1, 1, m)``."""
+    return X if X.shape[1] == 1 else X[:, k0:k1]
 
 
 def _stacked_tables(t: _FormTables, inp: LoopInputs) -> tuple[np.ndarray, np.ndarray | None]:
@@ -656,9 +662,22 @@ def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
                                                            (k,)).copy()), dtype=np.float64)
         return out.reshape(R, n, -1) if at is None else out.reshape(k, -1)
 
+    at = np.arange(0, rows, max(1, rows // _AFFINE_CHECK_ROWS))
     base = cols({}, 0.0)
-    unit = {s: cols({s: 1.0}, 0.0) - base for s in _STATE_PROBES if s in form.roles}
-    unit["fz"] = cols({}, 1.0) - base
+    base_at = base.reshape(rows, -1)[at]
+
+    def change(state: dict[str, float], fz: float) -> np.ndarray:
+        """The columns' change from ``base`` at a unit state: ``(1, 1, m)`` when it is the same
+        on every checked sample (a column whose multiplier of the state is a constant, as in
+        every catalogue model: then the tables of a 1 kHz load case are its base alone),
+        else ``(R, n, m)``."""
+        d = cols(state, fz, at) - base_at
+        if np.array_equal(d, np.broadcast_to(d[:1], d.shape)):
+            return d[:1].reshape(1, 1, -1)
+        return cols(state, fz) - base
+
+    unit = {s: change({s: 1.0}, 0.0) for s in _STATE_PROBES if s in form.roles}
+    unit["fz"] = change({}, 1.0)
     # Affine, not merely linear along each axis: the columns at the recorded states (all at once,
     # so a product of two states shows) must be the sum of the unit changes. Checked on samples
     # spread over every run (a structural property of the columns; checking all of them at 1 kHz
@@ -667,12 +686,11 @@ def _form_tables(form: LoopForm, inp: LoopInputs) -> _FormTables:
     recorded = {s: inp.signals[s].reshape(rows) for s in _STATE_PROBES
                 if s in form.roles and s in inp.signals}
     if len(recorded) == len([s for s in _STATE_PROBES if s in form.roles]):
-        at = np.arange(0, rows, max(1, rows // _AFFINE_CHECK_ROWS))
         fz_rec = (inp.hitch_fz_N if inp.hitch_fz_N is not None
                   else inp.fz_static_N[:, None] - inp.fz_gain[:, None] * inp.signals.get(
                       "accel", np.zeros((R, n)))).reshape(rows)[at]
-        flat = {s: u.reshape(rows, -1)[at] for s, u in unit.items()}
-        base_at = base.reshape(rows, -1)[at]
+        flat = {s: (u.reshape(1, -1) if u.shape[1] == 1 else u.reshape(rows, -1)[at])
+                for s, u in unit.items()}
         for scale in (1.0, -0.7):
             state = {s: scale * v[at] for s, v in recorded.items()}
             fz = 1.3 * scale * fz_rec
@@ -835,7 +853,9 @@ class _FastForce:
             Lt = L.transpose(1, 2, 0)   # (R, m, P): one batched product per run
 
             def c(X, Lt=Lt):
-                return np.ascontiguousarray(np.matmul(X[:, k0:k1], Lt).transpose(1, 2, 0))
+                return np.ascontiguousarray(np.broadcast_to(
+                    np.matmul(_samples(X, k0, k1), Lt).transpose(1, 2, 0),
+                    (k1 - k0, self.P, self.R)))
             c0 = c(t.base)
             cv = c(t.unit["speed"]) if "speed" in t.unit else zero
             cx = c(t.unit["displacement"]) if "displacement" in t.unit else zero
@@ -878,7 +898,7 @@ class _FastForce:
                 Lt = np.ascontiguousarray(L.transpose(1, 2, 0))   # (R, m, P)
                 np.matmul(X, Lt, out=out[b].reshape(R, 4 * kc, P))
             if F is not None:
-                out[b, :, 3] -= np.matmul(F[:, k0:k1], Lt) * (
+                out[b, :, 3] -= np.matmul(_samples(F, k0, k1), Lt) * (
                     self.k2[None, None, :] * self.inp.fz_gain[:, None, None])
         return out
 
@@ -894,8 +914,8 @@ class _FastForce:
                   else np.ascontiguousarray(L.transpose(1, 2, 0)))   # (m, P) or (R, m, P)
             for i, X in enumerate(tables):
                 if X is not None:
-                    out[b, :, i] = np.matmul(X[:, k0:k1], Lt)
-            cf = np.matmul(t.unit["fz"][:, k0:k1], Lt)               # (R, kc, P)
+                    out[b, :, i] = np.matmul(_samples(X, k0, k1), Lt)
+            cf = np.matmul(_samples(t.unit["fz"], k0, k1), Lt)       # (R or 1, kc or 1, P)
             if inp.hitch_fz_N is not None:
                 out[b, :, 0] += cf * inp.hitch_fz_N[:, k0:k1, None]
             else:

@@ -329,6 +329,41 @@ def test_columns_that_are_not_affine_fall_back_to_the_generic_path(runs_20t):
     assert fast.stable.all()
 
 
+class _BrakeSpeed(HitchModel):
+    """Eq. 5 plus ``-A26 S_br v``: affine in the states, but the speed's multiplier changes from
+    sample to sample (the brake signal), so its unit-state table is not one constant row."""
+
+    name = "brake-speed-loop-test"
+
+    def _linear_parameters(self):
+        return (*VELOCITY_PARAMS, Parameter("A26", "N s/(m MPa)", "brake-speed coefficient"))
+
+    def _column_roles(self):
+        return VELOCITY_ROLES
+
+    def _columns(self, signals, fz_N):
+        return np.column_stack([velocity_columns(signals, fz_N),
+                                -signals["brake"] * signals["speed"]])
+
+
+def test_a_state_multiplier_that_varies_over_the_samples_is_kept_per_sample(runs_20t):
+    from model.closed_loop import _tables_for
+
+    model = _BrakeSpeed()
+    theta = np.concatenate([_lstsq(get_model("velocity"), runs_20t), [50.0]])[None]
+    theta = theta * (1.0 + 0.02 * np.random.default_rng(3).standard_normal((4, theta.shape[1])))
+    inp = prepare_loop(runs_20t, model)
+    fast = simulate_loop(inp, model, theta)
+    tables = _tables_for(model, model.loop_form(), inp)
+    assert tables.affine and tables.unit["speed"].shape == tables.base.shape
+    assert tables.unit["accel"].shape[:2] == (1, 1)  # constant: one row
+    _assert_paths_agree(fast, simulate_loop(inp, model, theta, method="generic"))
+    # and the brake-speed term is in the loop: without it the loop differs
+    plain = get_model("velocity")
+    other = simulate_loop(prepare_loop(runs_20t, plain), plain, theta[:, :-1])
+    assert np.max(np.abs(other.hitch_fx_N - fast.hitch_fx_N)) > 1.0
+
+
 def test_static_nonlinear_parameters_and_unknown_methods_are_refused(runs_20t):
     with pytest.raises(ValueError, match="static nonlinear parameters.*s0"):
         prepare_loop(runs_20t, _SoftBrake())
