@@ -226,9 +226,9 @@ def main() -> None:
         # Where each fit's time went, from its own report (seconds; the process's start-up and
         # imports are the rest of its wall time).
         names = ["reading", "statistics", "swarms", "polish", "metrics", "cross_validation",
-                 "comparison", "writing", "other", "total"]
-        short = ["read", "stats", "swarms", "polish", "metrics", "cv", "compare", "write",
-                 "other", "total"]
+                 "comparison", "closed_loop", "writing", "other", "total"]
+        short = ["read", "stats", "swarms", "polish", "metrics", "cv", "compare", "loop",
+                 "write", "other", "total"]
         print(f"\n{'where the time went (s)':<{width}}  " + "  ".join(f"{n:>7}" for n in short))
         for label, t in stages.items():
             print(f"{label:<{width}}  " + "  ".join(f"{t.get(n, 0.0):7.3f}" for n in names))
