@@ -13,7 +13,7 @@ sensor noise (``--noise``, times each channel's standard deviation, as ``hitchfi
   output-error fit its closed-loop cost before and after, iterations, evaluations and rejected
   particles by reason.
 
-Run: ``.venv/bin/python bench/bench_output_error.py [--interval 0.025] [--noise 1.0]
+Run: ``.venv/bin/python bench/bench_output_error.py [--interval 0.025] [--noise 0.02]
 [--speed-weights 0,20000]``; ``--equation-error-only`` times the default fit with the closed loop
 off and on instead (what the closed-loop metrics cost, e.g. at ``--interval 0.001``).
 (``docs/closed-loop.md`` gives the figures measured with it.)
@@ -63,7 +63,7 @@ def _load_case_line(lc) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--interval", type=float, default=0.025, help="sample interval (s)")
-    ap.add_argument("--noise", type=float, default=1.0,
+    ap.add_argument("--noise", type=float, default=0.02,
                     help="sensor noise of the noisy set, times each channel's std (0: clean only)")
     ap.add_argument("--speed-weights", default="0,20000",
                     help="output_error_speed_weight values to fit with (N per m/s), comma-separated")
