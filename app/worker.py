@@ -128,9 +128,13 @@ def _process_alive(pid: int) -> bool:
 
 
 def warm_worker() -> int:
-    """Import what a fit needs, so the first fit does not pay for it."""
+    """Import what a fit needs, and load the closed loop's compiled kernel, so the first fit
+    does not pay for it."""
     import optim.fit  # noqa: F401
     import optim.report  # noqa: F401
+    from model.closed_loop import load_kernel
+
+    load_kernel()
 
     return os.getpid()
 

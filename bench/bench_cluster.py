@@ -10,6 +10,7 @@ parameter study, one process (reference)     ``hitchfit fit STUDY --out OUT --no
                                              6 payloads x 17 speeds at 1 kHz, velocity model
 parameter study, cluster of 2 workers        the same with ``--dask-scheduler ADDRESS``: each
                                              payload (load case) a task
+the same two rows with the lagged model      ``--model lagged --compare velocity``
 twelve small fits, one process               twelve fits of nine 40 Hz runs (3 payloads),
                                              one after another in this process
 twelve small fits, cluster of 2 workers      the same twelve submitted at once, one thread
@@ -50,6 +51,9 @@ QUICK_STUDY = {"payloads": "10000,20000,30000", "speeds": "60,70,80,90,100"}
 NINE = {"payloads": "10000,20000,30000", "speeds": "60,80,100"}
 FIT = ["--model", "velocity", "--compare", "legacy", "--particles", "30", "--iterations", "60",
        "--restarts", "2", "--seed", "3"]
+FIT_LAGGED = ["--model", "lagged", "--compare", "velocity", *FIT[4:]]
+"""The same study with the slowest model of the catalogue: enough work per load case for two
+workers to show (the velocity fit of 102 runs takes about 2 s, most of it fixed costs)."""
 SMALL = {"model": "velocity", "compare": ("legacy",), "particles": 20, "iterations": 40,
          "restarts": 2}
 
@@ -128,7 +132,14 @@ def main() -> None:
             remote = _timed([EXE, "fit", str(study), "--out", str(work / "cluster"),
                              "--no-plots", "--quiet", *FIT, "--dask-scheduler", address])
             same = _same(work / "local", work / "cluster")
-            rows.append((f"parameter study ({n} runs, 1 kHz), fit", local, 1.0))
+            rows.append((f"parameter study ({n} runs, 1 kHz), velocity fit", local, 1.0))
+            rows.append(("  ... on a cluster of 2 workers", remote, remote / local))
+            local = _timed([EXE, "fit", str(study), "--out", str(work / "local-lagged"),
+                            "--no-plots", "--quiet", *FIT_LAGGED])
+            remote = _timed([EXE, "fit", str(study), "--out", str(work / "cluster-lagged"),
+                             "--no-plots", "--quiet", *FIT_LAGGED, "--dask-scheduler", address])
+            same = same and _same(work / "local-lagged", work / "cluster-lagged")
+            rows.append((f"parameter study ({n} runs, 1 kHz), lagged fit", local, 1.0))
             rows.append(("  ... on a cluster of 2 workers", remote, remote / local))
 
             from app.cli.fit import load_runs

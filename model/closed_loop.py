@@ -103,6 +103,7 @@ __all__ = [
     "METHODS",
     "LoopInputs",
     "LoopResult",
+    "load_kernel",
     "loop_lag",
     "prepare_loop",
     "replay_measured",
@@ -1119,3 +1120,16 @@ def replay_measured(runs: Sequence[Run] | LoopInputs, *, method: str = "fast",
     if method == "fast":
         return _run_fast(_MeasuredFast(inp), inp)
     return _run_loop(_MeasuredForce(inp), inp)
+
+
+def load_kernel() -> None:
+    """Load the compiled time loop now (from numba's cache, or compiling it on a first run), so
+    that a process that will loop (a fit worker) does not pay for it in its first fit: one loop
+    of one particle over one short reference run."""
+    from model.hitch import get_model
+    from model.reference import simulate_braking
+    from model.run import build_run
+
+    run = build_run(simulate_braking([(10000.0, 60.0)], interval_s=0.1)[0])
+    model = get_model("velocity")
+    simulate_loop(prepare_loop([run], model), model, np.zeros((1, model.n_params)))
