@@ -204,6 +204,36 @@ def _cases(configs: Iterable[Any]) -> list[BrakingCase]:
     return out
 
 
+def tyre_forces(slip_v, uw, fzw, e, mu, B, C, E, v_min, d_ty0, v_low, c_ty):
+    """Each wheel's longitudinal force from its slip velocity ``slip_v = omega r - u`` through the
+    tyre's relaxation (the contact patch's deflection ``e``), one step of the simulator's tyre.
+
+    The magic formula's secant slope at the present slip is the patch's stiffness per m/s of
+    slip velocity; a damping ``d_ty`` fading out below ``v_low`` keeps the patch still at rest.
+
+    Returns
+    -------
+    ftyre, edot
+        The force (within the friction limit ``mu F_z``: the patch slides rather than carry
+        more) and the deflection's rate.
+    d_ty, k_v, denom
+        The damping, the secant stiffness and their sum, for the wheel's Jacobian.
+    """
+    auw = np.abs(uw)
+    vref = np.maximum(auw, v_min)
+    kappa = slip_v / vref
+    D = mu * fzw
+    f_mf = _magic_formula(kappa, D, B, C, E)
+    small = np.abs(kappa) < 1e-8
+    secant = np.where(small, B * C * D, f_mf / np.where(small, 1.0, kappa))
+    k_v = secant / vref                                  # N per m/s of slip velocity
+    d_ty = d_ty0 * np.maximum(1.0 - auw * (1.0 / v_low), 0.0)
+    denom = np.maximum(k_v + d_ty, 1e-9)
+    edot = (k_v * slip_v - c_ty * e) / denom
+    ftyre = np.minimum(np.maximum(c_ty * e + d_ty * edot, -D), D)
+    return ftyre, edot, d_ty, k_v, denom
+
+
 def _magic_formula(kappa, D, B, C, E):
     bk = B * kappa
     return D * np.sin(C * np.arctan(bk - E * (bk - np.arctan(bk))))
@@ -396,20 +426,8 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         # ---- tyres
         fzw = 0.5 * fz[:, _WHEEL_AXLE]
         uw = u_ax[:, _WHEEL_AXLE]
-        auw = np.abs(uw)
-        vref = np.maximum(auw, v_min)
-        slip_v = omega * r - uw
-        kappa = slip_v / vref
-        D = mu * fzw
-        f_mf = _magic_formula(kappa, D, B, C, E)
-        small = np.abs(kappa) < 1e-8
-        secant = np.where(small, B * C * D, f_mf / np.where(small, 1.0, kappa))
-        k_v = secant / vref                                  # N per m/s of slip velocity
-        d_ty = d_ty0 * np.maximum(1.0 - auw * (1.0 / v_low), 0.0)
-        denom = np.maximum(k_v + d_ty, 1e-9)
-        edot = (k_v * slip_v - c_ty * e) / denom
-        # the contact patch slides rather than carry more than the friction limit
-        ftyre = np.minimum(np.maximum(c_ty * e + d_ty * edot, -D), D)
+        ftyre, edot, d_ty, k_v, denom = tyre_forces(omega * r - uw, uw, fzw, e, mu, B, C, E,
+                                                     v_min, d_ty0, v_low, c_ty)
         # ---- brakes, drive
         tb = gains * pch                                     # per wheel, per axle (n, 3)
         tbw = tb[:, _WHEEL_AXLE]
@@ -479,7 +497,7 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         z = lam * dt
         phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
         e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
-        e_max = D / c_ty
+        e_max = mu * fzw / c_ty
         e = np.minimum(np.maximum(e, -e_max), e_max)
         # ---- chamber pressures: delayed treadle through a first-order lag
         pch = chamber_cmd[step] + (pch - chamber_cmd[step]) * lag_keep

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model.reference import _inverse_magic_formula, _magic_formula
+from model.reference import _inverse_magic_formula, tyre_forces
 from model.reference_params import DEFAULT_PARAMS, ReferenceParams
 from model.units import G0
 from model.vehicle import VehicleParams
@@ -261,19 +261,8 @@ def _integrate_group(force, inp, runs: np.ndarray, interval_s: float, out, reaso
             # ---- tyres
             fzw = 0.5 * fz[:, _WHEEL_AXLE]
             uw = u_ax[:, _WHEEL_AXLE]
-            auw = np.abs(uw)
-            vref = np.maximum(auw, v_min)
-            slip_v = omega * r - uw
-            kappa = slip_v / vref
-            D = mu * fzw
-            f_mf = _magic_formula(kappa, D, Bt, Ct, Et)
-            small = np.abs(kappa) < 1e-8
-            secant = np.where(small, Bt * Ct * D, f_mf / np.where(small, 1.0, kappa))
-            k_v = secant / vref
-            d_ty = d_ty0 * np.maximum(1.0 - auw * (1.0 / v_low), 0.0)
-            denom = np.maximum(k_v + d_ty, 1e-9)
-            edot = (k_v * slip_v - c_ty * e) / denom
-            ftyre = np.minimum(np.maximum(c_ty * e + d_ty * edot, -D), D)
+            ftyre, edot, d_ty, k_v, denom = tyre_forces(omega * r - uw, uw, fzw, e, mu, Bt, Ct,
+                                                         Et, v_min, d_ty0, v_low, c_ty)
             tbw = (gains * pch)[:, _WHEEL_AXLE]
             cap = tbw + r * cr * 0.5 * fz[:, _WHEEL_AXLE]
             fx_ax = ftyre[:, 0::2] + ftyre[:, 1::2]
@@ -346,7 +335,7 @@ def _integrate_group(force, inp, runs: np.ndarray, interval_s: float, out, reaso
             z = lam * dt
             phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
             e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
-            e_max = D / c_ty
+            e_max = mu * fzw / c_ty
             e = np.minimum(np.maximum(e, -e_max), e_max)
             # ---- chamber pressures: the delayed treadle through a first-order lag
             cmd = per_run(chamber_cmd[step])
