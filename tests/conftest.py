@@ -51,3 +51,23 @@ def reference_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("reference")
     generate_dataset(out, fmt="csv-native", interval_s=0.025)
     return out
+
+
+@pytest.fixture(scope="session")
+def reference_runs_20t(reference_dir: Path) -> list:
+    """The three 20 t reference runs (60, 80, 100 km/h at 0.025 s), read once: read-only."""
+    from model.formats import read_run
+
+    return [read_run(p) for p in sorted(reference_dir.glob("BR20*.csv"))]
+
+
+@pytest.fixture(scope="session")
+def runs_20t_mixed_rates() -> list:
+    """One 20 t load case with noise and a 2 degree grade, its runs at three different sample
+    intervals (0.025, 0.01 and 0.002 s): read-only."""
+    from model.reference import simulate_braking
+    from model.run import build_run
+
+    return [build_run(simulate_braking([(20000.0, speed)], interval_s=dt, grade_deg=2.0,
+                                       noise=0.01, seed=int(speed))[0])
+            for speed, dt in ((60.0, 0.025), (80.0, 0.01), (100.0, 0.002))]

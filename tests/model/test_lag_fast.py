@@ -18,7 +18,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.formats import read_run
 from model.hitch import get_model
 from model.hitch.lag import foh_realization, naive_lag, second_order_modes
 from model.reference import simulate_braking
@@ -76,46 +75,30 @@ def _check(model, runs, label, **kwargs):
     assert a.yy == b.yy and a.weight_sum == b.weight_sum
 
 
-@pytest.fixture(scope="module")
-def reference_runs(reference_dir):
-    return [read_run(p) for p in sorted(reference_dir.glob("BR20*.csv"))]
+def test_reference_runs(reference_runs_20t):
+    _check(get_model("lagged"), reference_runs_20t, "reference 40 Hz")
 
 
-@pytest.fixture(scope="module")
-def mixed_runs():
-    """One 20 t load case with noise and a grade, its runs at three different intervals."""
-    out = []
-    for speed, dt in ((60.0, 0.025), (80.0, 0.01), (100.0, 0.002)):
-        raw = simulate_braking([(20000.0, speed)], interval_s=dt, grade_deg=2.0, noise=0.01,
-                               seed=int(speed))[0]
-        out.append(build_run(raw))
-    return out
-
-
-def test_reference_runs(reference_runs):
-    _check(get_model("lagged"), reference_runs, "reference 40 Hz")
-
-
-def test_reference_runs_window_and_weights(reference_runs):
-    weights = {reference_runs[0].name: 3.0, reference_runs[2].name: 0.25}
-    _check(get_model("lagged"), reference_runs, "window 0.5..9 s, weights",
+def test_reference_runs_window_and_weights(reference_runs_20t):
+    weights = {reference_runs_20t[0].name: 3.0, reference_runs_20t[2].name: 0.25}
+    _check(get_model("lagged"), reference_runs_20t, "window 0.5..9 s, weights",
            window_s=(0.5, 9.0), weights=weights)
 
 
-def test_zero_weight_run(reference_runs):
-    _check(get_model("lagged"), reference_runs, "a run of weight 0",
-           weights={reference_runs[1].name: 0.0})
+def test_zero_weight_run(reference_runs_20t):
+    _check(get_model("lagged"), reference_runs_20t, "a run of weight 0",
+           weights={reference_runs_20t[1].name: 0.0})
 
 
-def test_noise_grade_and_unequal_intervals(mixed_runs):
-    assert len({r.dt_s for r in mixed_runs}) == 3
-    _check(get_model("lagged"), mixed_runs, "noise, grade, 40/100/500 Hz", window_s=(0.0, 9.0))
+def test_noise_grade_and_unequal_intervals(runs_20t_mixed_rates):
+    assert len({r.dt_s for r in runs_20t_mixed_rates}) == 3
+    _check(get_model("lagged"), runs_20t_mixed_rates, "noise, grade, 40/100/500 Hz", window_s=(0.0, 9.0))
 
 
 @pytest.mark.parametrize("opts", [{"fz_source": "load-transfer"}, {"base": "two-mode"},
                                   {"base": "legacy"}])
-def test_other_bases_and_load_transfer(mixed_runs, opts):
-    _check(get_model("lagged", **opts), mixed_runs, f"lagged {opts}", window_s=(-0.5, None))
+def test_other_bases_and_load_transfer(runs_20t_mixed_rates, opts):
+    _check(get_model("lagged", **opts), runs_20t_mixed_rates, f"lagged {opts}", window_s=(-0.5, None))
 
 
 def test_one_kilohertz():
@@ -124,15 +107,15 @@ def test_one_kilohertz():
 
 
 @pytest.mark.parametrize(("tau", "zeta"), [(None, 0.1), (0.3, 0.1), (0.011, 1.0)])
-def test_slowest_lag_against_the_recursion(reference_runs, tau, zeta):
+def test_slowest_lag_against_the_recursion(reference_runs_20t, tau, zeta):
     """At the slowest lags the fast path is closer than the convolution to least squares (QR)
     on the columns lagged sample by sample."""
     model = get_model("lagged")
-    tau = model.nonlinear_bounds(reference_runs)[1][0] if tau is None else tau
+    tau = model.nonlinear_bounds(reference_runs_20t)[1][0] if tau is None else tau
     theta_nl = np.array([[tau, zeta]])
-    c_fast, c_exact, fast, _ = _costs(model, reference_runs, theta_nl)
+    c_fast, c_exact, fast, _ = _costs(model, reference_runs_20t, theta_nl)
     cols, ys = [], []
-    for run, inp in zip(reference_runs, fast.inputs, strict=True):
+    for run, inp in zip(reference_runs_20t, fast.inputs, strict=True):
         cols.append(np.column_stack([naive_lag(x, 2.0 * zeta / tau, zeta, run.dt_s)
                                      for x in inp.design0.T]))
         ys.append(run.hitch_fx_N)
@@ -146,12 +129,12 @@ def test_slowest_lag_against_the_recursion(reference_runs, tau, zeta):
     assert fast_err <= max(exact_err, 1e-9)
 
 
-def test_no_lag_is_the_static_model(reference_runs):
+def test_no_lag_is_the_static_model(reference_runs_20t):
     """tau = 0 is no lag: the static model's normal equations (to the summation's rounding)."""
     lagged, velocity = get_model("lagged"), get_model("velocity")
-    sim = LoadCaseSimulator(lagged, reference_runs)
+    sim = LoadCaseSimulator(lagged, reference_runs_20t)
     ne = sim.normal_equations(np.array([[0.0, 0.7], [0.01, 0.7]]))
-    static = LoadCaseSimulator(velocity, reference_runs).normal_equations()
+    static = LoadCaseSimulator(velocity, reference_runs_20t).normal_equations()
     np.testing.assert_allclose(ne.gram[0], static.gram, rtol=1e-13)
     np.testing.assert_allclose(ne.moment[0], static.moment, rtol=1e-13)
     assert not np.allclose(ne.gram[1], static.gram, rtol=1e-6)
@@ -190,15 +173,15 @@ class _Unbudgeted:
         return None
 
 
-def test_swarm_best_and_polish_are_exact(reference_runs):
+def test_swarm_best_and_polish_are_exact(reference_runs_20t):
     """A lagged fit: the swarm's best (fast path) and the polished cost (the evaluator's) equal
     the exact evaluation at the same parameters within 0.01 %."""
     model = get_model("lagged")
     options = FitOptions(model="lagged", particles=20, iterations=30, restarts=2, seed=3,
                          cross_validate=False)
-    solved = solve(model, reference_runs, options, _Unbudgeted(), polish=True)
+    solved = solve(model, reference_runs_20t, options, _Unbudgeted(), polish=True)
     assert solved.fast_path_cost_error is not None and solved.fast_path_cost_error <= 1e-4
-    exact = LoadCaseSimulator(model, reference_runs, exact=True)
+    exact = LoadCaseSimulator(model, reference_runs_20t, exact=True)
     layout = solved.layout
     sep = SeparableObjective(model, exact, layout)
     swarm_exact = sep(solved.swarm.x[None, :])[0]
@@ -211,21 +194,21 @@ def test_swarm_best_and_polish_are_exact(reference_runs):
           f"N, exact {polished_exact:.10g} N")
 
 
-def test_simulators_of_one_run_share_its_statistics(reference_runs):
+def test_simulators_of_one_run_share_its_statistics(reference_runs_20t):
     """A fold's simulator reuses the statistics of the load case's (same run, columns and
     window); another window or other columns do not, and the shared ones give the same
     normal equations as freshly built ones."""
     model = get_model("lagged")
     theta_nl = np.array([[0.02, 0.7], [0.4, 1.3]])
-    whole = LoadCaseSimulator(model, reference_runs)
+    whole = LoadCaseSimulator(model, reference_runs_20t)
     whole.normal_equations(theta_nl)
-    fold = LoadCaseSimulator(model, reference_runs[1:])
+    fold = LoadCaseSimulator(model, reference_runs_20t[1:])
     fold.normal_equations(theta_nl)
     assert fold._lag_statistics()[0] is whole._lag_statistics()[1]
-    windowed = LoadCaseSimulator(model, reference_runs[1:], window_s=(0.0, 9.0))
+    windowed = LoadCaseSimulator(model, reference_runs_20t[1:], window_s=(0.0, 9.0))
     assert windowed._lag_statistics()[0] is not whole._lag_statistics()[1]
-    legacy = LoadCaseSimulator(get_model("lagged", base="legacy"), reference_runs[1:])
+    legacy = LoadCaseSimulator(get_model("lagged", base="legacy"), reference_runs_20t[1:])
     assert legacy._lag_statistics()[0] is not whole._lag_statistics()[1]
-    exact = LoadCaseSimulator(model, reference_runs[1:], exact=True)
+    exact = LoadCaseSimulator(model, reference_runs_20t[1:], exact=True)
     a, b = fold.normal_equations(theta_nl), exact.normal_equations_exact(theta_nl)
     np.testing.assert_allclose(a.gram, b.gram, rtol=1e-9, atol=1e-10 * np.abs(b.gram).max())

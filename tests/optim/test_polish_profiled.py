@@ -20,7 +20,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.formats import read_run
 from model.hitch import get_model
 from model.reference import simulate_braking
 from model.run import build_run
@@ -98,44 +97,28 @@ def _check(model, runs, label, start_nl, *, against_reference=True, **kwargs):
     return fast, ref, evaluator
 
 
-@pytest.fixture(scope="module")
-def reference_runs(reference_dir):
-    return [read_run(p) for p in sorted(reference_dir.glob("BR20*.csv"))]
-
-
-@pytest.fixture(scope="module")
-def mixed_runs():
-    """One 20 t load case with noise and a grade, its runs at three different intervals."""
-    out = []
-    for speed, dt in ((60.0, 0.025), (80.0, 0.01), (100.0, 0.002)):
-        raw = simulate_braking([(20000.0, speed)], interval_s=dt, grade_deg=2.0, noise=0.01,
-                               seed=int(speed))[0]
-        out.append(build_run(raw))
-    return out
-
-
 @pytest.mark.parametrize("start_nl", [(0.05, 0.7), (0.3, 1.5)])
-def test_reference_runs(reference_runs, start_nl):
-    _check(get_model("lagged"), reference_runs, f"reference 40 Hz from {start_nl}", start_nl)
+def test_reference_runs(reference_runs_20t, start_nl):
+    _check(get_model("lagged"), reference_runs_20t, f"reference 40 Hz from {start_nl}", start_nl)
 
 
-def test_reference_runs_from_the_static_model(reference_runs):
+def test_reference_runs_from_the_static_model(reference_runs_20t):
     """From the grid's lowest point (here tau = 0, the static model) each polish ends in a
     valley of its own (the reference's trust region and the profile's quasi-Newton take
     different first steps): exact, not compared."""
-    _check(get_model("lagged"), reference_runs, "reference 40 Hz from the grid", None,
+    _check(get_model("lagged"), reference_runs_20t, "reference 40 Hz from the grid", None,
            against_reference=False)
 
 
-def test_noise_grade_and_unequal_intervals(mixed_runs):
-    assert len({r.dt_s for r in mixed_runs}) == 3
-    _check(get_model("lagged"), mixed_runs, "noise, grade, 40/100/500 Hz", None,
+def test_noise_grade_and_unequal_intervals(runs_20t_mixed_rates):
+    assert len({r.dt_s for r in runs_20t_mixed_rates}) == 3
+    _check(get_model("lagged"), runs_20t_mixed_rates, "noise, grade, 40/100/500 Hz", None,
            against_reference=False, window_s=(0.0, 9.0))
 
 
-def test_window_and_weights(reference_runs):
-    weights = {reference_runs[0].name: 3.0, reference_runs[2].name: 0.25}
-    _check(get_model("lagged"), reference_runs, "window 0.5..9 s, weights", None,
+def test_window_and_weights(reference_runs_20t):
+    weights = {reference_runs_20t[0].name: 3.0, reference_runs_20t[2].name: 0.25}
+    _check(get_model("lagged"), reference_runs_20t, "window 0.5..9 s, weights", None,
            against_reference=False, window_s=(0.5, 9.0), weights=weights)
 
 
@@ -150,16 +133,16 @@ def test_one_kilohertz(khz_runs):
            window_s=(0.0, 9.0))
 
 
-def test_other_bases(mixed_runs):
-    _check(get_model("lagged", base="two-mode"), mixed_runs, "two-mode base", None,
+def test_other_bases(runs_20t_mixed_rates):
+    _check(get_model("lagged", base="two-mode"), runs_20t_mixed_rates, "two-mode base", None,
            against_reference=False, window_s=(-0.5, None))
 
 
-def test_standard_errors_are_those_of_the_residual(reference_runs):
+def test_standard_errors_are_those_of_the_residual(reference_runs_20t):
     """The Jacobian the polish hands on (design columns, central differences in tau and zeta)
     gives the standard errors of a plain forward-difference Jacobian of the exact residual at
     the same point."""
-    fast, _, evaluator = _check(get_model("lagged"), reference_runs, "standard errors",
+    fast, _, evaluator = _check(get_model("lagged"), reference_runs_20t, "standard errors",
                                 (0.05, 0.7))
     theta = fast.theta_free
     r0 = evaluator.residual(theta)
@@ -175,13 +158,13 @@ def test_standard_errors_are_those_of_the_residual(reference_runs):
     np.testing.assert_allclose(a.correlation, b.correlation, atol=1e-3)
 
 
-def test_start_kept_when_nothing_is_lower(reference_runs):
+def test_start_kept_when_nothing_is_lower(reference_runs_20t):
     """From its own result the polish ends where it started or lower, never above."""
-    fast, _, evaluator = _check(get_model("lagged"), reference_runs, "restart", (0.05, 0.7))
+    fast, _, evaluator = _check(get_model("lagged"), reference_runs_20t, "restart", (0.05, 0.7))
     model = get_model("lagged")
     sim = evaluator.sim
     layout = ParameterLayout.build(model)
-    lo, hi = model.default_bounds(reference_runs)
+    lo, hi = model.default_bounds(reference_runs_20t)
     log = np.isin(layout.free, model.nonlinear_index) & pso.log_scaled(lo, hi)[layout.free]
     again = profiled_polish(SeparableObjective(model, sim, layout), evaluator, fast.theta_free,
                             lo, hi, log=log)
@@ -203,16 +186,16 @@ class _Unbudgeted:
 @pytest.mark.parametrize("case", [
     "reference", "window and weights", "noise, grade, 40/100/500 Hz",
     pytest.param("1 kHz", marks=pytest.mark.slow)])
-def test_solve_polishes_a_lagged_fit_by_variable_projection(reference_runs, mixed_runs,
+def test_solve_polishes_a_lagged_fit_by_variable_projection(reference_runs_20t, runs_20t_mixed_rates,
                                                              khz_runs, case):
     """In a fit (from the swarm's best): the profiled polish's cost is the exact evaluation's
     and no worse than the reference polish's from the same start."""
     runs, kwargs = {
-        "reference": (reference_runs, {}),
-        "window and weights": (reference_runs, {
+        "reference": (reference_runs_20t, {}),
+        "window and weights": (reference_runs_20t, {
             "window_s": (0.5, 9.0),
-            "weights": {reference_runs[0].name: 3.0, reference_runs[2].name: 0.25}}),
-        "noise, grade, 40/100/500 Hz": (mixed_runs, {"window_s": (0.0, 9.0)}),
+            "weights": {reference_runs_20t[0].name: 3.0, reference_runs_20t[2].name: 0.25}}),
+        "noise, grade, 40/100/500 Hz": (runs_20t_mixed_rates, {"window_s": (0.0, 9.0)}),
         "1 kHz": (khz_runs, {"window_s": (0.0, 9.0)}),
     }[case]
     model = get_model("lagged")
@@ -235,12 +218,12 @@ def test_solve_polishes_a_lagged_fit_by_variable_projection(reference_runs, mixe
     assert solved.cost_rms_N <= ref.cost_rms_N * (1.0 + REQUIRED)
 
 
-def test_a_bounded_linear_coefficient_keeps_the_full_polish(reference_runs):
+def test_a_bounded_linear_coefficient_keeps_the_full_polish(reference_runs_20t):
     """The profile's per-point least squares knows no bounds: a bound of the user's on a
     linear coefficient is kept by the polish on the full residual."""
     model = get_model("lagged")
     options = FitOptions(model="lagged", particles=20, iterations=20, restarts=1, seed=3,
                          cross_validate=False, bounds={"A22": (0.0, 5000.0)})
-    solved = solve(model, reference_runs, options, _Unbudgeted(), polish=True)
+    solved = solve(model, reference_runs_20t, options, _Unbudgeted(), polish=True)
     assert "variable projection" not in solved.polish.message
     assert solved.polish.fast_path_cost_error is None
