@@ -15,6 +15,10 @@ timed once. All sides are checked to agree. ``--brake-pressure`` adds the same e
 ``brake-pressure`` (the reference tractor driven by the brake signal) at 40 Hz. Times are the
 best of ``--repeat`` runs, on one BLAS thread (``--threads`` to change).
 
+``--fits`` adds, in the same run, the fits of ``bench/bench_output_error.py``: equation-error
+against output-error coefficients in the loop per load case, on clean and noisy runs, with each
+fit's time as a ratio to the equation-error fit.
+
 ``--first-call`` prints instead what a fresh process pays before its first loop: importing the
 kernel (numba with it), and the first call's extra time over the second, with an empty numba cache
 (compilation) and with the cache that run left (loading), each in a new interpreter.
@@ -165,6 +169,9 @@ def main() -> None:
     parser.add_argument("--consistency", action="store_true")
     parser.add_argument("--first-call", action="store_true",
                         help="time the kernel's compilation and cache load in fresh processes")
+    parser.add_argument("--fits", action="store_true",
+                        help="then the output-error against equation-error fits "
+                        "(bench/bench_output_error.py with its defaults)")
     args = parser.parse_args()
     if args.consistency:
         consistency()
@@ -223,6 +230,12 @@ def main() -> None:
             print(f"| {mode} | {name} | {label} | {runs[0].n_samples} | {t_swarm:.3f} | "
                   f"{t_one:.3f} | {t_one / t_swarm:.1f} | {gen} | {gen_ratio} | "
                   f"{'; '.join(notes)} |", flush=True)
+    if args.fits:
+        import bench_output_error
+
+        print()
+        sys.argv = sys.argv[:1]
+        bench_output_error.main()
 
 
 if __name__ == "__main__":
