@@ -41,6 +41,10 @@ RUN useradd --system --uid 10001 --user-group --create-home --home-dir /var/lib/
 COPY --from=build /opt/hitchfit /opt/hitchfit
 COPY optim/pyswarms_logging.yaml /opt/hitchfit/pyswarms-logging.yaml
 USER 10001:10001
+# The closed loop's kernel compiled here, once, into NUMBA_CACHE_DIR (open to any --user), not in
+# the first process of every container.
+RUN python -c "from model.closed_loop import load_kernel; load_kernel()" \
+    && chmod -R a+rwX /tmp/numba-cache
 WORKDIR /var/lib/hitchfit
 VOLUME ["/var/lib/hitchfit"]
 EXPOSE 8000

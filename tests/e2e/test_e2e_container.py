@@ -171,3 +171,24 @@ def test_batch_fit_as_the_readme_runs_it(reference_dir, tmp_path):
     assert [lc["payload_kg"] for lc in report["load_cases"]] == [20000]
     assert (tmp_path / "out" / "report.md").is_file()
     assert not (work / "report.log").exists()
+
+
+def test_the_image_compiles_the_loop_kernel_once_at_build(tmp_path):
+    """The final stage's RUN compiles the closed loop's kernel into NUMBA_CACHE_DIR; a process
+    started later (any container's) loads it from there instead of compiling it again."""
+    (run,) = [rest for word, rest in final_stage() if word == "RUN" and "load_kernel" in rest]
+    cache_dir = env_of(final_stage())["NUMBA_CACHE_DIR"]
+    mine = tmp_path / "numba-cache"
+    env = {**_container_env(tmp_path), "NUMBA_CACHE_DIR": str(mine),
+           "PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin"}
+    done = subprocess.run(["sh", "-c", run.replace(cache_dir, str(mine))], env=env,
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    files = {f: f.stat().st_mtime_ns for f in mine.rglob("*") if f.is_file()}
+    assert any(f.suffix == ".nbi" for f in files) and any(f.suffix == ".nbc" for f in files)
+    assert all(f.stat().st_mode & 0o666 == 0o666 for f in files)  # any --user may use it
+    later = subprocess.run([sys.executable, "-c", "from model.closed_loop import load_kernel; "
+                            "load_kernel()"], env=env, capture_output=True, text=True,
+                           timeout=300, check=False)
+    assert later.returncode == 0, later.stderr
+    assert {f: f.stat().st_mtime_ns for f in mine.rglob("*") if f.is_file()} == files
