@@ -204,6 +204,20 @@ def _cases(configs: Iterable[Any]) -> list[BrakingCase]:
     return out
 
 
+def tractor_axle_forces(v, sx, sz, fxh, fzh, cr):
+    """The tractor's axle loads and longitudinal tyre forces in steady motion: ``fz1, fz2, fx1,
+    fx2`` from the sums ``sx``, ``sz`` the axles carry (coupling, drag, grade), the coupling's
+    ``fxh``, ``fzh`` and its pitch moment about the tractor's CG; the front axle rolls free
+    (``fx1 = -Cr fz1``), the drive axle takes the rest."""
+    r_mom = v.H_m * sx + (v.H1_m - v.H_m) * fxh + (v.B1_m - v.D1_m) * fzh
+    wheelbase = v.B1_m + v.C1_m
+    fz1 = (v.B1_m * sz - r_mom) / wheelbase
+    fz2 = sz - fz1
+    fx1 = -cr * fz1
+    fx2 = sx - fx1
+    return fz1, fz2, fx1, fx2
+
+
 def tyre_forces(slip_v, uw, fzw, e, mu, B, C, E, v_min, d_ty0, v_low, c_ty):
     """Each wheel's longitudinal force from its slip velocity ``slip_v = omega r - u`` through the
     tyre's relaxation (the contact patch's deflection ``e``), one step of the simulator's tyre.
@@ -295,12 +309,7 @@ def _static_state(cases: Sequence[BrakingCase], vehicle: VehicleParams, params: 
     # Tractor: x and z sums, pitch about its CG.
     sx = fxh + drag1 + m1 * g * sg
     sz = fzh + m1 * g * cg
-    r_mom = v.H_m * sx + (v.H1_m - v.H_m) * fxh + (v.B1_m - v.D1_m) * fzh
-    wheelbase = v.B1_m + v.C1_m
-    fz1 = (v.B1_m * sz - r_mom) / wheelbase
-    fz2 = sz - fz1
-    fx1 = -cr * fz1
-    fx2 = sx - fx1
+    fz1, fz2, fx1, fx2 = tractor_axle_forces(v, sx, sz, fxh, fzh, cr)
     fx3 = -cr * fz3
     r = v.wheel_radius_m
     drive_torque = r * (0.5 * fx2 + cr * 0.5 * fz2)

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model.reference import _inverse_magic_formula, tyre_forces
+from model.reference import _inverse_magic_formula, tractor_axle_forces, tyre_forces
 from model.reference_params import DEFAULT_PARAMS, ReferenceParams
 from model.units import G0
 from model.vehicle import VehicleParams
@@ -206,12 +206,7 @@ def _integrate_group(force, inp, runs: np.ndarray, interval_s: float, out, reaso
     drag0 = cd * u0 * u0
     sx = fxh0 + drag0 + m * g * sgr
     sz = fzh0 + m * g * cgr
-    r_mom = v.H_m * sx + (v.H1_m - v.H_m) * fxh0 + (v.B1_m - v.D1_m) * fzh0
-    wheelbase = v.B1_m + v.C1_m
-    fz1 = (v.B1_m * sz - r_mom) / wheelbase
-    fz2 = sz - fz1
-    fx1 = -cr * fz1
-    fx2 = sx - fx1
+    fz1, fz2, fx1, fx2 = tractor_axle_forces(v, sx, sz, fxh0, fzh0, cr)
     drive_torque = r * (0.5 * fx2 + cr * 0.5 * fz2)
     fz0 = np.column_stack([fz1, fz2])
     fx0_wheel = 0.5 * np.column_stack([fx1, fx1, fx2, fx2])
