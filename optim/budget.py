@@ -17,7 +17,7 @@ from typing import Any
 from optim import pso
 from optim.result import FitProgress
 
-__all__ = ["PRIMARY_BUDGET_WEIGHT", "Job", "ProgressCallback", "Slot"]
+__all__ = ["PRIMARY_BUDGET_WEIGHT", "Job", "ProgressCallback", "Slot", "UnbudgetedSlot"]
 
 ProgressCallback = Callable[[FitProgress], "bool | None"]
 
@@ -169,3 +169,18 @@ class Job:
 
 _STAGE_WORDS = {"fit": "primary fit(s)", "compare": "compared-model fit(s)",
                 "cross-validation": "cross-validation fold(s)"}
+
+
+class UnbudgetedSlot:
+    """A swarm's slot outside any job: no share of a time budget and no progress reports (a
+    nested model's solve, which needs no swarm when linear and runs one unbudgeted otherwise; a
+    solve called on its own)."""
+
+    def begin(self) -> float | None:
+        return None
+
+    def on_iteration(self, restart: int, iteration: int, best: float) -> bool | None:
+        return None
+
+    def finish(self, swarm: pso.SwarmResult) -> None:
+        return None

@@ -20,7 +20,7 @@ from model.run import Run
 from optim import certify, oracle, pso
 from optim import polish as polish_mod
 from optim import statistics as stats_mod
-from optim.budget import Slot
+from optim.budget import Slot, UnbudgetedSlot
 from optim.objective import (
     LinearObjective,
     ParameterLayout,
@@ -124,20 +124,6 @@ class Solved:
         return self.statistics.n_samples if self.sim is None else self.sim.n_windowed
 
 
-class _NestedSlot:
-    """The slot of a nested model's solve: no share of the time budget (a nested linear model
-    needs no swarm; a nested nonlinear one runs its swarm unbudgeted) and no progress reports."""
-
-    def begin(self) -> float | None:
-        return None
-
-    def on_iteration(self, restart: int, iteration: int, best: float) -> bool | None:
-        return None
-
-    def finish(self, swarm: pso.SwarmResult) -> None:
-        return None
-
-
 def _nested_points(model: HitchModel, runs: Sequence[Run], options: SolveOptions,
                    layout: ParameterLayout, evaluator, lo: np.ndarray, hi: np.ndarray,
                    user_bounded: np.ndarray,
@@ -175,7 +161,7 @@ def _nested_points(model: HitchModel, runs: Sequence[Run], options: SolveOptions
                 upper=np.where(bounded, nhi, np.inf)[nlayout.free])
             theta_n = orc.theta
         else:
-            theta_n = solve(nm, runs, nopt, _NestedSlot(), polish=True, cache=cache).theta
+            theta_n = solve(nm, runs, nopt, UnbudgetedSlot(), polish=True, cache=cache).theta
         theta = nesting.embed(theta_n[None, :])[0]
         params = {n: float(v) for n, v in zip(nm.param_names, theta_n, strict=True)}
         why = None

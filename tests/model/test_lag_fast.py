@@ -23,6 +23,7 @@ from model.hitch.lag import foh_realization, naive_lag, second_order_modes
 from model.reference import simulate_braking
 from model.run import build_run
 from model.simulate import LoadCaseSimulator
+from optim.budget import UnbudgetedSlot
 from optim.fit import FitOptions
 from optim.objective import ParameterLayout, SeparableObjective
 from optim.solve import solve
@@ -160,26 +161,13 @@ def test_realization_is_the_van_loan_recursion(wn, zeta, dt):
         np.testing.assert_allclose(model_rho, rho, rtol=1e-10, atol=1e-14 * rho[0])
 
 
-class _Unbudgeted:
-    """A solve's slot without a job: no time budget, no progress."""
-
-    def begin(self):
-        return None
-
-    def on_iteration(self, restart, iteration, best):
-        return None
-
-    def finish(self, swarm):
-        return None
-
-
 def test_swarm_best_and_polish_are_exact(reference_runs_20t):
     """A lagged fit: the swarm's best (fast path) and the polished cost (the evaluator's) equal
     the exact evaluation at the same parameters within 0.01 %."""
     model = get_model("lagged")
     options = FitOptions(model="lagged", particles=20, iterations=30, restarts=2, seed=3,
                          cross_validate=False)
-    solved = solve(model, reference_runs_20t, options, _Unbudgeted(), polish=True)
+    solved = solve(model, reference_runs_20t, options, UnbudgetedSlot(), polish=True)
     assert solved.fast_path_cost_error is not None and solved.fast_path_cost_error <= 1e-4
     exact = LoadCaseSimulator(model, reference_runs_20t, exact=True)
     layout = solved.layout

@@ -25,6 +25,7 @@ from model.reference import simulate_braking
 from model.run import build_run
 from model.simulate import LoadCaseSimulator
 from optim import pso
+from optim.budget import UnbudgetedSlot
 from optim.fit import FitOptions
 from optim.objective import ParameterLayout, SeparableObjective, SimulatorObjective
 from optim.polish import polish, profiled_polish, uncertainty
@@ -172,17 +173,6 @@ def test_start_kept_when_nothing_is_lower(reference_runs_20t):
     assert again.cost_rms_N == pytest.approx(fast.cost_rms_N, rel=1e-12)
 
 
-class _Unbudgeted:
-    def begin(self):
-        return None
-
-    def on_iteration(self, restart, iteration, best):
-        return None
-
-    def finish(self, swarm):
-        return None
-
-
 @pytest.mark.parametrize("case", [
     "reference", "window and weights", "noise, grade, 40/100/500 Hz",
     pytest.param("1 kHz", marks=pytest.mark.slow)])
@@ -201,7 +191,7 @@ def test_solve_polishes_a_lagged_fit_by_variable_projection(reference_runs_20t, 
     model = get_model("lagged")
     options = FitOptions(model="lagged", particles=20, iterations=30, restarts=2, seed=3,
                          cross_validate=False, **kwargs)
-    solved = solve(model, runs, options, _Unbudgeted(), polish=True)
+    solved = solve(model, runs, options, UnbudgetedSlot(), polish=True)
     assert solved.polish.message.startswith("variable projection over tau, zeta")
     exact = _exact_cost(model, runs, solved.theta, window_s=kwargs.get("window_s"),
                         weights=kwargs.get("weights"))
@@ -224,6 +214,6 @@ def test_a_bounded_linear_coefficient_keeps_the_full_polish(reference_runs_20t):
     model = get_model("lagged")
     options = FitOptions(model="lagged", particles=20, iterations=20, restarts=1, seed=3,
                          cross_validate=False, bounds={"A22": (0.0, 5000.0)})
-    solved = solve(model, reference_runs_20t, options, _Unbudgeted(), polish=True)
+    solved = solve(model, reference_runs_20t, options, UnbudgetedSlot(), polish=True)
     assert "variable projection" not in solved.polish.message
     assert solved.polish.fast_path_cost_error is None
