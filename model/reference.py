@@ -248,6 +248,18 @@ def tyre_forces(slip_v, uw, fzw, e, mu, B, C, E, v_min, d_ty0, v_low, c_ty):
     return ftyre, edot, d_ty, k_v, denom
 
 
+def tyre_deflection(e, slip_new, k_v, denom, c_ty, dt, friction_N):
+    """The contact patch's deflection after a step ``dt``: exact for the tyre's coefficients
+    (from :func:`tyre_forces`) frozen over the step, at the step's new slip velocity, and held
+    within what the friction limit ``friction_N`` (``mu F_z``) can carry."""
+    lam = c_ty / denom
+    z = lam * dt
+    phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
+    e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
+    e_max = friction_N / c_ty
+    return np.minimum(np.maximum(e, -e_max), e_max)
+
+
 def _magic_formula(kappa, D, B, C, E):
     bk = B * kappa
     return D * np.sin(C * np.arctan(bk - E * (bk - np.arctan(bk))))
@@ -502,12 +514,7 @@ def _integrate(batch: _Batch, vehicle: VehicleParams, params: ReferenceParams, i
         # ---- carcass deflection, exact for coefficients frozen over the step
         u_new = (U[:, _AXLE_BODY] + (h_ax * cb - a_ax * sb) * Q[:, _AXLE_BODY])[:, _WHEEL_AXLE]
         slip_new = omega * r - u_new
-        lam = c_ty / denom
-        z = lam * dt
-        phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
-        e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
-        e_max = mu * fzw / c_ty
-        e = np.minimum(np.maximum(e, -e_max), e_max)
+        e = tyre_deflection(e, slip_new, k_v, denom, c_ty, dt, mu * fzw)
         # ---- chamber pressures: delayed treadle through a first-order lag
         pch = chamber_cmd[step] + (pch - chamber_cmd[step]) * lag_keep
     return times, out

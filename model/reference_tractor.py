@@ -29,7 +29,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model.reference import _inverse_magic_formula, tractor_axle_forces, tyre_forces
+from model.reference import (
+    _inverse_magic_formula,
+    tractor_axle_forces,
+    tyre_deflection,
+    tyre_forces,
+)
 from model.reference_params import DEFAULT_PARAMS, ReferenceParams
 from model.units import G0
 from model.vehicle import VehicleParams
@@ -326,12 +331,7 @@ def _integrate_group(force, inp, runs: np.ndarray, interval_s: float, out, reaso
             cth, sth = np.cos(TH)[:, None], np.sin(TH)[:, None]
             u_new = (U[:, None] + (h_ax * cth - a_ax * sth) * Qr[:, None])[:, _WHEEL_AXLE]
             slip_new = omega * r - u_new
-            lam = c_ty / denom
-            z = lam * dt
-            phi1 = np.where(z > 1e-9, -np.expm1(-z) / np.maximum(z, 1e-300), 1.0)
-            e = e + dt * phi1 * (k_v * slip_new / denom - lam * e)
-            e_max = mu * fzw / c_ty
-            e = np.minimum(np.maximum(e, -e_max), e_max)
+            e = tyre_deflection(e, slip_new, k_v, denom, c_ty, dt, mu * fzw)
             # ---- chamber pressures: the delayed treadle through a first-order lag
             cmd = per_run(chamber_cmd[step])
             pch = cmd + (pch - cmd) * lag_keep
