@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import sys
 import time
 import uuid
@@ -94,6 +95,20 @@ def require_module(name: str, why_missing: str, require_var: str = "HITCHFIT_REQ
         if os.environ.get(require_var) == "1":
             pytest.fail(f"{why_missing}, and {require_var}=1 requires it")
         pytest.skip(why_missing)
+
+
+def require_distributed():
+    """``distributed`` (Dask), as :func:`require_module` asks for it: the Dask tests skip
+    without it, or fail where ``HITCHFIT_REQUIRE_DASK=1`` (CI)."""
+    return require_module("distributed",
+                          "dask[distributed] is not installed (pip install -e '.[dask]')")
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def hitchfit_exe() -> str:

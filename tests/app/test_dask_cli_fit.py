@@ -8,10 +8,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from service_helpers import hitchfit_exe, require_module, write_synthetic
+from service_helpers import hitchfit_exe, require_distributed, write_synthetic
 
-distributed = require_module(
-    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_distributed()
 
 pytestmark = pytest.mark.slow
 

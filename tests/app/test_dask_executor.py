@@ -23,7 +23,7 @@ from service_helpers import (
     LONG_FIT,
     QUICK_FIT,
     postgres_schema_url,
-    require_module,
+    require_distributed,
     upload,
     wait_for_fit,
     write_synthetic,
@@ -33,8 +33,7 @@ from sqlalchemy import create_engine, text
 from app.main import create_app
 from app.settings import Settings
 
-distributed = require_module(
-    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_distributed()
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,9 +27,10 @@ from service_helpers import (
     FEW_SECONDS_FIT,
     LONG_FIT,
     QUICK_FIT,
+    free_port,
     hitchfit_exe,
     postgres_schema_url,
-    require_module,
+    require_distributed,
     upload,
     wait_for_fit,
     write_synthetic,
@@ -40,16 +40,9 @@ from sqlalchemy import create_engine, text
 from app.main import create_app
 from app.settings import Settings
 
-distributed = require_module(
-    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_distributed()
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _group(proc: subprocess.Popen, sig: int) -> None:
@@ -61,7 +54,7 @@ class Cluster:
     """A scheduler on a fixed loopback port and ``hitchfit worker --nworkers 2``."""
 
     def __init__(self, logs: Path):
-        self.port = _free_port()
+        self.port = free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
         self.logs = logs
         self.scheduler: subprocess.Popen | None = None

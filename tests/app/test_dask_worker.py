@@ -13,10 +13,9 @@ import time
 from pathlib import Path
 
 import pytest
-from service_helpers import hitchfit_exe, require_module, require_tool
+from service_helpers import hitchfit_exe, require_distributed, require_tool
 
-distributed = require_module(
-    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_distributed()
 
 pytestmark = pytest.mark.slow
 

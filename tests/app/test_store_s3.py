@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import hashlib
 import os
-import socket
 import uuid
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from service_helpers import (
+    free_port,
     postgres_schema_url,
+    require_distributed,
     require_module,
     upload,
     wait_for_fit,
@@ -43,19 +44,13 @@ AWS_ENV = {"AWS_ACCESS_KEY_ID": "hitchfit-test", "AWS_SECRET_ACCESS_KEY": "hitch
            "AWS_DEFAULT_REGION": "us-east-1"}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def s3_endpoint():
     """A moto S3 server on loopback (credentials in this process's environment, where the
     workers it spawns find them)."""
     saved = {k: os.environ.get(k) for k in AWS_ENV}
     os.environ.update(AWS_ENV)
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=_free_port(),
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=free_port(),
                                             verbose=False)
     server.start()
     host, port = server.get_host_and_port()
@@ -234,7 +229,7 @@ def test_orphan_fit_files_and_blobs_in_the_bucket_are_swept(s3_client, bucket, s
 @pytest.mark.postgres
 def test_a_dask_cluster_reads_the_runs_from_the_bucket(s3_client, bucket, s3_endpoint,
                                                        tmp_path):
-    require_module("distributed", "dask[distributed] is not installed")
+    require_distributed()
     from distributed import Client, LocalCluster
 
     pg = postgres_schema_url("hitchfit_s3")

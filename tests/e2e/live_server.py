@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -18,13 +17,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_helpers import hitchfit_exe
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from service_helpers import free_port, hitchfit_exe
 
 
 def descendants(pid: int) -> set[int]:

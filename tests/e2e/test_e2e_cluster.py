@@ -20,15 +20,14 @@ import pytest
 from service_helpers import (
     hitchfit_exe,
     postgres_schema_url,
-    require_module,
+    require_distributed,
     upload,
     wait_for_fit,
     write_synthetic,
 )
 from sqlalchemy import create_engine, text
 
-distributed = require_module(
-    "distributed", "dask[distributed] is not installed (pip install -e '.[dask]')")
+distributed = require_distributed()
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.postgres]
 
