@@ -13,7 +13,6 @@ drawn on request are kept the same way (:meth:`FitFiles.keep`). Files of fits fr
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import shutil
@@ -25,6 +24,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import scratch
+from app.blobs import sha256_hex
 from app.errors import StoredBytesDamaged
 from app.store import LocalStore, Store
 from app.tables import FitFileRow
@@ -39,8 +39,7 @@ def digests(directory: Path) -> dict[str, tuple[str, int]]:
     out: dict[str, tuple[str, int]] = {}
     for path in sorted(p for p in directory.rglob("*") if p.is_file()):
         data = path.read_bytes()
-        out[path.relative_to(directory).as_posix()] = (hashlib.sha256(data).hexdigest(),
-                                                       len(data))
+        out[path.relative_to(directory).as_posix()] = (sha256_hex(data), len(data))
     return out
 
 
@@ -109,10 +108,11 @@ class FitFiles:
             data = self.store.get(f"{fit_id}/{path}")
         except FileNotFoundError:
             return None
-        if expected is not None and hashlib.sha256(data).hexdigest() != expected:
+        digest = None if expected is None else sha256_hex(data)
+        if digest != expected:
             where = self.name(fit_id, path)
-            log.error("fit %s: %s is damaged (sha256 %s, not %s)", fit_id, where,
-                      hashlib.sha256(data).hexdigest(), expected)
+            log.error("fit %s: %s is damaged (sha256 %s, not %s)", fit_id, where, digest,
+                      expected)
             raise StoredBytesDamaged(
                 f"fit {fit_id}'s file {path} is damaged in the store: the bytes of {where} do "
                 f"not hash to the sha256 recorded when they were written ({expected}); they are "
@@ -124,7 +124,7 @@ class FitFiles:
         """Store ``data`` as fit ``fit_id``'s file ``path`` and record its sha256 (a plot drawn
         on request; several servers may keep the same plot at once)."""
         self.store.put(f"{fit_id}/{path}", data)
-        digest = hashlib.sha256(data).hexdigest()
+        digest = sha256_hex(data)
         with factory() as session:
             row = session.get(FitFileRow, (fit_id, path))
             if row is not None:
