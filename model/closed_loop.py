@@ -1125,11 +1125,15 @@ def replay_measured(runs: Sequence[Run] | LoopInputs, *, method: str = "fast",
 def load_kernel() -> None:
     """Load the compiled time loop now (from numba's cache, or compiling it on a first run), so
     that a process that will loop (a fit worker) does not pay for it in its first fit: one loop
-    of one particle over one short reference run."""
+    of one particle over a run of a few samples held in memory (the kernel is compiled once for
+    every loop kind, so any loop loads it)."""
     from model.hitch import get_model
-    from model.reference import simulate_braking
-    from model.run import build_run
+    from model.run import run_from_arrays
 
-    run = build_run(simulate_braking([(10000.0, 60.0)], interval_s=0.1)[0])
+    n = 20
+    run = run_from_arrays("load-kernel", np.arange(n) * 0.025, {
+        "Vx": np.full(n, 60.0), "Ax": np.zeros(n), "Fx_H": np.full(n, -1e4),
+        "Fz_H": np.full(n, 1.5e5), "Pbk_Con": np.zeros(n), "Fx_L1": np.zeros(n),
+        "Fx_R1": np.zeros(n), "Fx_L2": np.zeros(n), "Fx_R2": np.zeros(n)}, payload_kg=10000.0)
     model = get_model("velocity")
     simulate_loop(prepare_loop([run], model), model, np.zeros((1, model.n_params)))
