@@ -60,6 +60,22 @@ def _collect_failed_clients() -> None:
     gc.collect()
 
 
+def _connect(address: str, security: Any, timeout_s: float, name: str) -> tuple[Any, str | None]:
+    """A ``Client`` of the scheduler at ``address``, or ``(None, why not)`` (unreachable, or TLS
+    asked for and not configured), for the server's executor and a batch fit alike."""
+    from distributed import Client
+
+    failure = None
+    try:
+        return Client(address, security=security, timeout=timeout_s, set_as_default=False,
+                      name=name), None
+    except Exception as exc:  # the TLS case raises TypeError
+        failure = f"cannot reach the Dask scheduler at {address}: {str(exc).strip() or type(exc).__name__}"
+    # Out of the except block: its traceback, which holds the failed Client, is gone.
+    _collect_failed_clients()
+    return None, failure
+
+
 def unit_key_prefix(fit_id: str, attempt: int) -> str:
     """The start of the Dask keys of claim ``attempt``'s units of fit ``fit_id`` (the unit's
     index follows)."""
@@ -176,20 +192,12 @@ class DaskExecutor:
             old, self._client = self._client, None
             if old is not None:
                 self._close(old)
-            from distributed import Client
-
-            failure = None
-            try:
-                self._client = Client(self.address, security=self.security,
-                                      timeout=self.connect_timeout_s, set_as_default=False,
-                                      name="hitchfit-server")
-            except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
-                failure = (f"cannot reach the Dask scheduler at {self.address}: "
-                           f"{str(exc).strip() or type(exc).__name__}")
+            client, failure = _connect(self.address, self.security, self.connect_timeout_s,
+                                       "hitchfit-server")
             if failure is not None:
-                _collect_failed_clients()
                 self._error = failure
                 raise ExecutorUnavailable(failure)
+            self._client = client
             self._checked = None
             return self._client
 
@@ -452,23 +460,14 @@ def fit_on_cluster(runs: list[Any], sources: list[tuple[str, dict[str, Any]]], o
     import time
     import uuid
 
-    from distributed import Client
-
     from app.worker import budget_shares, unit_result
     from optim.fit import assemble_report, plan_fit
     from optim.result import FitProgress
 
     t0 = time.perf_counter()
     plan = plan_fit(runs, options)
-    failure = None
-    try:
-        client = Client(address, security=security, timeout=connect_timeout_s, set_as_default=False,
-                        name="hitchfit-fit")
-    except Exception as exc:  # unreachable, or TLS asked for and not configured (TypeError)
-        failure = (f"cannot reach the Dask scheduler at {address}: "
-                   f"{str(exc).strip() or type(exc).__name__}")
+    client, failure = _connect(address, security, connect_timeout_s, "hitchfit-fit")
     if failure is not None:
-        _collect_failed_clients()
         raise ClusterRefused(failure)
     try:
         try:
